@@ -1,0 +1,18 @@
+"""Slots of the device-side alarm array that the watchdog reads once per ``Simulation.step`` call.
+
+Kernels write with atomics, so no host synchronisation happens between substeps.
+"""
+
+import warp as wp
+
+ALARM_UNSTABLE = wp.constant(0)
+"""atomic_min: first particle with a non-finite state or a speed above the limit."""
+ALARM_OVERLAP = wp.constant(1)
+"""atomic_min: first particle whose deepest overlap exceeds the limit (fraction of radius)."""
+ALARM_CONTACT_OVERFLOW = wp.constant(2)
+"""atomic_max: neighbour count of a particle whose contacts did not fit its contact row."""
+ALARM_NEIGHBOR_OVERFLOW = wp.constant(3)
+"""atomic_max: neighbour count that did not fit a neighbour row."""
+ALARM_COUNT = 4
+NO_PARTICLE = 2147483647
+"""Initial value of the atomic_min slots."""

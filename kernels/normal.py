@@ -1,0 +1,80 @@
+"""Normal contact force laws.
+
+Each law is a ``@wp.func`` with the same signature::
+
+    law(overlap, approach_speed, radius_eff, mass_eff, props) -> NormalResponse
+
+``overlap`` delta [m] > 0, ``approach_speed`` d(delta)/dt [m/s] (> 0 while closing),
+``radius_eff`` R* [m], ``mass_eff`` m* [kg], ``props`` the pair's :class:`PairProperties`.
+The returned force is clipped at zero (a contact never pulls); the damping coefficient in
+``props`` is calibrated on the host for that clipping (see ``warpdem.contact_models``), so the
+measured restitution equals the requested one.
+
+To add a law: write one function here with this signature and register it in
+``warpdem.contact_models``.
+"""
+
+import warp as wp
+
+from .types import NormalResponse, PairProperties
+
+# 2 * sqrt(5/6): the damping prefactor of Hertz-Mindlin (EDEM 2.x theory manual; Tsuji et al. 1992).
+HERTZ_MINDLIN_DAMPING_FACTOR = wp.constant(1.8257418583505538)
+
+
+@wp.func
+def hertz_mindlin_normal(
+    overlap: float, approach_speed: float, radius_eff: float, mass_eff: float, props: PairProperties
+) -> NormalResponse:
+    """Hertz-Mindlin no-slip (Hertz 1882; Mindlin 1949; Tsuji et al. 1992 damping).
+
+    F_n = 4/3 E* sqrt(R*) delta^(3/2) + 2 sqrt(5/6) beta sqrt(S_n m*) d(delta)/dt,
+    S_n = 2 E* sqrt(R* delta), S_t = 8 G* sqrt(R* delta),
+    c_t = 2 sqrt(5/6) beta sqrt(S_t m*).
+    """
+    sqrt_rd = wp.sqrt(radius_eff * overlap)
+    stiffness_n = 2.0 * props.youngs_modulus_eff * sqrt_rd
+    stiffness_t = 8.0 * props.shear_modulus_eff * sqrt_rd
+    elastic = (2.0 / 3.0) * stiffness_n * overlap
+    damping_n = HERTZ_MINDLIN_DAMPING_FACTOR * props.damping * wp.sqrt(stiffness_n * mass_eff)
+    r = NormalResponse()
+    r.force = wp.max(elastic + damping_n * approach_speed, 0.0)
+    r.elastic_force = elastic
+    r.elastic_energy = 0.4 * elastic * overlap
+    r.tangential_stiffness = stiffness_t
+    r.tangential_damping = HERTZ_MINDLIN_DAMPING_FACTOR * props.damping * wp.sqrt(stiffness_t * mass_eff)
+    return r
+
+
+@wp.func
+def linear_normal_stiffness(radius_eff: float, mass_eff: float, props: PairProperties) -> float:
+    """k_n [N/m]: the pair's fixed value, or matched to Hertz's peak overlap at the reference speed.
+
+    Hertz peak overlap (Johnson 1985, eq. 11.23): delta_max = (15 m* v^2 / (16 E* sqrt(R*)))^(2/5);
+    a linear spring reaches the same overlap when k_n = m* v^2 / delta_max^2.
+    """
+    if props.normal_stiffness > 0.0:
+        return props.normal_stiffness
+    v2 = props.reference_speed * props.reference_speed
+    delta_max = wp.pow(15.0 * mass_eff * v2 / (16.0 * props.youngs_modulus_eff * wp.sqrt(radius_eff)), 0.4)
+    return mass_eff * v2 / (delta_max * delta_max)
+
+
+@wp.func
+def linear_spring_dashpot_normal(
+    overlap: float, approach_speed: float, radius_eff: float, mass_eff: float, props: PairProperties
+) -> NormalResponse:
+    """Linear spring-dashpot (Cundall & Strack 1979): F_n = k_n delta + c_n d(delta)/dt.
+
+    c_n = 2 zeta sqrt(k_n m*), k_t = ratio k_n, c_t = 2 zeta sqrt(k_t m*).
+    """
+    k_n = linear_normal_stiffness(radius_eff, mass_eff, props)
+    k_t = props.tangential_stiffness_ratio * k_n
+    elastic = k_n * overlap
+    r = NormalResponse()
+    r.force = wp.max(elastic + 2.0 * props.damping * wp.sqrt(k_n * mass_eff) * approach_speed, 0.0)
+    r.elastic_force = elastic
+    r.elastic_energy = 0.5 * elastic * overlap
+    r.tangential_stiffness = k_t
+    r.tangential_damping = 2.0 * props.damping * wp.sqrt(k_t * mass_eff)
+    return r

@@ -1,0 +1,59 @@
+"""Tangential contact force: a history spring and dashpot capped at Coulomb's limit."""
+
+import warp as wp
+
+from .types import TangentialResponse
+
+
+@wp.func
+def rotate_into_tangent_plane(spring: wp.vec3, normal: wp.vec3) -> wp.vec3:
+    """Project a stored tangential displacement [m] onto the current tangent plane, keeping its length."""
+    length = wp.length(spring)
+    projected = spring - normal * wp.dot(normal, spring)
+    plen = wp.length(projected)
+    if plen > 1.0e-30:
+        return projected * (length / plen)
+    return wp.vec3(0.0)
+
+
+@wp.func
+def tangential_spring_force(
+    spring_old: wp.vec3,
+    normal: wp.vec3,
+    slip: wp.vec3,
+    tangential_velocity: wp.vec3,
+    dt: float,
+    stiffness: float,
+    damping: float,
+    normal_force: float,
+    friction: float,
+) -> TangentialResponse:
+    """Mindlin no-slip tangential force with Coulomb truncation (Cundall & Strack 1979; EDEM manual).
+
+    delta_t += slip (the tangential displacement of this step [m], after rotating delta_t into the
+    current tangent plane), F_t = -k_t delta_t - c_t v_t, and where |F_t| > mu_s F_n the force is
+    scaled to mu_s F_n and the spring reset to -F_t / k_t (sliding: the dashpot does no work).
+    ``v_t`` [m/s] is the tangential velocity at the end of the step; ``dt`` [s] only weighs the
+    dissipated power. A zero slip and dt evaluate the force without advancing the history.
+    """
+    spring = rotate_into_tangent_plane(spring_old, normal)
+    stored_before = 0.5 * stiffness * wp.dot(spring, spring)
+    spring = spring + slip
+    force = -stiffness * spring - damping * tangential_velocity
+    limit = friction * normal_force
+    magnitude = wp.length(force)
+    if magnitude > limit:
+        if magnitude > 0.0:
+            force = force * (limit / magnitude)
+        else:
+            force = wp.vec3(0.0)
+        if stiffness > 0.0:
+            spring = -force / stiffness
+        else:
+            spring = wp.vec3(0.0)
+    r = TangentialResponse()
+    r.force = force
+    r.spring = spring
+    r.elastic_energy = 0.5 * stiffness * wp.dot(spring, spring)
+    r.dissipated = -wp.dot(force, tangential_velocity) * dt - (r.elastic_energy - stored_before)
+    return r

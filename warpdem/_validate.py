@@ -1,0 +1,85 @@
+"""Input checks shared by every public entry point: clear errors that name the field and range."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def finite_number(field: str, value) -> float:
+    """``value`` as a float; ValueError naming ``field`` unless it is a finite real number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be a real number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{field} must be finite, got {value!r}")
+    return number
+
+
+def positive(field: str, value, unit: str = "") -> float:
+    number = finite_number(field, value)
+    if number <= 0.0:
+        raise ValueError(f"{field} must be > 0{_unit(unit)}, got {value!r}")
+    return number
+
+
+def non_negative(field: str, value, unit: str = "") -> float:
+    number = finite_number(field, value)
+    if number < 0.0:
+        raise ValueError(f"{field} must be >= 0{_unit(unit)}, got {value!r}")
+    return number
+
+
+def in_range(field: str, value, low: float, high: float, *, low_open: bool, high_open: bool) -> float:
+    """``value`` in the interval low..high (open or closed at each end)."""
+    number = finite_number(field, value)
+    ok_low = number > low if low_open else number >= low
+    ok_high = number < high if high_open else number <= high
+    if not (ok_low and ok_high):
+        lb = "(" if low_open else "["
+        hb = ")" if high_open else "]"
+        raise ValueError(f"{field} must be in {lb}{low:g}, {high:g}{hb}, got {value!r}")
+    return number
+
+
+def vector3(field: str, value) -> np.ndarray:
+    """A finite 3-vector as float64."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be 3 real numbers, got {value!r}") from None
+    if array.shape != (3,):
+        raise ValueError(f"{field} must have 3 components (x, y, z), got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{field} must be finite, got {value!r}")
+    return array
+
+
+def vectors3(field: str, value, count: int) -> np.ndarray:
+    """A finite (count, 3) array as float64."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be an array of 3-vectors") from None
+    if array.ndim == 1 and array.shape == (3,):
+        array = np.broadcast_to(array, (count, 3))
+    if array.shape != (count, 3):
+        raise ValueError(f"{field} must have shape ({count}, 3), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        bad = int(np.argwhere(~np.isfinite(array))[0, 0])
+        raise ValueError(f"{field}[{bad}] is not finite: {array[bad].tolist()}")
+    return np.array(array)
+
+
+def positive_int(field: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{field} must be an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ValueError(f"{field} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _unit(unit: str) -> str:
+    return f" [{unit}]" if unit else ""

@@ -1,0 +1,193 @@
+"""Contact models: a normal law from ``warpdem.kernels.normal`` plus its per-pair constants.
+
+A model turns a pair of materials and their interaction into a :class:`PairProperties` record,
+once, on the host. To add a law: write its ``@wp.func`` in ``kernels/normal.py`` with the
+common signature, subclass :class:`ContactModel`, and call :func:`register_contact_model`.
+
+Restitution. Both laws clip the normal force at zero (a contact never pulls). With clipping,
+the textbook damping mappings (beta = ln e / sqrt(ln^2 e + pi^2), Tsuji et al. 1992) no longer
+give the requested restitution: for e = 0.5 they rebound at 0.55 (Schwager & Poeschel 2007).
+Both laws' restitution is independent of impact speed, so each has one dimensionless equation of
+motion, y'' = -max(0, f(y) + c g(y) y') (f = y, g = 1 or f = y^(3/2), g = y^(1/4)), whose rebound speed depends on the damping c alone. We
+integrate it once for a table of c, and invert the table for the pair's e. The measured
+restitution then equals e (tests check 1 % over e = 0.1 ... 1.0).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from . import _validate as check
+from .kernels import normal as normal_laws
+from .materials import Interaction, Material, effective_shear_modulus, effective_youngs_modulus
+from .timestep import hertz_contact_time, hertz_peak_overlap, linear_contact_time
+
+
+def _hertz_terms(y):
+    root = np.sqrt(y)
+    return y * root, np.sqrt(root)  # y^(3/2), y^(1/4)
+
+
+def _linear_terms(y):
+    return y, 1.0  # y, y^0
+
+
+_LAW_TERMS = {"hertz": _hertz_terms, "linear": _linear_terms}
+
+
+@functools.cache
+def _restitution_table(law: str) -> tuple[np.ndarray, np.ndarray]:
+    """(c, e): rebound speed of y'' = -max(0, f(y) + c g(y) y') from y = 0, y' = 1 (RK4, h = 4e-3)."""
+    terms = _LAW_TERMS[law]
+    c = np.concatenate([np.linspace(0.0, 1.0, 81)[:-1], np.geomspace(1.0, 25.0, 120)])
+    y = np.zeros_like(c)
+    v = np.ones_like(c)
+    e = np.full_like(c, np.nan)
+    h = 4.0e-3
+
+    def accel(y, v):
+        force, damping = terms(np.maximum(y, 0.0))
+        return -np.maximum(force + c * damping * v, 0.0)
+
+    for _ in range(200_000):
+        k1y, k1v = v, accel(y, v)
+        k2y, k2v = v + 0.5 * h * k1v, accel(y + 0.5 * h * k1y, v + 0.5 * h * k1v)
+        k3y, k3v = v + 0.5 * h * k2v, accel(y + 0.5 * h * k2y, v + 0.5 * h * k2v)
+        k4y, k4v = v + h * k3v, accel(y + h * k3y, v + h * k3v)
+        y_new = y + h / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
+        v_new = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        crossed = np.isnan(e) & (y_new <= 0.0) & (y > 0.0)
+        # rebound speed at y = 0, interpolated within the step
+        frac = y[crossed] / np.maximum(y[crossed] - y_new[crossed], 1e-300)
+        e[crossed] = -(v[crossed] + frac * (v_new[crossed] - v[crossed]))
+        y, v = y_new, v_new
+        if not np.isnan(e).any():
+            break
+    done = ~np.isnan(e)
+    return c[done], e[done]
+
+
+def calibrated_damping(restitution: float, law: str) -> float:
+    """The dimensionless damping c whose clipped impact (``law``: "hertz" or "linear") rebounds with ``restitution``."""
+    if restitution >= 1.0:
+        return 0.0
+    c, e = _restitution_table(law)
+    if restitution < e[-1]:
+        raise ValueError(f"restitution {restitution:g} is below the smallest supported value {e[-1]:.2g}")
+    # e(c) decreases monotonically: interpolate c against log e
+    return float(np.interp(-math.log(restitution), -np.log(e), c))
+
+
+class ContactModel:
+    """Base class: a normal force law and the constants it needs per material pair."""
+
+    name = ""
+    normal_law = None
+
+    def pair_properties(self, a: Material, b: Material, interaction: Interaction) -> dict:
+        """Fields of :class:`warpdem.kernels.types.PairProperties` for materials a and b."""
+        return {
+            "youngs_modulus_eff": effective_youngs_modulus(a, b),
+            "shear_modulus_eff": effective_shear_modulus(a, b),
+            "damping": self.damping(interaction.restitution),
+            "static_friction": interaction.static_friction,
+            "rolling_friction": interaction.rolling_friction,
+            "normal_stiffness": 0.0,
+            "tangential_stiffness_ratio": 0.0,
+            "reference_speed": 0.0,
+        }
+
+    def damping(self, restitution: float) -> float:
+        raise NotImplementedError
+
+    def contact_time(self, radius_eff: float, mass_eff: float, youngs_modulus_eff: float, impact_speed: float) -> float:
+        """Duration [s] of an elastic impact at ``impact_speed`` [m/s], for time-step checks."""
+        raise NotImplementedError
+
+
+class HertzMindlin(ContactModel):
+    """Hertz-Mindlin no-slip with the damping of Tsuji et al. (1992) as EDEM states it.
+
+    beta is calibrated (see module docstring) so that the clipped contact rebounds with e.
+    """
+
+    name = "hertz_mindlin"
+    normal_law = normal_laws.hertz_mindlin_normal
+
+    def damping(self, restitution: float) -> float:
+        # y'' = -y^(3/2) - sqrt(5) beta y^(1/4) y' after scaling delta by the peak overlap
+        return calibrated_damping(restitution, "hertz") / math.sqrt(5.0)
+
+    def contact_time(self, radius_eff, mass_eff, youngs_modulus_eff, impact_speed):
+        return hertz_contact_time(radius_eff, mass_eff, youngs_modulus_eff, impact_speed)
+
+
+class LinearSpringDashpot(ContactModel):
+    """Linear spring-dashpot (Cundall & Strack 1979).
+
+    Args:
+        normal_stiffness: k_n [N/m] for every pair; ``None`` derives k_n per contact so that
+            the peak overlap at ``reference_speed`` equals Hertz's (so the laws are comparable).
+        tangential_stiffness_ratio: k_t / k_n [-], in (0, 1]; 2/7 gives the tangential and
+            normal oscillations of a sphere the same period.
+        reference_speed: impact speed [m/s] at which a derived k_n matches Hertz.
+    """
+
+    name = "linear"
+    normal_law = normal_laws.linear_spring_dashpot_normal
+
+    def __init__(self, *, normal_stiffness: float | None = None, tangential_stiffness_ratio: float = 2.0 / 7.0,
+                 reference_speed: float = 1.0):
+        self.normal_stiffness = None if normal_stiffness is None else check.positive(
+            "LinearSpringDashpot.normal_stiffness", normal_stiffness, "N/m")
+        self.tangential_stiffness_ratio = check.in_range(
+            "LinearSpringDashpot.tangential_stiffness_ratio", tangential_stiffness_ratio, 0.0, 1.0,
+            low_open=True, high_open=False)
+        self.reference_speed = check.positive("LinearSpringDashpot.reference_speed", reference_speed, "m/s")
+
+    def pair_properties(self, a, b, interaction):
+        props = super().pair_properties(a, b, interaction)
+        props["normal_stiffness"] = self.normal_stiffness or 0.0
+        props["tangential_stiffness_ratio"] = self.tangential_stiffness_ratio
+        props["reference_speed"] = self.reference_speed
+        return props
+
+    def damping(self, restitution: float) -> float:
+        # y'' = -y - 2 zeta y' in units of sqrt(m*/k_n)
+        return 0.5 * calibrated_damping(restitution, "linear")
+
+    def stiffness(self, radius_eff: float, mass_eff: float, youngs_modulus_eff: float) -> float:
+        """k_n [N/m] of a contact (mirrors ``linear_normal_stiffness`` in the kernels)."""
+        if self.normal_stiffness:
+            return self.normal_stiffness
+        v = self.reference_speed
+        delta = hertz_peak_overlap(radius_eff, mass_eff, youngs_modulus_eff, v)
+        return mass_eff * v * v / (delta * delta)
+
+    def contact_time(self, radius_eff, mass_eff, youngs_modulus_eff, impact_speed):
+        return linear_contact_time(self.stiffness(radius_eff, mass_eff, youngs_modulus_eff), mass_eff)
+
+
+CONTACT_MODELS: dict[str, type[ContactModel]] = {}
+
+
+def register_contact_model(cls: type[ContactModel]) -> type[ContactModel]:
+    """Make ``cls`` selectable by its ``name`` in ``Simulation(contact_model=...)``."""
+    CONTACT_MODELS[cls.name] = cls
+    return cls
+
+
+register_contact_model(HertzMindlin)
+register_contact_model(LinearSpringDashpot)
+
+
+def resolve_contact_model(spec) -> ContactModel:
+    """A :class:`ContactModel` from a name (``"hertz_mindlin"``, ``"linear"``) or an instance."""
+    if isinstance(spec, ContactModel):
+        return spec
+    if isinstance(spec, str) and spec in CONTACT_MODELS:
+        return CONTACT_MODELS[spec]()
+    raise ValueError(f"contact_model must be one of {sorted(CONTACT_MODELS)} or a ContactModel, got {spec!r}")

@@ -1,0 +1,126 @@
+"""Data of a simulation: the static Model, the changing State and the contact history.
+
+These classes hold arrays only; kernels live in ``warpdem.kernels`` and the step in
+``warpdem.solver``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .contact_models import ContactModel
+from .materials import Material
+
+
+@dataclass(frozen=True)
+class Features:
+    """The effects a scene calls for; the solver compiles only these into its kernels."""
+
+    rolling_friction: bool
+    """Some material pair has mu_r > 0."""
+    planes: bool
+    """The scene has infinite walls."""
+
+
+@dataclass
+class Model:
+    """Static description of a scene on one device (built by ``Scene.finalize``)."""
+
+    device: wp.context.Device
+    contact_model: ContactModel
+    features: Features
+    gravity: tuple[float, float, float]
+    """g [m/s^2]."""
+    materials: list[Material]
+    particle_count: int
+    particle_radius: wp.array
+    """r [m], float32 (particle_count,)."""
+    particle_mass: wp.array
+    """m [kg]."""
+    particle_inv_mass: wp.array
+    """1/m [1/kg]."""
+    particle_inv_inertia: wp.array
+    """1/I [1/(kg m^2)] of a solid sphere, I = 2/5 m r^2."""
+    particle_material: wp.array
+    """Index into ``materials``, int32."""
+    particle_active: wp.array
+    """1 for particles in the simulation, 0 for removed ones, int32."""
+    pair_properties: wp.array
+    """PairProperties (material_count, material_count)."""
+    pair_properties_host: list[list[dict]]
+    plane_count: int
+    plane_point: wp.array
+    """A point on each plane [m]."""
+    plane_normal: wp.array
+    """Unit normal of each plane, pointing to the side where particles live."""
+    plane_material: wp.array
+    host: dict = field(default_factory=dict)
+    """numpy copies of the constants (radius, mass, inertia, material, plane data)."""
+
+    @property
+    def min_radius(self) -> float:
+        return float(self.host["radius"].min())
+
+    @property
+    def max_radius(self) -> float:
+        return float(self.host["radius"].max())
+
+
+@dataclass
+class State:
+    """What changes every step."""
+
+    positions: wp.array
+    """x [m], vec3 (particle_count,)."""
+    velocities: wp.array
+    """v [m/s]."""
+    angular_velocities: wp.array
+    """omega [rad/s], world frame."""
+    orientations: wp.array
+    """q, unit quaternion (x, y, z, w), body to world."""
+    forces: wp.array
+    """Contact force on each particle [N] (gravity excluded)."""
+    torques: wp.array
+    """Contact torque about each particle's centre [N m]."""
+    dissipated: wp.array
+    """Energy each particle's contacts have dissipated [J], vec3d: (normal damping, sliding and
+    tangential damping, rolling friction)."""
+
+
+@dataclass
+class ContactHistory:
+    """Per-particle contact rows (tangential springs), double-buffered, and plane springs."""
+
+    other: list
+    """Two int32 (particle_count, capacity) arrays: partner of each contact."""
+    spring: list
+    """Two vec3 (particle_count, capacity) arrays: tangential displacement [m]."""
+    count: list
+    """Two int32 (particle_count,) arrays."""
+    plane_spring: wp.array
+    """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
+    current: int = 0
+    """Index of the buffer holding the latest history."""
+
+    @classmethod
+    def allocate(cls, particle_count: int, capacity: int, plane_count: int, device) -> "ContactHistory":
+        def rows(dtype):
+            return wp.zeros((particle_count, capacity), dtype=dtype, device=device)
+
+        return cls(
+            other=[rows(wp.int32), rows(wp.int32)],
+            spring=[rows(wp.vec3), rows(wp.vec3)],
+            count=[wp.zeros(particle_count, dtype=wp.int32, device=device) for _ in range(2)],
+            plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
+        )
+
+    @property
+    def capacity(self) -> int:
+        return self.other[0].shape[1]
+
+
+def as_numpy(array: wp.array) -> np.ndarray:
+    return array.numpy()

@@ -1,0 +1,266 @@
+"""Simulation: owns the model, state, contact history and solver, and runs the time loop."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from . import _validate as check
+from .contact_models import ContactModel
+from .errors import CapacityError, SimulationUnstableError
+from .kernels.alarms import NO_PARTICLE
+from .model import ContactHistory
+from .scene import Scene
+from .solver import ContactReport, Solver, grid_query_cells
+from .timestep import rayleigh_time_step
+
+RAYLEIGH_WARN_FRACTION = 0.4
+MIN_STEPS_PER_CONTACT = 10
+
+
+@dataclass
+class EnergyReport:
+    """Energies of the system [J]. ``total`` stays constant up to integration error."""
+
+    kinetic_translational: float
+    kinetic_rotational: float
+    potential: float
+    """Gravitational, -sum m g.x."""
+    elastic: float
+    """Held in contact springs (normal and tangential)."""
+    dissipated_normal: float
+    """Lost to normal damping (and to the clipping of the normal force) so far."""
+    dissipated_sliding: float
+    """Lost to tangential damping and Coulomb sliding so far."""
+    dissipated_rolling: float
+    """Lost to rolling friction so far."""
+
+    @property
+    def kinetic(self) -> float:
+        return self.kinetic_translational + self.kinetic_rotational
+
+    @property
+    def dissipated(self) -> float:
+        return self.dissipated_normal + self.dissipated_sliding + self.dissipated_rolling
+
+    @property
+    def total(self) -> float:
+        return self.kinetic + self.potential + self.elastic + self.dissipated
+
+
+class Simulation:
+    """Run a :class:`Scene`.
+
+    Args:
+        scene: what to simulate.
+        contact_model: ``"hertz_mindlin"``, ``"linear"`` or a :class:`ContactModel` instance.
+        dt: time step [s]; if ``None``, ``rayleigh_fraction`` of the Rayleigh time of the
+            smallest particle.
+        rayleigh_fraction: step as a fraction of the Rayleigh time, in (0, 1]; used when dt is None.
+        grid_cell: hash-grid cell size as a multiple of R_min (> 0); default: the largest
+            particle's diameter.
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
+        max_contacts_per_particle: size of each particle's neighbour and contact rows; default
+            from the size ratio (16 for equal spheres).
+        expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
+            from initial speeds and the fall height to the lowest floor.
+        overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
+        speed_limit: stop when a particle is faster than this [m/s] (watchdog).
+    """
+
+    def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
+                 rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
+                 max_contacts_per_particle: int | None = None, expected_impact_speed: float | None = None,
+                 overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True):
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a warpdem.Scene, got {type(scene).__name__}")
+        rayleigh_fraction = check.in_range("rayleigh_fraction", rayleigh_fraction, 0.0, 1.0,
+                                           low_open=True, high_open=False)
+        if dt is not None:
+            dt = check.positive("dt", dt, "s")
+        overlap_limit = check.in_range("overlap_limit", overlap_limit, 0.0, 1.0, low_open=True, high_open=False)
+        self.model, self.state = scene.finalize(contact_model, device=device)
+        m = self.model
+        r_min, r_max = m.min_radius, m.max_radius
+        if grid_cell is None:
+            grid_cell = 2.0 * r_max / r_min
+        self.grid_cell = check.positive("grid_cell", grid_cell, "R_min")
+        if grid_query_cells(self.grid_cell * r_min, r_max) > 50_000:
+            warnings.warn(f"grid_cell = {self.grid_cell:g} R_min is small for particles up to "
+                          f"{r_max / r_min:.3g} R_min: each neighbour query visits "
+                          f"{grid_query_cells(self.grid_cell * r_min, r_max)} cells (slow but correct)")
+        if max_contacts_per_particle is None:
+            ratio = r_max / r_min
+            max_contacts_per_particle = int(min(512, math.ceil(16 * ((1.0 + ratio) / 2.0) ** 2)))
+        capacity = check.positive_int("max_contacts_per_particle", max_contacts_per_particle)
+
+        self.rayleigh_time = min(
+            rayleigh_time_step(float(r), mat.density, mat.shear_modulus, mat.poisson_ratio)
+            for mat_index, mat in enumerate(m.materials)
+            for r in m.host["radius"][m.host["material"] == mat_index][:1].tolist()
+            + ([float(m.host["radius"][m.host["material"] == mat_index].min())]
+               if np.any(m.host["material"] == mat_index) else [])
+        )
+        self.dt = dt if dt is not None else rayleigh_fraction * self.rayleigh_time
+        self._check_time_step(scene, expected_impact_speed)
+        if speed_limit is None:
+            speed_limit = max(100.0, 10.0 * self.expected_impact_speed)
+        self.speed_limit = check.positive("speed_limit", speed_limit, "m/s")
+
+        self.contacts_history = ContactHistory.allocate(m.particle_count, capacity, m.plane_count, m.device)
+        self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity,
+                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
+        self.time = 0.0
+        self.step_count = 0
+        self._graphs: dict[int, object] = {}
+        # initial forces, so the first half kick sees the contacts the scene starts with
+        self.solver.update_neighbors(self.state)
+        self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
+        self._check_alarms()
+
+    # -- time-step checks --------------------------------------------------------------------
+    @property
+    def rayleigh_percent(self) -> float:
+        """dt as a percentage of the Rayleigh time of the smallest particle."""
+        return 100.0 * self.dt / self.rayleigh_time
+
+    def _check_time_step(self, scene: Scene, expected_impact_speed):
+        m = self.model
+        host = m.host
+        if expected_impact_speed is None:
+            speeds = np.linalg.norm(np.concatenate(scene._velocities), axis=1)
+            g = np.asarray(m.gravity)
+            g_norm = float(np.linalg.norm(g))
+            height = 0.0
+            if g_norm > 0.0:
+                up = -g / g_norm
+                x = np.concatenate(scene._centers)
+                floors = [k for k in range(m.plane_count) if host["plane_normal"][k] @ up > 0.5]
+                if floors:
+                    gaps = [(x - host["plane_point"][k]) @ host["plane_normal"][k] for k in floors]
+                    height = float(np.max(np.min(np.stack(gaps), axis=0)))
+                else:
+                    height = float(np.ptp(x @ up))
+            expected_impact_speed = float(speeds.max()) + math.sqrt(2.0 * g_norm * max(height, 0.0))
+            expected_impact_speed = max(expected_impact_speed, 0.1)
+        self.expected_impact_speed = check.positive("expected_impact_speed", expected_impact_speed, "m/s")
+
+        if self.dt > RAYLEIGH_WARN_FRACTION * self.rayleigh_time:
+            warnings.warn(f"dt = {self.dt:.3g} s is {self.rayleigh_percent:.0f} % of the Rayleigh time "
+                          f"{self.rayleigh_time:.3g} s (above {RAYLEIGH_WARN_FRACTION:.0%}): dense packings may "
+                          f"go unstable; lower rayleigh_fraction")
+        # shortest contact: the smallest particle against its own material and against each wall
+        k = int(np.argmin(host["radius"]))
+        r, mass = float(host["radius"][k]), float(host["mass"][k])
+        table = m.pair_properties_host[host["material"][k]]
+        partners = [(table[host["material"][k]]["youngs_modulus_eff"], 0.5 * r, 0.5 * mass)]
+        partners += [(table[mat]["youngs_modulus_eff"], r, mass) for mat in set(host["plane_material"].tolist())]
+        t_contact = min(m.contact_model.contact_time(r_eff, m_eff, e_eff, self.expected_impact_speed)
+                        for e_eff, r_eff, m_eff in partners)
+        self.contact_time = t_contact
+        if t_contact / self.dt < MIN_STEPS_PER_CONTACT:
+            warnings.warn(f"dt = {self.dt:.3g} s gives {t_contact / self.dt:.1f} steps per contact at the "
+                          f"expected impact speed {self.expected_impact_speed:.3g} m/s (contact time "
+                          f"{t_contact:.3g} s); at least {MIN_STEPS_PER_CONTACT} are needed: lower dt")
+
+    # -- time loop ---------------------------------------------------------------------------
+    def step(self, count: int = 1):
+        """Advance ``count`` steps of dt; checks the watchdog once at the end."""
+        count = check.positive_int("step(count)", count) if count != 0 else 0
+        device = self.model.device
+        if device.is_cuda and count >= 2:
+            pairs, rest = divmod(count, 2)
+            graph = self._graph()
+            for _ in range(pairs):
+                wp.capture_launch(graph)
+        else:
+            rest = count
+        for _ in range(rest):
+            self.solver.step(self.state, self.contacts_history, self.dt)
+        self.step_count += count
+        self.time = self.step_count * self.dt
+        self._check_alarms()
+
+    def run(self, duration: float):
+        """Advance by ``duration`` [s] (rounded to whole steps)."""
+        duration = check.non_negative("run(duration)", duration, "s")
+        steps = int(round(duration / self.dt))
+        if steps:
+            self.step(steps)
+
+    def _graph(self):
+        """A CUDA graph of two steps (the contact rows swap twice, so it replays from either parity)."""
+        parity = self.contacts_history.current
+        if parity not in self._graphs:
+            with wp.ScopedCapture(device=self.model.device) as capture:
+                self.solver.step(self.state, self.contacts_history, self.dt)
+                self.solver.step(self.state, self.contacts_history, self.dt)
+            self._graphs[parity] = capture.graph
+        return self._graphs[parity]
+
+    def _check_alarms(self):
+        alarms = self.solver.read_alarms()
+        unstable, overlap, contact_overflow, neighbor_overflow = (int(a) for a in alarms)
+        capacity = self.contacts_history.capacity
+        if neighbor_overflow or contact_overflow:
+            needed = max(neighbor_overflow, contact_overflow)
+            raise CapacityError(f"a particle had {needed} neighbours but rows hold {capacity}: pass "
+                                f"max_contacts_per_particle >= {needed} to Simulation")
+        if unstable != NO_PARTICLE or overlap != NO_PARTICLE:
+            k = unstable if unstable != NO_PARTICLE else overlap
+            x = self.state.positions.numpy()[k]
+            v = self.state.velocities.numpy()[k]
+            if unstable != NO_PARTICLE:
+                what = (f"has a non-finite state" if not np.all(np.isfinite(np.r_[x, v]))
+                        else f"moves at {np.linalg.norm(v):.3g} m/s, above speed_limit {self.speed_limit:.3g} m/s")
+            else:
+                what = f"overlaps a neighbour by more than {self.solver.overlap_limit:.0%} of its radius"
+            raise SimulationUnstableError(
+                f"particle {k} at ({x[0]:.4g}, {x[1]:.4g}, {x[2]:.4g}) m {what} by t = {self.time:.6g} s. "
+                f"Likely cause: dt = {self.dt:.3g} s ({self.rayleigh_percent:.0f} % of Rayleigh) is too large for "
+                f"this stiffness or impact speed; lower rayleigh_fraction or dt, or the Young's modulus.")
+
+    # -- views -------------------------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        """x [m], (n, 3) float64 copy."""
+        return self.state.positions.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        """v [m/s], (n, 3)."""
+        return self.state.velocities.numpy().astype(np.float64)
+
+    def angular_velocities(self) -> np.ndarray:
+        """omega [rad/s], (n, 3)."""
+        return self.state.angular_velocities.numpy().astype(np.float64)
+
+    def orientations(self) -> np.ndarray:
+        """q (x, y, z, w), (n, 4)."""
+        return self.state.orientations.numpy().astype(np.float64)
+
+    def contacts(self) -> ContactReport:
+        """The current contacts, each once, with overlap and forces on the first body."""
+        return self.solver.report_contacts(self.state, self.contacts_history)
+
+    def energy(self) -> EnergyReport:
+        """Kinetic, potential, elastic and dissipated energy [J] (float64 sums on the host)."""
+        host = self.model.host
+        v = self.velocities()
+        w = self.angular_velocities()
+        x = self.positions()
+        active = self.model.particle_active.numpy() != 0
+        mass, inertia = host["mass"][active], host["inertia"][active]
+        g = np.asarray(self.model.gravity)
+        lost = self.state.dissipated.numpy()[active].sum(axis=0)
+        return EnergyReport(
+            kinetic_translational=float(0.5 * np.sum(mass * np.sum(v[active] ** 2, axis=1))),
+            kinetic_rotational=float(0.5 * np.sum(inertia * np.sum(w[active] ** 2, axis=1))),
+            potential=float(-np.sum(mass * (x[active] @ g))),
+            elastic=float(self.contacts().elastic_energy.sum()),
+            dissipated_normal=float(lost[0]),
+            dissipated_sliding=float(lost[1]),
+            dissipated_rolling=float(lost[2]),
+        )

@@ -1,0 +1,194 @@
+"""The step: a list of physics stages assembled once from what the Model contains."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
+from .kernels.contacts import make_contact_kernel
+from .kernels.integrate import integrate_kick, integrate_kick_drift
+from .kernels.neighbors import build_neighbor_lists
+from .model import ContactHistory, Model, State
+
+
+@dataclass
+class ContactReport:
+    """Contacts at one instant, each listed once (numpy arrays of equal length).
+
+    ``kind`` is "particle" for particle-particle and "plane" for particle-plane contacts;
+    ``first`` is a particle index, ``second`` a particle or plane index. Forces act on ``first``.
+    """
+
+    kind: np.ndarray
+    first: np.ndarray
+    second: np.ndarray
+    overlap: np.ndarray
+    """delta [m]."""
+    normal_force: np.ndarray
+    """(n, 3) [N]."""
+    tangential_force: np.ndarray
+    """(n, 3) [N]."""
+    elastic_energy: np.ndarray
+    """Energy held by the contact's springs [J]."""
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+
+class NeighborSearch:
+    """Hash grid (cell = ``cell_size``) and per-particle neighbour rows."""
+
+    def __init__(self, model: Model, *, cell_size: float, capacity: int, skin: float = 0.0):
+        self.model = model
+        self.cell_size = float(cell_size)
+        self.skin = float(skin)
+        n = model.particle_count
+        dim = int(min(256, max(8, round((2.0 * n) ** (1.0 / 3.0)))))
+        self.grid = wp.HashGrid(dim, dim, dim, device=model.device)
+        self.grid.reserve(n)
+        self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=model.device)
+        self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=model.device)
+
+    def update(self, state: State, alarms: wp.array):
+        m = self.model
+        self.grid.build(state.positions, self.cell_size)
+        wp.launch(
+            build_neighbor_lists,
+            dim=m.particle_count,
+            inputs=[self.grid.id, state.positions, m.particle_radius, m.particle_active,
+                    m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms],
+            device=m.device,
+        )
+
+
+class Solver:
+    """Velocity-Verlet DEM step for the contact model and features of ``model``.
+
+    ``step`` reads as its stages: kick and drift, neighbour search, contact forces, kick.
+    Contact kernels are specialised (``wp.static``) on the model's features, so an effect the
+    scene lacks is not compiled in.
+    """
+
+    def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
+                 speed_limit: float, track_energy: bool = True):
+        self.model = model
+        self.overlap_limit = float(overlap_limit)
+        self.speed_limit = float(speed_limit)
+        self.track_energy = track_energy
+        self.search = NeighborSearch(model, cell_size=cell_size, capacity=capacity)
+        self.alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=model.device)
+        self.reset_alarms()
+        f = model.features
+        law = model.contact_model.normal_law
+        self._contact_kernel = make_contact_kernel(
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False)
+        self._report_kernel = make_contact_kernel(
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True)
+        self._gravity = wp.vec3(*model.gravity)
+        n = model.particle_count
+        self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
+        self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
+
+    # -- stages ------------------------------------------------------------------------------
+    def step(self, state: State, contacts: ContactHistory, dt: float):
+        """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation."""
+        self.integrate_kick_drift(state, dt)
+        self.search.update(state, self.alarms)
+        self.eval_contact_forces(state, contacts, dt)
+        self.integrate_kick(state, dt)
+
+    def integrate_kick_drift(self, state: State, dt: float):
+        m = self.model
+        wp.launch(integrate_kick_drift, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, state.velocities, state.angular_velocities, state.orientations,
+            state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
+            m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates])
+
+    def integrate_kick(self, state: State, dt: float):
+        m = self.model
+        wp.launch(integrate_kick, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
+            m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
+            self.speed_limit, self.alarms])
+
+    def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
+        """Contact forces and torques at the current positions; advances the contact history by dt.
+
+        With dt = 0 (the first evaluation) the dashpots see the state's own velocities.
+        """
+        src = contacts.current
+        dst = 1 - src
+        estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
+            state.velocities, state.angular_velocities)
+        self._launch_contacts(self._contact_kernel, state, estimates, contacts, src,
+                              (contacts.other[dst], contacts.spring[dst], contacts.count[dst]), dt,
+                              self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
+        contacts.current = dst
+
+    def update_neighbors(self, state: State):
+        self.search.update(state, self.alarms)
+
+    def _launch_contacts(self, kernel, state, estimates, contacts, src, out_rows, dt, overlap, fn, ft, energy):
+        m = self.model
+        wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, state.velocities, state.angular_velocities, *estimates, m.particle_radius,
+            m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
+            m.pair_properties, self.search.neighbors, self.search.neighbor_count,
+            contacts.other[src], contacts.spring[src], contacts.count[src], *out_rows,
+            m.plane_point, m.plane_normal, m.plane_material, contacts.plane_spring,
+            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms,
+            overlap, fn, ft, energy])
+
+    # -- outputs -----------------------------------------------------------------------------
+    def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
+        """Every current contact once, with its forces, without changing the history."""
+        m = self.model
+        n = m.particle_count
+        capacity = contacts.capacity
+        slots = capacity + max(m.plane_count, 1)
+        device = m.device
+        overlap = wp.zeros((n, slots), dtype=float, device=device)
+        fn = wp.zeros((n, slots), dtype=wp.vec3, device=device)
+        ft = wp.zeros((n, slots), dtype=wp.vec3, device=device)
+        energy = wp.zeros((n, slots), dtype=float, device=device)
+        other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
+        spring_scratch = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
+        count = wp.zeros(n, dtype=wp.int32, device=device)
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities),
+                              contacts, contacts.current,
+                              (other, spring_scratch, count), 0.0, overlap, fn, ft, energy)
+        overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
+        other_h, count_h = other.numpy(), count.numpy()
+        rows, cols = np.nonzero(np.arange(capacity)[None, :] < count_h[:, None])
+        partners = other_h[rows, cols]
+        once = rows < partners
+        rows, cols, partners = rows[once], cols[once], partners[once]
+        prow, pcol = np.nonzero(overlap_h[:, capacity:capacity + m.plane_count] > 0.0)
+        pslot = capacity + pcol
+        return ContactReport(
+            kind=np.array(["particle"] * len(rows) + ["plane"] * len(prow)),
+            first=np.concatenate([rows, prow]).astype(np.int64),
+            second=np.concatenate([partners, pcol]).astype(np.int64),
+            overlap=np.concatenate([overlap_h[rows, cols], overlap_h[prow, pslot]]).astype(np.float64),
+            normal_force=np.concatenate([fn_h[rows, cols], fn_h[prow, pslot]]).astype(np.float64).reshape(-1, 3),
+            tangential_force=np.concatenate([ft_h[rows, cols], ft_h[prow, pslot]]).astype(np.float64).reshape(-1, 3),
+            elastic_energy=np.concatenate([energy_h[rows, cols], energy_h[prow, pslot]]).astype(np.float64),
+        )
+
+    def reset_alarms(self):
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0], dtype=np.int32))
+
+    def read_alarms(self) -> np.ndarray:
+        return self.alarms.numpy()
+
+
+def grid_query_cells(cell_size: float, max_radius: float) -> int:
+    """Cells one query visits: (2 * ceil(2 r_max / cell) + 1)^3."""
+    span = 2 * math.ceil(2.0 * max_radius / cell_size) + 1
+    return span**3
