@@ -68,6 +68,7 @@ class Scene:
     def add_sphere(self, center, radius: float, material: Material, *, velocity=(0.0, 0.0, 0.0),
                    angular_velocity=(0.0, 0.0, 0.0)) -> int:
         """Add one sphere: centre [m], radius [m], velocity [m/s], angular velocity [rad/s]. Returns its index."""
+        radius = check.positive("add_sphere.radius", radius, "m")
         first = self.add_spheres([check.vector3("add_sphere.center", center)], [radius], material,
                                  velocities=[check.vector3("add_sphere.velocity", velocity)],
                                  angular_velocities=[check.vector3("add_sphere.angular_velocity", angular_velocity)])
@@ -84,7 +85,7 @@ class Scene:
         bad = ~(np.isfinite(radii_a) & (radii_a > 0.0))
         if bad.any():
             k = int(np.argmax(bad))
-            raise ValueError(f"add_spheres.radii[{k}] must be > 0 [m], got {radii_a[k]!r}")
+            raise ValueError(f"add_spheres.radii[{k}] must be > 0 [m], got {float(radii_a[k])!r}")
         zeros = np.zeros((n, 3))
         vel = zeros if velocities is None else check.vectors3("add_spheres.velocities", velocities, n)
         ang = zeros if angular_velocities is None else check.vectors3(

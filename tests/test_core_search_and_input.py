@@ -1,0 +1,163 @@
+"""Neighbour search against brute force; time-step checks; bad input; feature selection."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpdem as wd
+from warpdem.kernels.alarms import ALARM_COUNT
+from warpdem.solver import NeighborSearch
+
+
+def rock(**kw):
+    values = dict(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25)
+    values.update(kw)
+    return wd.Material(**values)
+
+
+def polydisperse_scene(rng, count=300, ratio=6.0, r_min=0.002):
+    scene = wd.Scene()
+    radii = r_min * np.exp(rng.uniform(0.0, math.log(ratio), count))
+    radii[0], radii[1] = r_min, r_min * ratio  # the extremes are present
+    centers = rng.uniform(0.0, 0.08, (count, 3))
+    scene.add_spheres(centers, radii, rock())
+    return scene, centers, radii
+
+
+def brute_force_pairs(centers, radii, skin=0.0):
+    d = np.linalg.norm(centers[:, None, :] - centers[None, :, :], axis=2)
+    reach = radii[:, None] + radii[None, :] + skin
+    i, j = np.nonzero((d < reach) & ~np.eye(len(radii), dtype=bool))
+    return set(zip(i.tolist(), j.tolist()))
+
+
+@pytest.mark.parametrize("cell_in_r_min", [0.7, 2.0, 5.0, 12.0, 40.5])
+def test_neighbor_search_matches_brute_force(device, cell_in_r_min):
+    """Exactly the pairs an O(N^2) check finds, for a 6:1 size ratio and any cell size."""
+    rng = np.random.default_rng(11)
+    scene, centers, radii = polydisperse_scene(rng)
+    model, state = scene.finalize(device=device)
+    search = NeighborSearch(model, cell_size=cell_in_r_min * model.min_radius, capacity=64)
+    alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
+    search.update(state, alarms)
+    assert alarms.numpy()[3] == 0
+    rows, counts = search.neighbors.numpy(), search.neighbor_count.numpy()
+    found = {(i, int(rows[i, k])) for i in range(len(radii)) for k in range(counts[i])}
+    # positions went through float32: compare with the same rounding
+    expected = brute_force_pairs(centers.astype(np.float32).astype(np.float64),
+                                 radii.astype(np.float32).astype(np.float64))
+    assert len(expected) > 100
+    assert found == expected
+
+
+def test_neighbor_overflow_is_reported_with_the_size_needed():
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    centers = np.random.default_rng(0).uniform(0.0, 0.01, (40, 3))  # a clump of heavy overlaps
+    scene.add_spheres(centers, 0.005, rock())
+    with pytest.raises(wd.CapacityError, match="max_contacts_per_particle >= "):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=8, overlap_limit=1.0)
+
+
+def test_rayleigh_time_step_formula():
+    """T_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766)."""
+    t = wd.rayleigh_time_step(radius=0.005, density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25)
+    assert t == pytest.approx(math.pi * 0.005 * math.sqrt(2500.0 / 1.0e8) / (0.1631 * 0.25 + 0.8766), rel=1e-12)
+    scene = wd.Scene()
+    scene.add_spheres([[0, 0, 0], [0.1, 0, 0]], [0.005, 0.003], rock())
+    sim = wd.Simulation(scene, rayleigh_fraction=0.25, device="cpu")
+    smallest = wd.rayleigh_time_step(0.003, 2500.0, 1.0e8, 0.25)
+    assert sim.rayleigh_time == pytest.approx(smallest, rel=1e-12)
+    assert sim.dt == pytest.approx(0.25 * smallest, rel=1e-12)
+    assert sim.rayleigh_percent == pytest.approx(25.0)
+
+
+def test_time_step_warnings_give_numbers():
+    scene = wd.Scene()
+    scene.add_plane((0, 0, 0), (0, 0, 1), rock())
+    scene.add_sphere((0, 0, 1.0), 0.005, rock())
+    with pytest.warns(UserWarning, match=r"75 % of the Rayleigh time"):
+        wd.Simulation(scene, rayleigh_fraction=0.75, device="cpu")
+    # a stiff, fast impact: too few steps per contact
+    steel = wd.Material(density=7800.0, youngs_modulus=2.0e11, poisson_ratio=0.3)
+    fast = wd.Scene()
+    fast.add_plane((0, 0, 0), (0, 0, 1), steel)
+    fast.add_sphere((0, 0, 0.01), 0.005, steel, velocity=(0, 0, -50.0))
+    with pytest.warns(UserWarning, match=r"steps per contact at the expected impact speed"):
+        wd.Simulation(fast, rayleigh_fraction=0.3, device="cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        wd.Simulation(scene, rayleigh_fraction=0.2, device="cpu")
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: rock(shear_modulus=-1.0), "Material.shear_modulus"),
+    (lambda: wd.Material(density=2500.0, youngs_modulus=-5.0, poisson_ratio=0.3), "Material.youngs_modulus"),
+    (lambda: rock(poisson_ratio=0.5), "Material.poisson_ratio"),
+    (lambda: rock(poisson_ratio=-1.0), "Material.poisson_ratio"),
+    (lambda: rock(restitution=0.0), "Material.restitution"),
+    (lambda: rock(restitution=1.2), "Material.restitution"),
+    (lambda: rock(density=0.0), "Material.density"),
+    (lambda: rock(static_friction=-0.1), "Material.static_friction"),
+    (lambda: wd.Material(density=2500.0, poisson_ratio=0.3), "youngs_modulus or shear_modulus"),
+    (lambda: wd.Scene().add_sphere((0, 0, 0), 0.0, rock()), "radius"),
+    (lambda: wd.Scene().add_spheres([[0, 0, 0], [1, 0, 0]], [0.1, -0.2], rock()), r"radii\[1\]"),
+    (lambda: wd.Scene().add_sphere((0, 0, float("nan")), 0.1, rock()), "center"),
+    (lambda: wd.Scene().add_plane((0, 0, 0), (0, 0, 0), rock()), "normal"),
+    (lambda: wd.rayleigh_time_step(-1.0, 2500.0, 1e8, 0.25), "radius"),
+    (lambda: wd.LinearSpringDashpot(normal_stiffness=0.0), "normal_stiffness"),
+])
+def test_bad_input_names_the_field(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
+
+
+@pytest.mark.parametrize("settings, field", [
+    (dict(dt=0.0), "dt"), (dict(dt=-1e-6), "dt"), (dict(rayleigh_fraction=0.0), "rayleigh_fraction"),
+    (dict(rayleigh_fraction=1.5), "rayleigh_fraction"), (dict(grid_cell=0.0), "grid_cell"),
+    (dict(contact_model="hooke"), "contact_model"), (dict(max_contacts_per_particle=0), "max_contacts_per_particle"),
+])
+def test_bad_simulation_settings_name_the_field(settings, field):
+    scene = wd.Scene()
+    scene.add_sphere((0, 0, 0), 0.01, rock())
+    with pytest.raises(ValueError, match=field):
+        wd.Simulation(scene, device="cpu", **settings)
+
+
+def test_empty_scene_is_refused():
+    with pytest.raises(ValueError, match="no particles"):
+        wd.Simulation(wd.Scene(), device="cpu")
+
+
+def test_only_the_effects_a_scene_uses_are_compiled():
+    """No rolling friction, no planes: the kernel specialisation leaves both out."""
+    scene = wd.Scene(gravity=(0, 0, 0))
+    scene.add_sphere((0, 0, 0), 0.01, rock(rolling_friction=0.0))
+    sim = wd.Simulation(scene, device="cpu")
+    assert sim.model.features == wd.model.Features(rolling_friction=False, planes=False)
+    from warpdem.kernels.contacts import make_contact_kernel
+    from warpdem.kernels.normal import hertz_mindlin_normal
+
+    assert sim.solver._contact_kernel is make_contact_kernel(
+        hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False)
+    rolling = wd.Scene()
+    rolling.add_plane((0, 0, 0), (0, 0, 1), rock(rolling_friction=0.1))
+    rolling.add_sphere((0, 0, 0.02), 0.01, rock(rolling_friction=0.1))
+    assert wd.Simulation(rolling, device="cpu").model.features == wd.model.Features(rolling_friction=True, planes=True)
+
+
+def test_unstable_run_names_particle_and_cause():
+    """A step far too large for the stiffness blows up; the watchdog says who, where and why."""
+    steel = wd.Material(density=7800.0, youngs_modulus=2.0e11, poisson_ratio=0.3)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_sphere((0.0, 0.0, 0.0), 0.005, steel, velocity=(50.0, 0.0, 0.0))
+    scene.add_sphere((0.0105, 0.0, 0.0), 0.005, steel, velocity=(-50.0, 0.0, 0.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, dt=1.0e-4, device="cpu")
+    with pytest.raises(wd.SimulationUnstableError, match=r"particle \d at \(.*\) m (overlaps|moves at) .* Rayleigh"):
+        sim.step(20)
