@@ -1,0 +1,167 @@
+"""Benchmark: a dense block of spheres settling in a box (Hertz-Mindlin, tangential history,
+rolling friction). The block starts as a slightly compressed simple-cubic packing, so every
+sphere has about 6 contacts from the first step (the dense case of issue 8).
+
+Prints one table row per particle count: device, N, steps, particle-steps per second, mean
+contacts per particle, and the median time of each stage of the step (each stage timed
+separately with device synchronisation). The throughput column times the whole step as a
+simulation runs it (on CUDA: replaying the captured graph). Warp's own DEM example
+(warp/examples/core/example_dem.py, 65,536 spheres, linear spring, no tangential history, grid
+rebuilt once per 64 substeps) runs on the same device in the same process as the baseline.
+
+    python benchmarks/bench_settling.py --device cuda --sizes 1000 10000 100000 1000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import warp as wp
+
+import warpdem as wd
+
+RADIUS = 0.005  # [m]
+SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per contact
+
+
+def build(count: int, device: str) -> wd.Simulation:
+    """A block of ``count`` spheres on a jittered lattice above the floor of a box."""
+    rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
+                       static_friction=0.5, rolling_friction=0.05)
+    side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
+    layers = math.ceil(count / side**2)
+    rng = np.random.default_rng(1)
+    idx = np.arange(count)
+    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * SPACING
+    centers = centers + RADIUS + rng.uniform(-5e-4, 5e-4, centers.shape) * RADIUS
+    scene = wd.Scene()
+    width = side * SPACING + 0.5 * RADIUS
+    scene.add_box((0.0, 0.0, 0.0), (width, width, layers * SPACING * 3.0), rock)
+    scene.add_spheres(centers, RADIUS, rock)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device)
+
+
+def time_stages(sim: wd.Simulation, steps: int) -> dict[str, float]:
+    """Median seconds per step of each stage, each closed by a device synchronisation."""
+    s, state, contacts, dt = sim.solver, sim.state, sim.contacts_history, sim.dt
+    stages = {
+        "kick_drift": lambda: s.integrate_kick_drift(state, dt),
+        "neighbors": lambda: s.update_neighbors(state),
+        "contacts": lambda: s.eval_contact_forces(state, contacts, dt),
+        "kick": lambda: s.integrate_kick(state, dt),
+    }
+    samples = {name: [] for name in stages}
+    for _ in range(steps):
+        for name, stage in stages.items():
+            wp.synchronize_device(sim.model.device)
+            t0 = time.perf_counter()
+            stage()
+            wp.synchronize_device(sim.model.device)
+            samples[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(v) for name, v in samples.items()}
+
+
+def time_steps(sim: wd.Simulation, steps: int, repeats: int) -> float:
+    """Median seconds per step of ``sim.step(steps)``."""
+    per_step = []
+    for _ in range(repeats):
+        wp.synchronize_device(sim.model.device)
+        t0 = time.perf_counter()
+        sim.step(steps)  # reads the watchdog flags once at the end (one sync)
+        wp.synchronize_device(sim.model.device)
+        per_step.append((time.perf_counter() - t0) / steps)
+    return statistics.median(per_step)
+
+
+def warp_example_baseline(device: str, frames: int) -> dict:
+    """Warp's example_dem on the same device: particle-steps/s over ``frames`` frames of 64 substeps."""
+    from warp.examples.core.example_dem import Example
+
+    with wp.ScopedDevice(device):
+        example = Example(stage_path=None)
+        example.step()  # compile and warm up
+        wp.synchronize_device()
+        times = []
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            example.step()
+            wp.synchronize_device()
+            times.append(time.perf_counter() - t0)
+    n = len(example.x)
+    per_frame = statistics.median(times)
+    return {"N": n, "substeps_per_frame": example.sim_substeps, "seconds_per_frame": per_frame,
+            "particle_steps_per_s": n * example.sim_substeps / per_frame}
+
+
+def mean_contacts(sim: wd.Simulation) -> float:
+    c = sim.contacts()
+    n = sim.model.particle_count
+    return (2.0 * np.sum(c.kind == "particle") + np.sum(c.kind == "plane")) / n
+
+
+def device_name(device: str) -> str:
+    d = wp.get_device(device)
+    if d.is_cuda:
+        return d.name
+    return f"CPU ({platform.processor() or platform.machine()}, 1 thread)"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: Warp's default)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
+    parser.add_argument("--settle-steps", type=int, default=500, help="steps run before timing")
+    parser.add_argument("--steps", type=int, default=200, help="steps per timed repeat")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--stage-steps", type=int, default=20)
+    parser.add_argument("--baseline-frames", type=int, default=5)
+    parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--json", help="write the results to this file")
+    args = parser.parse_args(argv)
+
+    wp.init()
+    device = str(wp.get_device(args.device))
+    rows = []
+    for count in args.sizes:
+        sim = build(count, device)
+        sim.step(args.settle_steps)
+        per_step = time_steps(sim, args.steps, args.repeats)
+        stages = time_stages(sim, args.stage_steps)
+        rows.append({"device": device_name(device), "N": count, "steps": args.steps * args.repeats,
+                     "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
+                     "contacts_per_particle": mean_contacts(sim), "stages_s": stages})
+    baseline = None if args.no_baseline else warp_example_baseline(device, args.baseline_frames)
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    print(f"warpdem {wd.__version__} (commit {commit or '?'}), warp {wp.__version__}, device {device_name(device)}")
+    header = f"{'N':>9} {'steps':>6} {'p-steps/s':>10} {'us/step':>9} {'cont/p':>6} | " + " ".join(
+        f"{name + ' us':>14}" for name in rows[0]["stages_s"])
+    print(header)
+    for r in rows:
+        print(f"{r['N']:>9} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+              f"{r['contacts_per_particle']:>6.2f} | " + " ".join(f"{v * 1e6:>14.1f}" for v in r["stages_s"].values()))
+    if baseline:
+        print(f"baseline warp example_dem: N={baseline['N']}, {baseline['particle_steps_per_s']:.3g} particle-steps/s "
+              f"({baseline['seconds_per_frame'] * 1e3:.2f} ms per frame of {baseline['substeps_per_frame']} substeps)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"commit": commit, "warp": wp.__version__, "device": device_name(device), "rows": rows,
+                       "baseline": baseline, "argv": sys.argv}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
