@@ -98,7 +98,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         torque = wp.vec3(0.0)
         loss_normal = float(0.0)
         loss_sliding = float(0.0)
-        loss_rolling = float(0.0)
+        rolling_torque = wp.vec3(0.0)
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
         old_count = contact_count_in[i]
@@ -127,9 +127,15 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                 m_eff = mi * mj / (mi + mj)
                 normal = wp.static(normal_law)(overlap, approach, r_eff, m_eff, props)
                 spring_old = find_spring(j, i, contact_other_in, contact_spring_in, old_count)
+                stiffness_before = normal.tangential_stiffness
+                if wp.static(track_energy and not report):
+                    # k_t at the overlap of the previous step (positions moved by dt * velocities)
+                    overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
+                    stiffness_before = wp.static(normal_law)(
+                        wp.max(overlap_before, 0.0), approach, r_eff, m_eff, props).tangential_stiffness
                 tang = tangential_spring_force(
                     spring_old, n, slip, v_t, dt, normal.tangential_stiffness, normal.tangential_damping,
-                    normal.force, props.static_friction,
+                    normal.force, props.static_friction, stiffness_before,
                 )
                 f_n = n * (-normal.force)
                 force = force + f_n + tang.force
@@ -152,7 +158,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         # each side of a pair books half of the pair's losses
                         loss_normal += 0.5 * (normal.force - normal.elastic_force) * approach * dt
                         loss_sliding += 0.5 * tang.dissipated
-                        loss_rolling -= wp.dot(t_roll, wi_est) * dt
+                        rolling_torque = rolling_torque + t_roll
                     deepest = wp.max(deepest, overlap / wp.min(ri, rj))
                 contact_other_out[i, count] = j
                 if wp.static(not report):
@@ -178,9 +184,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                     v_t = v_rel - n * approach
                     slip = (v_mid - n * wp.dot(v_mid, n)) * dt
                     normal = wp.static(normal_law)(overlap, approach, ri, mi, props)
+                    stiffness_before = normal.tangential_stiffness
+                    if wp.static(track_energy and not report):
+                        overlap_before = ri - (gap - dt * wp.dot(vi, pn))
+                        stiffness_before = wp.static(normal_law)(
+                            wp.max(overlap_before, 0.0), approach, ri, mi, props).tangential_stiffness
                     tang = tangential_spring_force(
                         plane_spring[i, p], n, slip, v_t, dt, normal.tangential_stiffness,
-                        normal.tangential_damping, normal.force, props.static_friction,
+                        normal.tangential_damping, normal.force, props.static_friction, stiffness_before,
                     )
                     f_n = n * (-normal.force)
                     force = force + f_n + tang.force
@@ -201,7 +212,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         if wp.static(track_energy):
                             loss_normal += (normal.force - normal.elastic_force) * approach * dt
                             loss_sliding += tang.dissipated
-                            loss_rolling -= wp.dot(t_roll, wi_est) * dt
+                            rolling_torque = rolling_torque + t_roll
                         deepest = wp.max(deepest, overlap / ri)
                 else:
                     if wp.static(report):
@@ -213,6 +224,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             forces[i] = force
             torques[i] = torque
             if wp.static(track_energy):
+                # rolling torques work against the spin this particle ends the step with (the
+                # second half kick adds this step's torque); the capped rolling torque changes
+                # the spin by O(1) in one step, so the estimate from the last torque would not do
+                loss_rolling = -wp.dot(rolling_torque, wi + (0.5 * dt * inv_ii) * torque) * dt
                 dissipated[i] = dissipated[i] + wp.vec3d(
                     wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling)
                 )

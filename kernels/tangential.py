@@ -27,6 +27,7 @@ def tangential_spring_force(
     damping: float,
     normal_force: float,
     friction: float,
+    stiffness_before: float,
 ) -> TangentialResponse:
     """Mindlin no-slip tangential force with Coulomb truncation (Cundall & Strack 1979; EDEM manual).
 
@@ -35,9 +36,14 @@ def tangential_spring_force(
     scaled to mu_s F_n and the spring reset to -F_t / k_t (sliding: the dashpot does no work).
     ``v_t`` [m/s] is the tangential velocity at the end of the step; ``dt`` [s] only weighs the
     dissipated power. A zero slip and dt evaluate the force without advancing the history.
+
+    ``stiffness_before`` is k_t at the previous step's overlap. Hertz-Mindlin's k_t grows with
+    sqrt(overlap), so the stored 1/2 k_t |delta_t|^2 changes with the overlap although the
+    tangential force does no work; ``dissipated`` books that change too (it may be negative), so
+    that kinetic + elastic + dissipated energy balances step by step.
     """
     spring = rotate_into_tangent_plane(spring_old, normal)
-    stored_before = 0.5 * stiffness * wp.dot(spring, spring)
+    stored_before = 0.5 * stiffness_before * wp.dot(spring, spring)
     spring = spring + slip
     force = -stiffness * spring - damping * tangential_velocity
     limit = friction * normal_force

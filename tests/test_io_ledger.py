@@ -1,0 +1,97 @@
+"""Energy ledger: the balance closes for a settling pile, and external work enters the books."""
+
+import numpy as np
+import pytest
+
+import warpdem as wd
+from warpdem.ledger import EnergyLedger
+
+from test_io_scenes import pile_simulation
+
+
+@pytest.mark.parametrize("contact_model", ["hertz_mindlin", "linear"])
+def test_settling_pile_balance_closes_within_one_percent(contact_model):
+    """80 spheres fall, collide, rub and roll to rest: residual < 1 % of the energy put in, every frame.
+
+    At 5 % of the Rayleigh time the worst frame is ~0.5 % (the first, when little energy has moved);
+    at 10 % it is ~1.2 % there and 0.2-0.3 % once settled (velocity-Verlet error, ~dt^2)."""
+    sim = pile_simulation(contact_model=contact_model, rayleigh_fraction=0.05)
+    ledger = EnergyLedger(sim)
+    first = ledger.sample()
+    assert first.residual == pytest.approx(0.0, abs=1e-12)
+    worst = 0.0
+    for _ in range(30):
+        sim.run(0.01)
+        entry = ledger.sample()
+        worst = max(worst, abs(entry.residual_percent))
+    # the pile really settled, and every loss channel took part
+    assert entry.kinetic < 1e-2 * entry.energy_in
+    assert entry.dissipated_normal > 0.0 and entry.dissipated_sliding > 0.0 and entry.dissipated_rolling > 0.0
+    assert entry.energy_in > 0.3 * (first.potential - entry.potential)
+    assert worst < 1.0, f"energy balance residual reached {worst:.3f} % of the energy put in"
+
+
+def test_hertz_tangential_spring_stiffening_is_booked():
+    """An oblique frictional Hertz impact (k_t grows with sqrt(overlap)): the balance closes to 0.1 %."""
+    mat = wd.Material(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.7,
+                      static_friction=0.8)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_sphere((0.0, 0.0, 0.0), 0.01, mat, velocity=(1.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 30.0))
+    scene.add_sphere((0.03, 0.012, 0.0), 0.01, mat, velocity=(-1.0, 0.0, 0.0))
+    sim = wd.Simulation(scene, rayleigh_fraction=0.05, device="cpu")
+    ledger = EnergyLedger(sim)
+    ledger.sample()
+    sim.run(0.03)
+    entry = ledger.sample()
+    assert entry.dissipated_sliding > 0.0 and entry.dissipated_normal > 0.0
+    assert abs(entry.residual_percent) < 0.5
+
+
+class Kicker:
+    """Adds a velocity to every particle between steps and books the work it did."""
+
+    def __init__(self, sim, dv):
+        self.sim, self.dv, self.work = sim, np.asarray(dv, dtype=np.float32), 0.0
+
+    def kick(self):
+        state, model = self.sim.state, self.sim.model
+        v = state.velocities.numpy()
+        m = model.particle_mass.numpy().astype(np.float64)
+        before = 0.5 * np.sum(m * np.sum(v.astype(np.float64) ** 2, axis=1))
+        v = v + self.dv
+        after = 0.5 * np.sum(m * np.sum(v.astype(np.float64) ** 2, axis=1))
+        state.velocities.assign(v)
+        self.work += after - before
+
+    def energy_terms(self):
+        return {"work": self.work}
+
+
+def test_external_work_enters_the_balance():
+    sim = pile_simulation((3, 3, 2))
+    kicker = Kicker(sim, (0.05, 0.0, 0.0))
+    sim.register_component("kicker", kicker)
+    ledger = EnergyLedger(sim)
+    ledger.sample()
+    for _ in range(10):
+        sim.run(0.005)
+        kicker.kick()
+    entry = ledger.sample()
+    assert entry.work_external == pytest.approx(kicker.work)
+    assert abs(entry.work_external) > 0.05 * entry.energy_in
+    assert abs(entry.residual_percent) < 1.0
+    # a ledger that ignored the work would not balance
+    sim.components.clear()
+    assert abs(ledger.sample().residual) > 10 * abs(entry.residual)
+
+
+def test_bad_energy_term_key_is_refused():
+    sim = pile_simulation((2, 2, 1))
+
+    class Bad:
+        def energy_terms(self):
+            return {"heat": 1.0}
+
+    sim.register_component("bad", Bad())
+    with pytest.raises(ValueError, match="heat"):
+        EnergyLedger(sim).sample()
