@@ -11,7 +11,7 @@ import warp as wp
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.contacts import make_contact_kernel
 from .kernels.integrate import integrate_kick, integrate_kick_drift
-from .kernels.neighbors import build_neighbor_lists
+from .kernels.neighbors import make_neighbor_kernel
 from .model import ContactHistory, Model, State
 
 
@@ -52,14 +52,18 @@ class NeighborSearch:
         self.grid.reserve(n)
         self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=model.device)
         self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=model.device)
+        bodies = getattr(model, "bodies", None)
+        self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32,
+                                                                                   device=model.device)
+        self._kernel = make_neighbor_kernel(bodies is not None)
 
     def update(self, state: State, alarms: wp.array):
         m = self.model
         self.grid.build(state.positions, self.cell_size)
         wp.launch(
-            build_neighbor_lists,
+            self._kernel,
             dim=m.particle_count,
-            inputs=[self.grid.id, state.positions, m.particle_radius, m.particle_active,
+            inputs=[self.grid.id, state.positions, m.particle_radius, m.particle_active, self._sphere_body,
                     m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms],
             device=m.device,
         )
