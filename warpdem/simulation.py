@@ -117,6 +117,8 @@ class Simulation:
         self.time = 0.0
         self.step_count = 0
         self._graphs: dict[int, object] = {}
+        self.components: dict[str, object] = {}
+        """Named parts with state of their own (factories, belts, sensors): see register_component."""
         # initial forces, so the first half kick sees the contacts the scene starts with
         self.solver.update_neighbors(self.state)
         self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
@@ -166,6 +168,19 @@ class Simulation:
             warnings.warn(f"dt = {self.dt:.3g} s gives {t_contact / self.dt:.1f} steps per contact at the "
                           f"expected impact speed {self.expected_impact_speed:.3g} m/s (contact time "
                           f"{t_contact:.3g} s); at least {MIN_STEPS_PER_CONTACT} are needed: lower dt")
+
+    def register_component(self, name: str, component) -> None:
+        """Attach a part that has state or energy of its own (a factory, a belt, a sensor).
+
+        Checkpoints save and restore any component that has ``checkpoint_state() -> dict`` and
+        ``restore_state(dict)`` (see :mod:`warpdem.checkpoint`); the energy ledger adds the terms
+        of any that has ``energy_terms() -> dict`` (see :mod:`warpdem.ledger`).
+        """
+        if not isinstance(name, str) or not name or "/" in name:
+            raise ValueError(f"component name must be a non-empty string without '/', got {name!r}")
+        if name in self.components and self.components[name] is not component:
+            raise ValueError(f"a different component is already registered as {name!r}")
+        self.components[name] = component
 
     # -- time loop ---------------------------------------------------------------------------
     def step(self, count: int = 1):

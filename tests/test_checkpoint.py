@@ -1,0 +1,160 @@
+"""Checkpoint and restart: a restarted run equals the uninterrupted one, bit for bit on the CPU."""
+
+import h5py
+import numpy as np
+import pytest
+
+from warpdem.checkpoint import load_checkpoint, save_checkpoint
+from warpdem.output import Recorder, RunFile
+from warpdem.sensors import MassFlowSensor, VelocityGridSensor, WallLoadSensor
+
+from test_io_scenes import pile_simulation
+
+
+def history_arrays(sim):
+    h = sim.contacts_history
+    cur = h.current
+    count = h.count[cur].numpy()
+    other = h.other[cur].numpy()
+    spring = h.spring[cur].numpy()
+    mask = np.arange(other.shape[1])[None, :] < count[:, None]
+    return count, np.where(mask, other, -1), np.where(mask[..., None], spring, 0.0), h.plane_spring.numpy()
+
+
+def snapshot(sim):
+    s = sim.state
+    return [s.positions.numpy(), s.velocities.numpy(), s.angular_velocities.numpy(), s.orientations.numpy(),
+            s.forces.numpy(), s.torques.numpy(), s.dissipated.numpy(), *history_arrays(sim)]
+
+
+class Counter:
+    """A component with state of its own (like a factory's random generator)."""
+
+    def __init__(self, seed):
+        self.rng = np.random.default_rng(seed)
+        self.draws = []
+
+    def draw(self):
+        self.draws.append(float(self.rng.random()))
+
+    def checkpoint_state(self):
+        return {"rng": self.rng.bit_generator.state, "draws": np.array(self.draws)}
+
+    def restore_state(self, data):
+        self.rng.bit_generator.state = data["rng"]
+        self.draws = list(data["draws"])
+
+
+def test_restart_is_bit_identical_on_cpu(tmp_path):
+    """Run 4000 steps; checkpoint at 2000; a fresh simulation restored there ends identical."""
+    reference = pile_simulation((4, 4, 3))
+    ref_counter = Counter(3)
+    reference.register_component("counter", ref_counter)
+    reference.step(2000)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    for _ in range(8):
+        reference.step(250)
+        ref_counter.draw()
+    assert np.count_nonzero(history_arrays(reference)[0]) > 10, "too few contacts to test the history"
+    assert np.any(history_arrays(reference)[2] != 0.0)
+
+    restarted = pile_simulation((4, 4, 3))
+    counter = Counter(99)
+    restarted.register_component("counter", counter)
+    attrs = load_checkpoint(restarted, path)
+    assert attrs["step_count"] == 2000 and restarted.step_count == 2000
+    assert restarted.time == pytest.approx(2000 * restarted.dt, rel=0, abs=0)
+    for _ in range(8):
+        restarted.step(250)
+        counter.draw()
+    assert restarted.time == reference.time
+    for got, want in zip(snapshot(restarted), snapshot(reference)):
+        np.testing.assert_array_equal(got, want)
+    assert counter.draws == ref_counter.draws
+
+
+def test_restart_without_checkpoint_diverges(tmp_path):
+    """The identity above is not trivial: restoring only positions and velocities is not enough."""
+    reference = pile_simulation((4, 4, 3))
+    reference.step(700)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    reference.step(800)
+    partial = pile_simulation((4, 4, 3))
+    load_checkpoint(partial, path)
+    partial.contacts_history.plane_spring.zero_()
+    for rows in partial.contacts_history.spring:
+        rows.zero_()
+    partial.step(800)
+    assert not np.array_equal(partial.state.positions.numpy(), reference.state.positions.numpy())
+
+
+def test_recorder_restart_continues_sensors_ledger_and_frames(tmp_path):
+    def recorder(sim, name):
+        sensors = [MassFlowSensor((0, 0, 0.03), (0, 0, -1)), VelocityGridSensor((0, 0, 0), (0.1, 0.1, 0.1), (2, 2, 2)),
+                   WallLoadSensor.planes(sim)]
+        return Recorder(sim, frame_interval=0.01, hdf5=tmp_path / f"{name}.h5", sensors=sensors,
+                        checkpoint=tmp_path / f"{name}.ckpt.h5", checkpoint_interval=0.04)
+
+    full_sim = pile_simulation((3, 3, 3))
+    with recorder(full_sim, "full") as rec:
+        interval = rec.frame_interval
+        rec.run(8 * interval)
+    first_sim = pile_simulation((3, 3, 3))
+    with recorder(first_sim, "first") as rec:
+        rec.run(4 * interval)  # the checkpoint at close is at frame 4
+    second_sim = pile_simulation((3, 3, 3))
+    rec = recorder(second_sim, "second")
+    rec.restore(tmp_path / "first.ckpt.h5")
+    with rec:
+        rec.run(4 * interval)
+    with RunFile(tmp_path / "full.h5") as full, RunFile(tmp_path / "second.h5") as second:
+        assert second.attrs["restarted_from"].endswith("first.ckpt.h5")
+        k0 = int(np.argmin(np.abs(full.times - second.times[0])))
+        assert full.times[k0] == second.times[0] and full.frame_count - k0 == second.frame_count
+        for k in range(second.frame_count):
+            np.testing.assert_array_equal(second.frame(k)["position"], full.frame(k0 + k)["position"])
+        for name in ("residual", "dissipated_sliding", "initial"):
+            np.testing.assert_array_equal(second.energy()[name], full.energy()[name][k0:])
+        for sensor, fields in full.sensors().items():
+            for field, values in fields.items():
+                np.testing.assert_array_equal(second.sensors()[sensor][field][1:], values[k0 + 1:],
+                                              err_msg=f"{sensor}/{field}")
+
+
+def test_checkpoint_refuses_a_different_simulation(tmp_path):
+    sim = pile_simulation((3, 3, 2))
+    path = save_checkpoint(sim, tmp_path / "ckpt.h5")
+    with pytest.raises(ValueError, match="particle_count"):
+        load_checkpoint(pile_simulation((3, 3, 3)), path)
+    with pytest.raises(ValueError, match="dt"):
+        load_checkpoint(pile_simulation((3, 3, 2), rayleigh_fraction=0.2), path)
+    other = pile_simulation((3, 3, 2))
+    other.register_component("counter", Counter(1))
+    with pytest.raises(ValueError, match="counter"):
+        load_checkpoint(other, path)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_checkpoint(sim, tmp_path / "nothing.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = 1
+    with pytest.raises(ValueError, match="not a warpdem checkpoint"):
+        load_checkpoint(sim, tmp_path / "other.h5")
+    with pytest.raises(ValueError, match="does not exist"):
+        save_checkpoint(sim, tmp_path / "no" / "ckpt.h5")
+
+
+def test_checkpoint_is_written_atomically(tmp_path):
+    sim = pile_simulation((2, 2, 2))
+
+    class Broken:
+        def checkpoint_state(self):
+            return {"bad": object()}
+
+        def restore_state(self, data):
+            pass
+
+    save_checkpoint(sim, tmp_path / "ckpt.h5")
+    before = (tmp_path / "ckpt.h5").read_bytes()
+    sim.register_component("broken", Broken())
+    with pytest.raises(ValueError, match="JSON"):
+        save_checkpoint(sim, tmp_path / "ckpt.h5")
+    assert (tmp_path / "ckpt.h5").read_bytes() == before

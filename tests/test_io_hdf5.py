@@ -1,0 +1,195 @@
+"""HDF5 run files: what is written is what the simulation held; killed runs keep whole frames."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import warpdem as wd
+from warpdem.output import PARTICLE_FIELDS, Recorder, RunFile, partial_path
+
+from test_io_scenes import pile_simulation
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def test_frames_match_the_simulation_arrays(tmp_path):
+    sim = pile_simulation((3, 3, 2))
+    path = tmp_path / "run.h5"
+    expected = []
+    rec = Recorder(sim, frame_interval=0.02, hdf5=path, contacts=True, parameters={"feed": 3.5, "name": "pile"})
+    for _ in range(4):
+        rec.run(0.02)
+        expected.append((sim.time, sim.positions(), sim.velocities(), sim.angular_velocities(), sim.orientations(),
+                         sim.contacts()))
+    rec.close()
+    assert not os.path.exists(partial_path(str(path)))
+    with RunFile(path) as run:
+        assert run.status == "complete"
+        assert run.frame_count == 5
+        assert run.parameters == {"feed": 3.5, "name": "pile"}
+        attrs = run.attrs
+        assert attrs["warp_version"] == "1.19.0" and attrs["warpdem_version"] == wd.__version__
+        assert attrs["device"] == "cpu"
+        assert attrs["dt"] == sim.dt and attrs["rayleigh_percent"] == pytest.approx(10.0)
+        assert attrs["grid_cell_rmin"] == sim.grid_cell and attrs["wall_time_s"] > 0.0
+        assert attrs["simulated_time_s"] == pytest.approx(sim.time)
+        materials = json.loads(attrs["materials_json"]) if "materials_json" in attrs else json.loads(
+            run.file["scene"].attrs["materials_json"])
+        assert materials[0]["density"] == 2500.0
+        np.testing.assert_allclose(run.times[1:], [e[0] for e in expected], rtol=0, atol=1e-12)
+        for k, (t, x, v, w, q, contacts) in enumerate(expected, start=1):
+            frame = run.frame(k)
+            assert set(frame) == set(PARTICLE_FIELDS)
+            np.testing.assert_array_equal(frame["position"], x.astype(np.float32))
+            np.testing.assert_array_equal(frame["velocity"], v.astype(np.float32))
+            np.testing.assert_array_equal(frame["angular_velocity"], w.astype(np.float32))
+            np.testing.assert_array_equal(frame["orientation"], q.astype(np.float32))
+            np.testing.assert_array_equal(frame["id"], np.arange(sim.model.particle_count))
+            np.testing.assert_array_equal(frame["template"], 0)
+            np.testing.assert_array_equal(frame["radius"], sim.model.host["radius"].astype(np.float32))
+            c = run.contacts(k)
+            assert len(c["kind"]) == len(contacts)
+            np.testing.assert_array_equal(c["first"], contacts.first)
+            np.testing.assert_array_equal(c["second"], contacts.second)
+            np.testing.assert_allclose(c["normal_force"], contacts.normal_force, rtol=1e-6)
+        assert len(run.contacts(4)["kind"]) > 0
+        energy = run.energy()
+        assert len(energy["residual_percent"]) == 5
+        assert energy["dissipated_normal"][-1] > 0.0
+    # chunked and extendable
+    with h5py.File(path, "r") as f:
+        ds = f["particles/position"]
+        assert ds.chunks is not None and ds.maxshape[0] is None
+    assert (tmp_path / "run.xdmf").exists()
+
+
+def test_xdmf_points_at_every_frame(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    sim = pile_simulation((2, 2, 2))
+    with Recorder(sim, frame_interval=0.002, hdf5=tmp_path / "run.h5") as rec:
+        rec.run(0.006)
+    root = ET.parse(tmp_path / "run.xdmf").getroot()
+    grids = root.find("Domain").find("Grid").findall("Grid")
+    assert len(grids) == 4
+    with RunFile(tmp_path / "run.h5") as run:
+        for k, grid in enumerate(grids):
+            assert float(grid.find("Time").get("Value")) == run.times[k]
+            select = grid.find("Geometry").find("DataItem").find("DataItem").text.split()
+            start, count = int(select[0]), int(select[4])
+            assert start == run.file["frames/particle_offset"][k] and count == 8
+            assert grid.find("Geometry").find("DataItem").findall("DataItem")[1].text == "run.h5:/particles/position"
+
+
+def test_failed_run_is_not_named_complete(tmp_path):
+    sim = pile_simulation((2, 2, 2))
+
+    class Exploding:
+        name = "boom"
+
+        def fields(self):
+            return {"x": ((), "")}
+
+        def describe(self):
+            return {}
+
+        def update(self, sim):
+            if sim.step_count > 0:
+                raise RuntimeError("sensor failure")
+
+        def record(self, sim):
+            return {"x": 0.0}
+
+    with pytest.raises(RuntimeError, match="sensor failure"):
+        with Recorder(sim, frame_interval=0.002, hdf5=tmp_path / "run.h5", sensors=[Exploding()]) as rec:
+            rec.run(0.01)
+    assert not (tmp_path / "run.h5").exists() and not (tmp_path / "run.xdmf").exists()
+    with RunFile(partial_path(str(tmp_path / "run.h5"))) as run:
+        assert run.status.startswith("failed: RuntimeError: sensor failure")
+        assert run.frame_count == 1
+
+
+KILLED_RUN = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {here!r})
+    from test_io_scenes import pile_simulation
+    from warpdem.output import Recorder
+    sim = pile_simulation((3, 3, 2))
+    rec = Recorder(sim, frame_interval=sim.dt * 20, hdf5={path!r}, contacts=True, samples_per_frame=1)
+    rec.run(1000.0)
+""")
+
+
+def test_sigkill_keeps_every_completed_frame(tmp_path):
+    """A run killed with SIGKILL mid-write: every frame in the index reads back whole and equals a rerun."""
+    path = str(tmp_path / "run.h5")
+    partial = partial_path(path)
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN.format(here=HERE, path=path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60.0
+        frames = 0
+        while time.time() < deadline and frames < 25:
+            time.sleep(0.2)
+            if os.path.exists(partial):
+                try:
+                    with RunFile(partial) as run:
+                        frames = run.frame_count
+                except (ValueError, OSError, KeyError):
+                    frames = 0
+        assert frames >= 25, "the writer did not get going"
+        time.sleep(0.137)  # land somewhere inside a frame
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not os.path.exists(path)
+    with RunFile(partial) as run:
+        assert run.status == "running"
+        count = run.frame_count
+        assert count >= 25
+        frames = [run.frame(k) for k in range(count)]
+        contacts = [run.contacts(k) for k in range(count)]
+        steps = run.file["frames/step"][:count]
+    # the same run, uninterrupted (the CPU is deterministic), agrees frame by frame
+    sim = pile_simulation((3, 3, 2))
+    for k in range(count):
+        if k:
+            sim.step(int(steps[k] - steps[k - 1]))
+        np.testing.assert_array_equal(frames[k]["position"], sim.positions().astype(np.float32))
+        np.testing.assert_array_equal(frames[k]["velocity"], sim.velocities().astype(np.float32))
+        assert len(contacts[k]["kind"]) == len(sim.contacts())
+
+
+def test_run_file_reader_refuses_other_files(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        RunFile(tmp_path / "missing.h5")
+    (tmp_path / "junk.h5").write_text("not hdf5")
+    with pytest.raises(ValueError, match="not a readable HDF5"):
+        RunFile(tmp_path / "junk.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = 1
+    with pytest.raises(ValueError, match="not a warpdem run file"):
+        RunFile(tmp_path / "other.h5")
+
+
+def test_writer_input_errors(tmp_path):
+    sim = pile_simulation((2, 2, 1))
+    with pytest.raises(ValueError, match="frame_interval"):
+        Recorder(sim, frame_interval=0.0)
+    with pytest.raises(ValueError, match="must end in .h5"):
+        Recorder(sim, frame_interval=0.01, hdf5=tmp_path / "run.txt")
+    with pytest.raises(ValueError, match="checkpoint path"):
+        Recorder(sim, frame_interval=0.01, checkpoint_interval=0.1)
+    rec = Recorder(sim, frame_interval=0.01, hdf5=tmp_path / "nowhere" / "run.h5")
+    with pytest.raises(ValueError, match="does not exist"):
+        rec.run(0.01)

@@ -1,0 +1,226 @@
+"""Checkpoints: every array of the State, the contact history and the mutable per-particle Model
+arrays, the simulation clock, and the state of registered components, in one HDF5 file.
+
+    warpdem.checkpoint.save_checkpoint(sim, "run.ckpt.h5", extra={"ledger": ledger})
+    sim2 = build_the_same_scene()
+    warpdem.checkpoint.load_checkpoint(sim2, "run.ckpt.h5", extra={"ledger": ledger2})
+
+A restarted run continues as the uninterrupted run would: bit-identical on the CPU (the tests
+check positions and contact history), within rounding on CUDA (atomics order differently).
+
+What is saved, found by walking the dataclasses (so fields added later are saved too):
+
+* every ``wp.array`` field of :class:`warpdem.model.State`;
+* every ``wp.array`` field of :class:`warpdem.model.ContactHistory`, and each array of its
+  double-buffered list fields, with its ``current`` buffer index;
+* the ``wp.array`` fields of :class:`warpdem.model.Model` whose first dimension is the particle
+  count (radius, mass, material, active, ...: factories change them) and the per-particle numpy
+  arrays in ``Model.host``;
+* ``Simulation.time`` and ``step_count``;
+* components: ``Simulation.components`` plus ``extra`` — anything with
+  ``checkpoint_state() -> dict`` and ``restore_state(dict)`` (the :class:`Checkpointable`
+  protocol). Values may be numpy arrays (stored as datasets) or JSON-serialisable values
+  (numbers, strings, None, lists, dicts; Python ints of any size, e.g. a numpy random
+  generator's ``bit_generator.state``).
+
+The file is written to a temporary name and renamed, so a crash never leaves a half checkpoint
+under the real name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Protocol, runtime_checkable
+
+import h5py
+import numpy as np
+import warp as wp
+
+FORMAT = "warpdem-checkpoint"
+FORMAT_VERSION = 1
+
+
+@runtime_checkable
+class Checkpointable(Protocol):
+    """A component whose state a checkpoint saves and a restart restores."""
+
+    def checkpoint_state(self) -> dict: ...
+
+    def restore_state(self, data: dict) -> None: ...
+
+
+def _arrays_of(obj):
+    """(name, wp.array) of a dataclass's array fields; list fields give name_0, name_1, ..."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, wp.array):
+            yield f.name, value
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, wp.array) for v in value):
+            for k, v in enumerate(value):
+                yield f"{f.name}_{k}", v
+
+
+def _model_arrays(model):
+    n = model.particle_count
+    for f in dataclasses.fields(model):
+        value = getattr(model, f.name)
+        if isinstance(value, wp.array) and value.ndim >= 1 and value.shape[0] == n and f.name.startswith("particle_"):
+            yield f.name, value
+
+
+def _host_arrays(model):
+    n = model.particle_count
+    for key, value in model.host.items():
+        if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n:
+            yield key, value
+
+
+def _components(sim, extra) -> dict:
+    out = {}
+    for source in (getattr(sim, "components", {}), extra or {}):
+        for name, component in source.items():
+            if isinstance(component, Checkpointable):
+                if name in out and out[name] is not component:
+                    raise ValueError(f"two different components are named {name!r}")
+                out[name] = component
+    return out
+
+
+def _write_values(group, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}.checkpoint_state() must return a dict, got {type(data).__name__}")
+    plain = {}
+    for key, value in data.items():
+        if not isinstance(key, str) or "/" in key:
+            raise ValueError(f"{where}: checkpoint key {key!r} must be a string without '/'")
+        if isinstance(value, np.ndarray):
+            group[key] = value
+        else:
+            plain[key] = value
+    try:
+        group.attrs["values_json"] = json.dumps(plain)
+    except TypeError as error:
+        raise ValueError(f"{where}: checkpoint values must be numpy arrays or JSON-serialisable ({error})") from None
+
+
+def _read_values(group) -> dict:
+    data = json.loads(group.attrs.get("values_json", "{}"))
+    for key, ds in group.items():
+        data[key] = ds[()]
+    return data
+
+
+def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | None = None) -> str:
+    """Write a checkpoint of ``sim`` (and of the ``extra`` components) to ``path``. Returns the path."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"checkpoint folder {folder} does not exist")
+    tmp = path + ".tmp"
+    model = sim.model
+    with h5py.File(tmp, "w") as f:
+        import warpdem
+
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["warpdem_version"] = warpdem.__version__
+        f.attrs["time"] = float(sim.time)
+        f.attrs["step_count"] = int(sim.step_count)
+        f.attrs["dt"] = float(sim.dt)
+        f.attrs["particle_count"] = int(model.particle_count)
+        f.attrs["plane_count"] = int(model.plane_count)
+        f.attrs["contact_capacity"] = int(sim.contacts_history.capacity)
+        f.attrs["contact_model"] = model.contact_model.name
+        f.attrs["device"] = str(model.device.alias)
+        for key, value in (metadata or {}).items():
+            f.attrs[key] = value
+        state = f.create_group("state")
+        for name, array in _arrays_of(sim.state):
+            state[name] = array.numpy()
+        history = f.create_group("contacts")
+        history.attrs["current"] = int(sim.contacts_history.current)
+        for name, array in _arrays_of(sim.contacts_history):
+            history[name] = array.numpy()
+        group = f.create_group("model")
+        for name, array in _model_arrays(model):
+            group[name] = array.numpy()
+        host = f.create_group("model_host")
+        for name, array in _host_arrays(model):
+            host[name] = array
+        components = f.create_group("components")
+        for name, component in _components(sim, extra).items():
+            _write_values(components.create_group(name), component.checkpoint_state(), f"component {name!r}")
+    os.replace(tmp, path)
+    return path
+
+
+def _check_attr(f, key, expected, path):
+    got = f.attrs[key]
+    if isinstance(expected, float):
+        same = float(got) == expected
+    else:
+        same = got == expected
+    if not same:
+        raise ValueError(f"checkpoint {path}: {key} is {got!r} but this simulation has {expected!r}; "
+                         f"restart with the scene and settings the checkpoint was written with")
+
+
+def _assign(array: wp.array, values: np.ndarray, where: str):
+    expected = array.numpy()
+    if values.shape != expected.shape or values.dtype != expected.dtype:
+        raise ValueError(f"checkpoint {where} has shape {values.shape} and dtype {values.dtype}, this simulation "
+                         f"needs {expected.shape} {expected.dtype}")
+    array.assign(wp.array(values, dtype=array.dtype, device=array.device))
+
+
+def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
+    """Restore ``sim`` (built from the same scene and settings) from a checkpoint. Returns its attributes.
+
+    Components registered on ``sim`` or given in ``extra`` are restored from their saved state;
+    a checkpoint that lacks one of them raises ValueError.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as error:
+        raise ValueError(f"checkpoint {path} is not a readable HDF5 file ({error})") from None
+    with f:
+        if f.attrs.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a warpdem checkpoint (format attribute missing)")
+        model = sim.model
+        _check_attr(f, "particle_count", int(model.particle_count), path)
+        _check_attr(f, "plane_count", int(model.plane_count), path)
+        _check_attr(f, "contact_capacity", int(sim.contacts_history.capacity), path)
+        _check_attr(f, "dt", float(sim.dt), path)
+        _check_attr(f, "contact_model", model.contact_model.name, path)
+        components = _components(sim, extra)
+        missing = sorted(set(components) - set(f["components"]))
+        if missing:
+            raise ValueError(f"checkpoint {path} has no saved state for component(s) {missing}")
+        for group_name, arrays in (("state", _arrays_of(sim.state)), ("contacts", _arrays_of(sim.contacts_history)),
+                                   ("model", _model_arrays(model))):
+            arrays = dict(arrays)
+            saved = set(f[group_name])
+            if set(arrays) != saved:
+                raise ValueError(f"checkpoint {path}: {group_name} arrays {sorted(saved)} do not match this "
+                                 f"simulation's {sorted(arrays)}")
+            for name, array in arrays.items():
+                _assign(array, f[group_name][name][()], f"{group_name}/{name}")
+        for name, array in _host_arrays(model):
+            if name in f["model_host"]:
+                array[...] = f["model_host"][name][()]
+        sim.contacts_history.current = int(f["contacts"].attrs["current"])
+        sim.step_count = int(f.attrs["step_count"])
+        sim.time = float(f.attrs["time"])
+        sim._graphs.clear()
+        sim.solver.reset_alarms()
+        # neighbour rows of the restored positions, for reports before the next step (the step
+        # rebuilds them itself)
+        sim.solver.update_neighbors(sim.state)
+        for name, component in components.items():
+            component.restore_state(_read_values(f["components"][name]))
+        return dict(f.attrs)

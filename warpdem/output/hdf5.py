@@ -1,0 +1,400 @@
+"""HDF5 run files: one file per run, frames appended to chunked, extendable datasets.
+
+Layout (documented for users in docs/results.md)::
+
+    /                       attrs: format="warpdem-run", format_version, status, versions, device,
+                            dt, rayleigh_percent, grid_cell_rmin, parameters_json, wall_time_s ...
+    /frames/time            (F,) float64 [s]       simulated time of each frame
+    /frames/step            (F,) int64             step count
+    /frames/wall_time       (F,) float64 [s]       wall-clock seconds since the run started
+    /frames/particle_offset (F,) int64             first row of the frame in /particles/*
+    /frames/particle_count  (F,) int64             rows of the frame (active particles)
+    /frames/contact_offset, /frames/contact_count  the same for /contacts/* (when written)
+    /particles/<field>      (N_rows, ...)          fields of warpdem.output.fields.PARTICLE_FIELDS
+    /contacts/<field>       (M_rows, ...)          fields of CONTACT_FIELDS (optional)
+    /energy/<term>          (F,) float64           the energy ledger (warpdem.ledger.LedgerEntry)
+    /sensors/<name>/<field> (F, ...)               each sensor's time series
+    /scene/...              materials, planes, pair table (static)
+
+Particle rows of all frames are concatenated (the particle count may change between frames as
+factories insert and sinks remove particles); frame k is rows offset[k] : offset[k] + count[k].
+
+Crash safety: the file is written in HDF5's single-writer/multiple-reader (SWMR) mode and flushed
+after each frame; a frame's index entries (/frames/*) are appended after its data, so a reader sees
+only whole frames, also of a run killed with SIGKILL. A run in progress (or killed) is named
+``<name>.partial.h5`` with ``status = "running"``; a finished run is renamed to ``<name>.h5`` with
+``status = "complete"``; a run that raised keeps the partial name with ``status = "failed: ..."``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+
+from .fields import CONTACT_FIELDS, PARTICLE_FIELDS
+
+FORMAT = "warpdem-run"
+FORMAT_VERSION = 1
+PARTIAL_SUFFIX = ".partial.h5"
+
+
+@dataclass
+class Frame:
+    """What one output frame holds (built by :class:`warpdem.output.Recorder`)."""
+
+    time: float
+    step: int
+    wall_time: float
+    particles: dict
+    contacts: dict | None = None
+    energy: object | None = None
+    """A :class:`warpdem.ledger.LedgerEntry`, or None."""
+    sensors: dict = field(default_factory=dict)
+    """sensor name -> {field: array}."""
+
+
+def partial_path(path: str) -> str:
+    """Where a run that will be named ``path`` is written while it runs."""
+    base = path[:-3] if path.endswith(".h5") else path
+    return base + PARTIAL_SUFFIX
+
+
+def run_metadata(sim, *, parameters: dict | None = None, scene_file: str | None = None) -> dict:
+    """Attributes describing a run: versions, device, time step, grid, scene parameters."""
+    import warp as wp
+
+    import warpdem
+
+    m = sim.model
+    return {
+        "warpdem_version": warpdem.__version__,
+        "warp_version": wp.config.version,
+        "h5py_version": h5py.version.version,
+        "hdf5_version": h5py.version.hdf5_version,
+        "python_version": platform.python_version(),
+        "host": platform.node(),
+        "device": str(m.device.alias),
+        "device_name": str(getattr(m.device, "name", m.device.alias)),
+        "contact_model": m.contact_model.name,
+        "dt": float(sim.dt),
+        "rayleigh_time": float(sim.rayleigh_time),
+        "rayleigh_percent": float(sim.rayleigh_percent),
+        "grid_cell_rmin": float(sim.grid_cell),
+        "gravity": np.asarray(m.gravity, dtype=np.float64),
+        "particle_capacity": int(m.particle_count),
+        "plane_count": int(m.plane_count),
+        "contact_capacity": int(sim.contacts_history.capacity),
+        "scene_file": "" if scene_file is None else os.path.abspath(scene_file),
+        "parameters_json": json.dumps(parameters or {}, sort_keys=True, default=str),
+    }
+
+
+def _material_table(model) -> str:
+    rows = []
+    for k, mat in enumerate(model.materials):
+        rows.append({"index": k, "name": mat.name, "density": mat.density, "youngs_modulus": mat.youngs_modulus,
+                     "shear_modulus": mat.shear_modulus, "poisson_ratio": mat.poisson_ratio,
+                     "restitution": mat.restitution, "static_friction": mat.static_friction,
+                     "rolling_friction": mat.rolling_friction})
+    return json.dumps(rows)
+
+
+class HDF5Writer:
+    """Writes frames of one run to ``path`` (see the module docstring for the layout).
+
+    Args:
+        path: the finished file's name (``.h5``); while running it is ``<name>.partial.h5``.
+        sim: the :class:`warpdem.Simulation`.
+        sensors: sensors whose time series to store (each has ``name`` and ``fields()``).
+        ledger: store the energy ledger (frames must then carry ``energy``).
+        contacts: store every contact of every frame.
+        metadata: attributes of the run (see :func:`run_metadata`); extra keys are kept.
+        compression: ``"gzip"``, ``"lzf"`` or None for the particle and contact datasets.
+        xdmf: write ``<name>.xdmf`` beside the finished file for ParaView.
+    """
+
+    def __init__(self, path, sim, *, sensors=(), ledger: bool = True, contacts: bool = False,
+                 metadata: dict | None = None, compression: str | None = "gzip", xdmf: bool = True):
+        path = os.fspath(path)
+        if not path.endswith(".h5"):
+            raise ValueError(f"HDF5Writer.path must end in .h5, got {path!r}")
+        if compression not in (None, "gzip", "lzf"):
+            raise ValueError(f"HDF5Writer.compression must be 'gzip', 'lzf' or None, got {compression!r}")
+        self.path = path
+        self.partial = partial_path(path)
+        self.sim = sim
+        self.sensors = list(sensors)
+        self.ledger = bool(ledger)
+        self.contacts = bool(contacts)
+        self.metadata = dict(metadata) if metadata is not None else run_metadata(sim)
+        self.compression = compression
+        self.xdmf = xdmf
+        self.file: h5py.File | None = None
+        self.frame_count = 0
+        self._started = time.time()
+
+    # -- setup -------------------------------------------------------------------------------
+    def open(self):
+        """Create ``<name>.partial.h5`` with every dataset, and switch to SWMR mode."""
+        folder = os.path.dirname(os.path.abspath(self.path))
+        if not os.path.isdir(folder):
+            raise ValueError(f"output folder {folder} does not exist")
+        f = h5py.File(self.partial, "w", libver="latest")
+        self.file = f
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["status"] = "running"
+        f.attrs["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self._started))
+        for key, value in self.metadata.items():
+            f.attrs[key] = value
+        # finished-run attributes exist from the start (SWMR cannot add attributes later)
+        for key in ("wall_time_s", "simulated_time_s"):
+            f.attrs[key] = np.nan
+        self._write_scene(f.create_group("scene"))
+        n = max(1, self.sim.model.particle_count)
+        chunk_rows = int(min(65536, n))
+        frames = f.create_group("frames")
+        for name, dtype in (("time", np.float64), ("step", np.int64), ("wall_time", np.float64),
+                            ("particle_offset", np.int64), ("particle_count", np.int64)):
+            self._extendable(frames, name, dtype, (), 256, compress=False)
+        frames["time"].attrs["unit"] = "s"
+        frames["wall_time"].attrs["unit"] = "s"
+        particles = f.create_group("particles")
+        for name, (dtype, components, unit, doc) in PARTICLE_FIELDS.items():
+            ds = self._extendable(particles, name, dtype, (components,) if components > 1 else (), chunk_rows)
+            ds.attrs["unit"] = unit
+            ds.attrs["description"] = doc
+        if self.contacts:
+            self._extendable(frames, "contact_offset", np.int64, (), 256, compress=False)
+            self._extendable(frames, "contact_count", np.int64, (), 256, compress=False)
+            group = f.create_group("contacts")
+            for name, (dtype, components, unit, doc) in CONTACT_FIELDS.items():
+                ds = self._extendable(group, name, dtype, (components,) if components > 1 else (), 4 * chunk_rows)
+                ds.attrs["unit"] = unit
+                ds.attrs["description"] = doc
+        if self.ledger:
+            from ..ledger import LEDGER_FIELDS, LEDGER_UNITS
+
+            energy = f.create_group("energy")
+            for name in LEDGER_FIELDS:
+                self._extendable(energy, name, np.float64, (), 256, compress=False).attrs["unit"] = LEDGER_UNITS[name]
+        sensors = f.create_group("sensors")
+        names = [s.name for s in self.sensors]
+        if len(set(names)) != len(names):
+            raise ValueError(f"sensor names must be unique, got {names}")
+        for sensor in self.sensors:
+            group = sensors.create_group(sensor.name)
+            group.attrs["type"] = type(sensor).__name__
+            for key, value in sensor.describe().items():
+                group.attrs[key] = value
+            for name, (shape, unit) in sensor.fields().items():
+                ds = self._extendable(group, name, np.float64, tuple(shape), 64, compress=False)
+                ds.attrs["unit"] = unit
+        f.flush()
+        f.swmr_mode = True
+        return self
+
+    def _extendable(self, group, name, dtype, shape, chunk_rows, *, compress=True):
+        kwargs = {}
+        if compress and self.compression:
+            kwargs["compression"] = self.compression
+            kwargs["shuffle"] = True
+            if self.compression == "gzip":
+                kwargs["compression_opts"] = 1
+        return group.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
+                                    chunks=(int(chunk_rows), *shape), **kwargs)
+
+    def _write_scene(self, scene):
+        m = self.sim.model
+        scene.attrs["materials_json"] = _material_table(m)
+        scene.attrs["pair_properties_json"] = json.dumps(m.pair_properties_host, default=float)
+        planes = scene.create_group("planes")
+        planes["point"] = np.asarray(m.host["plane_point"], dtype=np.float64).reshape(-1, 3)
+        planes["normal"] = np.asarray(m.host["plane_normal"], dtype=np.float64).reshape(-1, 3)
+        planes["material"] = np.asarray(m.host["plane_material"], dtype=np.int32).reshape(-1)
+        geometry = mesh_geometry(m)
+        if geometry:
+            group = scene.create_group("meshes")
+            for name, (vertices, faces) in geometry.items():
+                g = group.create_group(name)
+                g["vertices"] = vertices
+                g["faces"] = faces
+
+    # -- frames ------------------------------------------------------------------------------
+    @staticmethod
+    def _append(ds, values):
+        start = ds.shape[0]
+        ds.resize(start + len(values), axis=0)
+        if len(values):
+            ds[start:] = values
+        return start
+
+    def write_frame(self, frame: Frame):
+        f = self.file
+        if f is None:
+            raise RuntimeError("HDF5Writer.open() was not called")
+        parts = f["particles"]
+        count = len(frame.particles["position"])
+        offset = parts["position"].shape[0]
+        for name in PARTICLE_FIELDS:
+            self._append(parts[name], frame.particles[name])
+        if self.contacts:
+            if frame.contacts is None:
+                raise ValueError("this writer stores contacts: Frame.contacts must be given")
+            group = f["contacts"]
+            contact_offset = group["kind"].shape[0]
+            for name in CONTACT_FIELDS:
+                self._append(group[name], frame.contacts[name])
+            contact_count = len(frame.contacts["kind"])
+        if self.ledger:
+            if frame.energy is None:
+                raise ValueError("this writer stores the energy ledger: Frame.energy must be given")
+            values = frame.energy.as_dict()
+            for name, ds in f["energy"].items():
+                self._append(ds, np.array([values[name]], dtype=np.float64))
+        for sensor in self.sensors:
+            values = frame.sensors[sensor.name]
+            for name, ds in f["sensors"][sensor.name].items():
+                value = np.asarray(values[name], dtype=np.float64)
+                if value.shape != ds.shape[1:]:
+                    raise ValueError(f"sensor {sensor.name!r} field {name!r} has shape {value.shape}, "
+                                     f"declared {ds.shape[1:]}")
+                self._append(ds, value[None])
+        # the index last: a reader sees a frame only once all its data is in
+        fr = f["frames"]
+        if self.contacts:
+            self._append(fr["contact_offset"], np.array([contact_offset]))
+            self._append(fr["contact_count"], np.array([contact_count]))
+        self._append(fr["particle_offset"], np.array([offset]))
+        self._append(fr["particle_count"], np.array([count]))
+        self._append(fr["step"], np.array([frame.step]))
+        self._append(fr["wall_time"], np.array([frame.wall_time]))
+        self._append(fr["time"], np.array([frame.time]))
+        f.flush()
+        self.frame_count += 1
+
+    # -- finish ------------------------------------------------------------------------------
+    def close(self, status: str = "complete"):
+        """Close the file. ``status="complete"`` renames it to its final name and writes the XDMF."""
+        if self.file is None:
+            return
+        self.file.close()
+        self.file = None
+        with h5py.File(self.partial, "r+", libver="latest") as f:
+            f.attrs["status"] = status
+            f.attrs["wall_time_s"] = time.time() - self._started
+            f.attrs["simulated_time_s"] = float(self.sim.time)
+            f.attrs["finished_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        if status == "complete":
+            os.replace(self.partial, self.path)
+            if self.xdmf:
+                from .xdmf import write_xdmf
+
+                write_xdmf(self.path)
+
+
+def mesh_geometry(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Triangle meshes of the model's walls as {name: (vertices (V, 3) [m], faces (T, 3))}.
+
+    Reads ``model.meshes`` when it offers ``surfaces()`` -> iterable of objects with ``name``,
+    ``vertices`` and ``faces`` (the hook for issue 3's mesh walls); {} otherwise.
+    """
+    meshes = getattr(model, "meshes", None)
+    if meshes is None or not hasattr(meshes, "surfaces"):
+        return {}
+    out = {}
+    for k, surface in enumerate(meshes.surfaces()):
+        name = str(getattr(surface, "name", f"mesh_{k}")) or f"mesh_{k}"
+        out[name] = (np.asarray(surface.vertices, dtype=np.float64).reshape(-1, 3),
+                     np.asarray(surface.faces, dtype=np.int64).reshape(-1, 3))
+    return out
+
+
+# -- reading -----------------------------------------------------------------------------------
+class RunFile:
+    """Read a run file, finished or not (opened in SWMR read mode, so a killed run opens too).
+
+    ``frame_count`` counts whole frames; :meth:`frame` returns one frame's particle fields.
+    """
+
+    def __init__(self, path):
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise ValueError(f"run file {path} does not exist")
+        try:
+            self.file = h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError as error:
+            raise ValueError(f"{path} is not a readable HDF5 file ({error})") from None
+        if self.file.attrs.get("format") != FORMAT:
+            self.file.close()
+            raise ValueError(f"{path} is not a warpdem run file (format attribute missing)")
+        self.path = path
+
+    def close(self):
+        self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.file.attrs)
+
+    @property
+    def status(self) -> str:
+        return str(self.file.attrs["status"])
+
+    @property
+    def parameters(self) -> dict:
+        return json.loads(self.file.attrs.get("parameters_json", "{}"))
+
+    @property
+    def frame_count(self) -> int:
+        fr = self.file["frames"]
+        k = min(fr["time"].shape[0], fr["particle_offset"].shape[0], fr["particle_count"].shape[0])
+        rows = self.file["particles"]["position"].shape[0]
+        while k > 0 and fr["particle_offset"][k - 1] + fr["particle_count"][k - 1] > rows:
+            k -= 1
+        return int(k)
+
+    @property
+    def times(self) -> np.ndarray:
+        return self.file["frames"]["time"][: self.frame_count]
+
+    def frame(self, k: int) -> dict[str, np.ndarray]:
+        if not 0 <= k < self.frame_count:
+            raise ValueError(f"frame index must be in [0, {self.frame_count}), got {k}")
+        fr = self.file["frames"]
+        start = int(fr["particle_offset"][k])
+        stop = start + int(fr["particle_count"][k])
+        return {name: ds[start:stop] for name, ds in self.file["particles"].items()}
+
+    def contacts(self, k: int) -> dict[str, np.ndarray]:
+        if "contacts" not in self.file:
+            raise ValueError(f"{self.path} holds no contacts (run with contacts=True)")
+        if not 0 <= k < self.frame_count:
+            raise ValueError(f"frame index must be in [0, {self.frame_count}), got {k}")
+        fr = self.file["frames"]
+        start = int(fr["contact_offset"][k])
+        stop = start + int(fr["contact_count"][k])
+        return {name: ds[start:stop] for name, ds in self.file["contacts"].items()}
+
+    def energy(self) -> dict[str, np.ndarray]:
+        if "energy" not in self.file:
+            return {}
+        k = self.frame_count
+        return {name: ds[:k] for name, ds in self.file["energy"].items()}
+
+    def sensors(self) -> dict[str, dict[str, np.ndarray]]:
+        k = self.frame_count
+        return {name: {field: ds[:k] for field, ds in group.items()}
+                for name, group in self.file.get("sensors", {}).items()}

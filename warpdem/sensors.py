@@ -1,0 +1,376 @@
+"""Sensors: measurements taken while a simulation runs, stored as time series per output frame.
+
+A sensor has a ``name`` and four methods (the :class:`Sensor` protocol):
+
+``fields()``      {field: (shape, unit)}: what :meth:`record` returns (the HDF5 datasets).
+``describe()``    {attribute: value}: the sensor's settings, stored as attributes.
+``update(sim)``   called several times per frame (``Recorder(samples_per_frame=...)``).
+``record(sim)``   called once per frame; returns {field: value} for the frame and starts the next
+                  averaging window.
+
+plus ``checkpoint_state()`` / ``restore_state(data)`` so a restarted run continues its windows.
+Sensors read the Model, the State and ``Simulation.contacts()`` (layer 5: no kernel internals).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _validate as check
+
+TONNES_PER_HOUR_PER_KG_PER_S = 3.6
+
+
+class Sensor:
+    """Base class: a named measurement (see the module docstring)."""
+
+    name = "sensor"
+
+    def fields(self) -> dict[str, tuple[tuple, str]]:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        return {}
+
+    def update(self, sim) -> None:
+        pass
+
+    def record(self, sim) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def checkpoint_state(self) -> dict:
+        return {}
+
+    def restore_state(self, data: dict) -> None:
+        pass
+
+
+def _active(sim) -> np.ndarray:
+    return sim.model.particle_active.numpy() != 0
+
+
+def _name(value, default):
+    if value is None:
+        return default
+    if not isinstance(value, str) or not value or "/" in value:
+        raise ValueError(f"sensor name must be a non-empty string without '/', got {value!r}")
+    return value
+
+
+class MassFlowSensor(Sensor):
+    """Mass flow [kg/s, t/h] through a plane: particles whose centre crosses it between samples.
+
+    Args:
+        point: a point on the plane [m].
+        normal: the direction of positive flow (normalised here).
+        lower, upper: optional box [m]; only crossings whose position (mid-way between the two
+            samples) lies inside count, so the plane can be cut down to a chute's cross-section.
+        name: dataset group name.
+
+    A crossing in the normal's direction adds the particle's mass, one against it subtracts it
+    (the net flow). Each frame records the mean rate over the frame, the cumulative mass and
+    particle count. Samples must be close enough that no particle crosses twice between them.
+    """
+
+    def __init__(self, point, normal, *, lower=None, upper=None, name: str | None = None):
+        self.point = check.vector3("MassFlowSensor.point", point)
+        normal = check.vector3("MassFlowSensor.normal", normal)
+        length = float(np.linalg.norm(normal))
+        if length == 0.0:
+            raise ValueError("MassFlowSensor.normal must be a non-zero vector")
+        self.normal = normal / length
+        if (lower is None) != (upper is None):
+            raise ValueError("MassFlowSensor needs both lower and upper, or neither")
+        self.lower = None if lower is None else check.vector3("MassFlowSensor.lower", lower)
+        self.upper = None if upper is None else check.vector3("MassFlowSensor.upper", upper)
+        if self.lower is not None and np.any(self.upper <= self.lower):
+            raise ValueError(f"MassFlowSensor.upper must exceed lower on every axis, got {self.lower} and {self.upper}")
+        self.name = _name(name, "mass_flow")
+        self._side: np.ndarray | None = None
+        self._x: np.ndarray | None = None
+        self._active: np.ndarray | None = None
+        self.total_mass = 0.0
+        self.total_count = 0
+        self._window_mass = 0.0
+        self._window_start: float | None = None
+
+    def fields(self):
+        return {"mass_flow_kg_s": ((), "kg/s"), "mass_flow_t_h": ((), "t/h"), "mass_total_kg": ((), "kg"),
+                "particles_total": ((), "")}
+
+    def describe(self):
+        out = {"point": self.point, "normal": self.normal}
+        if self.lower is not None:
+            out.update(lower=self.lower, upper=self.upper)
+        return out
+
+    def update(self, sim):
+        x = sim.state.positions.numpy().astype(np.float64)
+        active = _active(sim)
+        side = (x - self.point) @ self.normal >= 0.0
+        if self._window_start is None:
+            self._window_start = float(sim.time)
+        if self._side is not None and len(self._side) == len(side):
+            both = active & self._active
+            crossed = both & (side != self._side)
+            if self.lower is not None:
+                mid = 0.5 * (x + self._x)
+                crossed &= np.all((mid >= self.lower) & (mid <= self.upper), axis=1)
+            if crossed.any():
+                mass = sim.model.particle_mass.numpy().astype(np.float64)
+                sign = np.where(side[crossed], 1.0, -1.0)
+                self._window_mass += float(np.sum(sign * mass[crossed]))
+                self.total_count += int(np.sum(sign))
+        self._side, self._x, self._active = side, x, active
+
+    def record(self, sim):
+        now = float(sim.time)
+        start = now if self._window_start is None else self._window_start
+        span = now - start
+        rate = self._window_mass / span if span > 0.0 else 0.0
+        self.total_mass += self._window_mass
+        self._window_mass = 0.0
+        self._window_start = now
+        return {"mass_flow_kg_s": rate, "mass_flow_t_h": rate * TONNES_PER_HOUR_PER_KG_PER_S,
+                "mass_total_kg": self.total_mass, "particles_total": float(self.total_count)}
+
+    def checkpoint_state(self):
+        out = {"total_mass": self.total_mass, "total_count": self.total_count, "window_mass": self._window_mass,
+               "window_start": self._window_start}
+        if self._side is not None:
+            out.update(side=self._side.astype(np.int8), x=self._x, active=self._active.astype(np.int8))
+        return out
+
+    def restore_state(self, data):
+        self.total_mass = float(data["total_mass"])
+        self.total_count = int(data["total_count"])
+        self._window_mass = float(data["window_mass"])
+        self._window_start = None if data["window_start"] is None else float(data["window_start"])
+        if "side" in data:
+            self._side = np.asarray(data["side"]).astype(bool)
+            self._x = np.asarray(data["x"], dtype=np.float64)
+            self._active = np.asarray(data["active"]).astype(bool)
+
+
+class VelocityGridSensor(Sensor):
+    """Mass-weighted mean particle velocity [m/s] in a grid of boxes (a chute's velocity profile).
+
+    Args:
+        lower, upper: the gridded box [m].
+        cells: boxes per axis (nx, ny, nz), each >= 1.
+
+    Each frame records, per box, the mean velocity over the frame's samples (weighted by the mass
+    in the box at each sample; NaN where no particle came), the mean speed, and the mean number of
+    particles present.
+    """
+
+    def __init__(self, lower, upper, cells=(1, 1, 1), *, name: str | None = None):
+        self.lower = check.vector3("VelocityGridSensor.lower", lower)
+        self.upper = check.vector3("VelocityGridSensor.upper", upper)
+        if np.any(self.upper <= self.lower):
+            raise ValueError(f"VelocityGridSensor.upper must exceed lower on every axis, got {self.lower} and {self.upper}")
+        cells = tuple(cells) if np.ndim(cells) else (cells,) * 3
+        if len(cells) != 3:
+            raise ValueError(f"VelocityGridSensor.cells must be 3 integers, got {cells!r}")
+        self.cells = tuple(check.positive_int(f"VelocityGridSensor.cells[{k}]", c) for k, c in enumerate(cells))
+        self.name = _name(name, "velocity_grid")
+        self._reset()
+
+    def _reset(self):
+        shape = self.cells
+        self._mass = np.zeros(shape)
+        self._momentum = np.zeros((*shape, 3))
+        self._speed = np.zeros(shape)
+        self._count = np.zeros(shape)
+        self._samples = 0
+
+    def fields(self):
+        return {"velocity": ((*self.cells, 3), "m/s"), "speed": (self.cells, "m/s"), "particle_count": (self.cells, "")}
+
+    def describe(self):
+        return {"lower": self.lower, "upper": self.upper, "cells": np.asarray(self.cells)}
+
+    def update(self, sim):
+        active = _active(sim)
+        x = sim.state.positions.numpy().astype(np.float64)[active]
+        v = sim.state.velocities.numpy().astype(np.float64)[active]
+        m = sim.model.particle_mass.numpy().astype(np.float64)[active]
+        cells = np.asarray(self.cells)
+        index = np.floor((x - self.lower) / (self.upper - self.lower) * cells).astype(np.int64)
+        inside = np.all((index >= 0) & (index < cells), axis=1)
+        flat = np.ravel_multi_index(index[inside].T, self.cells) if inside.any() else np.zeros(0, np.int64)
+        size = int(np.prod(cells))
+        self._mass += np.bincount(flat, m[inside], size).reshape(self.cells)
+        for k in range(3):
+            self._momentum[..., k] += np.bincount(flat, m[inside] * v[inside, k], size).reshape(self.cells)
+        self._speed += np.bincount(flat, m[inside] * np.linalg.norm(v[inside], axis=1), size).reshape(self.cells)
+        self._count += np.bincount(flat, None, size).reshape(self.cells)
+        self._samples += 1
+
+    def record(self, sim):
+        if self._samples == 0:
+            self.update(sim)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            velocity = np.where(self._mass[..., None] > 0.0, self._momentum / self._mass[..., None], np.nan)
+            speed = np.where(self._mass > 0.0, self._speed / self._mass, np.nan)
+        count = self._count / self._samples
+        self._reset()
+        return {"velocity": velocity, "speed": speed, "particle_count": count}
+
+    def checkpoint_state(self):
+        return {"mass": self._mass, "momentum": self._momentum, "speed": self._speed, "count": self._count,
+                "samples": self._samples}
+
+    def restore_state(self, data):
+        self._mass = np.asarray(data["mass"], dtype=np.float64)
+        self._momentum = np.asarray(data["momentum"], dtype=np.float64)
+        self._speed = np.asarray(data["speed"], dtype=np.float64)
+        self._count = np.asarray(data["count"], dtype=np.float64)
+        self._samples = int(data["samples"])
+
+
+GEOMETRY_KINDS = ("plane", "mesh")
+
+
+class ContactForceSensor(Sensor):
+    """Contact-force statistics at each frame [N], particle-particle apart from particle-geometry.
+
+    For each group: number of contacts, mean, 95th percentile and maximum of the normal force
+    magnitude |F_n| and of the total contact force |F_n + F_t|. Geometry is every contact kind but
+    "particle" (planes now; mesh walls and belts as issue 3 reports them). NaN for an empty group.
+    """
+
+    GROUPS = ("particle_particle", "particle_geometry")
+    STATS = ("mean", "p95", "max")
+
+    def __init__(self, *, name: str | None = None):
+        self.name = _name(name, "contact_forces")
+
+    def fields(self):
+        out = {}
+        for group in self.GROUPS:
+            out[f"{group}_count"] = ((), "")
+            for quantity in ("normal", "total"):
+                for stat in self.STATS:
+                    out[f"{group}_{quantity}_{stat}"] = ((), "N")
+        return out
+
+    def record(self, sim):
+        report = sim.contacts()
+        kinds = np.asarray(report.kind)
+        fn = np.linalg.norm(report.normal_force, axis=1) if len(kinds) else np.zeros(0)
+        ft = np.linalg.norm(report.normal_force + report.tangential_force, axis=1) if len(kinds) else np.zeros(0)
+        out = {}
+        for group, mask in (("particle_particle", kinds == "particle"), ("particle_geometry", kinds != "particle")):
+            out[f"{group}_count"] = float(np.count_nonzero(mask))
+            for quantity, values in (("normal", fn[mask]), ("total", ft[mask])):
+                stats = contact_statistics(values)
+                for stat in self.STATS:
+                    out[f"{group}_{quantity}_{stat}"] = stats[stat]
+        return out
+
+
+def contact_statistics(values: np.ndarray) -> dict[str, float]:
+    """mean, 95th percentile (linear interpolation) and max of ``values``; NaN when empty."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return {"mean": np.nan, "p95": np.nan, "max": np.nan}
+    return {"mean": float(values.mean()), "p95": float(np.percentile(values, 95.0)), "max": float(values.max())}
+
+
+class WallLoadSensor(Sensor):
+    """Load on each element of the walls: planes now, triangles of mesh walls once they report.
+
+    Args:
+        kind: the contact kind to watch: ``"plane"`` (element = plane index) or ``"mesh"``
+            (element = triangle index, as :meth:`warpdem.Simulation.contacts` reports mesh contacts).
+        element_count: number of elements (planes, or triangles of all mesh walls).
+
+    At each sample the normal forces of the current contacts are summed per element; each frame
+    records the mean normal force over the frame's samples [N], the peak [N], and the impact
+    energy [J]: 1/2 m v_n^2 of each particle that starts touching the element, with its velocity at
+    the sample before (a wear indicator). An impact that begins and ends between two samples is not seen, so sample
+    at least as often as the shortest contact lasts for complete impact energies.
+    """
+
+    def __init__(self, kind: str = "plane", element_count: int | None = None, *, name: str | None = None):
+        if kind not in GEOMETRY_KINDS:
+            raise ValueError(f"WallLoadSensor.kind must be one of {GEOMETRY_KINDS}, got {kind!r}")
+        if element_count is None:
+            raise ValueError("WallLoadSensor.element_count must be given (planes or triangles)")
+        self.kind = kind
+        self.element_count = check.positive_int("WallLoadSensor.element_count", element_count)
+        self.name = _name(name, f"{kind}_load")
+        self._touching: set = set()
+        self._v_prev: np.ndarray | None = None
+        self._reset()
+
+    @classmethod
+    def planes(cls, sim, *, name: str | None = None) -> "WallLoadSensor":
+        """A sensor on every plane of ``sim``."""
+        return cls("plane", sim.model.plane_count, name=name)
+
+    def _reset(self):
+        self._force_sum = np.zeros(self.element_count)
+        self._force_peak = np.zeros(self.element_count)
+        self._impact = np.zeros(self.element_count)
+        self._samples = 0
+
+    def fields(self):
+        n = (self.element_count,)
+        return {"normal_force_mean": (n, "N"), "normal_force_peak": (n, "N"), "impact_energy": (n, "J")}
+
+    def describe(self):
+        return {"kind": self.kind, "element_count": self.element_count}
+
+    def update(self, sim):
+        report = sim.contacts()
+        mask = np.asarray(report.kind) == self.kind
+        first = np.asarray(report.first)[mask]
+        element = np.asarray(report.second)[mask]
+        if element.size and (element.min() < 0 or element.max() >= self.element_count):
+            raise ValueError(f"WallLoadSensor {self.name!r}: element index {int(element.max())} outside "
+                             f"[0, {self.element_count})")
+        force_vectors = np.asarray(report.normal_force)[mask]
+        force = np.linalg.norm(force_vectors, axis=1)
+        per_element = np.bincount(element, force, self.element_count)
+        self._force_sum += per_element
+        self._force_peak = np.maximum(self._force_peak, per_element)
+        now = set(zip(first.tolist(), element.tolist()))
+        new = [k for k, key in enumerate(zip(first.tolist(), element.tolist())) if key not in self._touching]
+        velocities = sim.state.velocities.numpy().astype(np.float64)
+        if new:
+            new = np.asarray(new)
+            # the speed of approach: the velocity at the last sample before the contact was seen
+            before = self._v_prev if self._v_prev is not None and len(self._v_prev) == len(velocities) else velocities
+            v = before[first[new]]
+            m = sim.model.particle_mass.numpy().astype(np.float64)[first[new]]
+            unit = force_vectors[new] / np.maximum(force[new], 1e-300)[:, None]
+            v_n = np.sum(v * unit, axis=1)
+            np.add.at(self._impact, element[new], 0.5 * m * v_n * v_n)
+        self._touching = now
+        self._v_prev = velocities
+        self._samples += 1
+
+    def record(self, sim):
+        if self._samples == 0:
+            self.update(sim)
+        out = {"normal_force_mean": self._force_sum / self._samples, "normal_force_peak": self._force_peak.copy(),
+               "impact_energy": self._impact.copy()}
+        self._reset()
+        return out
+
+    def checkpoint_state(self):
+        pairs = np.array(sorted(self._touching), dtype=np.int64).reshape(-1, 2)
+        return {"force_sum": self._force_sum, "force_peak": self._force_peak, "impact": self._impact,
+                "samples": self._samples, "touching": pairs,
+                "v_prev": np.zeros((0, 3)) if self._v_prev is None else self._v_prev}
+
+    def restore_state(self, data):
+        self._force_sum = np.asarray(data["force_sum"], dtype=np.float64)
+        self._force_peak = np.asarray(data["force_peak"], dtype=np.float64)
+        self._impact = np.asarray(data["impact"], dtype=np.float64)
+        self._samples = int(data["samples"])
+        self._touching = {tuple(p) for p in np.asarray(data["touching"], dtype=np.int64).reshape(-1, 2).tolist()}
+        v_prev = np.asarray(data["v_prev"], dtype=np.float64)
+        self._v_prev = v_prev if len(v_prev) else None
