@@ -33,6 +33,9 @@ import warp as _wp
 
 _wp.config.quiet = True
 
+from .conveyor import Conveyor, Skirts
+from .factory import TONNE_PER_HOUR, Discrete, Factory, Fixed, Normal, Region, SizeDistribution, Uniform
+from .geometry import Surface, load_mesh
 from .contact_models import CONTACT_MODELS, ContactModel, HertzMindlin, LinearSpringDashpot, register_contact_model
 from .errors import CapacityError, SimulationUnstableError
 from .materials import Interaction, Material
@@ -48,4 +51,6 @@ __all__ = [
     "Interaction", "LinearSpringDashpot", "Material", "Scene", "Simulation", "SimulationUnstableError",
     "hertz_contact_time", "hertz_peak_force", "hertz_peak_overlap", "rayleigh_time_step",
     "register_contact_model",
+    "Conveyor", "Skirts", "Discrete", "Factory", "Fixed", "Normal", "Region", "SizeDistribution", "Uniform",
+    "Surface", "TONNE_PER_HOUR", "load_mesh",
 ]

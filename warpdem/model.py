@@ -23,6 +23,10 @@ class Features:
     """Some material pair has mu_r > 0."""
     planes: bool
     """The scene has infinite walls."""
+    meshes: bool = False
+    """The scene has triangle-mesh walls (chutes, belts)."""
+    removal: bool = False
+    """Particles leaving the domain box or entering a sink are removed."""
 
 
 @dataclass
@@ -59,6 +63,10 @@ class Model:
     plane_material: wp.array
     host: dict = field(default_factory=dict)
     """numpy copies of the constants (radius, mass, inertia, material, plane data)."""
+    meshes: "MeshWalls | None" = None
+    """Triangle-mesh walls (:class:`warpdem.geometry.MeshWalls`), or None."""
+    removal: "Removal | None" = None
+    """Domain box and sinks (:class:`warpdem.factory.Removal`), or None."""
 
     @property
     def min_radius(self) -> float:
@@ -88,6 +96,8 @@ class State:
     dissipated: wp.array
     """Energy each particle's contacts have dissipated [J], vec3d: (normal damping, sliding and
     tangential damping, rolling friction)."""
+    time: wp.array | None = None
+    """Simulation time [s] on the device, float64 (1,): moving walls read it (no host sync)."""
 
 
 @dataclass
@@ -104,17 +114,37 @@ class ContactHistory:
     """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
     current: int = 0
     """Index of the buffer holding the latest history."""
+    mesh_wall: list | None = None
+    """Two int32 (particle_count, MESH_SLOTS) arrays: wall of each mesh contact (None without meshes)."""
+    mesh_normal: list | None = None
+    """Two vec3 arrays: unit normal of each mesh contact, centre towards wall (matches history)."""
+    mesh_spring: list | None = None
+    """Two vec3 arrays: tangential displacement of each mesh contact [m]."""
+    mesh_overlap: list | None = None
+    """Two float arrays: overlap of each mesh contact [m]."""
+    mesh_count: list | None = None
+    """Two int32 (particle_count,) arrays."""
 
     @classmethod
-    def allocate(cls, particle_count: int, capacity: int, plane_count: int, device) -> "ContactHistory":
+    def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
+                 mesh_slots: int = 0) -> "ContactHistory":
         def rows(dtype):
             return wp.zeros((particle_count, capacity), dtype=dtype, device=device)
+
+        def mesh_rows(dtype, shape=None):
+            shape = (particle_count, mesh_slots) if shape is None else shape
+            return [wp.zeros(shape, dtype=dtype, device=device) for _ in range(2)] if mesh_slots else None
 
         return cls(
             other=[rows(wp.int32), rows(wp.int32)],
             spring=[rows(wp.vec3), rows(wp.vec3)],
             count=[wp.zeros(particle_count, dtype=wp.int32, device=device) for _ in range(2)],
             plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
+            mesh_wall=mesh_rows(wp.int32),
+            mesh_normal=mesh_rows(wp.vec3),
+            mesh_spring=mesh_rows(wp.vec3),
+            mesh_overlap=mesh_rows(float),
+            mesh_count=mesh_rows(wp.int32, (particle_count,)),
         )
 
     @property

@@ -13,6 +13,7 @@ from . import _validate as check
 from .contact_models import ContactModel
 from .errors import CapacityError, SimulationUnstableError
 from .kernels.alarms import NO_PARTICLE
+from .kernels.mesh import MESH_SLOTS
 from .model import ContactHistory
 from .scene import Scene
 from .solver import ContactReport, Solver, grid_query_cells
@@ -111,12 +112,17 @@ class Simulation:
             speed_limit = max(100.0, 10.0 * self.expected_impact_speed)
         self.speed_limit = check.positive("speed_limit", speed_limit, "m/s")
 
-        self.contacts_history = ContactHistory.allocate(m.particle_count, capacity, m.plane_count, m.device)
+        self.contacts_history = ContactHistory.allocate(m.particle_count, capacity, m.plane_count, m.device,
+                                                        mesh_slots=MESH_SLOTS if m.features.meshes else 0)
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity,
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
         self._graphs: dict[int, object] = {}
+        from .factory import FactoryRunner
+
+        self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
+        """Host side of the scene's factories (insertion between chunks of steps), or None."""
         self.components: dict[str, object] = {}
         """Named parts with state of their own (factories, belts, sensors): see register_component."""
         # initial forces, so the first half kick sees the contacts the scene starts with
@@ -134,18 +140,19 @@ class Simulation:
         m = self.model
         host = m.host
         if expected_impact_speed is None:
-            speeds = np.linalg.norm(np.concatenate(scene._velocities), axis=1)
+            x, speeds = scene._launch_points()
             g = np.asarray(m.gravity)
             g_norm = float(np.linalg.norm(g))
             height = 0.0
             if g_norm > 0.0:
                 up = -g / g_norm
-                x = np.concatenate(scene._centers)
                 floors = [k for k in range(m.plane_count) if host["plane_normal"][k] @ up > 0.5]
+                if m.meshes is not None:  # the lowest mesh wall is a floor too
+                    height = float(np.max(x @ up) - np.min(m.meshes.host["lower"] @ up))
                 if floors:
                     gaps = [(x - host["plane_point"][k]) @ host["plane_normal"][k] for k in floors]
                     height = float(np.max(np.min(np.stack(gaps), axis=0)))
-                else:
+                elif m.meshes is None:
                     height = float(np.ptp(x @ up))
             expected_impact_speed = float(speeds.max()) + math.sqrt(2.0 * g_norm * max(height, 0.0))
             expected_impact_speed = max(expected_impact_speed, 0.1)
@@ -161,6 +168,8 @@ class Simulation:
         table = m.pair_properties_host[host["material"][k]]
         partners = [(table[host["material"][k]]["youngs_modulus_eff"], 0.5 * r, 0.5 * mass)]
         partners += [(table[mat]["youngs_modulus_eff"], r, mass) for mat in set(host["plane_material"].tolist())]
+        if m.meshes is not None:
+            partners += [(table[mat]["youngs_modulus_eff"], r, mass) for mat in set(m.meshes.host["material"].tolist())]
         t_contact = min(m.contact_model.contact_time(r_eff, m_eff, e_eff, self.expected_impact_speed)
                         for e_eff, r_eff, m_eff in partners)
         self.contact_time = t_contact
@@ -184,8 +193,36 @@ class Simulation:
 
     # -- time loop ---------------------------------------------------------------------------
     def step(self, count: int = 1):
-        """Advance ``count`` steps of dt; checks the watchdog once at the end."""
+        """Advance ``count`` steps of dt; checks the watchdog once at the end.
+
+        With factories, the steps run in chunks that end at each insertion time, where the
+        factories insert what fell due (on the host).
+        """
         count = check.positive_int("step(count)", count) if count != 0 else 0
+        if self.factories is None:
+            self._step_chunk(count)
+            return
+        remaining = count
+        while True:
+            self.factories.insert_due(self.time)
+            if remaining == 0:
+                break
+            wait = self.factories.next_time() - self.time
+            chunk = remaining if not math.isfinite(wait) else max(1, min(remaining, math.ceil(wait / self.dt - 1e-6)))
+            self._step_chunk(chunk)
+            remaining -= chunk
+
+    def active(self) -> np.ndarray:
+        """Which particle slots hold a particle now (bool, (n,)); factory slots wait inactive."""
+        return self.model.particle_active.numpy() != 0
+
+    def removed(self) -> dict:
+        """{"domain" or sink name: (particles removed, mass removed [kg])} so far."""
+        if self.model.removal is None:
+            return {}
+        return self.model.removal.totals()
+
+    def _step_chunk(self, count: int):
         device = self.model.device
         if device.is_cuda and count >= 2:
             pairs, rest = divmod(count, 2)

@@ -10,7 +10,9 @@ import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.contacts import make_contact_kernel
+from .kernels.insertion import remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
+from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
 from .kernels.neighbors import make_neighbor_kernel
 from .model import ContactHistory, Model, State
 
@@ -98,11 +100,21 @@ class Solver:
         self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
+        if f.meshes:
+            walls = model.meshes
+            self._mesh_kernel = make_mesh_contact_kernel(
+                law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
+                track_energy=track_energy, report=False)
+            self._mesh_report_kernel = make_mesh_contact_kernel(
+                law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
+                track_energy=False, report=True)
 
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):
         """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation."""
         self.integrate_kick_drift(state, dt)
+        self.advance_clock(state, dt)
+        self.remove_particles(state)
         self.search.update(state, self.alarms)
         self.eval_contact_forces(state, contacts, dt)
         self.integrate_kick(state, dt)
@@ -113,6 +125,37 @@ class Solver:
             state.positions, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates])
+
+    def advance_clock(self, state: State, dt: float):
+        """Device time += dt, so that moving walls sit where they are at the drifted positions' time."""
+        if state.time is not None:
+            wp.launch(advance_clock, dim=1, device=self.model.device, inputs=[state.time, dt])
+
+    def remove_particles(self, state: State):
+        """Deactivate particles that left the domain box or entered a sink (mass counted on the device)."""
+        m = self.model
+        if not m.features.removal:
+            return
+        r = m.removal
+        wp.launch(remove_particles, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
+            m.particle_mass, m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper,
+            r.park_spacing, r.removed_count, r.removed_mass])
+
+    def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
+                         dt: float, report_rows):
+        """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
+        m = self.model
+        w = m.meshes
+        wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, state.velocities, state.angular_velocities, *estimates, m.particle_radius,
+            m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
+            w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.linear_velocity,
+            w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
+            w.belt_pulley_radius, state.time,
+            contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src],
+            contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
+            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms, *report_rows])
 
     def integrate_kick(self, state: State, dt: float):
         m = self.model
@@ -133,6 +176,11 @@ class Solver:
         self._launch_contacts(self._contact_kernel, state, estimates, contacts, src,
                               (contacts.other[dst], contacts.spring[dst], contacts.count[dst]), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
+        if self.model.features.meshes:
+            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts, src,
+                                  (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
+                                   contacts.mesh_overlap[dst], contacts.mesh_count[dst]), dt,
+                                  (self._empty_vec2, self._empty_vec2, self._empty_float2))
         contacts.current = dst
 
     def update_neighbors(self, state: State):
@@ -175,7 +223,7 @@ class Solver:
         rows, cols, partners = rows[once], cols[once], partners[once]
         prow, pcol = np.nonzero(overlap_h[:, capacity:capacity + m.plane_count] > 0.0)
         pslot = capacity + pcol
-        return ContactReport(
+        report = ContactReport(
             kind=np.array(["particle"] * len(rows) + ["plane"] * len(prow)),
             first=np.concatenate([rows, prow]).astype(np.int64),
             second=np.concatenate([partners, pcol]).astype(np.int64),
@@ -183,6 +231,34 @@ class Solver:
             normal_force=np.concatenate([fn_h[rows, cols], fn_h[prow, pslot]]).astype(np.float64).reshape(-1, 3),
             tangential_force=np.concatenate([ft_h[rows, cols], ft_h[prow, pslot]]).astype(np.float64).reshape(-1, 3),
             elastic_energy=np.concatenate([energy_h[rows, cols], energy_h[prow, pslot]]).astype(np.float64),
+        )
+        if m.features.meshes:
+            report = self._append_mesh_contacts(report, state, contacts)
+        return report
+
+    def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
+        """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""
+        m = self.model
+        n, device = m.particle_count, m.device
+
+        def rows(dtype):
+            return wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device)
+
+        wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
+        count = wp.zeros(n, dtype=wp.int32, device=device)
+        fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
+        self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
+                              contacts, contacts.current, (wall, normal, spring, overlap, count), 0.0, (fn, ft, energy))
+        r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
+        return ContactReport(
+            kind=np.concatenate([report.kind, np.array(["mesh"] * len(r))]),
+            first=np.concatenate([report.first, r.astype(np.int64)]),
+            second=np.concatenate([report.second, wall.numpy()[r, c].astype(np.int64)]),
+            overlap=np.concatenate([report.overlap, overlap.numpy()[r, c].astype(np.float64)]),
+            normal_force=np.concatenate([report.normal_force, fn.numpy()[r, c].astype(np.float64).reshape(-1, 3)]),
+            tangential_force=np.concatenate([report.tangential_force,
+                                             ft.numpy()[r, c].astype(np.float64).reshape(-1, 3)]),
+            elastic_energy=np.concatenate([report.elastic_energy, energy.numpy()[r, c].astype(np.float64)]),
         )
 
     def reset_alarms(self):

@@ -1,0 +1,479 @@
+"""Sphere-triangle-mesh wall contacts (CAD chutes, belts), built by a cached factory.
+
+One thread per particle visits every mesh wall, queries the wall's BVH (``wp.Mesh``) for the
+triangles near the sphere, and turns them into contacts. The rules that give ONE smooth contact
+on a flat or gently curved surface split into many triangles:
+
+1. Each triangle near the sphere yields its closest point c (face, edge or vertex) and the
+   gap |x - c|. A triangle's contact is genuine only if no other nearby triangle that contains
+   c is closer to the centre (ties go to the lower face index). On a surface split into
+   triangles, the closest point of a neighbour of the true contact triangle lies on their
+   shared edge or vertex, which belongs to the true triangle, which is closer: the neighbour's
+   contact is dropped. At a convex edge or vertex every triangle touching it has the same
+   closest point: one of them is kept. This is the closest-feature rule of the distance
+   field to the union of triangles (Hu et al. 2013, Powder Technol. 241; Kremmer & Favier 2001,
+   Int. J. Numer. Meth. Eng. 51).
+2. Contacts whose normals lie within ``MERGE_ANGLE`` of each other (a gently concave crease,
+   or a seam between two meshes) merge into the deepest one, so a sphere in a shallow valley
+   does not feel two springs. Concave corners sharper than that (a chute's floor and wall)
+   keep one contact per face.
+
+Thin (zero-thickness) walls: the search box covers the step's travel (the centre's previous
+position is x - dt v, exactly, for the drift of velocity Verlet), and the side of a wall that a
+particle is on is remembered. If the centre crossed a triangle's plane inside the triangle
+during the step (swept test), or the contact remembered from the last step was on the other
+side of that plane, the wall pushes the sphere back to its side with overlap r + |s| (s the
+centre's distance to the plane). Particles then bounce back even when an impact is deep enough
+to carry the centre through the wall.
+
+Tangential history is kept per (particle, contact) in rows of ``MESH_SLOTS`` entries, matched
+from step to step by the contact normal (not by triangle index), so a sphere rolling or sliding
+across many triangles keeps one continuous tangential spring.
+
+Wall motion: a wall either moves rigidly (position ``origin + v t``, rotation by ``omega t``
+about ``origin``; vertices are stored in the wall's own frame, so the BVH is never refitted), or
+is a belt: a static surface with a surface velocity (``speed * direction`` on the run,
+``omega x r`` around the head pulley). Time lives on the device (``time[0]``), so the step can be
+captured in a CUDA graph.
+"""
+
+import functools
+import math
+
+import warp as wp
+
+from .alarms import ALARM_OVERLAP
+from .rolling import rolling_resistance_torque
+from .tangential import tangential_spring_force
+from .types import PairProperties
+
+MESH_SLOTS = 8
+"""Distinct mesh contacts (normals more than MERGE_ANGLE apart) one particle can hold."""
+MERGE_ANGLE_DEG = 15.0
+MERGE_COS = wp.constant(math.cos(math.radians(MERGE_ANGLE_DEG)))
+MATCH_COS = wp.constant(0.5)
+"""History match: the old contact whose normal is closest, within 60 degrees."""
+ON_TRIANGLE_TOLERANCE = wp.constant(1.0e-3)
+"""A point lies on a triangle if within this fraction of the sphere radius."""
+GAP_TIE = wp.constant(1.0e-6)
+"""Gaps closer than this fraction of the radius are equal (float32 rounding)."""
+
+
+@wp.struct
+class MeshCandidate:
+    """What one triangle contributes to a sphere (in the wall's frame)."""
+
+    hit: int
+    """1 if the triangle overlaps the sphere."""
+    point: wp.vec3
+    """Contact point on the triangle [m]."""
+    normal: wp.vec3
+    """Unit normal from the sphere centre towards the wall."""
+    overlap: float
+    """delta [m]."""
+    gap: float
+    """Centre-to-point distance [m]; negative when the centre is behind the wall."""
+    feature: int
+    """2 inside the face, 1 on an edge, 0 at a vertex (behind the wall: 2)."""
+
+
+@wp.struct
+class ClosestPoint:
+    point: wp.vec3
+    feature: int
+    """2 inside the face, 1 on an edge, 0 at a vertex."""
+
+
+@wp.func
+def closest_point_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> ClosestPoint:
+    """The point of triangle abc closest to p, by Voronoi regions of its vertices, edges and face
+    (Ericson 2005, Real-Time Collision Detection, sec. 5.1.5), and which kind of region it is."""
+    out = ClosestPoint()
+    out.feature = 0
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        out.point = a
+        return out
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        out.point = b
+        return out
+    vc = d1 * d4 - d3 * d2
+    out.feature = 1
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        out.point = a + ab * (d1 / (d1 - d3))
+        return out
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        out.point = c
+        out.feature = 0
+        return out
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        out.point = a + ac * (d2 / (d2 - d6))
+        return out
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        out.point = b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))
+        return out
+    denom = 1.0 / (va + vb + vc)
+    out.point = a + ab * (vb * denom) + ac * (vc * denom)
+    out.feature = 2
+    return out
+
+
+@wp.func
+def inside_triangle(q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, n: wp.vec3) -> bool:
+    """Whether q, a point in the plane of abc (unit normal n), lies inside the triangle."""
+    return (wp.dot(wp.cross(b - a, q - a), n) >= 0.0 and wp.dot(wp.cross(c - b, q - b), n) >= 0.0
+            and wp.dot(wp.cross(a - c, q - c), n) >= 0.0)
+
+
+@wp.func
+def triangle_vertex(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32), face: int, corner: int) -> wp.vec3:
+    return points[indices[3 * face + corner]]
+
+
+@wp.func
+def mesh_candidate(
+    x: wp.vec3,
+    x_prev: wp.vec3,
+    r: float,
+    a: wp.vec3,
+    b: wp.vec3,
+    c: wp.vec3,
+    rotation: wp.quat,
+    old_normal: wp.array2d(dtype=wp.vec3),
+    old_overlap: wp.array2d(dtype=float),
+    old_count: int,
+    i: int,
+) -> MeshCandidate:
+    """The contact of sphere (centre x [m], radius r [m]; centre x_prev one step ago) with
+    triangle abc, all in the wall's frame; ``rotation`` takes the wall frame to the world frame
+    (old normals are stored in world frame)."""
+    out = MeshCandidate()
+    out.hit = 0
+    face_n = wp.cross(b - a, c - a)
+    area2 = wp.length(face_n)
+    if area2 <= 0.0:
+        return out
+    face_n = face_n / area2
+    s = wp.dot(x - a, face_n)
+    side = float(1.0)
+    if s < 0.0:
+        side = -1.0
+    # the side the particle belongs to: the one its contact with this plane had last step, else
+    # (a first contact) the side it came from when the step carried the centre across the triangle
+    ref_side = side
+    remembered = bool(False)
+    for k in range(old_count):
+        n_old = wp.quat_rotate_inv(rotation, old_normal[i, k])
+        along = wp.dot(n_old, face_n)
+        point_old = x_prev + n_old * (r - old_overlap[i, k])  # where it was, one step ago
+        if wp.abs(along) > 0.9 and wp.abs(wp.dot(point_old - a, face_n)) < 0.25 * r:
+            # n_old points from the centre to the wall: a particle on the + side has along < 0
+            remembered = True
+            if along > 0.0:
+                ref_side = -1.0
+            else:
+                ref_side = 1.0
+    if not remembered:
+        s_prev = wp.dot(x_prev - a, face_n)
+        if s_prev * s < 0.0:
+            q = x_prev + (x - x_prev) * (s_prev / (s_prev - s))
+            if inside_triangle(q, a, b, c, face_n):
+                ref_side = -side
+    if ref_side != side:
+        foot = x - face_n * s
+        if inside_triangle(foot, a, b, c, face_n):
+            out.hit = 1
+            out.point = foot
+            out.normal = face_n * (-ref_side)
+            out.overlap = r + wp.abs(s)
+            out.gap = -wp.abs(s)
+            out.feature = 2
+        return out
+    closest = closest_point_on_triangle(x, a, b, c)
+    p = closest.point
+    d_vec = p - x
+    dist = wp.length(d_vec)
+    if dist >= r:
+        return out
+    out.hit = 1
+    out.point = p
+    if dist > 1.0e-12 * r:
+        out.normal = d_vec / dist
+    else:
+        out.normal = face_n * (-side)
+    out.overlap = r - dist
+    out.gap = dist
+    out.feature = closest.feature
+    return out
+
+
+@wp.func
+def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: wp.vec3, pulley_axis: wp.vec3,
+                  pulley_radius: float) -> wp.vec3:
+    """Surface velocity [m/s] of a belt at point p [m]: speed * direction on the run; around the
+    head pulley (past its centre along ``direction``), omega x r with omega = speed / R about the
+    pulley axis (oriented so that the pulley's top moves along ``direction``)."""
+    if speed == 0.0:
+        return wp.vec3(0.0)
+    if pulley_radius > 0.0:
+        rel = p - pulley_center
+        if wp.dot(rel, direction) > 0.0:
+            rel = rel - pulley_axis * wp.dot(rel, pulley_axis)
+            return wp.cross(pulley_axis * (speed / pulley_radius), rel)
+    return direction * speed
+
+
+@functools.cache
+def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
+                             report: bool):
+    """Build the mesh-wall contact kernel for one normal law and one set of features.
+
+    Args:
+        normal_law: a ``@wp.func`` from :mod:`warpdem.kernels.normal`.
+        rolling: compile the rolling-friction torque in.
+        moving: some wall moves rigidly (transform from device time); else walls are fixed.
+        belts: some wall has a belt surface velocity.
+        track_energy: accumulate dissipated energy.
+        report: evaluate without advancing history; write one record per contact slot.
+
+    The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
+    particle contact kernel, which overwrites them).
+    """
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def mesh_contact_kernel(
+        positions: wp.array(dtype=wp.vec3),
+        velocities: wp.array(dtype=wp.vec3),
+        angular_velocities: wp.array(dtype=wp.vec3),
+        velocity_estimates: wp.array(dtype=wp.vec3),
+        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=float),
+        mass: wp.array(dtype=float),
+        inv_inertia: wp.array(dtype=float),
+        material: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
+        pair_properties: wp.array2d(dtype=PairProperties),
+        mesh_ids: wp.array(dtype=wp.uint64),
+        points: wp.array(dtype=wp.vec3),
+        indices: wp.array(dtype=wp.int32),
+        face_offset: wp.array(dtype=wp.int32),
+        lower: wp.array(dtype=wp.vec3),
+        upper: wp.array(dtype=wp.vec3),
+        mesh_material: wp.array(dtype=wp.int32),
+        origin: wp.array(dtype=wp.vec3),
+        linear_velocity: wp.array(dtype=wp.vec3),
+        angular_velocity: wp.array(dtype=wp.vec3),
+        belt_speed: wp.array(dtype=float),
+        belt_direction: wp.array(dtype=wp.vec3),
+        belt_pulley_center: wp.array(dtype=wp.vec3),
+        belt_pulley_axis: wp.array(dtype=wp.vec3),
+        belt_pulley_radius: wp.array(dtype=float),
+        time: wp.array(dtype=wp.float64),
+        wall_in: wp.array2d(dtype=wp.int32),
+        normal_in: wp.array2d(dtype=wp.vec3),
+        spring_in: wp.array2d(dtype=wp.vec3),
+        overlap_in: wp.array2d(dtype=float),
+        count_in: wp.array(dtype=wp.int32),
+        wall_out: wp.array2d(dtype=wp.int32),
+        normal_out: wp.array2d(dtype=wp.vec3),
+        spring_out: wp.array2d(dtype=wp.vec3),
+        overlap_out: wp.array2d(dtype=float),
+        count_out: wp.array(dtype=wp.int32),
+        dt: float,
+        overlap_limit: float,
+        forces: wp.array(dtype=wp.vec3),
+        torques: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.vec3d),
+        alarms: wp.array(dtype=wp.int32),
+        report_normal_force: wp.array2d(dtype=wp.vec3),
+        report_tangential_force: wp.array2d(dtype=wp.vec3),
+        report_elastic_energy: wp.array2d(dtype=float),
+    ):
+        i = wp.tid()
+        if active[i] == 0:
+            count_out[i] = 0
+            return
+        xi = positions[i]
+        vi = velocities[i]
+        ri = radius[i]
+        # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
+        x_prev = xi - vi * dt
+        old_count = count_in[i]
+        t = float(0.0)
+        if wp.static(moving):
+            t = float(time[0])
+        count = int(0)
+
+        # -- collect the genuine contacts of every wall ---------------------------------------
+        for w in range(mesh_ids.shape[0]):
+            rot = wp.quat_identity()
+            shift = origin[w]
+            if wp.static(moving):
+                omega = angular_velocity[w]
+                speed = wp.length(omega)
+                if speed > 0.0:
+                    rot = wp.quat_from_axis_angle(omega / speed, speed * t)
+                shift = shift + linear_velocity[w] * t
+            xb = wp.quat_rotate_inv(rot, xi - shift)
+            xb_prev = wp.quat_rotate_inv(rot, x_prev - shift)
+            lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+            hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+            wl = lower[w]
+            wu = upper[w]
+            if lo[0] > wu[0] or lo[1] > wu[1] or lo[2] > wu[2] or hi[0] < wl[0] or hi[1] < wl[1] or hi[2] < wl[2]:
+                continue
+            base = face_offset[w]
+            query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
+            f = int(0)
+            while wp.mesh_query_next(query, f):
+                g = base + f
+                cand = mesh_candidate(xb, xb_prev, ri, triangle_vertex(points, indices, g, 0),
+                                      triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                                      rot, normal_in, overlap_in, old_count, i)
+                if cand.hit == 0:
+                    continue
+                # rule 1: dropped if a closer triangle contains this contact point
+                genuine = bool(True)
+                tolerance = ON_TRIANGLE_TOLERANCE * ri
+                tie = GAP_TIE * ri
+                query2 = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
+                f2 = int(0)
+                while wp.mesh_query_next(query2, f2):
+                    if f2 != f and genuine:
+                        g2 = base + f2
+                        a2 = triangle_vertex(points, indices, g2, 0)
+                        b2 = triangle_vertex(points, indices, g2, 1)
+                        c2 = triangle_vertex(points, indices, g2, 2)
+                        on = wp.length(closest_point_on_triangle(cand.point, a2, b2, c2).point - cand.point)
+                        if on < tolerance:
+                            other = mesh_candidate(xb, xb_prev, ri, a2, b2, c2, rot, normal_in, overlap_in,
+                                                   old_count, i)
+                            # gaps equal to rounding: a face contact beats an edge one, an edge a vertex
+                            if other.hit != 0 and (other.gap < cand.gap - tie or (
+                                    other.gap <= cand.gap + tie and (other.feature > cand.feature or (
+                                        other.feature == cand.feature and f2 < f)))):
+                                genuine = False
+                if not genuine:
+                    continue
+                # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
+                n_world = wp.quat_rotate(rot, cand.normal)
+                merged = bool(False)
+                for k in range(count):
+                    if not merged and wp.dot(normal_out[i, k], n_world) > MERGE_COS:
+                        merged = True
+                        if cand.overlap > overlap_out[i, k]:
+                            wall_out[i, k] = w
+                            normal_out[i, k] = n_world
+                            overlap_out[i, k] = cand.overlap
+                if not merged and count < wp.static(MESH_SLOTS):
+                    wall_out[i, count] = w
+                    normal_out[i, count] = n_world
+                    overlap_out[i, count] = cand.overlap
+                    count += 1
+        count_out[i] = count
+
+        # -- forces of the kept contacts ------------------------------------------------------
+        wi = angular_velocities[i]
+        vi_est = velocity_estimates[i]
+        wi_est = angular_velocity_estimates[i]
+        mi = mass[i]
+        inv_ii = inv_inertia[i]
+        mat_i = material[i]
+        force = wp.vec3(0.0)
+        torque = wp.vec3(0.0)
+        loss_normal = float(0.0)
+        loss_sliding = float(0.0)
+        rolling_torque = wp.vec3(0.0)
+        rolling_power = float(0.0)
+        deepest = float(0.0)
+        for k in range(count):
+            w = wall_out[i, k]
+            n = normal_out[i, k]
+            overlap = overlap_out[i, k]
+            lever = n * (ri - overlap)
+            contact = xi + lever
+            wall_v = wp.vec3(0.0)
+            wall_w = wp.vec3(0.0)
+            if wp.static(moving):
+                wall_w = angular_velocity[w]
+                wall_v = linear_velocity[w] + wp.cross(wall_w, contact - (origin[w] + linear_velocity[w] * t))
+            if wp.static(belts):
+                wall_v = wall_v + belt_velocity(contact, belt_speed[w], belt_direction[w], belt_pulley_center[w],
+                                                belt_pulley_axis[w], belt_pulley_radius[w])
+            # history: the old contact with the closest normal
+            spring_old = wp.vec3(0.0)
+            best = float(MATCH_COS)
+            for m in range(old_count):
+                alignment = wp.dot(normal_in[i, m], n)
+                if alignment > best:
+                    best = alignment
+                    spring_old = spring_in[i, m]
+            props = pair_properties[mat_i, mesh_material[w]]
+            v_mid = vi + wp.cross(wi, lever) - wall_v
+            v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
+            approach = wp.dot(v_rel, n)
+            v_t = v_rel - n * approach
+            slip = (v_mid - n * wp.dot(v_mid, n)) * dt
+            normal = wp.static(normal_law)(overlap, approach, ri, mi, props)
+            stiffness_before = normal.tangential_stiffness
+            if wp.static(track_energy and not report):
+                # k_t at the previous step's overlap (the centre moved by dt * v_mid)
+                overlap_before = wp.max(overlap - dt * wp.dot(v_mid, n), 0.0)
+                stiffness_before = wp.static(normal_law)(overlap_before, approach, ri, mi, props).tangential_stiffness
+            tang = tangential_spring_force(spring_old, n, slip, v_t, dt, normal.tangential_stiffness,
+                                           normal.tangential_damping, normal.force, props.static_friction,
+                                           stiffness_before)
+            f_n = n * (-normal.force)
+            force = force + f_n + tang.force
+            torque = torque + wp.cross(lever, tang.force)
+            t_roll = wp.vec3(0.0)
+            if wp.static(rolling):
+                t_roll = rolling_resistance_torque(wi_est - wall_w, n, normal.force, props.rolling_friction, ri,
+                                                   inv_ii, dt)
+                torque = torque + t_roll
+            if wp.static(report):
+                report_normal_force[i, k] = f_n
+                report_tangential_force[i, k] = tang.force
+                report_elastic_energy[i, k] = normal.elastic_energy + tang.elastic_energy
+            else:
+                spring_out[i, k] = tang.spring
+                if wp.static(track_energy):
+                    loss_normal += (normal.force - normal.elastic_force) * approach * dt
+                    loss_sliding += tang.dissipated
+                    rolling_power -= wp.dot(t_roll, wall_w)
+                    rolling_torque = rolling_torque + t_roll
+                deepest = wp.max(deepest, overlap / ri)
+
+        if wp.static(not report):
+            forces[i] = forces[i] + force
+            total_torque = torques[i] + torque
+            torques[i] = total_torque
+            if wp.static(track_energy):
+                # rolling torques work against the spin the particle ends the step with (as in
+                # the particle contact kernel), relative to the wall's own rotation
+                w_end = wi + (0.5 * dt * inv_ii) * total_torque
+                loss_rolling = -(wp.dot(rolling_torque, w_end) + rolling_power) * dt
+                dissipated[i] = dissipated[i] + wp.vec3d(
+                    wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling))
+            if deepest > overlap_limit:
+                wp.atomic_min(alarms, ALARM_OVERLAP, i)
+
+    return mesh_contact_kernel
+
+
+@wp.kernel(enable_backward=False)
+def advance_clock(time: wp.array(dtype=wp.float64), dt: float):
+    """time[0] += dt [s] (device-side simulation time, read by moving walls)."""
+    time[0] = time[0] + wp.float64(dt)

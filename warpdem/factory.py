@@ -1,0 +1,474 @@
+"""Particle factories (insertion at a rate), size distributions, and removal (domain box, sinks).
+
+Insertion runs on the host between chunks of substeps: once per factory ``interval``, the
+simulation stops stepping, reads which slots are free and where the live particles are, places
+the particles due by then at random non-overlapping spots in the factory's region (bounded
+attempts, seeded generator), and writes them to free slots with one kernel launch. The substeps
+between insertions stay free of host synchronisation (and can be captured in a CUDA graph).
+Removal runs on the device every step (:mod:`warpdem.kernels.insertion`).
+
+Rates are tracked as a running target: by the end of each interval the factory has inserted
+``rate * elapsed`` particles (or kilograms: particles are added while the delivered mass stays
+within half a particle of the target), so the delivered rate is exact to one particle.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from . import _validate as check
+
+TONNE_PER_HOUR = 1000.0 / 3600.0
+"""1 t/h in kg/s."""
+
+
+# -- size distributions ------------------------------------------------------------------------
+class SizeDistribution:
+    """Particle radii [m] drawn by number."""
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def bounds(self) -> tuple[float, float]:
+        """Smallest and largest radius [m] it can draw."""
+        raise NotImplementedError
+
+    def mean_cube(self) -> float:
+        """E[r^3] [m^3] by number (mass per particle = 4/3 pi rho E[r^3])."""
+        raise NotImplementedError
+
+
+@dataclass
+class Fixed(SizeDistribution):
+    """Every particle has ``radius`` [m]."""
+
+    radius: float
+
+    def __post_init__(self):
+        self.radius = check.positive("Fixed.radius", self.radius, "m")
+
+    def sample(self, rng, count):
+        return np.full(count, self.radius)
+
+    def bounds(self):
+        return self.radius, self.radius
+
+    def mean_cube(self):
+        return self.radius**3
+
+
+@dataclass
+class Uniform(SizeDistribution):
+    """Radius uniform in [low, high] [m] (by number)."""
+
+    low: float
+    high: float
+
+    def __post_init__(self):
+        self.low = check.positive("Uniform.low", self.low, "m")
+        self.high = check.positive("Uniform.high", self.high, "m")
+        if self.high < self.low:
+            raise ValueError(f"Uniform.high must be >= Uniform.low, got {self.high} < {self.low}")
+
+    def sample(self, rng, count):
+        return rng.uniform(self.low, self.high, count)
+
+    def bounds(self):
+        return self.low, self.high
+
+    def mean_cube(self):
+        a, b = self.low, self.high
+        return (b**4 - a**4) / (4.0 * (b - a)) if b > a else a**3
+
+    def cdf(self, r):
+        return np.clip((np.asarray(r) - self.low) / max(self.high - self.low, 1e-300), 0.0, 1.0)
+
+
+@dataclass
+class Normal(SizeDistribution):
+    """Normal radius (mean, std [m]) truncated to [low, high] (default mean -/+ 3 std; low > 0).
+
+    Draws outside the caps are redrawn, so the result follows the truncated normal law.
+    """
+
+    mean: float
+    std: float
+    low: float | None = None
+    high: float | None = None
+
+    def __post_init__(self):
+        self.mean = check.positive("Normal.mean", self.mean, "m")
+        self.std = check.positive("Normal.std", self.std, "m")
+        self.low = check.positive("Normal.low", self.mean - 3.0 * self.std if self.low is None else self.low, "m") \
+            if (self.low is not None or self.mean - 3.0 * self.std > 0.0) else None
+        if self.low is None:
+            raise ValueError(f"Normal.low must be given (> 0 [m]): mean - 3 std = {self.mean - 3 * self.std:g} <= 0")
+        self.high = check.positive("Normal.high", self.mean + 3.0 * self.std if self.high is None else self.high, "m")
+        if self.high <= self.low:
+            raise ValueError(f"Normal.high must exceed Normal.low, got {self.high} <= {self.low}")
+
+    def sample(self, rng, count):
+        out = np.empty(0)
+        while len(out) < count:
+            draw = rng.normal(self.mean, self.std, max(2 * (count - len(out)), 16))
+            out = np.concatenate([out, draw[(draw >= self.low) & (draw <= self.high)]])
+        return out[:count]
+
+    def bounds(self):
+        return self.low, self.high
+
+    def _grid(self):
+        r = np.linspace(self.low, self.high, 4001)
+        pdf = np.exp(-0.5 * ((r - self.mean) / self.std) ** 2)
+        return r, pdf / np.trapezoid(pdf, r)
+
+    def mean_cube(self):
+        r, pdf = self._grid()
+        return float(np.trapezoid(pdf * r**3, r))
+
+    def cdf(self, r):
+        from math import erf, sqrt
+
+        def phi(z):
+            return 0.5 * (1.0 + erf(z / sqrt(2.0)))
+
+        lo, hi = phi((self.low - self.mean) / self.std), phi((self.high - self.mean) / self.std)
+        z = (np.clip(np.asarray(r, dtype=float), self.low, self.high) - self.mean) / self.std
+        return (np.vectorize(phi)(z) - lo) / (hi - lo)
+
+
+@dataclass
+class Discrete(SizeDistribution):
+    """Radii [m] in given proportions, ``by="number"`` (fractions of the particle count) or
+    ``by="mass"`` (fractions of the mass, as a sieve analysis gives them)."""
+
+    radii: list
+    fractions: list
+    by: str = "number"
+
+    def __post_init__(self):
+        r = np.asarray(self.radii, dtype=np.float64).reshape(-1)
+        f = np.asarray(self.fractions, dtype=np.float64).reshape(-1)
+        if len(r) == 0 or len(r) != len(f):
+            raise ValueError(f"Discrete.radii and Discrete.fractions must be non-empty and of equal length, "
+                             f"got {len(r)} and {len(f)}")
+        if not np.all(np.isfinite(r) & (r > 0)):
+            raise ValueError(f"Discrete.radii must all be > 0 [m], got {r.tolist()}")
+        if not np.all(np.isfinite(f) & (f >= 0)) or f.sum() <= 0:
+            raise ValueError(f"Discrete.fractions must be >= 0 with a positive sum, got {f.tolist()}")
+        if self.by not in ("number", "mass"):
+            raise ValueError(f"Discrete.by must be 'number' or 'mass', got {self.by!r}")
+        self.radii = r
+        self.fractions = f / f.sum()
+        # number fractions: by mass, n_k ~ w_k / r_k^3
+        n = self.fractions if self.by == "number" else self.fractions / r**3
+        self.number_fractions = n / n.sum()
+
+    def sample(self, rng, count):
+        return self.radii[rng.choice(len(self.radii), size=count, p=self.number_fractions)]
+
+    def bounds(self):
+        return float(self.radii.min()), float(self.radii.max())
+
+    def mean_cube(self):
+        return float(np.sum(self.number_fractions * self.radii**3))
+
+
+# -- regions -----------------------------------------------------------------------------------
+@dataclass
+class Region:
+    """An oriented box: centre [m], three unit axes (rows), half extents [m] along them."""
+
+    center: np.ndarray
+    axes: np.ndarray
+    half_extents: np.ndarray
+
+    @classmethod
+    def box(cls, lower, upper) -> "Region":
+        """The axis-aligned box lower..upper [m]."""
+        lo = check.vector3("Region.box.lower", lower)
+        hi = check.vector3("Region.box.upper", upper)
+        if np.any(hi <= lo):
+            raise ValueError(f"Region.box.upper must exceed lower on every axis, got {lo.tolist()} and {hi.tolist()}")
+        return cls(0.5 * (lo + hi), np.eye(3), 0.5 * (hi - lo))
+
+    def sample_centers(self, rng: np.random.Generator, radii: np.ndarray) -> np.ndarray:
+        """Uniform points where spheres of ``radii`` lie wholly inside the region."""
+        room = self.half_extents[None, :] - radii[:, None]
+        local = rng.uniform(-1.0, 1.0, (len(radii), 3)) * room
+        return self.center + local @ self.axes
+
+    @property
+    def bounding_radius(self) -> float:
+        return float(np.linalg.norm(self.half_extents))
+
+    def volume(self) -> float:
+        return float(8.0 * np.prod(self.half_extents))
+
+
+# -- factories ---------------------------------------------------------------------------------
+@dataclass
+class Factory:
+    """Inserts particles into ``region`` at a rate (see :meth:`warpdem.Scene.add_factory`)."""
+
+    name: str
+    region: Region
+    material: int
+    sizes: SizeDistribution
+    particles_per_second: float | None
+    kg_per_second: float | None
+    velocity: np.ndarray
+    angular_velocity: np.ndarray
+    start: float
+    stop: float | None
+    interval: float
+    max_attempts: int
+    seed: int
+    capacity: int
+    density: float
+    # running totals
+    inserted: int = 0
+    inserted_mass: float = 0.0
+    """Delivered so far [kg]."""
+    shortfall: int = 0
+    """Particles due but not placed at the last insertion (region full or capacity exhausted)."""
+    events: int = 0
+    _rng: np.random.Generator | None = None
+    _pending: float | None = None
+    _warned: bool = False
+
+    @property
+    def mean_particle_mass(self) -> float:
+        """[kg], by number."""
+        return 4.0 / 3.0 * math.pi * self.density * self.sizes.mean_cube()
+
+    @property
+    def rate(self) -> float:
+        """Particles per second asked (derived from kg/s by the mean particle mass)."""
+        if self.particles_per_second is not None:
+            return self.particles_per_second
+        return self.kg_per_second / self.mean_particle_mass
+
+    def next_time(self) -> float:
+        return self.start + self.events * self.interval
+
+    def finished(self) -> bool:
+        return self.stop is not None and self.next_time() > self.stop + 1e-12
+
+    def report(self) -> dict:
+        """Inserted count and mass [kg], asked totals to date, and the shortfall."""
+        elapsed = max(0.0, min(self.events * self.interval, (self.stop - self.start) if self.stop is not None
+                               else math.inf))
+        return {"inserted": self.inserted, "inserted_mass": self.inserted_mass,
+                "asked": self.rate * elapsed,
+                "asked_mass": (self.kg_per_second if self.kg_per_second is not None
+                               else self.rate * self.mean_particle_mass) * elapsed,
+                "shortfall": self.shortfall}
+
+    # which radii are due at the event ending at ``until`` [s] of simulated time
+    def _due(self, until: float) -> list[float]:
+        rng = self._rng
+        if self.particles_per_second is not None:
+            target = int(math.floor(self.particles_per_second * (until - self.start) + 0.5))
+            return list(self.sizes.sample(rng, max(0, target - self.inserted)))
+        target = self.kg_per_second * (until - self.start)
+        radii, mass = [], self.inserted_mass
+        unit = 4.0 / 3.0 * math.pi * self.density
+        while True:
+            if self._pending is None:
+                self._pending = float(self.sizes.sample(rng, 1)[0])
+            m = unit * self._pending**3
+            if mass + 0.5 * m > target:
+                break
+            radii.append(self._pending)
+            mass += m
+            self._pending = None
+        return radii
+
+
+def make_factory(name, region, material_index, density, sizes, *, particles_per_second, kg_per_second,
+                 tonnes_per_hour, velocity, angular_velocity, start, stop, interval, max_attempts, seed,
+                 capacity) -> Factory:
+    """Validate add_factory's arguments (see :meth:`warpdem.Scene.add_factory`)."""
+    if not isinstance(region, Region):
+        raise ValueError(f"add_factory.region must be a warpdem.Region (Region.box(...) or a conveyor's "
+                         f"feed_region(...)), got {type(region).__name__}")
+    if not isinstance(sizes, SizeDistribution):
+        raise ValueError(f"add_factory.sizes must be a size distribution (Fixed, Uniform, Normal, Discrete), "
+                         f"got {type(sizes).__name__}")
+    given = [x is not None for x in (particles_per_second, kg_per_second, tonnes_per_hour)]
+    if sum(given) != 1:
+        raise ValueError("add_factory needs exactly one of particles_per_second, kg_per_second or tonnes_per_hour")
+    if particles_per_second is not None:
+        particles_per_second = check.positive("add_factory.particles_per_second", particles_per_second, "1/s")
+    if kg_per_second is not None:
+        kg_per_second = check.positive("add_factory.kg_per_second", kg_per_second, "kg/s")
+    if tonnes_per_hour is not None:
+        kg_per_second = check.positive("add_factory.tonnes_per_hour", tonnes_per_hour, "t/h") * TONNE_PER_HOUR
+    start = check.non_negative("add_factory.start", start, "s")
+    if stop is not None:
+        stop = check.positive("add_factory.stop", stop, "s")
+        if stop <= start:
+            raise ValueError(f"add_factory.stop must exceed start, got {stop} <= {start}")
+    interval = check.positive("add_factory.interval", interval, "s")
+    max_attempts = check.positive_int("add_factory.max_attempts", max_attempts)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"add_factory.seed must be an integer >= 0, got {seed!r}")
+    r_lo, r_hi = sizes.bounds()
+    if np.any(region.half_extents <= r_hi):
+        raise ValueError(f"add_factory.region is too small for the largest particle: half extents "
+                         f"{region.half_extents.tolist()} m must exceed the radius {r_hi:g} m")
+    factory = Factory(
+        name=name, region=region, material=material_index, sizes=sizes,
+        particles_per_second=particles_per_second, kg_per_second=kg_per_second,
+        velocity=check.vector3("add_factory.velocity", velocity),
+        angular_velocity=check.vector3("add_factory.angular_velocity", angular_velocity),
+        start=start, stop=stop, interval=interval, max_attempts=max_attempts, seed=int(seed), capacity=0,
+        density=density)
+    if capacity is None:
+        if stop is None:
+            raise ValueError("add_factory needs stop [s] or capacity (the most particles it holds at once)")
+        capacity = int(math.ceil(factory.rate * (stop - start) * 1.1)) + 16
+    factory.capacity = check.positive_int("add_factory.capacity", capacity)
+    factory._rng = np.random.default_rng(factory.seed)
+    return factory
+
+
+@dataclass
+class Removal:
+    """Domain box and sink boxes on the device, with the count and mass removed in each bin
+    (bin 0: left the domain; bin k + 1: sink k)."""
+
+    domain_lower: wp.vec3
+    domain_upper: wp.vec3
+    sink_lower: wp.array
+    sink_upper: wp.array
+    names: list[str]
+    removed_count: wp.array
+    removed_mass: wp.array
+    park_spacing: float = 1.0
+
+    def totals(self) -> dict[str, tuple[int, float]]:
+        """{bin name: (particles removed, mass removed [kg])}."""
+        counts = self.removed_count.numpy()
+        masses = self.removed_mass.numpy()
+        return {name: (int(counts[k]), float(masses[k])) for k, name in enumerate(self.names)}
+
+
+@dataclass
+class SinkSpec:
+    name: str
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+class FactoryRunner:
+    """Host side of the factories of one simulation: decides when to insert and where."""
+
+    def __init__(self, simulation, factories: list[Factory]):
+        self.simulation = simulation
+        self.factories = factories
+        m = simulation.model
+        self.density = wp.array(np.array([mat.density for mat in m.materials], dtype=np.float32),
+                                dtype=float, device=m.device)
+
+    def next_time(self) -> float:
+        times = [f.next_time() for f in self.factories if not f.finished()]
+        return min(times) if times else math.inf
+
+    def insert_due(self, now: float):
+        """Run every insertion event due at simulated time ``now`` [s]."""
+        due = [f for f in self.factories if not f.finished() and f.next_time() <= now + 1e-9]
+        if not due:
+            return
+        from .kernels.insertion import insert_particles
+
+        sim = self.simulation
+        m = sim.model
+        active = m.particle_active.numpy()
+        positions = sim.state.positions.numpy().astype(np.float64)
+        radius = m.particle_radius.numpy().astype(np.float64)
+        free = list(np.flatnonzero(active == 0)[::-1])
+        live = active != 0
+        new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
+        for f in due:
+            while not f.finished() and f.next_time() <= now + 1e-9:
+                until = f.next_time() + f.interval
+                if f.stop is not None:
+                    until = min(until, f.stop)
+                radii = f._due(until)
+                f.events += 1
+                region = f.region
+                near = live & (np.linalg.norm(positions - region.center, axis=1)
+                               < region.bounding_radius + radius + 2.0 * f.sizes.bounds()[1])
+                others_x = [positions[near]]
+                others_r = [radius[near]]
+                placed = 0
+                rng = f._rng
+                for r in radii:
+                    if not free:
+                        break
+                    ox = np.concatenate(others_x) if others_x else np.zeros((0, 3))
+                    orad = np.concatenate(others_r) if others_r else np.zeros(0)
+                    spot = None
+                    for _ in range(f.max_attempts):
+                        x = region.sample_centers(rng, np.array([r]))[0]
+                        if len(ox) == 0 or np.all(np.linalg.norm(ox - x, axis=1) >= orad + r):
+                            spot = x
+                            break
+                    if spot is None:
+                        break
+                    slot = int(free.pop())
+                    others_x.append(spot[None, :])
+                    others_r.append(np.array([r]))
+                    new_slots.append(slot)
+                    new_x.append(spot)
+                    new_v.append(f.velocity)
+                    new_w.append(f.angular_velocity)
+                    new_r.append(r)
+                    new_mat.append(f.material)
+                    f.inserted += 1
+                    f.inserted_mass += 4.0 / 3.0 * math.pi * f.density * r**3
+                    placed += 1
+                    if f.kg_per_second is not None:
+                        pass
+                # what was asked and not placed stays due (the running target carries it)
+                f.shortfall = len(radii) - placed
+                if f.kg_per_second is not None and f.shortfall:
+                    f._pending = float(radii[placed])
+                if f.shortfall and not f._warned:
+                    why = ("no free particle slots: pass a larger capacity to add_factory" if not free else
+                           f"no free spot found in {f.max_attempts} attempts: enlarge the region or lower the rate")
+                    warnings.warn(f"factory {f.name!r} placed {placed} of {len(radii)} particles due by "
+                                  f"t = {until:.4g} s ({f.rate:.4g} particles/s asked): {why}", stacklevel=3)
+                    f._warned = True
+        if not new_slots:
+            return
+        device = m.device
+
+        def v3(rows):
+            return wp.array(np.asarray(rows, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+        slots = np.array(new_slots, dtype=np.int32)
+        r_arr = np.array(new_r)
+        mats = np.array(new_mat, dtype=np.int32)
+        wp.launch(insert_particles, dim=len(slots), device=device, inputs=[
+            wp.array(slots, dtype=wp.int32, device=device), v3(new_x), v3(new_v), v3(new_w),
+            wp.array(r_arr.astype(np.float32), dtype=float, device=device),
+            wp.array(mats, dtype=wp.int32, device=device), self.density,
+            sim.state.positions, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
+            sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
+            m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.plane_spring])
+        # host copies (energy reports read them)
+        dens = np.array([mat.density for mat in m.materials])[mats]
+        r32 = r_arr.astype(np.float32).astype(np.float64)
+        mass = 4.0 / 3.0 * math.pi * r32**3 * dens
+        m.host["radius"][slots] = r32
+        m.host["mass"][slots] = mass
+        m.host["inertia"][slots] = 0.4 * mass * r32**2
+        m.host["material"][slots] = mats
