@@ -15,6 +15,7 @@ import functools
 
 import warp as wp
 
+from .normal import limit_damping
 from .rolling import rolling_resistance_torque
 from .tangential import tangential_spring_force
 from .types import PairProperties
@@ -48,6 +49,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
     @wp.kernel(enable_backward=False, module="unique")
     def contact_kernel(
         positions: wp.array(dtype=wp.vec3),
+        position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
         velocity_estimates: wp.array(dtype=wp.vec3),
@@ -86,6 +88,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             contact_count_out[i] = 0
             return
         xi = positions[i]
+        xi_low = position_residuals[i]
         vi = velocities[i]
         wi = angular_velocities[i]
         vi_est = velocity_estimates[i]
@@ -107,7 +110,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
             rj = radius[j]
-            d = positions[j] - xi
+            # the difference of two nearby float32 positions is exact; the residuals add the rest
+            d = (positions[j] - xi) + (position_residuals[j] - xi_low)
             dist = wp.length(d)
             overlap = ri + rj - dist
             if overlap > 0.0 and dist > 0.0 and count < capacity:
@@ -126,6 +130,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
                 normal = wp.static(normal_law)(overlap, approach, r_eff, m_eff, props)
+                normal = limit_damping(normal, approach, m_eff,
+                                       1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_inertia[j]), dt)
                 spring_old = find_spring(j, i, contact_other_in, contact_spring_in, old_count)
                 stiffness_before = normal.tangential_stiffness
                 if wp.static(track_energy and not report):
@@ -171,7 +177,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         if wp.static(planes):
             for p in range(plane_point.shape[0]):
                 pn = plane_normal[p]
-                gap = wp.dot(xi - plane_point[p], pn)
+                gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low, pn)
                 overlap = ri - gap
                 slot = capacity + p
                 if overlap > 0.0:
@@ -184,6 +190,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                     v_t = v_rel - n * approach
                     slip = (v_mid - n * wp.dot(v_mid, n)) * dt
                     normal = wp.static(normal_law)(overlap, approach, ri, mi, props)
+                    normal = limit_damping(normal, approach, mi, 1.0 / (1.0 / mi + ri * ri * inv_ii), dt)
                     stiffness_before = normal.tangential_stiffness
                     if wp.static(track_energy and not report):
                         overlap_before = ri - (gap - dt * wp.dot(vi, pn))

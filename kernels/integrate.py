@@ -11,6 +11,7 @@ from .alarms import ALARM_UNSTABLE
 @wp.kernel(enable_backward=False)
 def integrate_kick_drift(
     positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
     velocities: wp.array(dtype=wp.vec3),
     angular_velocities: wp.array(dtype=wp.vec3),
     orientations: wp.array(dtype=wp.quat),
@@ -43,7 +44,14 @@ def integrate_kick_drift(
     angular_velocities[i] = w
     velocity_estimates[i] = v + (0.5 * dt) * (forces[i] * im + g)
     angular_velocity_estimates[i] = w + (0.5 * dt) * (torques[i] * inv_inertia[i])
-    positions[i] = positions[i] + dt * v
+    # Compensated drift (Fast2Sum): the float32 round-off of x + dt v is kept in
+    # position_residuals, so steps far smaller than the spacing of float32 numbers at x
+    # (stiff steel at rest; scenes 1 km from the origin) are not lost or biased.
+    x = positions[i]
+    y = position_residuals[i] + dt * v
+    t = x + y
+    position_residuals[i] = y - (t - x)
+    positions[i] = t
     q = orientations[i]
     dq = wp.quat(w[0], w[1], w[2], 0.0) * q
     orientations[i] = wp.normalize(q + dq * (0.5 * dt))

@@ -38,6 +38,7 @@ def hertz_mindlin_normal(
     elastic = (2.0 / 3.0) * stiffness_n * overlap
     damping_n = HERTZ_MINDLIN_DAMPING_FACTOR * props.damping * wp.sqrt(stiffness_n * mass_eff)
     r = NormalResponse()
+    r.normal_damping = damping_n
     r.force = wp.max(elastic + damping_n * approach_speed, 0.0)
     r.elastic_force = elastic
     r.elastic_energy = 0.4 * elastic * overlap
@@ -72,9 +73,34 @@ def linear_spring_dashpot_normal(
     k_t = props.tangential_stiffness_ratio * k_n
     elastic = k_n * overlap
     r = NormalResponse()
-    r.force = wp.max(elastic + 2.0 * props.damping * wp.sqrt(k_n * mass_eff) * approach_speed, 0.0)
+    r.normal_damping = 2.0 * props.damping * wp.sqrt(k_n * mass_eff)
+    r.force = wp.max(elastic + r.normal_damping * approach_speed, 0.0)
     r.elastic_force = elastic
     r.elastic_energy = 0.5 * elastic * overlap
     r.tangential_stiffness = k_t
     r.tangential_damping = 2.0 * props.damping * wp.sqrt(k_t * mass_eff)
+    return r
+
+
+@wp.func
+def limit_damping(
+    r: NormalResponse, approach_speed: float, mass_normal: float, mass_tangential: float, dt: float
+) -> NormalResponse:
+    """Cap the dashpots so that one step cannot reverse a contact's relative velocity.
+
+    c_n <= m_n / dt and c_t <= m_t / dt, with m_n the pair's reduced mass and m_t the reduced
+    mass of the tangential motion at the contact point (rotation included:
+    1/m_t = 1/m_1 + 1/m_2 + r_1^2/I_1 + r_2^2/I_2). An explicit dashpot with c dt / m > 2 grows
+    instead of damping; heavily damped pairs (restitution 0.01: damping ratio about 5, and about
+    9 for the tangential motion) went unstable on stiff steel below 40 % of the Rayleigh step
+    without this cap. The cap binds only where fewer than about 3 / zeta steps resolve one
+    damping time, so calibrated restitution is unchanged at the usual steps (see
+    docs/stability.md). ``dt = 0`` (evaluation without a step) applies no cap.
+    """
+    if dt > 0.0:
+        cap_n = mass_normal / dt
+        if r.normal_damping > cap_n:
+            r.normal_damping = cap_n
+            r.force = wp.max(r.elastic_force + cap_n * approach_speed, 0.0)
+        r.tangential_damping = wp.min(r.tangential_damping, mass_tangential / dt)
     return r

@@ -36,6 +36,8 @@ class NormalResponse:
     """Elastic part of the normal force [N] (before damping and clipping)."""
     elastic_energy: float
     """Energy stored by the normal spring [J]."""
+    normal_damping: float
+    """c_n [N s/m] of the normal dashpot (after :func:`limit_damping`, the value applied)."""
     tangential_stiffness: float
     """k_t or S_t [N/m] for the tangential spring of this contact."""
     tangential_damping: float
