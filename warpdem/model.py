@@ -96,6 +96,10 @@ class State:
     dissipated: wp.array
     """Energy each particle's contacts have dissipated [J], vec3d: (normal damping, sliding and
     tangential damping, rolling friction)."""
+    position_residuals: wp.array | None = None
+    """Round-off of ``positions`` [m], vec3: the position is ``positions + position_residuals``
+    (a compensated float32 pair, ~48 bits). The drift keeps it, contacts add it to the
+    separations; code that writes ``positions`` directly should zero it there."""
     time: wp.array | None = None
     """Simulation time [s] on the device, float64 (1,): moving walls read it (no host sync)."""
 

@@ -487,6 +487,11 @@ class Scene:
             dissipated=wp.zeros(n, dtype=wp.vec3d, device=device),
             time=wp.zeros(1, dtype=wp.float64, device=device),
         )
+        # float32 round-off of the given centres, so contacts see the exact geometry
+        exact = np.concatenate(self._centers) if self._centers else np.zeros((0, 3))
+        residual = np.zeros((model.particle_count, 3))
+        residual[:len(exact)] = exact - exact.astype(np.float32).astype(np.float64)
+        state.position_residuals = wp.array(residual.astype(np.float32), dtype=wp.vec3, device=device)
         return model, state
 
     def _build_removal(self, device, park_spacing: float):

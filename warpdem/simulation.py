@@ -278,8 +278,8 @@ class Simulation:
 
     # -- views -------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
-        """x [m], (n, 3) float64 copy."""
-        return self.state.positions.numpy().astype(np.float64)
+        """x [m], (n, 3) float64 copy (the compensated float32 pair, see ``State.position_residuals``)."""
+        return self.state.positions.numpy().astype(np.float64) + self.state.position_residuals.numpy()
 
     def velocities(self) -> np.ndarray:
         """v [m/s], (n, 3)."""

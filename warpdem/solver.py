@@ -122,7 +122,7 @@ class Solver:
     def integrate_kick_drift(self, state: State, dt: float):
         m = self.model
         wp.launch(integrate_kick_drift, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, state.velocities, state.angular_velocities, state.orientations,
+            state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates])
 
@@ -189,8 +189,8 @@ class Solver:
     def _launch_contacts(self, kernel, state, estimates, contacts, src, out_rows, dt, overlap, fn, ft, energy):
         m = self.model
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, state.velocities, state.angular_velocities, *estimates, m.particle_radius,
-            m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
+            state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
+            m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
             contacts.other[src], contacts.spring[src], contacts.count[src], *out_rows,
             m.plane_point, m.plane_normal, m.plane_material, contacts.plane_spring,
