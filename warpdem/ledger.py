@@ -54,8 +54,9 @@ class LedgerEntry:
     residual: float
     """Energy present and lost minus energy put in [J]; zero for a perfect balance."""
     energy_in: float
-    """Scale of the energy that entered the ledger's books so far [J]: the largest of the energy
-    dissipated + |external work| + inserted, and the change of mechanical energy since the start."""
+    """Scale of the energy that entered the ledger's books so far [J]: the largest (over the run so
+    far) of the energy dissipated + |external work| + inserted, the change of gravitational energy
+    and the change of kinetic energy since the first sample."""
     residual_percent: float
     """100 * residual / energy_in (0 while nothing has happened)."""
 
@@ -89,6 +90,7 @@ class EnergyLedger:
     def __init__(self, sim):
         self.sim = sim
         self.initial: float | None = None
+        self._initial_parts: tuple[float, float] | None = None
         self._energy_in = 0.0
 
     # -- energy sources (belts, factories, sinks) ---------------------------------------------
@@ -128,8 +130,10 @@ class EnergyLedger:
         ext = self.external_terms()
         dissipated = float(lost.sum())
         residual = mechanical + dissipated - (self.initial + ext["work"] + ext["inserted"] - ext["removed"])
+        if self._initial_parts is None:
+            self._initial_parts = (kin_t + kin_r, potential)
         self._energy_in = max(self._energy_in, abs(dissipated) + abs(ext["work"]) + abs(ext["inserted"]),
-                              abs(mechanical - self.initial))
+                              abs(potential - self._initial_parts[1]), abs(kin_t + kin_r - self._initial_parts[0]))
         percent = 100.0 * residual / self._energy_in if self._energy_in > 0.0 else 0.0
         return LedgerEntry(
             time=float(sim.time), kinetic_translational=kin_t, kinetic_rotational=kin_r, potential=potential,
@@ -140,11 +144,14 @@ class EnergyLedger:
 
     # -- checkpoint protocol -------------------------------------------------------------------
     def checkpoint_state(self) -> dict:
-        return {"initial": self.initial, "energy_in": self._energy_in}
+        return {"initial": self.initial, "energy_in": self._energy_in,
+                "initial_parts": None if self._initial_parts is None else list(self._initial_parts)}
 
     def restore_state(self, data: dict):
         self.initial = None if data["initial"] is None else float(data["initial"])
         self._energy_in = float(data["energy_in"])
+        parts = data.get("initial_parts")
+        self._initial_parts = None if parts is None else (float(parts[0]), float(parts[1]))
 
 
 def _inertia(model) -> np.ndarray:
