@@ -83,3 +83,9 @@ def positive_int(field: str, value) -> int:
 
 def _unit(unit: str) -> str:
     return f" [{unit}]" if unit else ""
+
+
+def boolean(field: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{field} must be True or False, got {value!r}")
+    return bool(value)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from .model import ContactHistory
 from .scene import Scene
 from .solver import ContactReport, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
+from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
 
 RAYLEIGH_WARN_FRACTION = 0.4
 MIN_STEPS_PER_CONTACT = 10
@@ -71,12 +73,19 @@ class Simulation:
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
         speed_limit: stop when a particle is faster than this [m/s] (watchdog).
+        watchdog_interval: steps between watchdog checks (>= 1); the last good state is copied
+            at the start of each such chunk and restored when a check fails.
+        failure_checkpoint: path of the checkpoint to write of the last good state when the
+            watchdog stops the run; ``None`` keeps it in memory only (``last_good``).
+        initial_overlap_speed: particles created overlapping are released at no more than this
+            speed [m/s] (> 0) until they separate; a warning says how many.
     """
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
                  max_contacts_per_particle: int | None = None, expected_impact_speed: float | None = None,
-                 overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True):
+                 overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
+                 watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a warpdem.Scene, got {type(scene).__name__}")
         rayleigh_fraction = check.in_range("rayleigh_fraction", rayleigh_fraction, 0.0, 1.0,
@@ -84,6 +93,14 @@ class Simulation:
         if dt is not None:
             dt = check.positive("dt", dt, "s")
         overlap_limit = check.in_range("overlap_limit", overlap_limit, 0.0, 1.0, low_open=True, high_open=False)
+        self.watchdog_interval = check.positive_int("watchdog_interval", watchdog_interval)
+        initial_overlap_speed = check.positive("initial_overlap_speed", initial_overlap_speed, "m/s")
+        if failure_checkpoint is not None and not isinstance(failure_checkpoint, (str, os.PathLike)):
+            raise ValueError(f"failure_checkpoint must be a path or None, got {failure_checkpoint!r}")
+        self.failure_checkpoint = failure_checkpoint
+        track_energy = check.boolean("track_energy", track_energy)
+        if not isinstance(contact_model, (str, ContactModel)):
+            raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
         m = self.model
         r_min, r_max = m.min_radius, m.max_radius
@@ -128,6 +145,12 @@ class Simulation:
         # initial forces, so the first half kick sees the contacts the scene starts with
         self.solver.update_neighbors(self.state)
         self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
+        self.last_good = LastGoodState()
+        """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`)."""
+        if np.any(self.solver.read_alarms()[2:] != 0):
+            self._check_alarms()  # rows overflowed: CapacityError before looking at overlaps
+        self.relaxation = InitialOverlapRelaxation(self, speed=initial_overlap_speed, overlap_limit=overlap_limit)
+        """Gentle release of particles created overlapping."""
         self._check_alarms()
 
     # -- time-step checks --------------------------------------------------------------------
@@ -223,7 +246,26 @@ class Simulation:
         return self.model.removal.totals()
 
     def _step_chunk(self, count: int):
+        """``count`` steps in watchdog chunks: copy the last good state, step, check the alarms."""
+        while count > 0:
+            chunk = min(count, self.watchdog_interval)
+            if self.relaxation.active:
+                chunk = min(chunk, 100)
+            self.last_good.capture(self)
+            self._steps(chunk)
+            self._check_alarms()
+            self.relaxation.update()
+            count -= chunk
+
+    def _steps(self, count: int):
         device = self.model.device
+        if self.relaxation.active:
+            for _ in range(count):
+                self.solver.step(self.state, self.contacts_history, self.dt)
+                self.relaxation.apply()
+            self.step_count += count
+            self.time = self.step_count * self.dt
+            return
         if device.is_cuda and count >= 2:
             pairs, rest = divmod(count, 2)
             graph = self._graph()
@@ -235,7 +277,6 @@ class Simulation:
             self.solver.step(self.state, self.contacts_history, self.dt)
         self.step_count += count
         self.time = self.step_count * self.dt
-        self._check_alarms()
 
     def run(self, duration: float):
         """Advance by ``duration`` [s] (rounded to whole steps)."""
@@ -264,17 +305,25 @@ class Simulation:
                                 f"max_contacts_per_particle >= {needed} to Simulation")
         if unstable != NO_PARTICLE or overlap != NO_PARTICLE:
             k = unstable if unstable != NO_PARTICLE else overlap
-            x = self.state.positions.numpy()[k]
-            v = self.state.velocities.numpy()[k]
-            if unstable != NO_PARTICLE:
-                what = (f"has a non-finite state" if not np.all(np.isfinite(np.r_[x, v]))
-                        else f"moves at {np.linalg.norm(v):.3g} m/s, above speed_limit {self.speed_limit:.3g} m/s")
-            else:
-                what = f"overlaps a neighbour by more than {self.solver.overlap_limit:.0%} of its radius"
-            raise SimulationUnstableError(
-                f"particle {k} at ({x[0]:.4g}, {x[1]:.4g}, {x[2]:.4g}) m {what} by t = {self.time:.6g} s. "
-                f"Likely cause: dt = {self.dt:.3g} s ({self.rayleigh_percent:.0f} % of Rayleigh) is too large for "
-                f"this stiffness or impact speed; lower rayleigh_fraction or dt, or the Young's modulus.")
+            what, cause = diagnose(self, k, "unstable" if unstable != NO_PARTICLE else "overlap")
+            position = self.positions()[k]
+            failed_at = self.time
+            message = f"{what} by t = {failed_at:.6g} s. Likely cause: {cause}."
+            last_good_time, path = None, None
+            last_good = getattr(self, "last_good", None)
+            if last_good is not None and last_good.time is not None:
+                last_good.restore(self)
+                self.solver.reset_alarms()
+                last_good_time = last_good.time
+                message += f" The simulation was put back to its last good state, t = {last_good_time:.6g} s"
+                if self.failure_checkpoint is not None:
+                    from .checkpoint import save_checkpoint
+
+                    path = save_checkpoint(self, self.failure_checkpoint)
+                    message += f", saved in {path}"
+                message += "."
+            raise SimulationUnstableError(message, particle=k, position=position, time=failed_at, cause=cause,
+                                          last_good_time=last_good_time, checkpoint=path)
 
     # -- views -------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:

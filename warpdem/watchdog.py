@@ -1,0 +1,193 @@
+"""The watchdog's host side: the last good state, the diagnosis of a failure, and the gentle
+release of particles that a scene creates overlapping.
+
+``Simulation.step`` runs in chunks of at most ``watchdog_interval`` steps. Before each chunk
+:class:`LastGoodState` copies the state (device to device); after it the device alarms
+(``kernels/alarms.py``) are read once. When an alarm is up, :func:`diagnose` names the
+particle, its position, the time and the likely cause; the simulation is put back to the last
+good state (and written as a checkpoint where ``failure_checkpoint`` is set) before
+:class:`SimulationUnstableError` is raised, so nothing before the chunk is lost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import warp as wp
+
+from .kernels.relax import cap_relaxing_speed
+
+INITIAL_OVERLAP_TOLERANCE = 1.0e-3
+"""Initial overlaps deeper than this fraction of the smaller radius are warned about and relaxed."""
+
+
+def _state_arrays(obj, prefix=""):
+    """(name, wp.array) of a dataclass and the dataclasses it holds (clump state, ...)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, wp.array):
+            yield prefix + f.name, value
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, wp.array) for v in value):
+            for k, v in enumerate(value):
+                yield f"{prefix}{f.name}_{k}", v
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+            yield from _state_arrays(value, prefix + f.name + ".")
+
+
+class LastGoodState:
+    """Device copies of everything a step changes, taken at the start of each watchdog chunk."""
+
+    def __init__(self):
+        self._copies: dict[str, wp.array] = {}
+        self.time: float | None = None
+        self.step_count: int | None = None
+        self._current = 0
+
+    def _arrays(self, sim):
+        yield from _state_arrays(sim.state, "state.")
+        yield from _state_arrays(sim.contacts_history, "contacts.")
+        m = sim.model
+        for f in dataclasses.fields(m):  # per-particle model arrays that factories change
+            value = getattr(m, f.name)
+            if f.name.startswith("particle_") and isinstance(value, wp.array):
+                yield "model." + f.name, value
+
+    def capture(self, sim):
+        for name, array in self._arrays(sim):
+            copy = self._copies.get(name)
+            if copy is None or copy.shape != array.shape or copy.dtype != array.dtype:
+                copy = wp.empty_like(array)
+                self._copies[name] = copy
+            wp.copy(copy, array)
+        self._current = sim.contacts_history.current
+        self.time, self.step_count = sim.time, sim.step_count
+
+    def restore(self, sim):
+        """Put ``sim`` back to the captured state (arrays copied in place, clock reset)."""
+        if self.time is None:
+            raise ValueError("no state has been captured yet")
+        for name, array in self._arrays(sim):
+            wp.copy(array, self._copies[name])
+        sim.contacts_history.current = self._current
+        sim.time, sim.step_count = self.time, self.step_count
+
+    def positions(self) -> np.ndarray:
+        """Positions [m] of the captured state, (n, 3) float64."""
+        x = self._copies["state.positions"].numpy().astype(np.float64)
+        low = self._copies.get("state.position_residuals")
+        return x if low is None else x + low.numpy()
+
+
+def diagnose(sim, particle: int, kind: str) -> tuple[str, str]:
+    """(what happened, likely cause) for particle ``particle``; ``kind`` is "unstable" or "overlap"."""
+    x = sim.positions()[particle]
+    v = sim.state.velocities.numpy()[particle].astype(np.float64)
+    w = sim.state.angular_velocities.numpy()[particle].astype(np.float64)
+    speed = float(np.linalg.norm(v))
+    steps = f"dt = {sim.dt:.3g} s ({sim.rayleigh_percent:.0f} % of Rayleigh, {sim.contact_time / sim.dt:.1f} steps " \
+            f"per contact at {sim.expected_impact_speed:.3g} m/s)"
+    where = f"particle {particle} at ({x[0]:.6g}, {x[1]:.6g}, {x[2]:.6g}) m"
+    if kind == "unstable" and not np.all(np.isfinite(np.r_[x, v, w])):
+        what = f"{where} has a non-finite position or velocity"
+        cause = (f"the explicit integration diverged: {steps} is too large for the stiffest contact; lower dt "
+                 f"(rayleigh_fraction) or the Young's modulus")
+    elif kind == "unstable":
+        what = f"{where} moves at {speed:.3g} m/s, above speed_limit {sim.speed_limit:.3g} m/s"
+        cause = (f"energy is being injected (a step too large for the stiffness: {steps}) or an impact faster "
+                 f"than expected; lower dt or raise speed_limit if the speed is real")
+    else:
+        what = f"{where} overlaps a neighbour or wall by more than {sim.solver.overlap_limit:.0%} of its radius"
+        cause = (f"an impact faster than expected_impact_speed {sim.expected_impact_speed:.3g} m/s for this "
+                 f"stiffness (raise the Young's modulus or expected_impact_speed), or {steps} too coarse to "
+                 f"resolve the contact (lower dt)")
+    return what, cause
+
+
+class InitialOverlapRelaxation:
+    """Particles created overlapping are released at no more than ``speed`` [m/s].
+
+    Flagged particles (any initial overlap deeper than INITIAL_OVERLAP_TOLERANCE of the smaller
+    radius) have their speed capped after each step; a particle is let go once the elastic
+    energy of its contacts could no longer launch it faster than ``speed`` (stored <= m
+    speed^2 / 2), and all are let go after ``duration`` [s] (four times the deepest initial
+    overlap divided by ``speed``). While a particle is held, the normal-damping entry of the
+    energy ledger overstates the loss (the dashpots see the uncapped velocity estimate).
+    """
+
+    def __init__(self, sim, *, speed: float, overlap_limit: float):
+        self.sim = sim
+        self.speed = float(speed)
+        self.active = False
+        report = sim.contacts()
+        n = sim.model.particle_count
+        radius = sim.model.host["radius"]
+        other_r = np.where(report.kind == "particle", radius[np.minimum(report.second, n - 1)], np.inf)
+        scale = np.minimum(radius[report.first], other_r)
+        depth = report.overlap / scale
+        if len(depth) == 0:
+            return
+        worst = int(np.argmax(depth))
+        if depth[worst] > overlap_limit:
+            partner = (f"particle {report.second[worst]}" if report.kind[worst] == "particle"
+                       else f"{report.kind[worst]} {report.second[worst]}")
+            raise ValueError(
+                f"particle {report.first[worst]} and {partner} are created overlapping by {depth[worst]:.1%} of the "
+                f"smaller radius, more than overlap_limit {overlap_limit:.0%}: move them apart or raise overlap_limit")
+        deep = depth > INITIAL_OVERLAP_TOLERANCE
+        if not deep.any():
+            return
+        # hold only particles whose initial contacts store enough energy to launch them faster
+        # than the cap (a sphere placed at its resting overlap is left alone)
+        host = sim.model.host
+        stored = _stored_energy(report, n)
+        start_speed = np.linalg.norm(sim.velocities(), axis=1)
+        self.caps = np.maximum(self.speed, start_speed)
+        flagged = np.zeros(n, dtype=bool)
+        flagged[report.first[deep]] = True
+        pairs = deep & (report.kind == "particle")
+        flagged[report.second[pairs]] = True
+        flagged &= stored > 0.5 * host["mass"] * self.caps**2
+        if not flagged.any():
+            return
+        self.flags = wp.array(flagged.astype(np.int32), dtype=wp.int32, device=sim.model.device)
+        self.speed_caps = wp.array(self.caps.astype(np.float32), dtype=float, device=sim.model.device)
+        self.duration = 4.0 * float(np.max(report.overlap[deep])) / self.speed
+        self.active = True
+        warnings.warn(
+            f"{int(deep.sum())} contacts start overlapping (deepest {depth[worst]:.2%} of the smaller radius, "
+            f"particle {report.first[worst]}); the {int(flagged.sum())} particles whose contacts store the most "
+            f"energy are released at no more than initial_overlap_speed = {self.speed:g} m/s (or their initial "
+            f"speed) for up to {self.duration:.3g} s", stacklevel=3)
+
+    def apply(self):
+        """Cap the flagged particles' speeds (after a step)."""
+        m, s = self.sim.model, self.sim.state
+        wp.launch(cap_relaxing_speed, dim=m.particle_count, device=m.device, inputs=[
+            self.flags, s.velocities, s.angular_velocities, m.particle_mass, m.particle_inv_inertia,
+            m.particle_radius, self.speed_caps, s.dissipated])
+
+    def update(self):
+        """Let go of the particles whose contacts no longer hold enough energy to launch them
+        faster than the cap (host side, between chunks)."""
+        if not self.active:
+            return
+        if self.sim.time >= self.duration:
+            self.active = False
+            self.flags.zero_()
+            return
+        stored = _stored_energy(self.sim.contacts(), self.sim.model.particle_count)
+        flags = self.flags.numpy()
+        flags[(flags != 0) & (stored <= 0.5 * self.sim.model.host["mass"] * self.caps**2)] = 0
+        self.flags.assign(flags)
+        self.active = bool(flags.any())
+
+
+def _stored_energy(report, n: int) -> np.ndarray:
+    """Elastic energy [J] held by each particle's contacts (a pair's energy counts for both)."""
+    stored = np.zeros(n)
+    np.add.at(stored, report.first, report.elastic_energy)
+    pairs = report.kind == "particle"
+    np.add.at(stored, report.second[pairs], report.elastic_energy[pairs])
+    return stored
