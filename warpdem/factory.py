@@ -7,9 +7,10 @@ attempts, seeded generator), and writes them to free slots with one kernel launc
 between insertions stay free of host synchronisation (and can be captured in a CUDA graph).
 Removal runs on the device every step (:mod:`warpdem.kernels.insertion`).
 
-Rates are tracked as a running target: by the end of each interval the factory has inserted
-``rate * elapsed`` particles (or kilograms: particles are added while the delivered mass stays
+Rates are tracked as a running target: at each insertion time t the factory has inserted
+``rate * (t - start)`` particles (or kilograms: particles are added while the delivered mass stays
 within half a particle of the target), so the delivered rate is exact to one particle.
+
 """
 
 from __future__ import annotations
@@ -104,10 +105,11 @@ class Normal(SizeDistribution):
     def __post_init__(self):
         self.mean = check.positive("Normal.mean", self.mean, "m")
         self.std = check.positive("Normal.std", self.std, "m")
-        self.low = check.positive("Normal.low", self.mean - 3.0 * self.std if self.low is None else self.low, "m") \
-            if (self.low is not None or self.mean - 3.0 * self.std > 0.0) else None
         if self.low is None:
-            raise ValueError(f"Normal.low must be given (> 0 [m]): mean - 3 std = {self.mean - 3 * self.std:g} <= 0")
+            if self.mean - 3.0 * self.std <= 0.0:
+                raise ValueError(f"Normal.low must be given (> 0 [m]): mean - 3 std = {self.mean - 3 * self.std:g} <= 0")
+            self.low = self.mean - 3.0 * self.std
+        self.low = check.positive("Normal.low", self.low, "m")
         self.high = check.positive("Normal.high", self.mean + 3.0 * self.std if self.high is None else self.high, "m")
         if self.high <= self.low:
             raise ValueError(f"Normal.high must exceed Normal.low, got {self.high} <= {self.low}")
@@ -262,7 +264,7 @@ class Factory:
 
     def report(self) -> dict:
         """Inserted count and mass [kg], asked totals to date, and the shortfall."""
-        elapsed = max(0.0, min(self.events * self.interval, (self.stop - self.start) if self.stop is not None
+        elapsed = max(0.0, min((self.events - 1) * self.interval, (self.stop - self.start) if self.stop is not None
                                else math.inf))
         return {"inserted": self.inserted, "inserted_mass": self.inserted_mass,
                 "asked": self.rate * elapsed,
@@ -398,7 +400,7 @@ class FactoryRunner:
         new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
         for f in due:
             while not f.finished() and f.next_time() <= now + 1e-9:
-                until = f.next_time() + f.interval
+                until = f.next_time()  # what fell due by this insertion time
                 if f.stop is not None:
                     until = min(until, f.stop)
                 radii = f._due(until)
@@ -435,8 +437,6 @@ class FactoryRunner:
                     f.inserted += 1
                     f.inserted_mass += 4.0 / 3.0 * math.pi * f.density * r**3
                     placed += 1
-                    if f.kg_per_second is not None:
-                        pass
                 # what was asked and not placed stays due (the running target carries it)
                 f.shortfall = len(radii) - placed
                 if f.kg_per_second is not None and f.shortfall:

@@ -1,0 +1,197 @@
+"""Factories: delivered rates (particles/s, kg/s, t/h) measured at a sink, size distributions
+(statistical tests with fixed seeds), non-overlapping placement, shortfall reports, removal."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import warpdem as wd
+
+DENSITY = 2500.0  # [kg/m^3]
+G = 9.81  # [m/s^2]
+
+
+def soft_rock():
+    # soft and large: a long time step keeps the CPU runs short (no contacts happen in free fall)
+    return wd.Material(density=DENSITY, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5,
+                       static_friction=0.5)
+
+
+def ks_statistic(sample, cdf):
+    """Kolmogorov-Smirnov distance between a sample and a continuous CDF."""
+    x = np.sort(sample)
+    f = cdf(x)
+    n = len(x)
+    return max(np.max(np.arange(1, n + 1) / n - f), np.max(f - np.arange(n) / n))
+
+
+def falling_feed(device, sizes, **rate):
+    """A factory 0.3 m above a sink: everything it inserts falls into the sink."""
+    mat = soft_rock()
+    scene = wd.Scene()
+    region = wd.Region.box((-0.15, -0.15, 0.0), (0.15, 0.15, 0.1))
+    factory = scene.add_factory(region, mat, sizes, stop=2.0, seed=7, **rate)
+    scene.add_sink((-1.0, -1.0, -1.0), (1.0, 1.0, -0.3), name="bin")
+    scene.set_domain((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=3.0)
+    return sim, factory
+
+
+def measured_rate(sim, t0, t1):
+    """(particles/s, kg/s) removed by the sink between t0 and t1 [s]."""
+    sim.run(t0 - sim.time)
+    n0, m0 = sim.removed()["bin"]
+    sim.run(t1 - sim.time)
+    n1, m1 = sim.removed()["bin"]
+    return (n1 - n0) / (t1 - t0), (m1 - m0) / (t1 - t0)
+
+
+def test_rate_in_particles_per_second_measured_at_a_sink(device):
+    sim, factory = falling_feed(device, wd.Fixed(0.01), particles_per_second=200.0)
+    rate, _ = measured_rate(sim, 0.5, 1.5)
+    assert rate == pytest.approx(200.0, rel=0.02)
+    assert factory.shortfall == 0
+    assert sim.removed()["domain"] == (0, 0.0)
+
+
+def test_rate_in_kg_per_second_and_tonnes_per_hour(device):
+    sizes = wd.Uniform(0.008, 0.012)
+    sim, factory = falling_feed(device, sizes, kg_per_second=2.0)
+    _, mass_rate = measured_rate(sim, 0.5, 1.5)
+    assert mass_rate == pytest.approx(2.0, rel=0.02)
+    # 7.2 t/h = 2 kg/s: the mass held by the simulation after 1 s, from the model's own masses
+    mat = soft_rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_factory(wd.Region.box((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3)), mat, sizes, tonnes_per_hour=7.2,
+                      stop=1.0, seed=3)
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=1.0)
+    sim.run(1.0)
+    active = sim.active()
+    held = sim.model.particle_mass.numpy()[active].sum()
+    assert held == pytest.approx(2.0, rel=0.02)
+    assert wd.TONNE_PER_HOUR * 7.2 == pytest.approx(2.0)
+
+
+def test_placement_is_non_overlapping_inside_the_region_with_the_asked_sizes(device):
+    """Zero gravity and no velocity: inserted particles stay where the factory put them."""
+    mat = soft_rock()
+    sizes = wd.Normal(0.01, 0.002, low=0.006, high=0.014)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    lower, upper = np.array([0.0, 0.0, 0.0]), np.array([0.4, 0.4, 0.2])
+    factory = scene.add_factory(wd.Region.box(lower, upper), mat, sizes, particles_per_second=400.0, stop=1.0,
+                                seed=11)
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=1.0)
+    sim.run(1.0)
+    active = sim.active()
+    assert active.sum() == 400 and factory.inserted == 400
+    x = sim.positions()[active]
+    r = sim.model.particle_radius.numpy()[active].astype(np.float64)
+    assert np.all(x - r[:, None] >= lower - 1e-6) and np.all(x + r[:, None] <= upper + 1e-6)
+    gap = np.linalg.norm(x[:, None] - x[None], axis=2) - (r[:, None] + r[None]) + 3.0 * np.eye(len(r))
+    assert gap.min() >= -1e-6, "no two inserted particles overlap"
+    assert np.abs(sim.velocities()[active]).max() < 1e-9
+    # the radii follow the truncated normal (KS test at the 1 % level)
+    assert ks_statistic(r, sizes.cdf) < 1.63 / math.sqrt(len(r))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_size_distributions_follow_their_laws(seed):
+    rng = np.random.default_rng(seed)
+    n = 20000
+    critical = 1.63 / math.sqrt(n)  # KS, 1 %
+    uniform = wd.Uniform(0.004, 0.01)
+    assert ks_statistic(uniform.sample(rng, n), uniform.cdf) < critical
+    normal = wd.Normal(0.008, 0.002)
+    draw = normal.sample(rng, n)
+    assert draw.min() >= normal.low and draw.max() <= normal.high
+    assert ks_statistic(draw, normal.cdf) < critical
+    assert wd.Fixed(0.005).sample(rng, 3).tolist() == [0.005] * 3
+    # discrete by number: chi-square with 2 degrees of freedom below its 1 % point (9.21)
+    by_number = wd.Discrete([0.004, 0.006, 0.01], [0.5, 0.3, 0.2])
+    counts = np.array([(by_number.sample(rng, n) == r).sum() for r in by_number.radii])
+    expected = n * by_number.fractions
+    assert np.sum((counts - expected) ** 2 / expected) < 9.21
+    # discrete by mass: number fractions ~ w / r^3, and the drawn mass splits as asked (2 %)
+    by_mass = wd.Discrete([0.004, 0.006, 0.01], [0.2, 0.3, 0.5], by="mass")
+    draw = by_mass.sample(rng, 10 * n)  # the mass sits in the few large ones: a larger sample
+    mass = np.array([np.sum(draw[draw == r] ** 3) for r in by_mass.radii])
+    np.testing.assert_allclose(mass / mass.sum(), [0.2, 0.3, 0.5], atol=0.02)
+    assert by_mass.mean_cube() == pytest.approx(np.mean(draw**3), rel=0.02)
+    assert uniform.mean_cube() == pytest.approx(np.mean(uniform.sample(rng, 10 * n) ** 3), rel=0.01)
+    assert normal.mean_cube() == pytest.approx(np.mean(normal.sample(rng, 10 * n) ** 3), rel=0.01)
+
+
+def test_unplaceable_rate_is_reported(device):
+    mat = soft_rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    # a region with room for a few particles only, asked for 1000/s
+    factory = scene.add_factory(wd.Region.box((0, 0, 0), (0.05, 0.05, 0.05)), mat, wd.Fixed(0.01),
+                                particles_per_second=1000.0, stop=0.1, max_attempts=20, name="crowded")
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=1.0)
+    with pytest.warns(UserWarning, match="factory 'crowded' placed"):
+        sim.run(0.1)
+    report = factory.report()
+    assert report["inserted"] == sim.active().sum() < 0.5 * report["asked"]
+    assert factory.shortfall > 0
+
+
+def test_removal_counts_mass_and_reuses_slots(device):
+    """A feed of 100/s falling into a sink right below runs for 1 s on 20 slots; a particle that
+    leaves the domain box is removed and counted too."""
+    mat = soft_rock()
+    scene = wd.Scene()
+    scene.add_factory(wd.Region.box((-0.1, -0.1, 0.0), (0.1, 0.1, 0.05)), mat, wd.Fixed(0.01),
+                      particles_per_second=100.0, capacity=20, seed=5)
+    scene.add_sink((-1.0, -1.0, -1.0), (1.0, 1.0, -0.05), name="below")
+    scene.set_domain((-0.5, -0.5, -1.5), (0.5, 0.5, 1.0))
+    scene.add_sphere((0.3, 0.0, 0.5), 0.01, mat, velocity=(5.0, 0.0, 0.0))  # leaves through x = 0.5
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=5.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no shortfall: removed slots are reused
+        sim.run(1.0)
+    removed = sim.removed()
+    one = DENSITY * 4.0 / 3.0 * math.pi * 0.01**3
+    assert removed["domain"][0] == 1
+    assert removed["domain"][1] == pytest.approx(one, rel=1e-5)
+    count, mass = removed["below"]
+    assert count >= 85  # 100 inserted, those of the last ~0.1 s still falling
+    assert mass == pytest.approx(count * one, rel=1e-5)
+    assert sim.active().sum() <= 20
+
+
+def test_factory_input_errors():
+    mat = soft_rock()
+    scene = wd.Scene()
+    box = wd.Region.box((0, 0, 0), (0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match="exactly one of"):
+        scene.add_factory(box, mat, wd.Fixed(0.01), stop=1.0)
+    with pytest.raises(ValueError, match="exactly one of"):
+        scene.add_factory(box, mat, wd.Fixed(0.01), particles_per_second=1.0, kg_per_second=1.0, stop=1.0)
+    with pytest.raises(ValueError, match="particles_per_second must be > 0"):
+        scene.add_factory(box, mat, wd.Fixed(0.01), particles_per_second=-5.0, stop=1.0)
+    with pytest.raises(ValueError, match="region is too small"):
+        scene.add_factory(box, mat, wd.Fixed(0.06), particles_per_second=5.0, stop=1.0)
+    with pytest.raises(ValueError, match="needs stop"):
+        scene.add_factory(box, mat, wd.Fixed(0.01), particles_per_second=5.0)
+    with pytest.raises(ValueError, match="stop must exceed start"):
+        scene.add_factory(box, mat, wd.Fixed(0.01), particles_per_second=5.0, start=1.0, stop=0.5)
+    with pytest.raises(ValueError, match="sizes must be a size distribution"):
+        scene.add_factory(box, mat, 0.01, particles_per_second=5.0, stop=1.0)
+    with pytest.raises(ValueError, match="region must be a warpdem.Region"):
+        scene.add_factory(((0, 0, 0), (1, 1, 1)), mat, wd.Fixed(0.01), particles_per_second=5.0, stop=1.0)
+    with pytest.raises(ValueError, match="Normal.low"):
+        wd.Normal(0.01, 0.01)
+    with pytest.raises(ValueError, match="Uniform.high"):
+        wd.Uniform(0.02, 0.01)
+    with pytest.raises(ValueError, match="Discrete.fractions"):
+        wd.Discrete([0.01, 0.02], [1.0, -1.0])
+    with pytest.raises(ValueError, match="Discrete.by"):
+        wd.Discrete([0.01], [1.0], by="volume")
+    with pytest.raises(ValueError, match="set_domain.upper"):
+        scene.set_domain((0, 0, 0), (1, -1, 1))
+    with pytest.raises(ValueError, match="add_sink.upper"):
+        scene.add_sink((0, 0, 0), (0, 1, 1))
+    with pytest.raises(ValueError, match="Region.box.upper"):
+        wd.Region.box((0, 0, 0), (0, 1, 1))
