@@ -13,11 +13,13 @@ What is saved, found by walking the dataclasses (so fields added later are saved
 * every ``wp.array`` field of :class:`warpdem.model.State`;
 * every ``wp.array`` field of :class:`warpdem.model.ContactHistory`, and each array of its
   double-buffered list fields, with its ``current`` buffer index;
-* the ``wp.array`` fields of :class:`warpdem.model.Model` whose first dimension is the particle
-  count (radius, mass, material, active, ...: factories change them) and the per-particle numpy
-  arrays in ``Model.host``;
+* the ``wp.array`` fields of :class:`warpdem.model.Model` named ``particle_*`` whose first
+  dimension is the particle count (radius, mass, material, active, ...: factories change them),
+  every array of the Model's dataclass parts (clump bodies, removal counters, mesh walls), and the
+  per-particle numpy arrays in ``Model.host``; nested dataclasses of State (clump state) too;
 * ``Simulation.time`` and ``step_count``;
-* components: ``Simulation.components`` plus ``extra`` — anything with
+* components: ``Simulation.factories`` (when it implements the protocol),
+  ``Simulation.components`` plus ``extra`` — anything with
   ``checkpoint_state() -> dict`` and ``restore_state(dict)`` (the :class:`Checkpointable`
   protocol). Values may be numpy arrays (stored as datasets) or JSON-serialisable values
   (numbers, strings, None, lists, dicts; Python ints of any size, e.g. a numpy random
@@ -51,23 +53,32 @@ class Checkpointable(Protocol):
     def restore_state(self, data: dict) -> None: ...
 
 
-def _arrays_of(obj):
-    """(name, wp.array) of a dataclass's array fields; list fields give name_0, name_1, ..."""
+def _arrays_of(obj, prefix=""):
+    """(name, wp.array) of a dataclass's array fields; list fields give name_0, name_1, ...;
+    nested dataclasses (e.g. ``State.bodies`` of clumps) give parent.name."""
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        name = prefix + f.name
         if isinstance(value, wp.array):
-            yield f.name, value
+            yield name, value
         elif isinstance(value, (list, tuple)) and value and all(isinstance(v, wp.array) for v in value):
             for k, v in enumerate(value):
-                yield f"{f.name}_{k}", v
+                yield f"{name}_{k}", v
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+            yield from _arrays_of(value, name + ".")
 
 
 def _model_arrays(model):
+    """Per-particle ``particle_*`` arrays, and every array of the Model's parts (clump bodies,
+    removal counters, mesh walls): factories, sinks and moving parts change some of them."""
     n = model.particle_count
     for f in dataclasses.fields(model):
         value = getattr(model, f.name)
         if isinstance(value, wp.array) and value.ndim >= 1 and value.shape[0] == n and f.name.startswith("particle_"):
             yield f.name, value
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+            # uint64 arrays hold handles of this process's objects (wp.Mesh ids): never restored
+            yield from ((k, a) for k, a in _arrays_of(value, f.name + ".") if a.dtype != wp.uint64)
 
 
 def _host_arrays(model):
@@ -79,7 +90,10 @@ def _host_arrays(model):
 
 def _components(sim, extra) -> dict:
     out = {}
-    for source in (getattr(sim, "components", {}), extra or {}):
+    builtin = {}
+    if isinstance(getattr(sim, "factories", None), Checkpointable):
+        builtin["factories"] = sim.factories
+    for source in (builtin, getattr(sim, "components", {}), extra or {}):
         for name, component in source.items():
             if isinstance(component, Checkpointable):
                 if name in out and out[name] is not component:

@@ -49,6 +49,14 @@ def _active(sim) -> np.ndarray:
     return sim.model.particle_active.numpy() != 0
 
 
+def _particle_ids(sim) -> np.ndarray | None:
+    """Persistent particle ids per slot when the model assigns them (``model.particle_id``)."""
+    ids = getattr(sim.model, "particle_id", None)
+    if ids is None:
+        return None
+    return ids.numpy() if hasattr(ids, "numpy") else np.asarray(ids)
+
+
 def _name(value, default):
     if value is None:
         return default
@@ -70,6 +78,9 @@ class MassFlowSensor(Sensor):
     A crossing in the normal's direction adds the particle's mass, one against it subtracts it
     (the net flow). Each frame records the mean rate over the frame, the cumulative mass and
     particle count. Samples must be close enough that no particle crosses twice between them.
+    A slot that a sink emptied and a factory refilled between two samples is not a crossing: it
+    is recognised by a changed ``model.particle_id`` when the model has one, and otherwise by a
+    move further than 1.5 x its speed x the time between samples + 2 radii.
     """
 
     def __init__(self, point, normal, *, lower=None, upper=None, name: str | None = None):
@@ -89,6 +100,9 @@ class MassFlowSensor(Sensor):
         self._side: np.ndarray | None = None
         self._x: np.ndarray | None = None
         self._active: np.ndarray | None = None
+        self._speed: np.ndarray | None = None
+        self._time = 0.0
+        self._ids: np.ndarray | None = None
         self.total_mass = 0.0
         self.total_count = 0
         self._window_mass = 0.0
@@ -106,12 +120,23 @@ class MassFlowSensor(Sensor):
 
     def update(self, sim):
         x = sim.state.positions.numpy().astype(np.float64)
+        v = sim.state.velocities.numpy().astype(np.float64)
         active = _active(sim)
         side = (x - self.point) @ self.normal >= 0.0
+        ids = _particle_ids(sim)
+        now = float(sim.time)
         if self._window_start is None:
-            self._window_start = float(sim.time)
+            self._window_start = now
         if self._side is not None and len(self._side) == len(side):
             both = active & self._active
+            if ids is not None and self._ids is not None:
+                both &= ids == self._ids
+            # a slot that a sink emptied and a factory refilled between two samples "moves" far
+            # further than its speed allows: not a crossing
+            span = max(now - self._time, 0.0)
+            reach = np.maximum(np.linalg.norm(v, axis=1), self._speed) * span * 1.5
+            reach += 2.0 * sim.model.particle_radius.numpy().astype(np.float64)
+            both &= np.linalg.norm(x - self._x, axis=1) <= reach
             crossed = both & (side != self._side)
             if self.lower is not None:
                 mid = 0.5 * (x + self._x)
@@ -122,6 +147,7 @@ class MassFlowSensor(Sensor):
                 self._window_mass += float(np.sum(sign * mass[crossed]))
                 self.total_count += int(np.sum(sign))
         self._side, self._x, self._active = side, x, active
+        self._speed, self._time, self._ids = np.linalg.norm(v, axis=1), now, ids
 
     def record(self, sim):
         now = float(sim.time)
@@ -138,7 +164,10 @@ class MassFlowSensor(Sensor):
         out = {"total_mass": self.total_mass, "total_count": self.total_count, "window_mass": self._window_mass,
                "window_start": self._window_start}
         if self._side is not None:
-            out.update(side=self._side.astype(np.int8), x=self._x, active=self._active.astype(np.int8))
+            out.update(side=self._side.astype(np.int8), x=self._x, active=self._active.astype(np.int8),
+                       speed=self._speed, time=self._time)
+            if self._ids is not None:
+                out["ids"] = self._ids
         return out
 
     def restore_state(self, data):
@@ -150,6 +179,9 @@ class MassFlowSensor(Sensor):
             self._side = np.asarray(data["side"]).astype(bool)
             self._x = np.asarray(data["x"], dtype=np.float64)
             self._active = np.asarray(data["active"]).astype(bool)
+            self._speed = np.asarray(data["speed"], dtype=np.float64)
+            self._time = float(data["time"])
+            self._ids = np.asarray(data["ids"]) if "ids" in data else None
 
 
 class VelocityGridSensor(Sensor):
