@@ -311,12 +311,13 @@ def contact_statistics(values: np.ndarray) -> dict[str, float]:
 
 
 class WallLoadSensor(Sensor):
-    """Load on each element of the walls: planes now, triangles of mesh walls once they report.
+    """Load on each element of the walls: each plane, or each mesh wall.
 
     Args:
         kind: the contact kind to watch: ``"plane"`` (element = plane index) or ``"mesh"``
-            (element = triangle index, as :meth:`warpdem.Simulation.contacts` reports mesh contacts).
-        element_count: number of elements (planes, or triangles of all mesh walls).
+            (element = the ``second`` index that :meth:`warpdem.Simulation.contacts` reports for
+            mesh contacts: the wall now; per-triangle wear needs the report to give the triangle).
+        element_count: number of elements (planes, or mesh walls).
 
     At each sample the normal forces of the current contacts are summed per element; each frame
     records the mean normal force over the frame's samples [N], the peak [N], and the impact
@@ -341,6 +342,14 @@ class WallLoadSensor(Sensor):
     def planes(cls, sim, *, name: str | None = None) -> "WallLoadSensor":
         """A sensor on every plane of ``sim``."""
         return cls("plane", sim.model.plane_count, name=name)
+
+    @classmethod
+    def meshes(cls, sim, *, name: str | None = None) -> "WallLoadSensor":
+        """A sensor on every mesh wall of ``sim`` (element = wall, as contacts report them now)."""
+        walls = getattr(sim.model, "meshes", None)
+        if walls is None:
+            raise ValueError("WallLoadSensor.meshes: the scene has no mesh walls")
+        return cls("mesh", walls.count, name=name)
 
     def _reset(self):
         self._force_sum = np.zeros(self.element_count)

@@ -14,7 +14,7 @@ Layout (documented for users in docs/results.md)::
     /contacts/<field>       (M_rows, ...)          fields of CONTACT_FIELDS (optional)
     /energy/<term>          (F,) float64           the energy ledger (warpdem.ledger.LedgerEntry)
     /sensors/<name>/<field> (F, ...)               each sensor's time series
-    /scene/...              materials, planes, pair table (static)
+    /scene/...              materials, planes, pair table, mesh walls (static, at t = 0)
 
 Particle rows of all frames are concatenated (the particle count may change between frames as
 factories insert and sinks remove particles); frame k is rows offset[k] : offset[k] + count[k].
@@ -221,10 +221,15 @@ class HDF5Writer:
         geometry = mesh_geometry(m)
         if geometry:
             group = scene.create_group("meshes")
+            motion = mesh_motion(m)
             for name, (vertices, faces) in geometry.items():
                 g = group.create_group(name)
                 g["vertices"] = vertices
                 g["faces"] = faces
+                origin, velocity, spin = motion[name]
+                g.attrs["origin"] = origin
+                g.attrs["linear_velocity"] = velocity
+                g.attrs["angular_velocity"] = spin
 
     # -- frames ------------------------------------------------------------------------------
     @staticmethod
@@ -300,20 +305,33 @@ class HDF5Writer:
 
 
 def mesh_geometry(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Triangle meshes of the model's walls as {name: (vertices (V, 3) [m], faces (T, 3))}.
+    """Triangle meshes of the model's walls at t = 0 as {name: (vertices (V, 3) [m], faces (T, 3))}.
 
-    Reads ``model.meshes`` when it offers ``surfaces()`` -> iterable of objects with ``name``,
-    ``vertices`` and ``faces`` (the hook for issue 3's mesh walls); {} otherwise.
+    Reads ``model.meshes`` (:class:`warpdem.geometry.MeshWalls`: one ``wp.Mesh`` per wall, vertices
+    in the wall's own frame, world = frame + ``origin`` at t = 0); {} without mesh walls.
     """
-    meshes = getattr(model, "meshes", None)
-    if meshes is None or not hasattr(meshes, "surfaces"):
+    walls = getattr(model, "meshes", None)
+    if walls is None or not getattr(walls, "meshes", None):
         return {}
+    origins = walls.origin.numpy().astype(np.float64).reshape(-1, 3)
     out = {}
-    for k, surface in enumerate(meshes.surfaces()):
-        name = str(getattr(surface, "name", f"mesh_{k}")) or f"mesh_{k}"
-        out[name] = (np.asarray(surface.vertices, dtype=np.float64).reshape(-1, 3),
-                     np.asarray(surface.faces, dtype=np.int64).reshape(-1, 3))
+    for k, mesh in enumerate(walls.meshes):
+        name = str(walls.names[k]) if k < len(walls.names) else f"mesh{k}"
+        vertices = mesh.points.numpy().astype(np.float64).reshape(-1, 3) + origins[k]
+        out[name] = (vertices, mesh.indices.numpy().astype(np.int64).reshape(-1, 3))
     return out
+
+
+def mesh_motion(model) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{name: (origin [m], linear velocity [m/s], angular velocity [rad/s])} of every mesh wall:
+    at time t its vertices are origin + v t + R(omega t) (vertex - origin)."""
+    walls = getattr(model, "meshes", None)
+    if walls is None or not getattr(walls, "meshes", None):
+        return {}
+    o = walls.origin.numpy().astype(np.float64).reshape(-1, 3)
+    v = walls.linear_velocity.numpy().astype(np.float64).reshape(-1, 3)
+    w = walls.angular_velocity.numpy().astype(np.float64).reshape(-1, 3)
+    return {str(walls.names[k]): (o[k], v[k], w[k]) for k in range(len(walls.meshes))}
 
 
 # -- reading -----------------------------------------------------------------------------------

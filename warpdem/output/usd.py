@@ -10,8 +10,8 @@ time code of a frame = simulated time * fps. Prims:
 ``/World/Particles/Prototypes/T<k>``  a unit sphere per template (clump shapes: ``model.templates``
                                       hook, a list of ``[(offset, radius), ...]`` per template).
 ``/World/Planes/Plane_<k>``           each plane as a square quad of ``plane_size`` [m].
-``/World/Meshes/<name>``              mesh walls (``model.meshes.surfaces()`` hook, see
-                                      :func:`warpdem.output.hdf5.mesh_geometry`).
+``/World/Meshes/<name>``              mesh walls; a moving wall has time-sampled translate and
+                                      orient ops (origin + v t, rotation omega t about origin).
 
 Or, with ``instancer=False``, ``/World/Particles`` is a UsdGeom.Points prim (points and widths),
 which every viewer draws fast but without orientations. The layer is saved at :meth:`close`
@@ -24,7 +24,7 @@ import os
 
 import numpy as np
 
-from .hdf5 import mesh_geometry
+from .hdf5 import mesh_geometry, mesh_motion
 
 
 def _pxr():
@@ -65,6 +65,7 @@ class USDWriter:
         self.save_every = save_every
         self.stage = None
         self.frame_count = 0
+        self._moving = []
 
     def open(self):
         Gf, Sdf, Usd, UsdGeom, Vt = _pxr()
@@ -132,11 +133,19 @@ class USDWriter:
         if not geometry:
             return
         UsdGeom.Scope.Define(stage, "/World/Meshes")
+        motion = mesh_motion(self.sim.model)
+        self._moving = []
         for name, (vertices, faces) in geometry.items():
             safe = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in name) or "mesh"
             if safe[0].isdigit():
                 safe = "M" + safe
+            origin, velocity, spin = motion[name]
             mesh = UsdGeom.Mesh.Define(stage, f"/World/Meshes/{safe}")
+            if np.any(velocity != 0.0) or np.any(spin != 0.0):
+                # vertices in the wall's frame; a time-sampled translate and orient move it
+                vertices = np.asarray(vertices) - origin
+                xform = UsdGeom.Xformable(mesh)
+                self._moving.append((xform.AddTranslateOp(), xform.AddOrientOp(), origin, velocity, spin))
             mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, dtype=np.float32)))
             mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, dtype=np.int32)))
             mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(faces, dtype=np.int32).reshape(-1)))
@@ -169,6 +178,12 @@ class USDWriter:
             pts.GetWidthsAttr().Set(Vt.FloatArray.FromNumpy(2.0 * np.asarray(p["radius"], dtype=np.float32)), code)
             pts.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.asarray(p["id"], dtype=np.int64)), code)
             pts.GetVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(p["velocity"], np.float32)), code)
+        for translate, orient, origin, velocity, spin in self._moving:
+            t = float(frame.time)
+            translate.Set(Gf.Vec3d(*map(float, origin + velocity * t)), code)
+            angle = float(np.linalg.norm(spin)) * t
+            axis = spin / np.linalg.norm(spin) if np.any(spin != 0.0) else np.array([0.0, 0.0, 1.0])
+            orient.Set(Gf.Quatf(float(np.cos(0.5 * angle)), *map(float, np.sin(0.5 * angle) * axis)), code)
         if self.frame_count == 0:
             self.stage.SetStartTimeCode(code)
         self.stage.SetEndTimeCode(code)
