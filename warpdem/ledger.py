@@ -10,7 +10,11 @@ The ledger reads the Model and the State (layer 5: no kernel internals) and book
 The difference of the two sides is the balance ``residual`` [J]; ``residual_percent`` divides
 it by the energy put in so far (see :attr:`LedgerEntry.energy_in`).
 
-Energy sources other than the particles' initial state plug in through components registered
+Belts and moving walls book their work per particle in ``State.wall_work`` (float64, cumulative
+[J]: the wall force on the particle dotted with the wall's surface velocity at the contact, times
+dt, summed each step), which the ledger adds to ``work_external`` when the State has it.
+
+Other energy sources plug in through components registered
 with :meth:`warpdem.Simulation.register_component` that have an ``energy_terms()`` method
 returning a dict with any of the cumulative values [J], counted since t = 0:
 
@@ -112,22 +116,16 @@ class EnergyLedger:
         """The ledger now (one contact report and a few host copies)."""
         sim = self.sim
         model, state = sim.model, sim.state
-        active = model.particle_active.numpy() != 0
-        mass = model.particle_mass.numpy().astype(np.float64)[active]
-        inertia = _inertia(model)[active]
-        x = state.positions.numpy().astype(np.float64)[active]
-        v = state.velocities.numpy().astype(np.float64)[active]
-        w = state.angular_velocities.numpy().astype(np.float64)[active]
-        g = np.asarray(model.gravity, dtype=np.float64)
+        kin_t, kin_r, potential = _mechanical(model, state)
         lost = state.dissipated.numpy().astype(np.float64).sum(axis=0)
         elastic = float(sim.contacts().elastic_energy.sum())
-        kin_t = float(0.5 * np.sum(mass * np.sum(v * v, axis=1)))
-        kin_r = float(0.5 * np.sum(inertia * np.sum(w * w, axis=1)))
-        potential = float(-np.sum(mass * (x @ g)))
         mechanical = kin_t + kin_r + potential + elastic
         if self.initial is None:
             self.initial = mechanical
         ext = self.external_terms()
+        wall_work = getattr(state, "wall_work", None)
+        if wall_work is not None:  # belts and moving walls, booked per particle by the wall kernels
+            ext["work"] += float(np.sum(wall_work.numpy().astype(np.float64)))
         dissipated = float(lost.sum())
         residual = mechanical + dissipated - (self.initial + ext["work"] + ext["inserted"] - ext["removed"])
         if self._initial_parts is None:
@@ -152,6 +150,27 @@ class EnergyLedger:
         self._energy_in = float(data["energy_in"])
         parts = data.get("initial_parts")
         self._initial_parts = None if parts is None else (float(parts[0]), float(parts[1]))
+
+
+def _mechanical(model, state) -> tuple[float, float, float]:
+    """(translational kinetic, rotational kinetic, gravitational) [J] of the active particles.
+
+    Uses :func:`warpdem.simulation.mechanical_energy` where it exists (it counts clumps once, at
+    their centre of mass); otherwise sums free spheres from the Model's device arrays."""
+    from . import simulation
+
+    shared = getattr(simulation, "mechanical_energy", None)
+    if shared is not None:
+        return shared(model, state)
+    active = model.particle_active.numpy() != 0
+    mass = model.particle_mass.numpy().astype(np.float64)[active]
+    inertia = _inertia(model)[active]
+    x = state.positions.numpy().astype(np.float64)[active]
+    v = state.velocities.numpy().astype(np.float64)[active]
+    w = state.angular_velocities.numpy().astype(np.float64)[active]
+    g = np.asarray(model.gravity, dtype=np.float64)
+    return (float(0.5 * np.sum(mass * np.sum(v * v, axis=1))), float(0.5 * np.sum(inertia * np.sum(w * w, axis=1))),
+            float(-np.sum(mass * (x @ g))))
 
 
 def _inertia(model) -> np.ndarray:
