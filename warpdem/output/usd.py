@@ -7,8 +7,8 @@ time code of a frame = simulated time * fps. Prims:
                                       from the State, so clumps show their attitude), scales (the
                                       radius), protoIndices (template ids), ids — one time sample
                                       per frame.
-``/World/Particles/Prototypes/T<k>``  a unit sphere per template (clump shapes: ``model.templates``
-                                      hook, a list of ``[(offset, radius), ...]`` per template).
+``/World/Particles/Prototypes/T<k>``  T0 a unit sphere (scaled by each sphere's radius); T(k+1) the
+                                      spheres of clump template k in its body frame [m] (scale 1).
 ``/World/Planes/Plane_<k>``           each plane as a square quad of ``plane_size`` [m].
 ``/World/Meshes/<name>``              mesh walls; a moving wall has time-sampled translate and
                                       orient ops (origin + v t, rotation omega t about origin).
@@ -167,8 +167,10 @@ class USDWriter:
             q = np.asarray(p["orientation"], dtype=np.float32)  # (x, y, z, w) -> Quath (w, x, y, z)
             inst.GetOrientationsAttr().Set(
                 Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in q.tolist()]), code)
-            r = np.asarray(p["radius"], dtype=np.float32)
-            inst.GetScalesAttr().Set(Vt.Vec3fArray.FromNumpy(np.repeat(r[:, None], 3, axis=1)), code)
+            # spheres (template 0) scale the unit sphere by their radius; clump prototypes are in metres
+            r = np.where(np.asarray(p["template"]) == 0, np.asarray(p["radius"], dtype=np.float32), 1.0)
+            inst.GetScalesAttr().Set(Vt.Vec3fArray.FromNumpy(np.repeat(r[:, None], 3, axis=1).astype(np.float32)),
+                                     code)
             inst.GetProtoIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(p["template"], dtype=np.int32)), code)
             inst.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.asarray(p["id"], dtype=np.int64)), code)
             inst.GetVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(p["velocity"], np.float32)), code)
@@ -203,13 +205,21 @@ class USDWriter:
 
 
 def _templates(model) -> list:
-    """Sphere lists [(offset (3,), radius)] per template, unit-radius scaled by the particle radius.
+    """Sphere lists [(offset (3,), radius)] per prototype: T0 is the unit sphere (scaled by each
+    particle's radius); T(k + 1) holds clump template k's spheres in its body frame [m], taken
+    from the first clump of that template (``model.bodies``)."""
+    out = [[(np.zeros(3), 1.0)]]
+    bodies = getattr(model, "bodies", None)
+    if bodies is None:
+        return out
+    from .fields import body_spheres
 
-    ``model.templates`` (issue 4's clump shapes) is read when present: a list of lists of
-    (offset, radius) in the body frame, in units of the particle's bounding radius. Default: one
-    unit sphere.
-    """
-    templates = getattr(model, "templates", None)
-    if not templates:
-        return [[(np.zeros(3), 1.0)]]
-    return [[(np.asarray(o, dtype=np.float64), float(r)) for o, r in spheres] for spheres in templates]
+    templates = np.asarray(bodies.template)
+    for k in range(len(bodies.templates)):
+        owners = np.flatnonzero(templates == k)
+        if len(owners) == 0:
+            out.append([(np.zeros(3), 0.0)])
+            continue
+        offsets, radii = body_spheres(model, int(owners[0]))
+        out.append(list(zip(offsets, radii)))
+    return out
