@@ -158,3 +158,38 @@ def test_checkpoint_is_written_atomically(tmp_path):
     with pytest.raises(ValueError, match="JSON"):
         save_checkpoint(sim, tmp_path / "ckpt.h5")
     assert (tmp_path / "ckpt.h5").read_bytes() == before
+
+
+def factory_simulation():
+    import warpdem as wd
+
+    rock = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    scene.add_box((-0.1, -0.1, 0.0), (0.1, 0.1, 1.0), rock)
+    scene.add_factory(wd.Region.box((-0.08, -0.08, 0.2), (0.08, 0.08, 0.3)), rock, wd.Uniform(0.004, 0.006),
+                      particles_per_second=400.0, stop=1.0, interval=0.01, seed=11)
+    scene.add_sink((-0.1, -0.1, -0.1), (0.1, 0.1, 0.02))
+    return wd.Simulation(scene, device="cpu", rayleigh_fraction=0.2)
+
+
+def test_restart_with_a_factory_and_sink_is_bit_identical(tmp_path):
+    """Factory random state, its totals, inserted particles and sink counters survive a restart."""
+    import warpdem as wd
+
+    if not hasattr(wd, "Region"):
+        pytest.skip("factories (issue 3) are not in this tree")
+    reference = factory_simulation()
+    reference.run(0.12)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    reference.run(0.12)
+    restarted = factory_simulation()
+    load_checkpoint(restarted, path)
+    restarted.run(0.12)
+    assert restarted.step_count == reference.step_count
+    ref_f, new_f = reference.factories.factories[0], restarted.factories.factories[0]
+    assert ref_f.inserted > 60 and new_f.inserted == ref_f.inserted and new_f.inserted_mass == ref_f.inserted_mass
+    for got, want in zip(snapshot(restarted), snapshot(reference)):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(restarted.model.particle_active.numpy(), reference.model.particle_active.numpy())
+    np.testing.assert_array_equal(restarted.model.particle_radius.numpy(), reference.model.particle_radius.numpy())
+    assert restarted.model.removal.totals() == reference.model.removal.totals()

@@ -88,15 +88,45 @@ def _host_arrays(model):
             yield key, value
 
 
+class FactoriesState:
+    """Checkpoint adapter for ``Simulation.factories`` (issue 3's FactoryRunner) until it
+    implements the protocol itself: each factory's running totals, pending draw and random state."""
+
+    FIELDS = ("inserted", "inserted_mass", "shortfall", "events", "_pending", "_warned")
+
+    def __init__(self, runner):
+        self.runner = runner
+
+    def checkpoint_state(self) -> dict:
+        out = {}
+        for k, f in enumerate(self.runner.factories):
+            out[f"factory_{k}"] = {name: getattr(f, name) for name in self.FIELDS}
+            out[f"factory_{k}"]["name"] = f.name
+            out[f"factory_{k}"]["rng"] = f._rng.bit_generator.state
+        return out
+
+    def restore_state(self, data: dict) -> None:
+        for k, f in enumerate(self.runner.factories):
+            saved = data.get(f"factory_{k}")
+            if saved is None or saved["name"] != f.name:
+                raise ValueError(f"checkpoint has no state for factory {k} ({f.name!r})")
+            for name in self.FIELDS:
+                setattr(f, name, saved[name])
+            f._rng.bit_generator.state = saved["rng"]
+
+
 def _components(sim, extra) -> dict:
     out = {}
     builtin = {}
-    if isinstance(getattr(sim, "factories", None), Checkpointable):
-        builtin["factories"] = sim.factories
+    runner = getattr(sim, "factories", None)
+    if isinstance(runner, Checkpointable):
+        builtin["factories"] = runner
+    elif runner is not None and hasattr(runner, "factories"):
+        builtin["factories"] = FactoriesState(runner)
     for source in (builtin, getattr(sim, "components", {}), extra or {}):
         for name, component in source.items():
             if isinstance(component, Checkpointable):
-                if name in out and out[name] is not component:
+                if name in out and out[name] is not component and name != "factories":
                     raise ValueError(f"two different components are named {name!r}")
                 out[name] = component
     return out
