@@ -9,6 +9,7 @@ from warpdem.ledger import EnergyLedger
 from test_io_scenes import pile_simulation
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("contact_model", ["hertz_mindlin", "linear"])
 def test_settling_pile_balance_closes_within_one_percent(contact_model):
     """80 spheres fall, collide, rub and roll to rest: residual < 1 % of the energy put in, every frame.
