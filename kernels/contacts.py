@@ -69,6 +69,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         contact_spring_out: wp.array2d(dtype=wp.vec3),
         contact_count_out: wp.array(dtype=wp.int32),
         plane_point: wp.array(dtype=wp.vec3),
+        plane_point_residuals: wp.array(dtype=wp.vec3),
         plane_normal: wp.array(dtype=wp.vec3),
         plane_material: wp.array(dtype=wp.int32),
         plane_spring: wp.array2d(dtype=wp.vec3),
@@ -177,7 +178,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         if wp.static(planes):
             for p in range(plane_point.shape[0]):
                 pn = plane_normal[p]
-                gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low, pn)
+                gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
                 slot = capacity + p
                 if overlap > 0.0:

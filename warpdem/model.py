@@ -61,6 +61,9 @@ class Model:
     plane_normal: wp.array
     """Unit normal of each plane, pointing to the side where particles live."""
     plane_material: wp.array
+    plane_point_residuals: wp.array | None = None
+    """Round-off of ``plane_point`` [m] (the point is plane_point + plane_point_residuals), so
+    walls 1 km from the origin sit where they were given, as particles do."""
     host: dict = field(default_factory=dict)
     """numpy copies of the constants (radius, mass, inertia, material, plane data)."""
     meshes: "MeshWalls | None" = None

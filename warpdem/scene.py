@@ -487,7 +487,10 @@ class Scene:
             dissipated=wp.zeros(n, dtype=wp.vec3d, device=device),
             time=wp.zeros(1, dtype=wp.float64, device=device),
         )
-        # float32 round-off of the given centres, so contacts see the exact geometry
+        # float32 round-off of the given centres and plane points, so contacts see the exact geometry
+        exact_planes = np.array([p for p, _, _ in planes], dtype=np.float64).reshape(-1, 3)
+        model.plane_point_residuals = wp.array((exact_planes - exact_planes.astype(np.float32)).astype(np.float32),
+                                               dtype=wp.vec3, device=device)
         exact = np.concatenate(self._centers) if self._centers else np.zeros((0, 3))
         residual = np.zeros((model.particle_count, 3))
         residual[:len(exact)] = exact - exact.astype(np.float32).astype(np.float64)

@@ -193,7 +193,7 @@ class Solver:
             m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
             contacts.other[src], contacts.spring[src], contacts.count[src], *out_rows,
-            m.plane_point, m.plane_normal, m.plane_material, contacts.plane_spring,
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
             dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms,
             overlap, fn, ft, energy])
 
