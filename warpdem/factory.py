@@ -385,7 +385,9 @@ class FactoryRunner:
 
     def insert_due(self, now: float):
         """Run every insertion event due at simulated time ``now`` [s]."""
-        due = [f for f in self.factories if not f.finished() and f.next_time() <= now + 1e-9]
+        # an event is due when the clock is within half a step of it (whole steps rarely hit it exactly)
+        slack = 0.5 * self.simulation.dt
+        due = [f for f in self.factories if not f.finished() and f.next_time() <= now + slack]
         if not due:
             return
         from .kernels.insertion import insert_particles
@@ -399,7 +401,7 @@ class FactoryRunner:
         live = active != 0
         new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
         for f in due:
-            while not f.finished() and f.next_time() <= now + 1e-9:
+            while not f.finished() and f.next_time() <= now + slack:
                 until = f.next_time()  # what fell due by this insertion time
                 if f.stop is not None:
                     until = min(until, f.stop)

@@ -209,3 +209,19 @@ class MeshWalls:
                   "lower": np.array([s.vertices.min(axis=0) for s in specs]),
                   "upper": np.array([s.vertices.max(axis=0) for s in specs])},
         )
+
+
+def rotation_matrix(field_name: str, quaternion) -> np.ndarray:
+    """3 x 3 matrix of a unit quaternion (x, y, z, w); ValueError naming the field otherwise."""
+    try:
+        q = np.asarray(quaternion, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field_name} must be a quaternion (x, y, z, w)") from None
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1.0) > 1e-6:
+        raise ValueError(f"{field_name} must be a unit quaternion (x, y, z, w), got {quaternion!r}")
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])

@@ -10,7 +10,7 @@ import warp as wp
 from . import _validate as check
 from .contact_models import ContactModel, resolve_contact_model
 from .kernels.insertion import PARK_OFFSET
-from .geometry import MeshWalls, MeshWallSpec, Surface, check_triangles, load_mesh, rigid_motion
+from .geometry import MeshWalls, MeshWallSpec, Surface, check_triangles, load_mesh, rigid_motion, rotation_matrix
 from .kernels.types import PairProperties
 from .materials import Interaction, Material, check_restitution, default_interaction
 from .model import Features, Model, State
@@ -135,16 +135,17 @@ class Scene:
         return planes
 
     # -- mesh walls, belts, factories, sinks (see geometry.py, conveyor.py, factory.py) -------
-    def add_mesh(self, source, material: Material, *, scale: float = 1.0, offset=(0.0, 0.0, 0.0),
-                 name: str | None = None, origin=(0.0, 0.0, 0.0), linear_velocity=(0.0, 0.0, 0.0),
-                 angular_velocity=(0.0, 0.0, 0.0)) -> Surface:
+    def add_mesh(self, source, material: Material, *, scale: float = 1.0, rotation=(0.0, 0.0, 0.0, 1.0),
+                 offset=(0.0, 0.0, 0.0), name: str | None = None, origin=(0.0, 0.0, 0.0),
+                 linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0)) -> Surface:
         """Add a triangle-mesh wall (a chute, hood, liner) of one material.
 
         Args:
             source: a mesh file path (STL, OBJ, PLY: whatever trimesh reads), a ``trimesh.Trimesh``,
                 or a (vertices, faces) pair.
-            scale: file units to metres (0.001 for millimetres), applied before ``offset``.
-            offset: translation [m] added to the scaled vertices.
+            scale: file units to metres (0.001 for millimetres), applied first.
+            rotation: unit quaternion (x, y, z, w) turning the scaled mesh about the file's origin.
+            offset: translation [m] added last.
             name: how outputs refer to the wall (default ``mesh<k>``).
             origin: point [m] the wall rotates about (world frame at t = 0).
             linear_velocity: prescribed translation velocity [m/s].
@@ -153,15 +154,15 @@ class Scene:
         Meshes need not be closed; triangles are two-sided. Returns the wall's :class:`Surface`.
         """
         if isinstance(source, tuple) and len(source) == 2:
-            vertices, faces = source
-            vertices = np.asarray(vertices, dtype=np.float64) * check.positive("add_mesh.scale", scale)
+            vertices, faces = check_triangles("add_mesh", *source)
+            vertices = vertices * check.positive("add_mesh.scale", scale)
         elif hasattr(source, "vertices") and hasattr(source, "faces"):
-            vertices = np.asarray(source.vertices, dtype=np.float64) * check.positive("add_mesh.scale", scale)
-            faces = np.asarray(source.faces)
+            vertices, faces = check_triangles("add_mesh", source.vertices, source.faces)
+            vertices = vertices * check.positive("add_mesh.scale", scale)
         else:
             vertices, faces = load_mesh(source, scale=scale)
         vertices, faces = check_triangles("add_mesh", vertices, faces)
-        vertices = vertices + check.vector3("add_mesh.offset", offset)
+        vertices = vertices @ rotation_matrix("add_mesh.rotation", rotation).T + check.vector3("add_mesh.offset", offset)
         o, v, w = rigid_motion("add_mesh", origin, linear_velocity, angular_velocity)
         return self._add_mesh_spec(MeshWallSpec(
             name=name or f"mesh{len(self._meshes)}", vertices=vertices, faces=faces,

@@ -1,0 +1,140 @@
+"""The seed's trial transfer: particles fed on a belt at 2 m/s fall through a transfer chute onto
+a second belt at 2 m/s (feed 100, 200 or 400 particles/s, Table 1 of the seed report).
+
+    python scenes/trial_transfer.py                      # 0.5 s at 200 particles/s, prints a summary
+    python scenes/trial_transfer.py --feed-rate 400 --duration 2
+    warpdem run scenes/trial_transfer.py --feed-rate 100 --duration 5 --out results
+
+The feed belt (troughed, with skirts at the loading zone) carries the particles into the head
+box of the chute; they leave the head pulley on a near-horizontal trajectory (v^2 / (g R) > 1),
+strike the impact wall, fall down the duct and land on the receiving belt, which runs at right
+angles and carries them to a sink at its head end, where their mass is counted. The chute is the
+CAD file trial_chute.stl beside this script (millimetres; made by make_chute_stl.py), loaded
+through the same mesh import a user's chute would take. The seed's rocks are 3-sphere clumps;
+here each particle is one sphere of the same size.
+"""
+
+import argparse
+import math
+import os
+import time
+
+import warpdem as wd
+
+# -- parameters (SI units unless stated) -------------------------------------------------------
+BELT_SPEED = 2.0  # both belts [m/s]
+FEED_RATE = 200.0  # [particles/s]: the seed's study uses 100, 200 and 400
+PARTICLE_RADIUS = 0.0125  # mean radius [m]
+RADIUS_SPREAD = 0.1  # radii uniform in (1 -/+ spread) x mean [-]
+BELT_WIDTH = 0.6  # [m]
+TROUGH_ANGLE = 20.0  # idler wing angle [deg]
+HEAD_PULLEY_RADIUS = 0.2  # [m]
+FEED_BELT_LENGTH = 2.0  # tail to head pulley top [m]
+RECEIVING_BELT_LENGTH = 3.0  # [m]
+DISCHARGE_HEIGHT = 1.5  # head pulley top above the floor [m]
+DROP = 1.15  # discharge point to the receiving belt's surface [m]
+CHUTE_FILE = "trial_chute.stl"  # CAD chute, millimetres
+CHUTE_SCALE = 0.001  # file units to metres
+DURATION = 0.5  # default simulated time [s]
+RAYLEIGH_FRACTION = 0.15  # time step as a fraction of the Rayleigh time [-]
+CONTACT_MODEL = "hertz_mindlin"  # or "linear"
+SEED = 1
+
+ROCK = dict(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.5, static_friction=0.55,
+            rolling_friction=0.1)  # [kg/m^3], [Pa], [-] ...: soft for a practical time step, as EDEM users do
+STEEL = dict(density=7800.0, shear_modulus=7.0e10, poisson_ratio=0.3, restitution=0.5, static_friction=0.4,
+             rolling_friction=0.05)
+RUBBER = dict(density=1200.0, shear_modulus=1.0e7, poisson_ratio=0.45, restitution=0.6, static_friction=0.8,
+              rolling_friction=0.1)
+
+# for `warpdem run` (warpdem.cli): options and their defaults
+PARAMETERS = {
+    "feed_rate": (FEED_RATE, "particles/s"),
+    "belt_speed": (BELT_SPEED, "m/s"),
+    "particle_radius": (PARTICLE_RADIUS, "m"),
+}
+
+
+def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
+          duration_hint=10.0) -> wd.Simulation:
+    """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
+
+    ``duration_hint`` [s] sizes the particle slots (removed particles' slots are reused).
+    """
+    rock = wd.Material(name="rock", **ROCK)
+    steel = wd.Material(name="steel", **STEEL)
+    rubber = wd.Material(name="rubber", **RUBBER)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+
+    top = DISCHARGE_HEIGHT
+    feed = scene.add_conveyor(length=FEED_BELT_LENGTH, width=BELT_WIDTH, speed=belt_speed,
+                              head_pulley_radius=HEAD_PULLEY_RADIUS, material=rubber, trough_angle=TROUGH_ANGLE,
+                              skirts=wd.Skirts(length=0.9, height=0.15), origin=(-FEED_BELT_LENGTH, 0.0, top),
+                              heading=(1.0, 0.0, 0.0), name="feed_belt")
+    chute = scene.add_mesh(os.path.join(os.path.dirname(os.path.abspath(__file__)), CHUTE_FILE), steel,
+                           scale=CHUTE_SCALE, offset=feed.discharge_point, name="chute")
+    # the receiving belt runs along +y under the chute's outlet (duct x from 0.05 to 0.55 m)
+    duct_centre_x = 0.3
+    receiving = scene.add_conveyor(length=RECEIVING_BELT_LENGTH, width=BELT_WIDTH + 0.2, speed=belt_speed,
+                                   head_pulley_radius=HEAD_PULLEY_RADIUS, material=rubber, trough_angle=TROUGH_ANGLE,
+                                   skirts=wd.Skirts(length=1.3, height=0.1, spacing=0.6),
+                                   origin=(duct_centre_x, -0.7, top - DROP), heading=(0.0, 1.0, 0.0),
+                                   name="receiving_belt")
+    scene.set_interaction(rock, rubber, static_friction=0.6, rolling_friction=0.1)
+    scene.set_interaction(rock, steel, static_friction=0.4, rolling_friction=0.05)
+
+    region = feed.feed_region(0.15, 0.6, height=4.0 * particle_radius, clearance=0.5 * particle_radius)
+    sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * particle_radius, (1.0 + RADIUS_SPREAD) * particle_radius)
+    scene.add_factory(region, rock, sizes, particles_per_second=feed_rate, velocity=belt_speed * feed.direction,
+                      capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=SEED, name="feed")
+    head = receiving.discharge_point
+    scene.add_sink((head[0] - 1.0, head[1] - 0.3, head[2] - 1.0), (head[0] + 1.0, head[1] + 1.0, head[2] + 1.0),
+                   name="delivered")
+    scene.set_domain((-FEED_BELT_LENGTH - 0.5, -1.5, top - DROP - 0.6), (1.5, RECEIVING_BELT_LENGTH + 1.0, top + 1.0))
+    sim = wd.Simulation(scene, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, device=device,
+                        expected_impact_speed=math.hypot(belt_speed, math.sqrt(2.0 * 9.81 * DROP)))
+    sim.surfaces = {**feed.surfaces, chute.name: chute, **receiving.surfaces}
+    sim.belts = {"feed_belt": feed, "receiving_belt": receiving}
+    return sim
+
+
+def summary(sim) -> dict:
+    """Where the particles are [count] and what the sink took [kg]."""
+    active = sim.active()
+    x = sim.positions()[active]
+    receiving = sim.belts["receiving_belt"]
+    feed_factory = sim.factories.factories[0]
+    delivered, delivered_mass = sim.removed().get("delivered", (0, 0.0))
+    spilled, spilled_mass = sim.removed().get("domain", (0, 0.0))
+    on_receiving = int(((x[:, 2] < receiving.origin[2] + 0.3) & (x[:, 1] > receiving.origin[1])).sum())
+    return {"time": sim.time, "inserted": feed_factory.inserted, "inserted_mass": feed_factory.inserted_mass,
+            "in_flight_or_on_belts": int(active.sum()), "on_receiving_belt": on_receiving,
+            "delivered": delivered, "delivered_mass": delivered_mass, "spilled": spilled,
+            "lowest": float(x[:, 2].min()) if len(x) else float("nan")}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--feed-rate", type=float, default=FEED_RATE, help="[particles/s] (seed: 100, 200, 400)")
+    parser.add_argument("--duration", type=float, default=DURATION, help="simulated time [s]")
+    parser.add_argument("--device", default=None, help='"cpu", "cuda", ... (default: Warp\'s default)')
+    args = parser.parse_args()
+    sim = build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.duration)
+    print(f"trial transfer on {sim.model.device}: feed {args.feed_rate:g} particles/s at {BELT_SPEED:g} m/s, "
+          f"dt = {sim.dt:.3g} s ({sim.rayleigh_percent:.0f} % of Rayleigh), "
+          f"{sim.model.meshes.points.shape[0]} mesh vertices")
+    started = time.time()
+    frames = 5
+    for _ in range(frames):
+        sim.run(args.duration / frames)
+        s = summary(sim)
+        print(f"t = {s['time']:.3f} s  inserted {s['inserted']}  in the model {s['in_flight_or_on_belts']}  "
+              f"on the receiving belt {s['on_receiving_belt']}  delivered {s['delivered']}  spilled {s['spilled']}")
+    wall = time.time() - started
+    s = summary(sim)
+    print(f"fed {s['inserted_mass']:.3f} kg in {s['time']:.2f} s; delivered {s['delivered_mass']:.3f} kg; "
+          f"{wall:.1f} s wall ({sim.step_count / wall:.0f} steps/s)")
+
+
+if __name__ == "__main__":
+    main()
