@@ -96,3 +96,36 @@ def test_bad_energy_term_key_is_refused():
     sim.register_component("bad", Bad())
     with pytest.raises(ValueError, match="heat"):
         EnergyLedger(sim).sample()
+
+
+@pytest.mark.slow
+def test_balance_with_a_factory_and_a_sink():
+    """Particles inserted and removed (the factory books no energy_terms): their energy is booked per
+    slot at each sample. Half the floor is a sink, the other half collects a pile: the residual
+    stays within 1 % of the energy put in every frame and of the energy dissipated at the end
+    (measured: 0.12 % and 0.54 %)."""
+    if not hasattr(wd, "Region"):
+        pytest.skip("factories (issue 3) are not in this tree")
+    rock = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5,
+                       static_friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    scene.add_box((-0.1, -0.1, 0.0), (0.1, 0.1, 1.0), rock)
+    scene.add_factory(wd.Region.box((-0.08, -0.08, 0.1), (0.08, 0.08, 0.15)), rock, wd.Uniform(0.004, 0.006),
+                      particles_per_second=400.0, velocity=(0.0, 0.0, -0.5), stop=1.0, interval=0.01, seed=11)
+    scene.add_sink((0.0, -0.1, -0.1), (0.1, 0.1, 0.03))
+    sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=0.1)
+    ledger = EnergyLedger(sim)
+    ledger.sample()
+    worst = 0.0
+    for _ in range(30):
+        for _ in range(5):
+            sim.run(0.002)
+            ledger.track()
+        entry = ledger.sample()
+        worst = max(worst, abs(entry.residual_percent))
+    assert sim.model.removal.totals()["sink0"][0] > 10
+    assert entry.inserted > 0.0 and entry.removed > 0.0 and entry.dissipated > 0.0
+    assert worst < 1.0, f"residual reached {worst:.3f} % of the energy put in"
+    assert abs(entry.residual) < 0.01 * entry.dissipated
+    # without the slot bookkeeping the books would be off by the energy the particles brought and took
+    assert abs(entry.inserted - entry.removed) > 100 * abs(entry.residual)

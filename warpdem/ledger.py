@@ -96,6 +96,10 @@ class EnergyLedger:
         self.initial: float | None = None
         self._initial_parts: tuple[float, float] | None = None
         self._energy_in = 0.0
+        # slot bookkeeping for factories and sinks that book no energy_terms() of their own
+        self._slots: dict | None = None
+        self._slot_inserted = 0.0
+        self._slot_removed = 0.0
 
     # -- energy sources (belts, factories, sinks) ---------------------------------------------
     def external_terms(self) -> dict[str, float]:
@@ -112,10 +116,60 @@ class EnergyLedger:
                 totals[key] += float(value)
         return totals
 
+    def _tracks_slots(self) -> bool:
+        runner = getattr(self.sim, "factories", None)
+        removal = getattr(self.sim.model, "removal", None)
+        return (runner is not None and not hasattr(runner, "energy_terms")) or (
+            removal is not None and not hasattr(removal, "energy_terms"))
+
+    def track(self) -> None:
+        """Book particles that appeared in or left their slots since the last call (cheap: host
+        copies, no contact report). The Recorder calls it at every sensor sample.
+
+        Used when factories or sinks exist that do not report ``energy_terms()``: a newly active
+        slot brings its kinetic + gravitational energy plus what it has dissipated since it came;
+        a slot that went inactive takes the energy it had at the last call minus what it
+        dissipated since. A slot emptied and refilled between two calls (it jumps further than
+        1.5 x its speed x the interval + 2 radii, or its ``model.particle_id`` changed) counts as
+        both. Free spheres only (clumps that factories insert need their own terms).
+        """
+        if not self._tracks_slots():
+            return
+        sim = self.sim
+        model, state = sim.model, sim.state
+        active = model.particle_active.numpy() != 0
+        x = state.positions.numpy().astype(np.float64)
+        v = state.velocities.numpy().astype(np.float64)
+        w = state.angular_velocities.numpy().astype(np.float64)
+        mass = model.particle_mass.numpy().astype(np.float64)
+        inertia = _inertia(model)
+        g = np.asarray(model.gravity, dtype=np.float64)
+        energy = 0.5 * mass * np.sum(v * v, axis=1) + 0.5 * inertia * np.sum(w * w, axis=1) - mass * (x @ g)
+        lost = state.dissipated.numpy().astype(np.float64).sum(axis=1)
+        ids = getattr(model, "particle_id", None)
+        ids = None if ids is None else (ids.numpy() if hasattr(ids, "numpy") else np.asarray(ids))
+        now = float(sim.time)
+        prev = self._slots
+        if prev is not None and len(prev["active"]) == len(active):
+            since = lost - prev["lost"]
+            came = active & ~prev["active"]
+            left = prev["active"] & ~active
+            span = max(now - prev["time"], 0.0)
+            speed = np.maximum(np.linalg.norm(v, axis=1), prev["speed"])
+            reach = 1.5 * speed * span + 2.0 * model.particle_radius.numpy().astype(np.float64)
+            swapped = active & prev["active"] & (np.linalg.norm(x - prev["x"], axis=1) > reach)
+            if ids is not None and prev["ids"] is not None:
+                swapped |= active & prev["active"] & (ids != prev["ids"])
+            self._slot_inserted += float(np.sum(energy[came] + since[came]) + np.sum(energy[swapped]))
+            self._slot_removed += float(np.sum(prev["energy"][left] - since[left]) + np.sum(prev["energy"][swapped]))
+        self._slots = {"active": active, "energy": energy, "lost": lost, "x": x, "speed": np.linalg.norm(v, axis=1),
+                       "time": now, "ids": ids}
+
     def sample(self) -> LedgerEntry:
         """The ledger now (one contact report and a few host copies)."""
         sim = self.sim
         model, state = sim.model, sim.state
+        self.track()
         kin_t, kin_r, potential = _mechanical(model, state)
         lost = state.dissipated.numpy().astype(np.float64).sum(axis=0)
         elastic = float(sim.contacts().elastic_energy.sum())
@@ -123,6 +177,8 @@ class EnergyLedger:
         if self.initial is None:
             self.initial = mechanical
         ext = self.external_terms()
+        ext["inserted"] += self._slot_inserted
+        ext["removed"] += self._slot_removed
         wall_work = getattr(state, "wall_work", None)
         if wall_work is not None:  # belts and moving walls, booked per particle by the wall kernels
             ext["work"] += float(np.sum(wall_work.numpy().astype(np.float64)))
@@ -142,14 +198,29 @@ class EnergyLedger:
 
     # -- checkpoint protocol -------------------------------------------------------------------
     def checkpoint_state(self) -> dict:
-        return {"initial": self.initial, "energy_in": self._energy_in,
-                "initial_parts": None if self._initial_parts is None else list(self._initial_parts)}
+        out = {"initial": self.initial, "energy_in": self._energy_in,
+               "initial_parts": None if self._initial_parts is None else list(self._initial_parts),
+               "slot_inserted": self._slot_inserted, "slot_removed": self._slot_removed}
+        if self._slots is not None:
+            out.update({f"slots_{k}": (np.asarray(val) if not isinstance(val, float) else val)
+                        for k, val in self._slots.items() if val is not None})
+        return out
 
     def restore_state(self, data: dict):
         self.initial = None if data["initial"] is None else float(data["initial"])
         self._energy_in = float(data["energy_in"])
         parts = data.get("initial_parts")
         self._initial_parts = None if parts is None else (float(parts[0]), float(parts[1]))
+        self._slot_inserted = float(data.get("slot_inserted", 0.0))
+        self._slot_removed = float(data.get("slot_removed", 0.0))
+        if "slots_active" in data:
+            self._slots = {"active": np.asarray(data["slots_active"]).astype(bool),
+                           "energy": np.asarray(data["slots_energy"], dtype=np.float64),
+                           "lost": np.asarray(data["slots_lost"], dtype=np.float64),
+                           "x": np.asarray(data["slots_x"], dtype=np.float64),
+                           "speed": np.asarray(data["slots_speed"], dtype=np.float64),
+                           "time": float(data["slots_time"]),
+                           "ids": np.asarray(data["slots_ids"]) if "slots_ids" in data else None}
 
 
 def _mechanical(model, state) -> tuple[float, float, float]:

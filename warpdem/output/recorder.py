@@ -179,6 +179,8 @@ class Recorder:
                         sim.step(stop - sim.step_count)
                         for sensor in self.sensors:
                             sensor.update(sim)
+                        if self.ledger is not None:
+                            self.ledger.track()
                 if sim.step_count % self.steps_per_frame == 0 or sim.step_count == end_step:
                     self._write_frame()
                 if (self.checkpoint_steps is not None
