@@ -327,3 +327,37 @@ def test_open_mesh_is_accepted_and_bad_meshes_are_rejected(tmp_path):
         scene.add_mesh(nan_file, mat)
     with pytest.raises(ValueError, match="already exists"):
         scene.add_mesh(([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]), mat, name="mesh0")
+
+
+def test_corner_of_one_mesh_gives_one_contact_per_face_and_large_meshes_work(device):
+    """A sphere pressed into a 90-degree corner of a single mesh feels both walls as analytic planes
+    would; a floor of 51,200 triangles carries 5 mm spheres like a plane (BVH query, the particle
+    grid does not see the mesh)."""
+    mat = rock()
+    # floor z = 0 and wall x = 0 of one mesh, each split into many triangles
+    floor_v, floor_f = tessellated_square(6, half=0.1)
+    wall_v = floor_v[:, [2, 0, 1]] + np.array([0.0, 0.0, 0.1])  # the plane x = 0, z in [0, 0.2]
+    vertices = np.concatenate([floor_v, wall_v])
+    faces = np.concatenate([floor_f, floor_f + len(floor_v)])
+    overlaps = (3.0e-5, 5.0e-5)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_mesh((vertices, faces), mat)
+    scene.add_sphere((RADIUS - overlaps[0], 0.013, RADIUS - overlaps[1]), RADIUS, mat)
+    sim = wd.Simulation(scene, device=device)
+    force = sim.state.forces.numpy()[0].astype(np.float64)
+    expected = [hertz_wall_force(mat, overlaps[0]), 0.0, hertz_wall_force(mat, overlaps[1])]
+    np.testing.assert_allclose(force, expected, rtol=1e-3, atol=1e-6 * max(expected))
+    assert len(mesh_contacts(sim)[0]) == 2
+
+    small = 0.005
+    vertices, faces = tessellated_square(160, half=0.8)
+    assert len(faces) == 51200
+    scene = wd.Scene()
+    scene.add_mesh((vertices, faces), mat)
+    overlap = resting_overlap(mat, small)
+    xy = np.array([(-0.51, 0.3), (0.0, 0.0), (0.2537, -0.7)])
+    scene.add_spheres(np.column_stack([xy, np.full(3, small - overlap)]), small, mat)
+    sim = wd.Simulation(scene, device=device)
+    np.testing.assert_allclose(sim.state.forces.numpy()[:, 2], hertz_wall_force(mat, overlap, small), rtol=1e-3)
+    sim.run(0.01)
+    assert np.abs(sim.velocities()).max() < 1e-3
