@@ -89,3 +89,57 @@ def boolean(field: str, value) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{field} must be True or False, got {value!r}")
     return bool(value)
+
+
+MAX_COORDINATE = 1.0e5
+"""|x| [m] of any position: float32 hash-grid cells and the compensated positions stay exact
+well inside 100 km (parked factory slots sit at 1e4 m)."""
+RADIUS_RANGE = (1.0e-6, 100.0)
+"""Sphere radius [m]: below 1 um a sphere's inertia (0.4 m r^2) underflows float32."""
+MAX_DENSITY = 1.0e6
+"""rho [kg/m^3] (osmium is 2.26e4)."""
+MAX_MODULUS = 1.0e13
+"""E, G [Pa] (diamond is 1.2e12)."""
+
+
+def at_most(field: str, number: float, high: float, unit: str = "") -> float:
+    if number > high:
+        raise ValueError(f"{field} must be <= {high:g}{_unit(unit)}, got {number!r}")
+    return number
+
+
+def float_array(field: str, value) -> np.ndarray:
+    """``value`` as a float64 array; ValueError naming ``field`` if it is not numbers."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be real numbers, got {value!r}") from None
+
+
+def radii(field: str, value, count: int) -> np.ndarray:
+    """(count,) sphere radii [m] within RADIUS_RANGE, from one value or one per sphere."""
+    array = float_array(field, value)
+    if array.ndim > 1 or (array.ndim == 1 and array.shape[0] not in (1, count)):
+        raise ValueError(f"{field} must have one value or {count}, got shape {array.shape}")
+    array = np.broadcast_to(array, (count,)).copy()
+    low, high = RADIUS_RANGE
+    bad = ~(np.isfinite(array) & (array > 0.0))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"{field}[{k}] must be > 0 [m], got {float(array[k])!r}")
+    out = np.flatnonzero((array < low) | (array > high))
+    if len(out):
+        k = int(out[0])
+        side = f"<= {high:g}" if array[k] > high else f">= {low:g}"
+        raise ValueError(f"{field}[{k}] must be {side} [m] (allowed [{low:g}, {high:g}]), got {float(array[k])!r}")
+    return array
+
+
+def within_reach(field: str, array: np.ndarray) -> np.ndarray:
+    """Positions [m] within MAX_COORDINATE of the origin on every axis."""
+    far = np.abs(array) > MAX_COORDINATE
+    if far.any():
+        k = int(np.argwhere(far)[0, 0])
+        raise ValueError(f"{field}[{k}] must be within {MAX_COORDINATE:g} m of the origin on every axis, "
+                         f"got {array[k].tolist()}")
+    return array

@@ -35,17 +35,20 @@ class Material:
     name: str = field(default="material")
 
     def __post_init__(self):
-        self.density = check.positive("Material.density", self.density, "kg/m^3")
+        self.density = check.at_most("Material.density", check.positive("Material.density", self.density, "kg/m^3"),
+                                     check.MAX_DENSITY, "kg/m^3")
         self.poisson_ratio = check.in_range(
             "Material.poisson_ratio", self.poisson_ratio, -1.0, 0.5, low_open=True, high_open=True
         )
         if (self.youngs_modulus is None) == (self.shear_modulus is None):
             raise ValueError("Material needs exactly one of youngs_modulus or shear_modulus [Pa]")
         if self.youngs_modulus is not None:
-            self.youngs_modulus = check.positive("Material.youngs_modulus", self.youngs_modulus, "Pa")
+            self.youngs_modulus = check.at_most("Material.youngs_modulus", check.positive(
+                "Material.youngs_modulus", self.youngs_modulus, "Pa"), check.MAX_MODULUS, "Pa")
             self.shear_modulus = self.youngs_modulus / (2.0 * (1.0 + self.poisson_ratio))
         else:
-            self.shear_modulus = check.positive("Material.shear_modulus", self.shear_modulus, "Pa")
+            self.shear_modulus = check.at_most("Material.shear_modulus", check.positive(
+                "Material.shear_modulus", self.shear_modulus, "Pa"), check.MAX_MODULUS, "Pa")
             self.youngs_modulus = 2.0 * self.shear_modulus * (1.0 + self.poisson_ratio)
         self.restitution = check_restitution("Material.restitution", self.restitution)
         self.static_friction = check.non_negative("Material.static_friction", self.static_friction)

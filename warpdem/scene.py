@@ -82,16 +82,12 @@ class Scene:
 
     def add_spheres(self, centers, radii, material: Material, *, velocities=None, angular_velocities=None) -> np.ndarray:
         """Add spheres: centres (n, 3) [m], radii (n,) or one value [m]. Returns their indices."""
-        centers_a = np.asarray(centers, dtype=np.float64)
+        centers_a = check.float_array("add_spheres.centers", centers)
         if centers_a.ndim != 2 or centers_a.shape[1] != 3:
             raise ValueError(f"add_spheres.centers must have shape (n, 3), got {centers_a.shape}")
         n = centers_a.shape[0]
-        centers_a = check.vectors3("add_spheres.centers", centers_a, n)
-        radii_a = np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)).copy()
-        bad = ~(np.isfinite(radii_a) & (radii_a > 0.0))
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise ValueError(f"add_spheres.radii[{k}] must be > 0 [m], got {float(radii_a[k])!r}")
+        centers_a = check.within_reach("add_spheres.centers", check.vectors3("add_spheres.centers", centers_a, n))
+        radii_a = check.radii("add_spheres.radii", radii, n)
         zeros = np.zeros((n, 3))
         vel = zeros if velocities is None else check.vectors3("add_spheres.velocities", velocities, n)
         ang = zeros if angular_velocities is None else check.vectors3(
@@ -399,7 +395,10 @@ class Scene:
         if self.particle_count == 0 and not self._factories:
             raise ValueError("Scene has no particles: add some with add_sphere or add_spheres, or a factory")
         model_law = resolve_contact_model(contact_model)
-        device = wp.get_device(device)
+        try:
+            device = wp.get_device(device)
+        except (ValueError, RuntimeError, TypeError) as err:
+            raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or None, got {device!r} ({err})") from None
         placed = self.particle_count
         # factory slots: inactive and parked until filled; their radii span the factory's size
         # range (the first slot the largest) so time-step and grid estimates see the sizes to come
