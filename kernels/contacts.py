@@ -105,6 +105,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         rolling_torque = wp.vec3(0.0)
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
+        plane_total = int(0)
+        if wp.static(planes):
+            plane_total = plane_point.shape[0]
+        share_i = float(neighbor_count[i] + plane_total)
         old_count = contact_count_in[i]
         count = int(0)
 
@@ -150,9 +154,11 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                 t_roll = wp.vec3(0.0)
                 if wp.static(rolling):
                     w_rel = wi_est - w_j_est
+                    # each body shares its cap among all the contacts it may have
+                    share_j = float(neighbor_count[j] + plane_total)
                     t_roll = rolling_resistance_torque(
                         w_rel, n, normal.force, props.rolling_friction, 2.0 * r_eff,
-                        inv_ii + inv_inertia[j], dt,
+                        inv_ii * share_i + inv_inertia[j] * share_j, dt,
                     )
                     torque = torque + t_roll
                 if wp.static(report):
@@ -207,7 +213,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                     t_roll = wp.vec3(0.0)
                     if wp.static(rolling):
                         t_roll = rolling_resistance_torque(
-                            wi_est, n, normal.force, props.rolling_friction, ri, inv_ii, dt
+                            wi_est, n, normal.force, props.rolling_friction, ri, inv_ii * share_i, dt
                         )
                         torque = torque + t_roll
                     if wp.static(report):

@@ -36,6 +36,8 @@ _wp.config.quiet = True
 from .conveyor import Conveyor, Skirts
 from .factory import TONNE_PER_HOUR, Discrete, Factory, Fixed, Normal, Region, SizeDistribution, Uniform
 from .geometry import Surface, load_mesh
+from . import shapes
+from .clumps import ClumpTemplate
 from .contact_models import CONTACT_MODELS, ContactModel, HertzMindlin, LinearSpringDashpot, register_contact_model
 from .errors import CapacityError, SimulationUnstableError
 from .materials import Interaction, Material
@@ -47,7 +49,7 @@ from .timestep import hertz_contact_time, hertz_peak_force, hertz_peak_overlap, 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CONTACT_MODELS", "CapacityError", "ContactModel", "ContactReport", "EnergyReport", "HertzMindlin",
+    "CONTACT_MODELS", "ClumpTemplate", "shapes", "CapacityError", "ContactModel", "ContactReport", "EnergyReport", "HertzMindlin",
     "Interaction", "LinearSpringDashpot", "Material", "Scene", "Simulation", "SimulationUnstableError",
     "hertz_contact_time", "hertz_peak_force", "hertz_peak_overlap", "rayleigh_time_step",
     "register_contact_model",

@@ -70,6 +70,8 @@ class Model:
     """Triangle-mesh walls (:class:`warpdem.geometry.MeshWalls`), or None."""
     removal: "Removal | None" = None
     """Domain box and sinks (:class:`warpdem.factory.Removal`), or None."""
+    bodies: "ClumpBodies | None" = None
+    """Rigid multi-sphere clumps (:class:`warpdem.clumps.ClumpBodies`), or None."""
 
     @property
     def min_radius(self) -> float:
@@ -105,6 +107,8 @@ class State:
     separations; code that writes ``positions`` directly should zero it there."""
     time: wp.array | None = None
     """Simulation time [s] on the device, float64 (1,): moving walls read it (no host sync)."""
+    bodies: "ClumpState | None" = None
+    """State of the clumps (:class:`warpdem.clumps.ClumpState`), or None without clumps."""
 
 
 @dataclass

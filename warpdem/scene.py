@@ -33,6 +33,7 @@ class Scene:
         self._materials: list[Material] = []
         self._planes: list[tuple[np.ndarray, np.ndarray, int]] = []
         self._interactions: dict[tuple[int, int], Interaction] = {}
+        self._clumps: list[dict] = []
         self._meshes: list[MeshWallSpec] = []
         self._factories: list = []
         self._sinks: list = []
@@ -339,13 +340,13 @@ class Scene:
 
     def _clump_members(self, mass: np.ndarray, inv_mass: np.ndarray, inv_inertia: np.ndarray):
         """Give each clump sphere its clump's mass (for m* in the contact laws), inverse mass 0 (the
-        sphere integrator leaves it alone) and the clump's largest inverse principal inertia
-        (which bounds the rolling-torque cap)."""
+        sphere integrator leaves it alone) and the clump's largest inverse principal inertia times
+        its sphere count (the rolling-torque cap is shared among the clump's spheres)."""
         for c in self._clumps:
             rows = slice(c["first"], c["first"] + c["count"])
             mass[rows] = c["mass"]
             inv_mass[rows] = 0.0
-            inv_inertia[rows] = 1.0 / float(np.min(c["inertia"]))
+            inv_inertia[rows] = c["count"] / float(np.min(c["inertia"]))  # the clump's cap, shared by its spheres
 
     def _finalize_clumps(self, device, sphere_count: int):
         """(ClumpBodies, ClumpState) on ``device``, or (None, None) without clumps."""
@@ -380,7 +381,9 @@ class Scene:
             host={"mass": mass, "inertia": np.array([c["inertia"] for c in cs]), "sphere_body": sphere_body},
         )
         state = ClumpState(
-            positions=arr([c["position"] for c in cs], wp.vec3), velocities=arr([c["velocity"] for c in cs], wp.vec3),
+            positions=arr([c["position"] for c in cs], wp.vec3),
+            position_residuals=arr([c["position"] - c["position"].astype(np.float32) for c in cs], wp.vec3),
+            velocities=arr([c["velocity"] for c in cs], wp.vec3),
             angular_momenta=arr([c["inertia"] * (rotation_matrix(c["orientation"]).T @ c["angular_velocity"])
                                  for c in cs], wp.vec3),
             angular_velocities=arr([c["angular_velocity"] for c in cs], wp.vec3),
@@ -414,6 +417,8 @@ class Scene:
         density = np.array([m.density for m in self._materials])[material]
         mass = 4.0 / 3.0 * math.pi * radius**3 * density
         inertia = 0.4 * mass * radius**2
+        inv_mass, inv_inertia = 1.0 / mass, 1.0 / inertia
+        self._clump_members(mass, inv_mass, inv_inertia)
 
         count = len(self._materials)
         table = [[None] * count for _ in range(count)]
@@ -453,8 +458,8 @@ class Scene:
             particle_count=n,
             particle_radius=f32(radius),
             particle_mass=f32(mass),
-            particle_inv_mass=f32(1.0 / mass),
-            particle_inv_inertia=f32(1.0 / inertia),
+            particle_inv_mass=f32(inv_mass),
+            particle_inv_inertia=f32(inv_inertia),
             particle_material=wp.array(material, dtype=wp.int32, device=device),
             particle_active=wp.array((np.arange(n) < placed).astype(np.int32), dtype=wp.int32, device=device),
             pair_properties=pair_properties,
@@ -487,6 +492,7 @@ class Scene:
             dissipated=wp.zeros(n, dtype=wp.vec3d, device=device),
             time=wp.zeros(1, dtype=wp.float64, device=device),
         )
+        model.bodies, state.bodies = self._finalize_clumps(device, n)
         # float32 round-off of the given centres and plane points, so contacts see the exact geometry
         exact_planes = np.array([p for p, _, _ in planes], dtype=np.float64).reshape(-1, 3)
         model.plane_point_residuals = wp.array((exact_planes - exact_planes.astype(np.float32)).astype(np.float32),

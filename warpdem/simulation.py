@@ -145,6 +145,7 @@ class Simulation:
         # initial forces, so the first half kick sees the contacts the scene starts with
         self.solver.update_neighbors(self.state)
         self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
+        self.solver.gather_clump_loads(self.state)
         self.last_good = LastGoodState()
         """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`)."""
         if np.any(self.solver.read_alarms()[2:] != 0):
@@ -342,26 +343,79 @@ class Simulation:
         """q (x, y, z, w), (n, 4)."""
         return self.state.orientations.numpy().astype(np.float64)
 
+    def clump_positions(self) -> np.ndarray:
+        """Centres of mass of the clumps [m], (clumps, 3); empty without clumps."""
+        return self._clump_view("positions", 3) + self._clump_view("position_residuals", 3)
+
+    def clump_velocities(self) -> np.ndarray:
+        """Velocities of the clumps' centres of mass [m/s], (clumps, 3)."""
+        return self._clump_view("velocities", 3)
+
+    def clump_angular_velocities(self) -> np.ndarray:
+        """Angular velocities of the clumps [rad/s], world frame, (clumps, 3)."""
+        return self._clump_view("angular_velocities", 3)
+
+    def clump_orientations(self) -> np.ndarray:
+        """Orientations (x, y, z, w) of the clumps' principal axes, (clumps, 4)."""
+        return self._clump_view("orientations", 4)
+
+    def _clump_view(self, name: str, width: int) -> np.ndarray:
+        if self.state.bodies is None:
+            return np.zeros((0, width))
+        return getattr(self.state.bodies, name).numpy().astype(np.float64)
+
     def contacts(self) -> ContactReport:
         """The current contacts, each once, with overlap and forces on the first body."""
         return self.solver.report_contacts(self.state, self.contacts_history)
 
     def energy(self) -> EnergyReport:
         """Kinetic, potential, elastic and dissipated energy [J] (float64 sums on the host)."""
-        host = self.model.host
-        v = self.velocities()
-        w = self.angular_velocities()
-        x = self.positions()
         active = self.model.particle_active.numpy() != 0
-        mass, inertia = host["mass"][active], host["inertia"][active]
-        g = np.asarray(self.model.gravity)
+        kinetic_t, kinetic_r, potential = mechanical_energy(self.model, self.state)
         lost = self.state.dissipated.numpy()[active].sum(axis=0)
         return EnergyReport(
-            kinetic_translational=float(0.5 * np.sum(mass * np.sum(v[active] ** 2, axis=1))),
-            kinetic_rotational=float(0.5 * np.sum(inertia * np.sum(w[active] ** 2, axis=1))),
-            potential=float(-np.sum(mass * (x[active] @ g))),
+            kinetic_translational=kinetic_t,
+            kinetic_rotational=kinetic_r,
+            potential=potential,
             elastic=float(self.contacts().elastic_energy.sum()),
             dissipated_normal=float(lost[0]),
             dissipated_sliding=float(lost[1]),
             dissipated_rolling=float(lost[2]),
         )
+
+
+def mechanical_energy(model, state) -> tuple[float, float, float]:
+    """(translational kinetic, rotational kinetic, gravitational potential) [J] of the active
+    particles: free spheres, plus clumps counted once each at their centre of mass."""
+    host = model.host
+    active = model.particle_active.numpy() != 0
+    g = np.asarray(model.gravity, dtype=np.float64)
+    free = active if model.bodies is None else active & (model.bodies.host["sphere_body"] < 0)
+    x = state.positions.numpy().astype(np.float64)[free]
+    if state.position_residuals is not None:
+        x += state.position_residuals.numpy()[free]
+    v = state.velocities.numpy().astype(np.float64)[free]
+    w = state.angular_velocities.numpy().astype(np.float64)[free]
+    mass, inertia = host["mass"][free], host["inertia"][free]
+    kinetic_t = 0.5 * np.sum(mass * np.sum(v * v, axis=1))
+    kinetic_r = 0.5 * np.sum(inertia * np.sum(w * w, axis=1))
+    potential = -np.sum(mass * (x @ g))
+    if model.bodies is not None:
+        b, bs = model.bodies, state.bodies
+        m = b.host["mass"]
+        xb = bs.positions.numpy().astype(np.float64) + bs.position_residuals.numpy()
+        vb = bs.velocities.numpy().astype(np.float64)
+        wb = bs.angular_velocities.numpy().astype(np.float64)
+        q = bs.orientations.numpy().astype(np.float64)
+        w_body = _rotate_inverse(q, wb)
+        kinetic_t += 0.5 * np.sum(m * np.sum(vb * vb, axis=1))
+        kinetic_r += 0.5 * np.sum(b.host["inertia"] * w_body * w_body)
+        potential += -np.sum(m * (xb @ g))
+    return float(kinetic_t), float(kinetic_r), float(potential)
+
+
+def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q)^T v for quaternions (x, y, z, w), row-wise."""
+    u, s = -q[:, :3], q[:, 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + s * t + np.cross(u, t)

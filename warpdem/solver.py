@@ -9,6 +9,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
+from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import make_contact_kernel
 from .kernels.insertion import remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
@@ -98,6 +99,9 @@ class Solver:
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
         self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        clumps = model.bodies.count if model.bodies is not None else 0
+        self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
+        self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         if f.meshes:
@@ -113,11 +117,13 @@ class Solver:
     def step(self, state: State, contacts: ContactHistory, dt: float):
         """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation."""
         self.integrate_kick_drift(state, dt)
+        self.integrate_clumps_kick_drift(state, dt)
         self.advance_clock(state, dt)
         self.remove_particles(state)
         self.search.update(state, self.alarms)
         self.eval_contact_forces(state, contacts, dt)
         self.integrate_kick(state, dt)
+        self.integrate_clumps_kick(state, dt)
 
     def integrate_kick_drift(self, state: State, dt: float):
         m = self.model
@@ -125,6 +131,53 @@ class Solver:
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates])
+
+    def integrate_clumps_kick_drift(self, state: State, dt: float):
+        """Clumps: half kick, drift (principal-axis rotation splitting), then place their spheres."""
+        bodies = self.model.bodies
+        if bodies is None:
+            return
+        b = state.bodies
+        wp.launch(integrate_bodies_kick_drift, dim=bodies.count, device=self.model.device, inputs=[
+            b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.orientations, b.forces, b.torques,
+            bodies.inv_mass, bodies.inertia, bodies.active, self._gravity, dt,
+            self._clump_velocity_estimates, self._clump_angular_velocity_estimates])
+        self.place_clump_spheres(state, with_estimates=True)
+
+    def place_clump_spheres(self, state: State, *, with_estimates: bool):
+        """Sphere positions and velocities from their clumps (and the dashpots' velocity estimates)."""
+        bodies = self.model.bodies
+        if bodies is None:
+            return
+        b = state.bodies
+        wp.launch(scatter_bodies_to_spheres, dim=self.model.particle_count, device=self.model.device, inputs=[
+            bodies.sphere_body, bodies.sphere_offset, b.positions, b.position_residuals, b.velocities,
+            b.angular_velocities, b.orientations, self._clump_velocity_estimates,
+            self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
+            state.velocities, state.angular_velocities, state.orientations,
+            self.velocity_estimates, self.angular_velocity_estimates])
+
+    def gather_clump_loads(self, state: State):
+        """Forces and torques of each clump's spheres summed at its centre of mass."""
+        bodies = self.model.bodies
+        if bodies is None:
+            return
+        b = state.bodies
+        wp.launch(gather_sphere_loads, dim=bodies.count, device=self.model.device, inputs=[
+            bodies.first_sphere, bodies.sphere_count, b.positions, state.positions, state.forces, state.torques,
+            b.forces, b.torques])
+
+    def integrate_clumps_kick(self, state: State, dt: float):
+        """Clumps: gather the new loads, second half kick, then update their spheres' velocities."""
+        bodies = self.model.bodies
+        if bodies is None:
+            return
+        self.gather_clump_loads(state)
+        b = state.bodies
+        wp.launch(integrate_bodies_kick, dim=bodies.count, device=self.model.device, inputs=[
+            b.positions, b.velocities, b.angular_momenta, b.angular_velocities, b.orientations, b.forces, b.torques,
+            bodies.inv_mass, bodies.inertia, bodies.active, self._gravity, dt, self.speed_limit, self.alarms])
+        self.place_clump_spheres(state, with_estimates=False)
 
     def advance_clock(self, state: State, dt: float):
         """Device time += dt, so that moving walls sit where they are at the drifted positions' time."""
