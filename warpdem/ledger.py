@@ -96,6 +96,10 @@ class EnergyLedger:
         self.initial: float | None = None
         self._initial_parts: tuple[float, float] | None = None
         self._energy_in = 0.0
+        # work of belts and moving walls, integrated from contact reports while the wall kernel
+        # books no State.wall_work (see wall_power)
+        self._wall_work = 0.0
+        self._wall_last: tuple[float, float] | None = None
         # slot bookkeeping for factories and sinks that book no energy_terms() of their own
         self._slots: dict | None = None
         self._slot_inserted = 0.0
@@ -122,6 +126,20 @@ class EnergyLedger:
         return (runner is not None and not hasattr(runner, "energy_terms")) or (
             removal is not None and not hasattr(removal, "energy_terms"))
 
+    def _estimates_wall_work(self) -> bool:
+        walls = getattr(self.sim.model, "meshes", None)
+        return (walls is not None and (getattr(walls, "belts", False) or getattr(walls, "moving", False))
+                and getattr(self.sim.state, "wall_work", None) is None)
+
+    def _track_wall_work(self, report=None):
+        if not self._estimates_wall_work():
+            return
+        now = float(self.sim.time)
+        power = wall_power(self.sim, report)
+        if self._wall_last is not None and now > self._wall_last[0]:
+            self._wall_work += 0.5 * (power + self._wall_last[1]) * (now - self._wall_last[0])
+        self._wall_last = (now, power)
+
     def track(self) -> None:
         """Book particles that appeared in or left their slots since the last call (cheap: host
         copies, no contact report). The Recorder calls it at every sensor sample.
@@ -133,6 +151,7 @@ class EnergyLedger:
         1.5 x its speed x the interval + 2 radii, or its ``model.particle_id`` changed) counts as
         both. Free spheres only (clumps that factories insert need their own terms).
         """
+        self._track_wall_work()
         if not self._tracks_slots():
             return
         sim = self.sim
@@ -182,6 +201,8 @@ class EnergyLedger:
         wall_work = getattr(state, "wall_work", None)
         if wall_work is not None:  # belts and moving walls, booked per particle by the wall kernels
             ext["work"] += float(np.sum(wall_work.numpy().astype(np.float64)))
+        else:
+            ext["work"] += self._wall_work
         dissipated = float(lost.sum())
         residual = mechanical + dissipated - (self.initial + ext["work"] + ext["inserted"] - ext["removed"])
         if self._initial_parts is None:
@@ -200,7 +221,8 @@ class EnergyLedger:
     def checkpoint_state(self) -> dict:
         out = {"initial": self.initial, "energy_in": self._energy_in,
                "initial_parts": None if self._initial_parts is None else list(self._initial_parts),
-               "slot_inserted": self._slot_inserted, "slot_removed": self._slot_removed}
+               "slot_inserted": self._slot_inserted, "slot_removed": self._slot_removed,
+               "wall_work": self._wall_work, "wall_last": None if self._wall_last is None else list(self._wall_last)}
         if self._slots is not None:
             out.update({f"slots_{k}": (np.asarray(val) if not isinstance(val, float) else val)
                         for k, val in self._slots.items() if val is not None})
@@ -213,6 +235,9 @@ class EnergyLedger:
         self._initial_parts = None if parts is None else (float(parts[0]), float(parts[1]))
         self._slot_inserted = float(data.get("slot_inserted", 0.0))
         self._slot_removed = float(data.get("slot_removed", 0.0))
+        self._wall_work = float(data.get("wall_work", 0.0))
+        last = data.get("wall_last")
+        self._wall_last = None if last is None else (float(last[0]), float(last[1]))
         if "slots_active" in data:
             self._slots = {"active": np.asarray(data["slots_active"]).astype(bool),
                            "energy": np.asarray(data["slots_energy"], dtype=np.float64),
@@ -251,3 +276,46 @@ def _inertia(model) -> np.ndarray:
     inv = model.particle_inv_inertia.numpy().astype(np.float64)
     safe = np.where(inv > 0.0, inv, 1.0)
     return np.where(inv > 0.0, 1.0 / safe, 0.0)
+
+
+def wall_power(sim, report=None) -> float:
+    """Power [W] that belts and moving walls put into the particles now: the sum over mesh contacts
+    of the contact force on the particle dotted with the wall's surface velocity at the contact
+    point (x + n (r - overlap), n towards the wall), as the mesh contact kernel defines it."""
+    walls = getattr(sim.model, "meshes", None)
+    if walls is None:
+        return 0.0
+    report = sim.contacts() if report is None else report
+    mask = np.asarray(report.kind) == "mesh"
+    if not mask.any():
+        return 0.0
+    i = np.asarray(report.first)[mask]
+    w = np.asarray(report.second)[mask]
+    fn = np.asarray(report.normal_force)[mask]
+    force = fn + np.asarray(report.tangential_force)[mask]
+    n = -fn / np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
+    x = sim.state.positions.numpy().astype(np.float64)[i]
+    r = sim.model.particle_radius.numpy().astype(np.float64)[i]
+    contact = x + n * (r - np.asarray(report.overlap)[mask])[:, None]
+    velocity = np.zeros_like(contact)
+    t = float(sim.time)
+    if getattr(walls, "moving", False):
+        lin = walls.linear_velocity.numpy().astype(np.float64)[w]
+        spin = walls.angular_velocity.numpy().astype(np.float64)[w]
+        origin = walls.origin.numpy().astype(np.float64)[w]
+        velocity += lin + np.cross(spin, contact - (origin + lin * t))
+    if getattr(walls, "belts", False):
+        speed = walls.belt_speed.numpy().astype(np.float64)[w]
+        direction = walls.belt_direction.numpy().astype(np.float64)[w]
+        center = walls.belt_pulley_center.numpy().astype(np.float64)[w]
+        axis = walls.belt_pulley_axis.numpy().astype(np.float64)[w]
+        radius = walls.belt_pulley_radius.numpy().astype(np.float64)[w]
+        belt = direction * speed[:, None]
+        rel = contact - center
+        on_pulley = (radius > 0.0) & (np.sum(rel * direction, axis=1) > 0.0) & (speed != 0.0)
+        rel = rel - axis * np.sum(rel * axis, axis=1)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pulley = np.cross(axis * (speed / np.where(radius > 0.0, radius, 1.0))[:, None], rel)
+        belt = np.where(on_pulley[:, None], pulley, belt)
+        velocity += belt
+    return float(np.sum(force * velocity))
