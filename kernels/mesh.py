@@ -320,14 +320,19 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         for w in range(mesh_ids.shape[0]):
             rot = wp.quat_identity()
             shift = origin[w]
+            rot_prev = rot
+            shift_prev = shift
             if wp.static(moving):
+                # the wall where it is now, and where it was one step ago (for the swept test)
                 omega = angular_velocity[w]
                 speed = wp.length(omega)
                 if speed > 0.0:
                     rot = wp.quat_from_axis_angle(omega / speed, speed * t)
+                    rot_prev = wp.quat_from_axis_angle(omega / speed, speed * (t - dt))
                 shift = shift + linear_velocity[w] * t
+                shift_prev = origin[w] + linear_velocity[w] * (t - dt)
             xb = wp.quat_rotate_inv(rot, xi - shift)
-            xb_prev = wp.quat_rotate_inv(rot, x_prev - shift)
+            xb_prev = wp.quat_rotate_inv(rot_prev, x_prev - shift_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
             wl = lower[w]
@@ -348,7 +353,9 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 genuine = bool(True)
                 tolerance = ON_TRIANGLE_TOLERANCE * ri
                 tie = GAP_TIE * ri
-                query2 = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
+                # only triangles whose box holds the contact point can contain it
+                reach = wp.vec3(tolerance)
+                query2 = wp.mesh_query_aabb(mesh_ids[w], cand.point - reach, cand.point + reach)
                 f2 = int(0)
                 while wp.mesh_query_next(query2, f2):
                     if f2 != f and genuine:

@@ -251,6 +251,24 @@ def test_deep_impact_and_one_step_crossing_still_bounce_back(device):
     assert float(sim.state.positions.numpy()[0, 0]) < 0.0
 
 
+def test_fast_moving_thin_plate_hits_a_resting_sphere(device):
+    """A zero-thickness plate at 20 m/s strikes a sphere at rest: in the plate's frame an impact at
+    20 m/s with restitution e, so the sphere leaves at (1 + e) 20 m/s, ahead of the plate."""
+    mat = rock(shear_modulus=1.0e9, restitution=0.5, friction=0.0)
+    plate = np.array([[0.0, -0.1, -0.1], [0.0, 0.1, -0.1], [0.0, 0.1, 0.1], [0.0, -0.1, 0.1]]) - [0.03, 0.0, 0.0]
+    speed = 20.0
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_mesh((plate, [(0, 1, 2), (0, 2, 3)]), mat, linear_velocity=(speed, 0.0, 0.0))
+    scene.add_sphere((0.0, 0.004, 0.0), RADIUS, mat)
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=speed)
+    lead = []
+    for _ in range(60):
+        sim.step(5)
+        lead.append(sim.positions()[0, 0] - (-0.03 + speed * sim.time))
+    assert min(lead) > 0.0, "the sphere stays ahead of the plate"
+    assert sim.velocities()[0, 0] == pytest.approx(1.5 * speed, rel=0.03)
+
+
 def test_moving_walls_translation_and_rotation(device):
     """A floor rising at u lifts a resting sphere at u; a wall rotating about z sits at angle omega t."""
     mat = rock()
