@@ -61,3 +61,20 @@ def make_neighbor_kernel(exclude_same_body: bool):
         neighbor_count[i] = count
 
     return build_neighbor_lists
+
+
+@wp.kernel(enable_backward=False)
+def flag_moved_particles(
+    positions: wp.array(dtype=wp.vec3),
+    reference_positions: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    max_displacement_squared: float,
+    rebuild: wp.array(dtype=wp.int32),
+):
+    """Set ``rebuild[0]`` when some particle moved more than half the skin since the last build."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    d = positions[i] - reference_positions[i]
+    if wp.dot(d, d) > max_displacement_squared:
+        rebuild[0] = 1

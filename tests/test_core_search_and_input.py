@@ -53,6 +53,32 @@ def test_neighbor_search_matches_brute_force(device, cell_in_r_min):
     assert found == expected
 
 
+def test_neighbor_skin_rows_keep_every_contact(device):
+    """With a skin, rows are rebuilt rarely, yet every touching pair is in them at every step."""
+    rng = np.random.default_rng(4)
+    mat = rock(restitution=0.5, static_friction=0.5)
+    scene = wd.Scene()
+    scene.add_box((0.0, 0.0, 0.0), (0.06, 0.06, 0.5), mat)
+    k = np.arange(120)
+    centers = np.stack([k % 5, (k // 5) % 5, k // 25], axis=1) * 0.0105 + 0.008
+    radii = rng.uniform(0.004, 0.005, len(k))
+    scene.add_spheres(centers + rng.uniform(-5e-4, 5e-4, centers.shape), radii, mat)
+    sim = wd.Simulation(scene, rayleigh_fraction=0.2, device=device, neighbor_skin=0.4)
+    r = sim.model.host["radius"]
+    touching_seen = 0
+    for _ in range(200):
+        sim.step(25)
+        x = sim.positions()
+        rows, counts = sim.solver.search.neighbors.numpy(), sim.solver.search.neighbor_count.numpy()
+        listed = {(i, int(rows[i, c])) for i in range(len(r)) for c in range(counts[i])}
+        touching = brute_force_pairs(x, r)
+        touching_seen += len(touching)
+        assert touching <= listed
+    assert touching_seen > 5_000
+    if device == "cpu":  # rebuilds outside CUDA graphs are counted on the host
+        assert sim.solver.search.rebuild_count < sim.step_count / 5
+
+
 def test_neighbor_overflow_is_reported_with_the_size_needed():
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     centers = np.random.default_rng(0).uniform(0.0, 0.01, (40, 3))  # a clump of heavy overlaps

@@ -69,6 +69,9 @@ class Simulation:
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
         max_contacts_per_particle: size of each particle's neighbour and contact rows; default
             from the size ratio (16 for equal spheres).
+        neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
+            neighbour rows every step; a skin rebuilds them only when a particle has moved half
+            of it (faster on GPUs; rows then hold max_contacts_per_particle + max(8, half) entries).
         expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
@@ -83,7 +86,8 @@ class Simulation:
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
-                 max_contacts_per_particle: int | None = None, expected_impact_speed: float | None = None,
+                 max_contacts_per_particle: int | None = None, neighbor_skin: float = 0.0,
+                 expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
         if not isinstance(scene, Scene):
@@ -131,7 +135,9 @@ class Simulation:
 
         self.contacts_history = ContactHistory.allocate(m.particle_count, capacity, m.plane_count, m.device,
                                                         mesh_slots=MESH_SLOTS if m.features.meshes else 0)
-        self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity,
+        skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
+        self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
+                             neighbor_capacity=capacity if skin == 0.0 else capacity + max(8, capacity // 2),
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
@@ -229,6 +235,7 @@ class Simulation:
         remaining = count
         while True:
             self.factories.insert_due(self.time)
+            self.solver.search.invalidate()  # new particles are in no neighbour row yet
             if remaining == 0:
                 break
             wait = self.factories.next_time() - self.time

@@ -14,7 +14,7 @@ from .kernels.contacts import make_contact_kernel
 from .kernels.insertion import remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
 from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
-from .kernels.neighbors import make_neighbor_kernel
+from .kernels.neighbors import flag_moved_particles, make_neighbor_kernel
 from .model import ContactHistory, Model, State
 
 
@@ -43,7 +43,13 @@ class ContactReport:
 
 
 class NeighborSearch:
-    """Hash grid (cell = ``cell_size``) and per-particle neighbour rows."""
+    """Hash grid (cell = ``cell_size``) and per-particle neighbour rows.
+
+    Rows hold every pair closer than r_i + r_j + ``skin`` [m]. With skin = 0 they are rebuilt
+    every step. With a skin they are rebuilt only when some particle has moved more than half the
+    skin since the last build (checked on the device; the rebuild is a conditional node when the
+    step runs inside a CUDA graph), which keeps every contact in the rows in between.
+    """
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, skin: float = 0.0):
         self.model = model
@@ -59,8 +65,26 @@ class NeighborSearch:
         self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32,
                                                                                    device=model.device)
         self._kernel = make_neighbor_kernel(bodies is not None)
+        self.reference_positions = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=model.device)
+        self.rebuild_count = 0
+        """Host-side count of rebuilds outside graphs (for tests and benchmarks)."""
+
+    def invalidate(self):
+        """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
+        self.rebuild_flag.fill_(1)
 
     def update(self, state: State, alarms: wp.array):
+        if self.skin <= 0.0:
+            self.rebuild(state, alarms)
+            return
+        m = self.model
+        wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, self.reference_positions, m.particle_active, (0.5 * self.skin) ** 2,
+            self.rebuild_flag])
+        wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
+
+    def rebuild(self, state: State, alarms: wp.array):
         m = self.model
         self.grid.build(state.positions, self.cell_size)
         wp.launch(
@@ -70,6 +94,10 @@ class NeighborSearch:
                     m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms],
             device=m.device,
         )
+        if self.skin > 0.0:
+            wp.copy(self.reference_positions, state.positions)
+            self.rebuild_flag.zero_()
+        self.rebuild_count += 1
 
 
 class Solver:
@@ -81,12 +109,14 @@ class Solver:
     """
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
-                 speed_limit: float, track_energy: bool = True):
+                 speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
+                 neighbor_capacity: int | None = None):
         self.model = model
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
         self.track_energy = track_energy
-        self.search = NeighborSearch(model, cell_size=cell_size, capacity=capacity)
+        self.search = NeighborSearch(model, cell_size=cell_size, capacity=neighbor_capacity or capacity,
+                                     skin=neighbor_skin)
         self.alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=model.device)
         self.reset_alarms()
         f = model.features
