@@ -33,7 +33,7 @@ RADIUS = 0.005  # [m]
 SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per contact
 
 
-def build(count: int, device: str) -> wd.Simulation:
+def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
     """A block of ``count`` spheres on a jittered lattice above the floor of a box."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=0.05)
@@ -49,7 +49,8 @@ def build(count: int, device: str) -> wd.Simulation:
     scene.add_spheres(centers, RADIUS, rock)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device)
+        return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device,
+                             neighbor_skin=skin)
 
 
 def time_stages(sim: wd.Simulation, steps: int) -> dict[str, float]:
@@ -121,6 +122,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: Warp's default)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
+    parser.add_argument("--skins", type=float, nargs="+", default=[0.0],
+                        help="neighbour skins in R_min to compare (0: rows rebuilt every step)")
     parser.add_argument("--settle-steps", type=int, default=500, help="steps run before timing")
     parser.add_argument("--steps", type=int, default=200, help="steps per timed repeat")
     parser.add_argument("--repeats", type=int, default=5)
@@ -134,13 +137,14 @@ def main(argv=None):
     device = str(wp.get_device(args.device))
     rows = []
     for count in args.sizes:
-        sim = build(count, device)
-        sim.step(args.settle_steps)
-        per_step = time_steps(sim, args.steps, args.repeats)
-        stages = time_stages(sim, args.stage_steps)
-        rows.append({"device": device_name(device), "N": count, "steps": args.steps * args.repeats,
-                     "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
-                     "contacts_per_particle": mean_contacts(sim), "stages_s": stages})
+        for skin in args.skins:
+            sim = build(count, device, skin)
+            sim.step(args.settle_steps)
+            per_step = time_steps(sim, args.steps, args.repeats)
+            stages = time_stages(sim, args.stage_steps)
+            rows.append({"device": device_name(device), "N": count, "skin": skin, "steps": args.steps * args.repeats,
+                         "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
+                         "contacts_per_particle": mean_contacts(sim), "stages_s": stages})
     baseline = None if args.no_baseline else warp_example_baseline(device, args.baseline_frames)
 
     try:
@@ -148,11 +152,11 @@ def main(argv=None):
     except OSError:
         commit = ""
     print(f"warpdem {wd.__version__} (commit {commit or '?'}), warp {wp.__version__}, device {device_name(device)}")
-    header = f"{'N':>9} {'steps':>6} {'p-steps/s':>10} {'us/step':>9} {'cont/p':>6} | " + " ".join(
+    header = f"{'N':>9} {'skin':>5} {'steps':>6} {'p-steps/s':>10} {'us/step':>9} {'cont/p':>6} | " + " ".join(
         f"{name + ' us':>14}" for name in rows[0]["stages_s"])
     print(header)
     for r in rows:
-        print(f"{r['N']:>9} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+        print(f"{r['N']:>9} {r['skin']:>5.2f} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{r['contacts_per_particle']:>6.2f} | " + " ".join(f"{v * 1e6:>14.1f}" for v in r["stages_s"].values()))
     if baseline:
         print(f"baseline warp example_dem: N={baseline['N']}, {baseline['particle_steps_per_s']:.3g} particle-steps/s "
