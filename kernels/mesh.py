@@ -249,7 +249,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         report: evaluate without advancing history; write one record per contact slot.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
-    particle contact kernel, which overwrites them).
+    particle contact kernel, which overwrites them), and books the work of belts and moving
+    walls on each particle (force times the wall's surface velocity, times dt) in ``wall_work``.
     """
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -296,6 +297,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         forces: wp.array(dtype=wp.vec3),
         torques: wp.array(dtype=wp.vec3),
         dissipated: wp.array(dtype=wp.vec3d),
+        wall_work: wp.array(dtype=wp.float64),
         alarms: wp.array(dtype=wp.int32),
         report_normal_force: wp.array2d(dtype=wp.vec3),
         report_tangential_force: wp.array2d(dtype=wp.vec3),
@@ -404,6 +406,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         loss_sliding = float(0.0)
         rolling_torque = wp.vec3(0.0)
         rolling_power = float(0.0)
+        work = float(0.0)
         deepest = float(0.0)
         for k in range(count):
             w = wall_out[i, k]
@@ -456,6 +459,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 report_elastic_energy[i, k] = normal.elastic_energy + tang.elastic_energy
             else:
                 spring_out[i, k] = tang.spring
+                if wp.static(track_energy and (moving or belts)):
+                    work += wp.dot(f_n + tang.force, wall_v) * dt  # the wall's force times its velocity
                 if wp.static(track_energy):
                     loss_normal += (normal.force - normal.elastic_force) * approach * dt
                     loss_sliding += tang.dissipated
@@ -472,6 +477,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 # the particle contact kernel), relative to the wall's own rotation
                 w_end = wi + (0.5 * dt * inv_ii) * total_torque
                 loss_rolling = -(wp.dot(rolling_torque, w_end) + rolling_power) * dt
+                if wp.static(moving or belts):
+                    wall_work[i] = wall_work[i] + wp.float64(work)
                 dissipated[i] = dissipated[i] + wp.vec3d(
                     wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling))
             if deepest > overlap_limit:

@@ -165,3 +165,21 @@ def test_conveyor_builder_checks_and_troughed_geometry():
         scene.add_conveyor(length=1.0, width=0.5, speed=1.0, head_pulley_radius=0.1, material=mat, name="feed")
     with pytest.raises(ValueError, match="feed_region.start"):
         conveyor.feed_region(1.9, 0.3)
+
+
+def test_belt_work_on_a_sphere_it_brings_up_to_rolling(device):
+    """Sliding ends at v = 2/7 V: the belt has done W = mu m g V t1 = 2/7 m V^2 of work, of which
+    the sphere keeps 1/7 m V^2 as kinetic energy and sliding dissipates the other 1/7 m V^2."""
+    mat = rock(friction=0.5)
+    scene = wd.Scene()
+    scene.add_conveyor(length=1.5, width=0.3, speed=BELT_SPEED, head_pulley_radius=0.1, material=mat)
+    scene.add_sphere((0.2, 0.0, RADIUS - resting_overlap(mat)), RADIUS, mat)
+    sim = wd.Simulation(scene, device=device)
+    sim.run(0.2)  # sliding lasts 2 V / (7 mu g) = 0.117 s
+    mass = DENSITY * 4.0 / 3.0 * math.pi * RADIUS**3
+    reference = mass * BELT_SPEED**2
+    work = float(sim.state.wall_work.numpy()[0])
+    e = sim.energy()
+    assert work == pytest.approx(2.0 / 7.0 * reference, rel=0.02)
+    assert e.kinetic == pytest.approx(1.0 / 7.0 * reference, rel=0.02)
+    assert e.dissipated_sliding == pytest.approx(1.0 / 7.0 * reference, rel=0.03)

@@ -107,6 +107,9 @@ class State:
     separations; code that writes ``positions`` directly should zero it there."""
     time: wp.array | None = None
     """Simulation time [s] on the device, float64 (1,): moving walls read it (no host sync)."""
+    wall_work: wp.array | None = None
+    """Work done on each particle by belts and moving walls [J], float64 (particle_count,),
+    cumulative (kept when a slot is reused); None without mesh walls."""
     bodies: "ClumpState | None" = None
     """State of the clumps (:class:`warpdem.clumps.ClumpState`), or None without clumps."""
 

@@ -491,6 +491,7 @@ class Scene:
             torques=wp.zeros(n, dtype=wp.vec3, device=device),
             dissipated=wp.zeros(n, dtype=wp.vec3d, device=device),
             time=wp.zeros(1, dtype=wp.float64, device=device),
+            wall_work=wp.zeros(n, dtype=wp.float64, device=device) if self._meshes else None,
         )
         model.bodies, state.bodies = self._finalize_clumps(device, n)
         # float32 round-off of the given centres and plane points, so contacts see the exact geometry

@@ -238,7 +238,8 @@ class Solver:
             w.belt_pulley_radius, state.time,
             contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src],
             contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
-            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms, *report_rows])
+            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, state.wall_work, self.alarms,
+            *report_rows])
 
     def integrate_kick(self, state: State, dt: float):
         m = self.model
