@@ -61,12 +61,18 @@ def run_cli(*args, cwd=None):
 
 def test_run_info_plot(scene_file, tmp_path, capsys):
     out = tmp_path / "out"
+    try:
+        import pxr  # noqa: F401  (usd-core is optional on some machines)
+        usd = ["--usd"]
+    except ImportError:
+        usd = []
     code = main(["run", str(scene_file), "--device", "cpu", "--out", str(out), "--count", "8", "--restitution",
-                 "0.3", "--usd", "--contacts"])
+                 "0.3", "--contacts", *usd])
     assert code == 0
     err = capsys.readouterr().err
     assert "particles" in err and "steps/s" in err and "ETA" in err
-    assert sorted(os.listdir(out)) == ["run.ckpt.h5", "run.h5", "run.usdc", "run.xdmf"]
+    expected = ["run.ckpt.h5", "run.h5", "run.xdmf"] + (["run.usdc"] if usd else [])
+    assert sorted(os.listdir(out)) == sorted(expected)
     with RunFile(out / "run.h5") as run:
         assert run.status == "complete"
         assert run.parameters == {"count": 8, "radius": 0.006, "restitution": 0.3, "label": "pile"}

@@ -102,6 +102,7 @@ class Recorder:
         self._closed = False
         self._started = time.time()
         self.frame_count = 0
+        self.last_frame: Frame | None = None
         self._last_checkpoint_step = sim.step_count
 
     # -- components of a checkpoint ----------------------------------------------------------
