@@ -83,7 +83,7 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     scene.set_interaction(rock, rubber, static_friction=0.6, rolling_friction=0.1)
     scene.set_interaction(rock, steel, static_friction=0.4, rolling_friction=0.05)
 
-    region = feed.feed_region(0.15, 0.6, height=4.0 * particle_radius, clearance=0.5 * particle_radius)
+    region = feed.feed_region(0.1, 0.8, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
     sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * particle_radius, (1.0 + RADIUS_SPREAD) * particle_radius)
     scene.add_factory(region, rock, sizes, particles_per_second=feed_rate, velocity=belt_speed * feed.direction,
                       capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=SEED, name="feed")
