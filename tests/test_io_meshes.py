@@ -74,6 +74,24 @@ def test_meshes_in_run_file_and_usd(tmp_path):
     np.testing.assert_allclose(moved, expected, atol=1e-5)
 
 
+def test_belt_speed_in_usd(tmp_path):
+    pytest.importorskip("pxr")
+    from pxr import Usd
+
+    mat = wd.Material(**MAT)
+    scene = wd.Scene()
+    scene.add_conveyor(length=1.0, width=0.3, speed=2.5, head_pulley_radius=0.1, material=mat, name="feed")
+    scene.add_sphere((0.2, 0.0, 0.02), 0.01, mat)
+    sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=0.2)
+    with Recorder(sim, frame_interval=0.01, usd=tmp_path / "run.usda", ledger=False) as rec:
+        rec.run(0.02)
+    stage = Usd.Stage.Open(str(tmp_path / "run.usda"))
+    belts = [p for p in stage.Traverse() if p.GetAttribute("warpdem:beltSpeed").IsValid()]
+    assert len(belts) == 1 and belts[0].GetAttribute("warpdem:beltSpeed").Get() == pytest.approx(2.5)
+    np.testing.assert_allclose(np.array(belts[0].GetAttribute("warpdem:beltDirection").Get()), [1.0, 0.0, 0.0],
+                               atol=1e-6)
+
+
 def test_wall_load_meshes_needs_meshes():
     mat = wd.Material(**MAT)
     scene = wd.Scene()

@@ -11,7 +11,9 @@ time code of a frame = simulated time * fps. Prims:
                                       spheres of clump template k in its body frame [m] (scale 1).
 ``/World/Planes/Plane_<k>``           each plane as a square quad of ``plane_size`` [m].
 ``/World/Meshes/<name>``              mesh walls; a moving wall has time-sampled translate and
-                                      orient ops (origin + v t, rotation omega t about origin).
+                                      orient ops (origin + v t, rotation omega t about origin); a
+                                      belt carries ``warpdem:beltSpeed`` [m/s] and
+                                      ``warpdem:beltDirection`` (its surface moves, the mesh does not).
 
 Or, with ``instancer=False``, ``/World/Particles`` is a UsdGeom.Points prim (points and widths),
 which every viewer draws fast but without orientations. The layer is saved at :meth:`close`
@@ -134,6 +136,10 @@ class USDWriter:
             return
         UsdGeom.Scope.Define(stage, "/World/Meshes")
         motion = mesh_motion(self.sim.model)
+        walls = self.sim.model.meshes
+        speeds = walls.belt_speed.numpy() if hasattr(walls, "belt_speed") else np.zeros(len(geometry))
+        directions = walls.belt_direction.numpy() if hasattr(walls, "belt_direction") else np.zeros((len(geometry), 3))
+        belts = {walls.names[k]: (speeds[k], directions[k]) for k in range(len(walls.names)) if speeds[k] != 0.0}
         self._moving = []
         for name, (vertices, faces) in geometry.items():
             safe = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in name) or "mesh"
@@ -147,6 +153,12 @@ class USDWriter:
                 xform = UsdGeom.Xformable(mesh)
                 self._moving.append((xform.AddTranslateOp(), xform.AddOrientOp(), origin, velocity, spin))
             mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, dtype=np.float32)))
+            if name in belts:  # a belt's surface moves, its mesh does not: say so on the prim
+                speed, direction = belts[name]
+                prim = mesh.GetPrim()
+                prim.CreateAttribute("warpdem:beltSpeed", Sdf.ValueTypeNames.Float).Set(float(speed))
+                prim.CreateAttribute("warpdem:beltDirection", Sdf.ValueTypeNames.Float3).Set(
+                    Gf.Vec3f(*map(float, direction)))
             mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, dtype=np.int32)))
             mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(faces, dtype=np.int32).reshape(-1)))
             mesh.CreateDoubleSidedAttr(True)
