@@ -78,3 +78,8 @@ def flag_moved_particles(
     d = positions[i] - reference_positions[i]
     if wp.dot(d, d) > max_displacement_squared:
         rebuild[0] = 1
+
+
+@wp.kernel(enable_backward=False)
+def count_rebuild(counter: wp.array(dtype=wp.int32)):
+    counter[0] = counter[0] + 1

@@ -75,8 +75,7 @@ def test_neighbor_skin_rows_keep_every_contact(device):
         touching_seen += len(touching)
         assert touching <= listed
     assert touching_seen > 5_000
-    if device == "cpu":  # rebuilds outside CUDA graphs are counted on the host
-        assert sim.solver.search.rebuild_count < sim.step_count / 5
+    assert 2 <= sim.solver.search.rebuild_count < sim.step_count / 5
 
 
 def test_neighbor_overflow_is_reported_with_the_size_needed():

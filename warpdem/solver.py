@@ -14,7 +14,7 @@ from .kernels.contacts import make_contact_kernel
 from .kernels.insertion import remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
 from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
-from .kernels.neighbors import flag_moved_particles, make_neighbor_kernel
+from .kernels.neighbors import count_rebuild, flag_moved_particles, make_neighbor_kernel
 from .model import ContactHistory, Model, State
 
 
@@ -67,8 +67,7 @@ class NeighborSearch:
         self._kernel = make_neighbor_kernel(bodies is not None)
         self.reference_positions = wp.zeros(n, dtype=wp.vec3, device=model.device)
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=model.device)
-        self.rebuild_count = 0
-        """Host-side count of rebuilds outside graphs (for tests and benchmarks)."""
+        self._rebuilds = wp.zeros(1, dtype=wp.int32, device=model.device)
 
     def invalidate(self):
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
@@ -97,7 +96,12 @@ class NeighborSearch:
         if self.skin > 0.0:
             wp.copy(self.reference_positions, state.positions)
             self.rebuild_flag.zero_()
-        self.rebuild_count += 1
+        wp.launch(count_rebuild, dim=1, device=m.device, inputs=[self._rebuilds])
+
+    @property
+    def rebuild_count(self) -> int:
+        """How many times the rows were rebuilt (counted on the device, graphs included)."""
+        return int(self._rebuilds.numpy()[0])
 
 
 class Solver:
