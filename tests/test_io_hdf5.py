@@ -153,6 +153,10 @@ def test_sigkill_keeps_every_completed_frame(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert not os.path.exists(path)
+    from warpdem.cli import summarise
+
+    text = summarise(partial)
+    assert "status         running" in text and "frames" in text
     with RunFile(partial) as run:
         assert run.status == "running"
         count = run.frame_count

@@ -122,6 +122,8 @@ def _run_parser(scene_params: dict | None, prog: str) -> argparse.ArgumentParser
     p.add_argument("--name", default="run", help="file name stem of the outputs (default: run)")
     p.add_argument("--frame-rate", type=float, default=None, help="output frames per simulated second")
     p.add_argument("--contacts", action="store_true", help="store every contact of every frame")
+    p.add_argument("--samples-per-frame", type=int, default=4, metavar="N",
+                   help="sensor and energy samples per frame (default 4; belts' work needs one per step)")
     p.add_argument("--usd", action="store_true", help="also write <name>.usdc (needs usd-core)")
     p.add_argument("--checkpoint-every", type=float, default=None, metavar="SECONDS",
                    help="write <name>.ckpt.h5 every this much simulated time (always at the end)")
@@ -207,6 +209,8 @@ def run_command(argv: list[str], prog: str = "warpdem run", module=None) -> int:
     frame_rate = args.frame_rate if args.frame_rate is not None else getattr(module, "FRAME_RATE", 100.0)
     if not (math.isfinite(frame_rate) and frame_rate > 0):
         raise CLIError(f"--frame-rate must be > 0 [1/s], got {frame_rate!r}")
+    if args.samples_per_frame < 1:
+        raise CLIError(f"--samples-per-frame must be >= 1, got {args.samples_per_frame}")
     if args.checkpoint_every is not None and not args.checkpoint_every > 0:
         raise CLIError(f"--checkpoint-every must be > 0 [s], got {args.checkpoint_every!r}")
     values = {key: getattr(args, f"param_{key}") for key in params}
@@ -234,7 +238,8 @@ def run_command(argv: list[str], prog: str = "warpdem run", module=None) -> int:
     progress = None if args.quiet else _progress_printer(sys.stderr)
     recorder = Recorder(sim, frame_interval=1.0 / frame_rate, hdf5=stem + ".h5",
                         usd=stem + ".usdc" if args.usd else None, fps=frame_rate, sensors=sensors,
-                        contacts=args.contacts, checkpoint=stem + ".ckpt.h5",
+                        contacts=args.contacts, samples_per_frame=args.samples_per_frame,
+                        checkpoint=stem + ".ckpt.h5",
                         checkpoint_interval=args.checkpoint_every, parameters=values, scene_file=scene_path,
                         progress=progress)
     if args.restart is not None:
