@@ -1,0 +1,77 @@
+"""Benchmark: the seed's trial transfer scene (belts, CAD chute mesh, factory) at its real size.
+
+Fills the chute for ``--fill`` simulated seconds, then times ``--steps`` steps two ways: the
+whole loop as a run does it (factory insertion on the host every insertion interval included),
+and the steps alone between insertions (the captured graph). Prints device, particles, steps,
+microseconds per step and particle-steps per second.
+
+    python benchmarks/bench_trial_transfer.py --device cuda --feed-rate 400 --fill 2.0
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import statistics
+import time
+
+import warp as wp
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def load_scene():
+    path = os.path.join(HERE, "..", "scenes", "trial_transfer.py")
+    spec = importlib.util.spec_from_file_location("trial_transfer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--feed-rate", type=float, default=400.0)
+    parser.add_argument("--fill", type=float, default=2.0, help="simulated seconds before timing")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    scene = load_scene()
+    wp.init()
+    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    device = sim.model.device
+    sim.run(args.fill)
+    active = int(sim.active().sum())
+    # whole loop, insertion included
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    sim.step(args.steps)
+    wp.synchronize_device(device)
+    loop = (time.perf_counter() - t0) / args.steps
+    # steps alone (no factory stop): replay the graph of two steps
+    graph = sim._graph()
+    per_step = []
+    for _ in range(args.repeats):
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(args.steps // 2):
+            wp.capture_launch(graph)
+        wp.synchronize_device(device)
+        per_step.append((time.perf_counter() - t0) / (2 * (args.steps // 2)))
+    steps_only = statistics.median(per_step)
+    name = device.name if device.is_cuda else "CPU (1 thread)"
+    print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s")
+    print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
+    print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
+    print(f"{'steps (graph)':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
+                       "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
