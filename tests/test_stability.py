@@ -469,3 +469,51 @@ def test_watchdog_overlap_alarm_points_at_impact_speed():
         sim = wd.Simulation(scene, device="cpu", expected_impact_speed=0.1, overlap_limit=0.2)
     with pytest.raises(wd.SimulationUnstableError, match="overlaps a neighbour or wall by more than 20%.*expected_impact_speed"):
         sim.step(20000)
+
+
+# -- fast impacts on thin mesh walls -------------------------------------------------------------
+@pytest.mark.parametrize("name, start, velocity", [
+    ("face", (0.02, -0.02, 0.006), (0.0, 0.0, -20.0)),
+    ("face_from_below", (0.02, -0.02, -0.006), (0.0, 0.0, 20.0)),
+    ("shared_edge", (0.0, 0.0, 0.006), (0.0, 0.0, -20.0)),
+    ("outer_edge", (0.053, 0.0, 0.006), (0.0, 0.0, -20.0)),
+    ("vertex", (0.052, 0.052, 0.006), (0.0, 0.0, -20.0)),
+    ("oblique", (-0.03, 0.0, 0.006), (14.142, 0.0, -14.142)),
+])
+def test_fast_impact_on_a_thin_mesh_wall(name, start, velocity):
+    """A 5 mm sphere at 20 m/s onto a zero-thickness two-triangle plate (its face from either
+    side, the shared diagonal, an outer edge and a corner hit off-centre): no tunnelling (it
+    ends on the side it came from), no "popcorn" (it leaves no faster than it came: speed
+    after <= speed before), overlap below the watchdog limit; edge and corner hits are
+    deflected outwards."""
+    rock = wd.Material(**ROCK, restitution=0.5, static_friction=0.5)
+    plate = (np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.05, 0.05, 0.0], [-0.05, 0.05, 0.0]]),
+             np.array([[0, 1, 2], [0, 2, 3]]))
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_mesh(plate, rock)
+    scene.add_sphere(start, 0.005, rock, velocity=velocity)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # 9 steps per contact at 20 m/s: below the advised 10
+        sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=0.2, expected_impact_speed=20.0)
+    side = np.sign(start[2])
+    peak, crossed_inside = 0.0, False
+    x_last = sim.positions()[0]
+    for k in range(1000):
+        sim.step(1)
+        x = sim.positions()[0]
+        if np.sign(x[2]) != np.sign(x_last[2]):  # crossed the plate's plane: only beyond its edges
+            crossed_inside |= bool(np.all(np.abs(x[:2]) < 0.05) or np.all(np.abs(x_last[:2]) < 0.05))
+        x_last = x
+        if k % 10 == 0:
+            peak = max(peak, float(sim.contacts().overlap.max(initial=0.0)) / 0.005)
+    x, v = sim.positions()[0], sim.velocities()[0]
+    speed_in, speed_out = float(np.linalg.norm(velocity)), float(np.linalg.norm(v))
+    report(f"mesh_impact_{name}", "speed_out_over_in", speed_out / speed_in)
+    report(f"mesh_impact_{name}", "peak_overlap_over_R", peak)
+    assert not crossed_inside  # no tunnelling through the plate
+    assert speed_out <= speed_in * (1 + 1e-4)  # no popcorn
+    assert 0.0 < peak < sim.solver.overlap_limit
+    if name in ("outer_edge", "vertex"):  # deflected outwards, around the edge or corner
+        assert v[0] > 0.0 and (name == "outer_edge" or v[1] > 0.0)
+    else:  # bounced back to the side it came from
+        assert np.sign(x[2]) == side and np.sign(v[2]) == side
