@@ -99,3 +99,33 @@ def test_wall_load_meshes_needs_meshes():
     sim = wd.Simulation(scene, device="cpu")
     with pytest.raises(ValueError, match="no mesh walls"):
         WallLoadSensor.meshes(sim)
+
+
+def test_triangle_load_finds_the_triangle_under_each_sphere():
+    """Spheres resting on chosen triangles of a split floor: each triangle's mean force is the weight
+    of the spheres on it; impacts land on those triangles only."""
+    mat = wd.Material(**MAT)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    vertices, faces = floor_mesh(0.2, 4)
+    scene.add_mesh((vertices, faces), mat, name="floor")
+    r = 0.006
+    centroids = vertices[faces].mean(axis=1)
+    chosen = [0, 9, 22]
+    for k in chosen:
+        scene.add_sphere((centroids[k, 0], centroids[k, 1], r + 0.002), r, mat)
+    sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=0.2)
+    sensor = WallLoadSensor.triangles(sim)
+    assert sensor.element_count == len(faces)
+    sensor.update(sim)
+    impacts = np.zeros(len(faces))
+    for _ in range(30):
+        for _ in range(5):
+            sim.step(10)
+            sensor.update(sim)
+        out = sensor.record(sim)
+        impacts += out["impact_energy"]
+    weight = float(sim.model.host["mass"][0]) * 9.81
+    expected = np.zeros(len(faces))
+    expected[chosen] = weight
+    np.testing.assert_allclose(out["normal_force_mean"], expected, rtol=0.01, atol=1e-9)
+    assert np.all(impacts[chosen] > 0.0) and np.all(np.delete(impacts, chosen) == 0.0)

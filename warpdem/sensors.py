@@ -262,6 +262,7 @@ class VelocityGridSensor(Sensor):
 
 
 GEOMETRY_KINDS = ("plane", "mesh")
+WALL_LOAD_KINDS = ("plane", "mesh", "triangle")
 
 
 class ContactForceSensor(Sensor):
@@ -311,13 +312,14 @@ def contact_statistics(values: np.ndarray) -> dict[str, float]:
 
 
 class WallLoadSensor(Sensor):
-    """Load on each element of the walls: each plane, or each mesh wall.
+    """Load on each element of the walls: each plane, each mesh wall, or each mesh triangle.
 
     Args:
-        kind: the contact kind to watch: ``"plane"`` (element = plane index) or ``"mesh"``
-            (element = the ``second`` index that :meth:`warpdem.Simulation.contacts` reports for
-            mesh contacts: the wall now; per-triangle wear needs the report to give the triangle).
-        element_count: number of elements (planes, or mesh walls).
+        kind: ``"plane"`` (element = plane index), ``"mesh"`` (element = mesh wall index) or
+            ``"triangle"`` (element = triangle of all mesh walls, numbered wall by wall: wall k's
+            triangle j is ``face_offset[k] + j``; the triangle under each contact point is found
+            with the wall's BVH).
+        element_count: number of elements (planes, walls or triangles).
 
     At each sample the normal forces of the current contacts are summed per element; each frame
     records the mean normal force over the frame's samples [N], the peak [N], and the impact
@@ -327,8 +329,8 @@ class WallLoadSensor(Sensor):
     """
 
     def __init__(self, kind: str = "plane", element_count: int | None = None, *, name: str | None = None):
-        if kind not in GEOMETRY_KINDS:
-            raise ValueError(f"WallLoadSensor.kind must be one of {GEOMETRY_KINDS}, got {kind!r}")
+        if kind not in WALL_LOAD_KINDS:
+            raise ValueError(f"WallLoadSensor.kind must be one of {WALL_LOAD_KINDS}, got {kind!r}")
         if element_count is None:
             raise ValueError("WallLoadSensor.element_count must be given (planes or triangles)")
         self.kind = kind
@@ -351,6 +353,28 @@ class WallLoadSensor(Sensor):
             raise ValueError("WallLoadSensor.meshes: the scene has no mesh walls")
         return cls("mesh", walls.count, name=name)
 
+    @classmethod
+    def triangles(cls, sim, *, name: str | None = None) -> "WallLoadSensor":
+        """A sensor on every triangle of every mesh wall of ``sim`` (a wear map of the chute)."""
+        walls = getattr(sim.model, "meshes", None)
+        if walls is None:
+            raise ValueError("WallLoadSensor.triangles: the scene has no mesh walls")
+        return cls("triangle", int(sum(mesh.indices.shape[0] // 3 for mesh in walls.meshes)), name=name)
+
+    def _contacts(self, sim):
+        """(particle, element, normal force vector) of the contacts this sensor watches."""
+        report = sim.contacts()
+        kinds = np.asarray(report.kind)
+        mask = kinds == ("mesh" if self.kind == "triangle" else self.kind)
+        first = np.asarray(report.first)[mask]
+        element = np.asarray(report.second)[mask]
+        force = np.asarray(report.normal_force)[mask].reshape(-1, 3)
+        if self.kind == "triangle" and len(first):
+            element = _contact_triangles(sim, first, element, force, np.asarray(report.overlap)[mask])
+            keep = element >= 0
+            first, element, force = first[keep], element[keep], force[keep]
+        return first, element, force
+
     def _reset(self):
         self._force_sum = np.zeros(self.element_count)
         self._force_peak = np.zeros(self.element_count)
@@ -365,14 +389,10 @@ class WallLoadSensor(Sensor):
         return {"kind": self.kind, "element_count": self.element_count}
 
     def update(self, sim):
-        report = sim.contacts()
-        mask = np.asarray(report.kind) == self.kind
-        first = np.asarray(report.first)[mask]
-        element = np.asarray(report.second)[mask]
+        first, element, force_vectors = self._contacts(sim)
         if element.size and (element.min() < 0 or element.max() >= self.element_count):
             raise ValueError(f"WallLoadSensor {self.name!r}: element index {int(element.max())} outside "
                              f"[0, {self.element_count})")
-        force_vectors = np.asarray(report.normal_force)[mask]
         force = np.linalg.norm(force_vectors, axis=1)
         per_element = np.bincount(element, force, self.element_count)
         self._force_sum += per_element
@@ -415,3 +435,34 @@ class WallLoadSensor(Sensor):
         self._touching = {tuple(p) for p in np.asarray(data["touching"], dtype=np.int64).reshape(-1, 2).tolist()}
         v_prev = np.asarray(data["v_prev"], dtype=np.float64)
         self._v_prev = v_prev if len(v_prev) else None
+
+
+def _contact_triangles(sim, first, wall, normal_force, overlap) -> np.ndarray:
+    """Global triangle index under each mesh contact point (-1 if none within a radius)."""
+    import warp as wp
+
+    from .kernels.wall_load import nearest_wall_triangle
+
+    walls = sim.model.meshes
+    x = sim.state.positions.numpy().astype(np.float64)[first]
+    r = sim.model.particle_radius.numpy().astype(np.float64)[first]
+    n = -normal_force / np.maximum(np.linalg.norm(normal_force, axis=1), 1e-300)[:, None]
+    point = x + n * (r - overlap)[:, None]
+    # into each wall's own frame: world = origin + v t + R(omega t) local
+    t = float(sim.time)
+    origin = walls.origin.numpy().astype(np.float64)[wall]
+    velocity = walls.linear_velocity.numpy().astype(np.float64)[wall]
+    spin = walls.angular_velocity.numpy().astype(np.float64)[wall]
+    rel = point - origin - velocity * t
+    angle = np.linalg.norm(spin, axis=1) * t
+    axis = spin / np.maximum(np.linalg.norm(spin, axis=1), 1e-300)[:, None]
+    c, s = np.cos(-angle)[:, None], np.sin(-angle)[:, None]
+    local = rel * c + np.cross(axis, rel) * s + axis * np.sum(axis * rel, axis=1)[:, None] * (1.0 - c)
+    device = sim.model.device
+    face = wp.zeros(len(first), dtype=wp.int32, device=device)
+    wp.launch(nearest_wall_triangle, dim=len(first), device=device, inputs=[
+        walls.ids, wp.array(wall.astype(np.int32), dtype=wp.int32, device=device),
+        wp.array(local.astype(np.float32), dtype=wp.vec3, device=device), float(r.max()), face])
+    face = face.numpy()
+    offsets = np.concatenate([[0], np.cumsum([m.indices.shape[0] // 3 for m in walls.meshes])])
+    return np.where(face >= 0, offsets[wall] + face, -1)
