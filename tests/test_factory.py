@@ -13,6 +13,9 @@ DENSITY = 2500.0  # [kg/m^3]
 G = 9.81  # [m/s^2]
 
 
+pytestmark = pytest.mark.filterwarnings("ignore:dt = .* steps per contact")  # free fall: no impacts
+
+
 def soft_rock():
     # soft and large: a long time step keeps the CPU runs short (no contacts happen in free fall)
     return wd.Material(density=DENSITY, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5,

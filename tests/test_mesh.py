@@ -229,7 +229,8 @@ def test_deep_impact_and_one_step_crossing_still_bounce_back(device):
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_mesh((wall, faces), soft)
     scene.add_sphere((-RADIUS - 0.001, 0.0, 0.0), RADIUS, soft, velocity=(10.0, 0.0, 0.0))
-    sim = wd.Simulation(scene, device=device, overlap_limit=1.0, expected_impact_speed=10.0)
+    with pytest.warns(UserWarning, match="steps per contact"):  # deliberately coarse
+        sim = wd.Simulation(scene, device=device, overlap_limit=1.0, expected_impact_speed=10.0)
     x_max = -1.0
     for _ in range(400):  # the solver's own step: the watchdog would stop an overlap beyond r
         sim.solver.step(sim.state, sim.contacts_history, sim.dt)
@@ -242,7 +243,8 @@ def test_deep_impact_and_one_step_crossing_still_bounce_back(device):
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_mesh((wall, faces), mat)
     scene.add_sphere((-0.0125, 0.0, 0.0), RADIUS, mat, velocity=(20.0, 0.0, 0.0))
-    sim = wd.Simulation(scene, device=device, dt=1.0e-3, overlap_limit=1.0, expected_impact_speed=20.0)
+    with pytest.warns(UserWarning, match="Rayleigh"):  # deliberately far too coarse
+        sim = wd.Simulation(scene, device=device, dt=1.0e-3, overlap_limit=1.0, expected_impact_speed=20.0)
     sim.solver.step(sim.state, sim.contacts_history, sim.dt)
     assert float(sim.state.positions.numpy()[0, 0]) > 0.0  # 2 cm in one step: behind the wall
     for _ in range(5):
