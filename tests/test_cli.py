@@ -171,3 +171,25 @@ def test_info_errors(tmp_path):
     assert result.returncode != 0 and "does not exist" in result.stderr
     result = run_cli("bogus")
     assert result.returncode == 2 and "unknown command" in result.stderr
+
+
+def test_project_scene_runs_through_the_cli(tmp_path, capsys):
+    """The trial transfer scene of scenes/ follows the protocol: a short run writes a complete file
+    with its mesh walls."""
+    scene = os.path.join(ROOT, "scenes", "trial_transfer.py")
+    if not os.path.isfile(scene):
+        pytest.skip("scenes/trial_transfer.py is not in this tree")
+    assert main(["run", scene, "--device", "cpu", "--duration", "0.01", "--out", str(tmp_path), "--quiet"]) == 0
+    with RunFile(tmp_path / "run.h5") as run:
+        assert run.status == "complete" and run.frame_count >= 2
+        assert "feed_rate" in run.parameters
+        assert len(run.file["scene/meshes"]) >= 3
+
+
+def test_duration_reaches_build_when_asked(tmp_path):
+    scene = tmp_path / "dur.py"
+    scene.write_text(SCENE.replace("def build(*, device=None, count=6,", "SEEN = []\n\ndef build(*, device=None, duration=None, count=6,")
+                     .replace("    rock = wd.Material(", "    assert duration == 0.012, duration\n    rock = wd.Material(", 1))
+    assert main(["run", str(scene), "--device", "cpu", "--duration", "0.012", "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0
+

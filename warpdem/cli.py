@@ -220,8 +220,16 @@ def run_command(argv: list[str], prog: str = "warpdem run", module=None) -> int:
 
     import warpdem
 
+    extra = {}
     try:
-        sim = module.build(device=args.device, **values)
+        import inspect
+
+        if "duration" in inspect.signature(module.build).parameters and "duration" not in values:
+            extra["duration"] = float(duration)  # lets a scene size factory slots for the run
+    except (TypeError, ValueError):
+        pass
+    try:
+        sim = module.build(device=args.device, **values, **extra)
     except Exception as error:
         raise CLIError(f"scene {scene_path} failed in build(): {_where(error, scene_path)}") from None
     if not isinstance(sim, warpdem.Simulation):
