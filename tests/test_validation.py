@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import warpdem as wd
@@ -115,45 +115,54 @@ def test_step_and_run_arguments_are_checked():
 
 
 # -- property-based: only our errors --------------------------------------------------------
-def maybe_bad(good, bad):
-    """Mostly plausible values, sometimes out of range or not numbers at all."""
-    return st.one_of(good, good, good, bad)
+ODD = [0.0, -1.0, float("nan"), float("inf"), -float("inf"), 1e300, -1e300, 1e-300, "x", None, True, [1.0, 2.0]]
 
-
-any_bad = st.sampled_from([0.0, -1.0, float("nan"), float("inf"), -float("inf"), 1e300, -1e300, "x", None])
 materials = st.fixed_dictionaries({
-    "density": maybe_bad(st.floats(100.0, 2e4), any_bad),
-    "shear_modulus": maybe_bad(st.floats(1e5, 1e11), any_bad),
-    "poisson_ratio": maybe_bad(st.floats(-0.9, 0.49), st.sampled_from([0.5, -1.0, 2.0, float("nan")])),
-    "restitution": maybe_bad(st.floats(0.01, 1.0), st.sampled_from([0.0, 1.5, -0.2, float("nan")])),
-    "static_friction": maybe_bad(st.floats(0.0, 2.0), any_bad),
-    "rolling_friction": maybe_bad(st.floats(0.0, 1.0), any_bad),
+    "density": st.floats(100.0, 2e4), "shear_modulus": st.floats(1e5, 1e11), "poisson_ratio": st.floats(-0.9, 0.49),
+    "restitution": st.floats(0.01, 1.0), "static_friction": st.floats(0.0, 2.0), "rolling_friction": st.floats(0.0, 1.0),
 })
-sphere = st.tuples(
-    st.tuples(*[maybe_bad(st.floats(-0.05, 0.05), st.sampled_from([float("nan"), 1e30, 1e6]))] * 3),
-    maybe_bad(st.floats(0.002, 0.02), st.sampled_from([0.0, -0.01, 1e3, float("inf"), 1e-9])),
-    st.tuples(*[maybe_bad(st.floats(-5.0, 5.0), st.sampled_from([float("nan"), 1e5]))] * 3),
-)
+sphere = st.fixed_dictionaries({
+    "center": st.tuples(*[st.floats(-0.05, 0.05)] * 3), "radius": st.floats(0.002, 0.02),
+    "velocity": st.tuples(*[st.floats(-5.0, 5.0)] * 3),
+})
 settings_ = st.fixed_dictionaries({}, optional={
-    "dt": maybe_bad(st.floats(1e-7, 1e-3), any_bad),
-    "rayleigh_fraction": maybe_bad(st.floats(0.01, 1.0), any_bad),
-    "grid_cell": maybe_bad(st.floats(0.5, 8.0), st.sampled_from([0.0, 1e-6, -1.0])),
-    "max_contacts_per_particle": maybe_bad(st.integers(1, 32), st.sampled_from([0, -1, 2.5, True])),
-    "overlap_limit": maybe_bad(st.floats(0.01, 1.0), any_bad),
-    "speed_limit": maybe_bad(st.floats(0.1, 1e3), any_bad),
-    "expected_impact_speed": maybe_bad(st.floats(0.01, 50.0), any_bad),
-    "contact_model": st.sampled_from(["hertz_mindlin", "linear", "nope", 3]),
-    "watchdog_interval": maybe_bad(st.integers(1, 50), st.sampled_from([0, -5, 1.5])),
+    "dt": st.floats(1e-7, 1e-3), "rayleigh_fraction": st.floats(0.01, 1.0), "grid_cell": st.floats(0.5, 8.0),
+    "max_contacts_per_particle": st.integers(1, 32), "overlap_limit": st.floats(0.01, 1.0),
+    "speed_limit": st.floats(0.1, 1e3), "expected_impact_speed": st.floats(0.01, 50.0),
+    "contact_model": st.sampled_from(["hertz_mindlin", "linear"]), "watchdog_interval": st.integers(1, 50),
+    "initial_overlap_speed": st.floats(0.01, 1.0),
 })
+# at most one field per example is replaced by an odd value (half the examples are clean)
+corruption = st.one_of(st.none(), st.tuples(
+    st.sampled_from(["material.density", "material.shear_modulus", "material.poisson_ratio", "material.restitution",
+                     "material.static_friction", "material.rolling_friction", "sphere.center", "sphere.radius",
+                     "sphere.velocity", "gravity", "steps", "option.dt", "option.rayleigh_fraction",
+                     "option.grid_cell", "option.max_contacts_per_particle", "option.overlap_limit",
+                     "option.speed_limit", "option.expected_impact_speed", "option.contact_model",
+                     "option.watchdog_interval", "option.initial_overlap_speed"]),
+    st.sampled_from(ODD)))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(material=materials, spheres=st.lists(sphere, min_size=0, max_size=6), planes=st.booleans(),
-       gravity=maybe_bad(st.tuples(*[st.floats(-20.0, 20.0)] * 3), st.sampled_from([(0, 0, float("nan")), 9.81])),
-       options=settings_, steps=maybe_bad(st.integers(0, 40), st.sampled_from([-1, 2.5, 10**12])))
-def test_any_input_gives_only_our_errors(material, spheres, planes, gravity, options, steps):
+       gravity=st.tuples(*[st.floats(-20.0, 20.0)] * 3), options=settings_, steps=st.integers(1, 40),
+       corrupt=corruption)
+def test_any_input_gives_only_our_errors(material, spheres, planes, gravity, options, steps, corrupt):
     """Whatever the inputs, warpdem either runs or raises ValueError, SimulationUnstableError or
     CapacityError (never a TypeError, ZeroDivisionError, IndexError, a Warp error or a hang)."""
+    if corrupt is not None:
+        where, value = corrupt
+        group, name = where.split(".") if "." in where else (where, None)
+        if group == "material":
+            material[name] = value
+        elif group == "sphere" and spheres:
+            spheres[0][name] = value
+        elif group == "option":
+            options[name] = value
+        elif group == "gravity":
+            gravity = value
+        elif group == "steps":
+            steps = value
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -161,12 +170,15 @@ def test_any_input_gives_only_our_errors(material, spheres, planes, gravity, opt
             scene = wd.Scene(gravity=gravity)
             if planes:
                 scene.add_box((-0.1, -0.1, -0.1), (0.1, 0.1, 0.1), m)
-            for center, radius, velocity in spheres:
-                scene.add_sphere(center, radius, m, velocity=velocity)
+            for s in spheres:
+                scene.add_sphere(s["center"], s["radius"], m, velocity=s["velocity"])
             sim = wd.Simulation(scene, device="cpu", **options)
             sim.step(steps)
             e = sim.energy()
-            assert math.isfinite(e.total) or not np.all(np.isfinite(sim.positions()))
+            assert math.isfinite(e.total)
             sim.contacts()
         except OUR_ERRORS as err:
+            event(type(err).__name__)
             assert str(err)  # every error says something
+        else:
+            event("ran")
