@@ -146,6 +146,7 @@ def integrate_bodies_kick(
 @wp.kernel(enable_backward=False)
 def scatter_bodies_to_spheres(
     sphere_body: wp.array(dtype=wp.int32),
+    body_active: wp.array(dtype=wp.int32),
     sphere_offset: wp.array(dtype=wp.vec3),
     body_positions: wp.array(dtype=wp.vec3),
     body_position_residuals: wp.array(dtype=wp.vec3),
@@ -163,10 +164,14 @@ def scatter_bodies_to_spheres(
     sphere_velocity_estimates: wp.array(dtype=wp.vec3),
     sphere_angular_velocity_estimates: wp.array(dtype=wp.vec3),
 ):
-    """Place each component sphere from its body: x = X + R(q) r_body, v = V + omega x r."""
+    """Place each component sphere from its body: x = X + R(q) r_body, v = V + omega x r.
+
+    Spheres of inactive bodies (factory slots not yet filled, removed clumps) stay parked."""
     s = wp.tid()
     b = sphere_body[s]
     if b < 0:
+        return
+    if body_active[b] == 0:
         return
     q = body_orientations[b]
     arm = wp.quat_rotate(q, sphere_offset[s])
@@ -186,6 +191,7 @@ def scatter_bodies_to_spheres(
 
 @wp.kernel(enable_backward=False)
 def gather_sphere_loads(
+    body_active: wp.array(dtype=wp.int32),
     body_first_sphere: wp.array(dtype=wp.int32),
     body_sphere_count: wp.array(dtype=wp.int32),
     body_positions: wp.array(dtype=wp.vec3),
@@ -197,6 +203,10 @@ def gather_sphere_loads(
 ):
     """Sum the contact loads of each body's spheres at its centre of mass (one thread per body)."""
     b = wp.tid()
+    if body_active[b] == 0:
+        body_forces[b] = wp.vec3(0.0)
+        body_torques[b] = wp.vec3(0.0)
+        return
     x = body_positions[b]
     force = wp.vec3(0.0)
     torque = wp.vec3(0.0)

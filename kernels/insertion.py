@@ -18,29 +18,10 @@ def park_position(i: int, spacing: float) -> wp.vec3:
                    PARK_OFFSET + spacing * float(i / 4096))
 
 
-@wp.kernel(enable_backward=False)
-def remove_particles(
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    forces: wp.array(dtype=wp.vec3),
-    torques: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    domain_lower: wp.vec3,
-    domain_upper: wp.vec3,
-    sink_lower: wp.array(dtype=wp.vec3),
-    sink_upper: wp.array(dtype=wp.vec3),
-    park_spacing: float,
-    removed_count: wp.array(dtype=wp.int32),
-    removed_mass: wp.array(dtype=wp.float64),
-):
-    """Deactivate particles whose centre left the domain box (bin 0) or entered sink k (bin k + 1),
-    adding their count and mass [kg] to that bin."""
-    i = wp.tid()
-    if active[i] == 0:
-        return
-    x = positions[i]
+@wp.func
+def removal_bin(x: wp.vec3, domain_lower: wp.vec3, domain_upper: wp.vec3, sink_lower: wp.array(dtype=wp.vec3),
+                sink_upper: wp.array(dtype=wp.vec3)) -> int:
+    """0 if ``x`` left the domain box, k + 1 if it is in sink k, -1 otherwise."""
     where = int(-1)
     if (x[0] < domain_lower[0] or x[1] < domain_lower[1] or x[2] < domain_lower[2] or x[0] > domain_upper[0]
             or x[1] > domain_upper[1] or x[2] > domain_upper[2]):
@@ -52,6 +33,37 @@ def remove_particles(
             if (where < 0 and x[0] >= lo[0] and x[1] >= lo[1] and x[2] >= lo[2] and x[0] <= hi[0]
                     and x[1] <= hi[1] and x[2] <= hi[2]):
                 where = k + 1
+    return where
+
+
+@wp.kernel(enable_backward=False)
+def remove_particles(
+    positions: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    forces: wp.array(dtype=wp.vec3),
+    torques: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    sphere_body: wp.array(dtype=wp.int32),
+    domain_lower: wp.vec3,
+    domain_upper: wp.vec3,
+    sink_lower: wp.array(dtype=wp.vec3),
+    sink_upper: wp.array(dtype=wp.vec3),
+    park_spacing: float,
+    removed_count: wp.array(dtype=wp.int32),
+    removed_mass: wp.array(dtype=wp.float64),
+):
+    """Deactivate particles whose centre left the domain box (bin 0) or entered sink k (bin k + 1),
+    adding their count and mass [kg] to that bin. Spheres of clumps (``sphere_body[i] >= 0``;
+    the array may be empty without clumps) are left to :func:`remove_bodies`."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    if sphere_body.shape[0] > 0:
+        if sphere_body[i] >= 0:
+            return
+    where = removal_bin(positions[i], domain_lower, domain_upper, sink_lower, sink_upper)
     if where >= 0:
         active[i] = 0
         wp.atomic_add(removed_count, where, 1)
@@ -61,6 +73,63 @@ def remove_particles(
         angular_velocities[i] = wp.vec3(0.0)
         forces[i] = wp.vec3(0.0)
         torques[i] = wp.vec3(0.0)
+
+
+@wp.kernel(enable_backward=False)
+def remove_bodies(
+    body_positions: wp.array(dtype=wp.vec3),
+    body_position_residuals: wp.array(dtype=wp.vec3),
+    body_velocities: wp.array(dtype=wp.vec3),
+    body_angular_momenta: wp.array(dtype=wp.vec3),
+    body_angular_velocities: wp.array(dtype=wp.vec3),
+    body_forces: wp.array(dtype=wp.vec3),
+    body_torques: wp.array(dtype=wp.vec3),
+    body_mass: wp.array(dtype=float),
+    body_active: wp.array(dtype=wp.int32),
+    first_sphere: wp.array(dtype=wp.int32),
+    sphere_count: wp.array(dtype=wp.int32),
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    forces: wp.array(dtype=wp.vec3),
+    torques: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    domain_lower: wp.vec3,
+    domain_upper: wp.vec3,
+    sink_lower: wp.array(dtype=wp.vec3),
+    sink_upper: wp.array(dtype=wp.vec3),
+    park_spacing: float,
+    removed_count: wp.array(dtype=wp.int32),
+    removed_mass: wp.array(dtype=wp.float64),
+):
+    """Remove whole clumps whose centre of mass left the domain or entered a sink: the clump and
+    all its spheres become inactive and parked, and the bin counts one particle of the clump's mass."""
+    b = wp.tid()
+    if body_active[b] == 0:
+        return
+    where = removal_bin(body_positions[b], domain_lower, domain_upper, sink_lower, sink_upper)
+    if where < 0:
+        return
+    body_active[b] = 0
+    wp.atomic_add(removed_count, where, 1)
+    wp.atomic_add(removed_mass, where, wp.float64(body_mass[b]))
+    first = first_sphere[b]
+    body_positions[b] = park_position(first, park_spacing)
+    body_position_residuals[b] = wp.vec3(0.0)
+    body_velocities[b] = wp.vec3(0.0)
+    body_angular_momenta[b] = wp.vec3(0.0)
+    body_angular_velocities[b] = wp.vec3(0.0)
+    body_forces[b] = wp.vec3(0.0)
+    body_torques[b] = wp.vec3(0.0)
+    for s in range(first, first + sphere_count[b]):
+        active[s] = 0
+        positions[s] = park_position(s, park_spacing)
+        position_residuals[s] = wp.vec3(0.0)
+        velocities[s] = wp.vec3(0.0)
+        angular_velocities[s] = wp.vec3(0.0)
+        forces[s] = wp.vec3(0.0)
+        torques[s] = wp.vec3(0.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -103,6 +172,98 @@ def insert_particles(
     inv_mass[i] = 1.0 / m
     inv_inertia[i] = 1.0 / (0.4 * m * r * r)
     material[i] = mat
+    active[i] = 1
+    for p in range(plane_spring.shape[1]):
+        plane_spring[i, p] = wp.vec3(0.0)
+
+
+@wp.kernel(enable_backward=False)
+def insert_bodies(
+    slots: wp.array(dtype=wp.int32),
+    new_positions: wp.array(dtype=wp.vec3),
+    new_residuals: wp.array(dtype=wp.vec3),
+    new_velocities: wp.array(dtype=wp.vec3),
+    new_angular_momenta: wp.array(dtype=wp.vec3),
+    new_angular_velocities: wp.array(dtype=wp.vec3),
+    new_orientations: wp.array(dtype=wp.quat),
+    new_mass: wp.array(dtype=float),
+    new_inertia: wp.array(dtype=wp.vec3),
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_momenta: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    orientations: wp.array(dtype=wp.quat),
+    forces: wp.array(dtype=wp.vec3),
+    torques: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    inertia: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+):
+    """Fill clump slot ``slots[k]`` (a factory's reserved body) with a new clump."""
+    k = wp.tid()
+    b = slots[k]
+    positions[b] = new_positions[k]
+    position_residuals[b] = new_residuals[k]
+    velocities[b] = new_velocities[k]
+    angular_momenta[b] = new_angular_momenta[k]
+    angular_velocities[b] = new_angular_velocities[k]
+    orientations[b] = new_orientations[k]
+    forces[b] = wp.vec3(0.0)
+    torques[b] = wp.vec3(0.0)
+    mass[b] = new_mass[k]
+    inv_mass[b] = 1.0 / new_mass[k]
+    inertia[b] = new_inertia[k]
+    active[b] = 1
+
+
+@wp.kernel(enable_backward=False)
+def insert_clump_spheres(
+    slots: wp.array(dtype=wp.int32),
+    new_positions: wp.array(dtype=wp.vec3),
+    new_residuals: wp.array(dtype=wp.vec3),
+    new_velocities: wp.array(dtype=wp.vec3),
+    new_angular_velocities: wp.array(dtype=wp.vec3),
+    new_orientations: wp.array(dtype=wp.quat),
+    new_offsets: wp.array(dtype=wp.vec3),
+    new_radius: wp.array(dtype=float),
+    new_mass: wp.array(dtype=float),
+    new_inv_inertia: wp.array(dtype=float),
+    new_material: wp.array(dtype=wp.int32),
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    orientations: wp.array(dtype=wp.quat),
+    forces: wp.array(dtype=wp.vec3),
+    torques: wp.array(dtype=wp.vec3),
+    sphere_offset: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    mass: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    inv_inertia: wp.array(dtype=float),
+    material: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    plane_spring: wp.array2d(dtype=wp.vec3),
+):
+    """Fill sphere slot ``slots[k]`` with a component of a new clump: its mass entry is the clump's
+    mass (for m* in the contact laws), its inverse mass 0 (the clump integrator moves it)."""
+    k = wp.tid()
+    i = slots[k]
+    positions[i] = new_positions[k]
+    position_residuals[i] = new_residuals[k]
+    velocities[i] = new_velocities[k]
+    angular_velocities[i] = new_angular_velocities[k]
+    orientations[i] = new_orientations[k]
+    forces[i] = wp.vec3(0.0)
+    torques[i] = wp.vec3(0.0)
+    sphere_offset[i] = new_offsets[k]
+    radius[i] = new_radius[k]
+    mass[i] = new_mass[k]
+    inv_mass[i] = 0.0
+    inv_inertia[i] = new_inv_inertia[k]
+    material[i] = new_material[k]
     active[i] = 1
     for p in range(plane_spring.shape[1]):
         plane_spring[i, p] = wp.vec3(0.0)

@@ -233,6 +233,8 @@ class Factory:
     seed: int
     capacity: int
     density: float
+    template: object = None
+    """A :class:`warpdem.ClumpTemplate` when the factory emits clumps (None: spheres)."""
     # running totals
     inserted: int = 0
     inserted_mass: float = 0.0
@@ -243,11 +245,32 @@ class Factory:
     _rng: np.random.Generator | None = None
     _pending: float | None = None
     _warned: bool = False
+    _clump: dict | None = None
+    """Body frame of the template (mass, principal moments, offsets, radii at the reference size)."""
+    _body_slots: np.ndarray | None = None
+    """Clump (body) indices reserved for this factory (set when the scene is finalized)."""
+    _body_first: np.ndarray | None = None
+    """First sphere slot of each reserved clump."""
 
     @property
     def mean_particle_mass(self) -> float:
-        """[kg], by number."""
+        """[kg], by number (a clump counts as one particle of its mass)."""
+        if self._clump is not None:
+            return self._clump["mass"] * self.sizes.mean_cube() / self._clump["reference_radius"] ** 3
         return 4.0 / 3.0 * math.pi * self.density * self.sizes.mean_cube()
+
+    def particle_mass(self, size: float) -> float:
+        """Mass [kg] of one particle of the drawn ``size`` (a sphere's radius, or the radius of a
+        clump's largest sphere: the template scaled by size / its largest radius)."""
+        if self._clump is not None:
+            return self._clump["mass"] * (size / self._clump["reference_radius"]) ** 3
+        return 4.0 / 3.0 * math.pi * self.density * size**3
+
+    def extent(self, size: float) -> float:
+        """Bounding radius [m] of a particle of the drawn ``size`` (placement keeps it clear)."""
+        if self._clump is not None:
+            return self._clump["bounding_radius"] * size / self._clump["reference_radius"]
+        return float(size)
 
     @property
     def rate(self) -> float:
@@ -280,11 +303,10 @@ class Factory:
             return list(self.sizes.sample(rng, max(0, target - self.inserted)))
         target = self.kg_per_second * (until - self.start)
         radii, mass = [], self.inserted_mass
-        unit = 4.0 / 3.0 * math.pi * self.density
         while True:
             if self._pending is None:
                 self._pending = float(self.sizes.sample(rng, 1)[0])
-            m = unit * self._pending**3
+            m = self.particle_mass(self._pending)
             if mass + 0.5 * m > target:
                 break
             radii.append(self._pending)
@@ -293,13 +315,40 @@ class Factory:
         return radii
 
 
+def clump_body(template, density: float) -> dict:
+    """The body frame of a clump template for a factory: mass [kg], principal moments [kg m^2],
+    principal axes as a quaternion (body -> template frame), sphere offsets in the body frame [m],
+    radii [m], the largest radius (the reference size) and the bounding radius about the centre of mass."""
+    from .clumps import quaternion_from_matrix
+
+    mass, moments, axes, offsets = template.body_frame(density)
+    radii = np.asarray(template.radii, dtype=np.float64)
+    return {"mass": float(mass), "moments": np.asarray(moments, dtype=np.float64), "axes": quaternion_from_matrix(axes),
+            "offsets": np.asarray(offsets, dtype=np.float64), "radii": radii,
+            "reference_radius": float(radii.max()),
+            "bounding_radius": float(np.max(np.linalg.norm(offsets, axis=1) + radii))}
+
+
 def make_factory(name, region, material_index, density, sizes, *, particles_per_second, kg_per_second,
                  tonnes_per_hour, velocity, angular_velocity, start, stop, interval, max_attempts, seed,
-                 capacity) -> Factory:
+                 capacity, template=None) -> Factory:
     """Validate add_factory's arguments (see :meth:`warpdem.Scene.add_factory`)."""
     if not isinstance(region, Region):
         raise ValueError(f"add_factory.region must be a warpdem.Region (Region.box(...) or a conveyor's "
                          f"feed_region(...)), got {type(region).__name__}")
+    clump = None
+    if template is not None:
+        from .clumps import ClumpTemplate
+
+        if not isinstance(template, ClumpTemplate):
+            raise ValueError(f"add_factory.template must be a warpdem.ClumpTemplate (e.g. warpdem.shapes.rock3(r)) "
+                             f"or None, got {type(template).__name__}")
+        clump = clump_body(template, density)
+        if sizes is None:  # every clump is the template as given
+            sizes = Fixed(clump["reference_radius"])
+    elif sizes is None:
+        raise ValueError("add_factory.sizes must be a size distribution (Fixed, Uniform, Normal, Discrete); "
+                         "it may be None only with a template")
     if not isinstance(sizes, SizeDistribution):
         raise ValueError(f"add_factory.sizes must be a size distribution (Fixed, Uniform, Normal, Discrete), "
                          f"got {type(sizes).__name__}")
@@ -322,16 +371,18 @@ def make_factory(name, region, material_index, density, sizes, *, particles_per_
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"add_factory.seed must be an integer >= 0, got {seed!r}")
     r_lo, r_hi = sizes.bounds()
-    if np.any(region.half_extents <= r_hi):
+    r_hi_extent = r_hi if clump is None else clump["bounding_radius"] * r_hi / clump["reference_radius"]
+    if np.any(region.half_extents <= r_hi_extent):
+        what = "radius" if clump is None else "bounding radius of the largest clump"
         raise ValueError(f"add_factory.region is too small for the largest particle: half extents "
-                         f"{region.half_extents.tolist()} m must exceed the radius {r_hi:g} m")
+                         f"{region.half_extents.tolist()} m must exceed the {what} {r_hi_extent:g} m")
     factory = Factory(
         name=name, region=region, material=material_index, sizes=sizes,
         particles_per_second=particles_per_second, kg_per_second=kg_per_second,
         velocity=check.vector3("add_factory.velocity", velocity),
         angular_velocity=check.vector3("add_factory.angular_velocity", angular_velocity),
         start=start, stop=stop, interval=interval, max_attempts=max_attempts, seed=int(seed), capacity=0,
-        density=density)
+        density=density, template=template, _clump=clump)
     if capacity is None:
         if stop is None:
             raise ValueError("add_factory needs stop [s] or capacity (the most particles it holds at once)")
@@ -390,17 +441,21 @@ class FactoryRunner:
         due = [f for f in self.factories if not f.finished() and f.next_time() <= now + slack]
         if not due:
             return
-        from .kernels.insertion import insert_particles
-
         sim = self.simulation
         m = sim.model
         active = m.particle_active.numpy()
         positions = sim.state.positions.numpy().astype(np.float64)
         radius = m.particle_radius.numpy().astype(np.float64)
-        free = list(np.flatnonzero(active == 0)[::-1])
+        bodies = m.bodies
+        sphere_body = bodies.host["sphere_body"] if bodies is not None else np.full(len(active), -1)
+        body_active = bodies.active.numpy() if bodies is not None else np.zeros(0, dtype=np.int32)
+        # free sphere slots (clump factories keep their own reserved clumps and their spheres)
+        free = list(np.flatnonzero((active == 0) & (sphere_body < 0))[::-1])
         live = active != 0
         new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
+        clumps = []  # (factory, body, centre, orientation quaternion (x, y, z, w) of the template, size)
         for f in due:
+            free_bodies = [] if f._clump is None else [int(b) for b in f._body_slots[::-1] if body_active[b] == 0]
             while not f.finished() and f.next_time() <= now + slack:
                 until = f.next_time()  # what fell due by this insertion time
                 if f.stop is not None:
@@ -408,49 +463,66 @@ class FactoryRunner:
                 radii = f._due(until)
                 f.events += 1
                 region = f.region
+                reach = f.extent(f.sizes.bounds()[1])
                 near = live & (np.linalg.norm(positions - region.center, axis=1)
-                               < region.bounding_radius + radius + 2.0 * f.sizes.bounds()[1])
+                               < region.bounding_radius + radius + 2.0 * reach)
                 others_x = [positions[near]]
                 others_r = [radius[near]]
                 placed = 0
                 rng = f._rng
+                slots_left = free if f._clump is None else free_bodies
                 for r in radii:
-                    if not free:
+                    if not slots_left:
                         break
+                    extent = f.extent(r)  # clumps: kept clear by their bounding sphere
                     ox = np.concatenate(others_x) if others_x else np.zeros((0, 3))
                     orad = np.concatenate(others_r) if others_r else np.zeros(0)
                     spot = None
                     for _ in range(f.max_attempts):
-                        x = region.sample_centers(rng, np.array([r]))[0]
-                        if len(ox) == 0 or np.all(np.linalg.norm(ox - x, axis=1) >= orad + r):
+                        x = region.sample_centers(rng, np.array([extent]))[0]
+                        if len(ox) == 0 or np.all(np.linalg.norm(ox - x, axis=1) >= orad + extent):
                             spot = x
                             break
                     if spot is None:
                         break
-                    slot = int(free.pop())
+                    slot = int(slots_left.pop())
                     others_x.append(spot[None, :])
-                    others_r.append(np.array([r]))
-                    new_slots.append(slot)
-                    new_x.append(spot)
-                    new_v.append(f.velocity)
-                    new_w.append(f.angular_velocity)
-                    new_r.append(r)
-                    new_mat.append(f.material)
+                    others_r.append(np.array([extent]))
+                    if f._clump is None:
+                        new_slots.append(slot)
+                        new_x.append(spot)
+                        new_v.append(f.velocity)
+                        new_w.append(f.angular_velocity)
+                        new_r.append(r)
+                        new_mat.append(f.material)
+                    else:
+                        from .clumps import random_orientations
+
+                        clumps.append((f, slot, spot, random_orientations(1, rng)[0], r))
                     f.inserted += 1
-                    f.inserted_mass += 4.0 / 3.0 * math.pi * f.density * r**3
+                    f.inserted_mass += f.particle_mass(r)
                     placed += 1
                 # what was asked and not placed stays due (the running target carries it)
                 f.shortfall = len(radii) - placed
                 if f.kg_per_second is not None and f.shortfall:
                     f._pending = float(radii[placed])
                 if f.shortfall and not f._warned:
-                    why = ("no free particle slots: pass a larger capacity to add_factory" if not free else
+                    slot_kind = "particle" if f._clump is None else "clump"
+                    why = (f"no free {slot_kind} slots: pass a larger capacity to add_factory" if not slots_left else
                            f"no free spot found in {f.max_attempts} attempts: enlarge the region or lower the rate")
                     warnings.warn(f"factory {f.name!r} placed {placed} of {len(radii)} particles due by "
                                   f"t = {until:.4g} s ({f.rate:.4g} particles/s asked): {why}", stacklevel=3)
                     f._warned = True
-        if not new_slots:
-            return
+        if new_slots:
+            self._insert_spheres(new_slots, new_x, new_v, new_w, new_r, new_mat)
+        if clumps:
+            self._insert_clumps(clumps)
+
+    def _insert_spheres(self, new_slots, new_x, new_v, new_w, new_r, new_mat):
+        from .kernels.insertion import insert_particles
+
+        sim = self.simulation
+        m = sim.model
         device = m.device
 
         def v3(rows):
@@ -474,3 +546,103 @@ class FactoryRunner:
         m.host["mass"][slots] = mass
         m.host["inertia"][slots] = 0.4 * mass * r32**2
         m.host["material"][slots] = mats
+
+    def _insert_clumps(self, clumps):
+        """Fill reserved clump slots: the template scaled by size / its largest radius, turned by the
+        drawn orientation, at the drawn centre of mass, with the factory's velocity and spin."""
+        from .clumps import quaternion_multiply, rotation_matrix
+        from .kernels.insertion import insert_bodies, insert_clump_spheres
+
+        sim = self.simulation
+        m = sim.model
+        bodies, bs = m.bodies, sim.state.bodies
+        device = m.device
+        first_sphere = bodies.first_sphere.numpy()
+        b_slot, b_x, b_v, b_l, b_w, b_q, b_m, b_i = [], [], [], [], [], [], [], []
+        s_slot, s_x, s_v, s_w, s_q, s_off, s_r, s_m, s_ii, s_mat = [], [], [], [], [], [], [], [], [], []
+        for f, b, centre, q_turn, size in clumps:
+            c = f._clump
+            scale = size / c["reference_radius"]
+            q = quaternion_multiply(q_turn, c["axes"])  # principal axes -> world
+            rot = rotation_matrix(q)
+            mass = float(np.float32(c["mass"] * scale**3))
+            moments = (c["moments"] * scale**5).astype(np.float32).astype(np.float64)
+            offsets = c["offsets"] * scale
+            arms = offsets @ rot.T
+            w = f.angular_velocity
+            b_slot.append(b)
+            b_x.append(centre)
+            b_v.append(f.velocity)
+            b_l.append(moments * (rot.T @ w))
+            b_w.append(w)
+            b_q.append(q)
+            b_m.append(mass)
+            b_i.append(moments)
+            k = len(offsets)
+            s_slot.extend(range(int(first_sphere[b]), int(first_sphere[b]) + k))
+            s_x.extend(centre + arms)
+            s_v.extend(f.velocity + np.cross(w, arms))
+            s_w.extend([w] * k)
+            s_q.extend([q] * k)
+            s_off.extend(offsets)
+            s_r.extend(c["radii"] * scale)
+            s_m.extend([mass] * k)
+            s_ii.extend([k / float(moments.min())] * k)
+            s_mat.extend([f.material] * k)
+
+        def arr(rows, dtype, width=None):
+            values = np.asarray(rows, dtype=np.int32 if dtype is wp.int32 else np.float32)
+            if width is not None:
+                values = values.reshape(-1, width)
+            return wp.array(values, dtype=dtype, device=device)
+
+        def split(rows):  # float32 value and its round-off (the compensated pair)
+            x = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+            hi = x.astype(np.float32)
+            return arr(hi, wp.vec3, 3), arr(x - hi.astype(np.float64), wp.vec3, 3)
+
+        bx, bx_low = split(b_x)
+        wp.launch(insert_bodies, dim=len(b_slot), device=device, inputs=[
+            arr(b_slot, wp.int32), bx, bx_low, arr(b_v, wp.vec3, 3), arr(b_l, wp.vec3, 3), arr(b_w, wp.vec3, 3),
+            arr(b_q, wp.quat, 4), arr(b_m, float), arr(b_i, wp.vec3, 3),
+            bs.positions, bs.position_residuals, bs.velocities, bs.angular_momenta, bs.angular_velocities,
+            bs.orientations, bs.forces, bs.torques, bodies.mass, bodies.inv_mass, bodies.inertia, bodies.active])
+        sx, sx_low = split(s_x)
+        state = sim.state
+        wp.launch(insert_clump_spheres, dim=len(s_slot), device=device, inputs=[
+            arr(s_slot, wp.int32), sx, sx_low, arr(s_v, wp.vec3, 3), arr(s_w, wp.vec3, 3), arr(s_q, wp.quat, 4),
+            arr(s_off, wp.vec3, 3), arr(s_r, float), arr(s_m, float), arr(s_ii, float), arr(s_mat, wp.int32),
+            state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
+            state.forces, state.torques, bodies.sphere_offset, m.particle_radius, m.particle_mass,
+            m.particle_inv_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
+            sim.contacts_history.plane_spring])
+        # host copies (energy reports read them)
+        slots = np.array(s_slot)
+        r32 = np.asarray(s_r, dtype=np.float32).astype(np.float64)
+        mats = np.array(s_mat, dtype=np.int32)
+        dens = np.array([mat.density for mat in m.materials])[mats]
+        m.host["radius"][slots] = r32
+        m.host["mass"][slots] = np.array(s_m)
+        m.host["inertia"][slots] = 0.4 * (4.0 / 3.0 * math.pi * r32**3 * dens) * r32**2
+        m.host["material"][slots] = mats
+        bodies.host["mass"][b_slot] = b_m
+        bodies.host["inertia"][b_slot] = np.array(b_i)
+
+    # -- checkpoints (warpdem.checkpoint) ----------------------------------------------------
+    def checkpoint_state(self) -> dict:
+        """Each factory's running totals, pending draw and random state."""
+        from .checkpoint import FactoriesState
+
+        return FactoriesState(self).checkpoint_state()
+
+    def restore_state(self, data: dict) -> None:
+        from .checkpoint import FactoriesState
+
+        FactoriesState(self).restore_state(data)
+        # the device arrays (restored by the checkpoint) hold the inserted clumps' mass and inertia
+        bodies = self.simulation.model.bodies
+        for f in self.factories:
+            if f._clump is not None and bodies is not None:
+                rows = f._body_slots
+                bodies.host["mass"][rows] = bodies.mass.numpy()[rows].astype(np.float64)
+                bodies.host["inertia"][rows] = bodies.inertia.numpy()[rows].astype(np.float64)

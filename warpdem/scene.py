@@ -211,7 +211,7 @@ class Scene:
                     kg_per_second: float | None = None, tonnes_per_hour: float | None = None,
                     velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0), start: float = 0.0,
                     stop: float | None = None, interval: float = 0.01, max_attempts: int = 50, seed: int = 0,
-                    capacity: int | None = None, name: str | None = None):
+                    capacity: int | None = None, name: str | None = None, template=None):
         """Insert particles into ``region`` at a rate (give exactly one of the three rates).
 
         Args:
@@ -219,7 +219,8 @@ class Scene:
                 ``feed_region(...)``); particles lie wholly inside it.
             material: the particles' material.
             sizes: radius distribution: ``Fixed``, ``Uniform``, ``Normal`` (with caps), ``Discrete``
-                (by number or by mass).
+                (by number or by mass). With a ``template``: the radius of the clump's largest
+                sphere (the template is scaled by it uniformly), or None for the template as given.
             particles_per_second / kg_per_second / tonnes_per_hour: the feed rate.
             velocity: initial velocity [m/s] (for example the belt speed along the belt).
             angular_velocity: initial spin [rad/s].
@@ -228,7 +229,11 @@ class Scene:
             max_attempts: random spots tried per particle before it waits for the next insertion.
             seed: seed of the factory's random generator (placement and sizes).
             capacity: particle slots reserved for it (default from rate and duration; slots of
-                removed particles are reused).
+                removed particles are reused); with a template, clumps (each with its spheres).
+            template: a :class:`warpdem.ClumpTemplate` (e.g. ``warpdem.shapes.rock3(r)``): the
+                factory emits rigid clumps, each turned by a uniformly random orientation (from
+                ``seed``), placed where its bounding sphere overlaps nothing; rates count clumps
+                (particles/s) or clump masses (kg/s, t/h).
 
         Insertion runs on the host between chunks of steps (see :mod:`warpdem.factory`). When the
         asked rate cannot be placed, a warning says so and ``Factory.shortfall`` counts it.
@@ -240,7 +245,7 @@ class Scene:
                                particles_per_second=particles_per_second, kg_per_second=kg_per_second,
                                tonnes_per_hour=tonnes_per_hour, velocity=velocity, angular_velocity=angular_velocity,
                                start=start, stop=stop, interval=interval, max_attempts=max_attempts, seed=seed,
-                               capacity=capacity)
+                               capacity=capacity, template=template)
         self._factories.append(factory)
         return factory
 
@@ -338,23 +343,51 @@ class Scene:
     def clump_count(self) -> int:
         return len(self._clumps)
 
-    def _clump_members(self, mass: np.ndarray, inv_mass: np.ndarray, inv_inertia: np.ndarray):
+    def _clump_members(self, mass: np.ndarray, inv_mass: np.ndarray, inv_inertia: np.ndarray, records=None):
         """Give each clump sphere its clump's mass (for m* in the contact laws), inverse mass 0 (the
         sphere integrator leaves it alone) and the clump's largest inverse principal inertia times
         its sphere count (the rolling-torque cap is shared among the clump's spheres)."""
-        for c in self._clumps:
+        for c in (self._clumps if records is None else records):
             rows = slice(c["first"], c["first"] + c["count"])
             mass[rows] = c["mass"]
             inv_mass[rows] = 0.0
             inv_inertia[rows] = c["count"] / float(np.min(c["inertia"]))  # the clump's cap, shared by its spheres
 
-    def _finalize_clumps(self, device, sphere_count: int):
+    def _factory_clump_slots(self, first_sphere: int, first_body: int):
+        """Reserved clumps of the clump factories (inactive; ``position`` set when parked), their
+        sphere radii and materials; tells each factory its body indices and first spheres."""
+        records, radius, material = [], [], []
+        sphere = first_sphere
+        for f in self._factories:
+            r_lo, r_hi = f.sizes.bounds()
+            if f._clump is None:
+                sphere += f.capacity
+                continue
+            c = f._clump
+            k = len(c["radii"])
+            # the first slot at the largest size, the others at the smallest, so time-step and grid
+            # estimates see the sizes to come (as for sphere factories)
+            scales = np.full(f.capacity, r_lo / c["reference_radius"])
+            scales[0] = r_hi / c["reference_radius"]
+            f._body_slots = first_body + len(records) + np.arange(f.capacity)
+            f._body_first = sphere + k * np.arange(f.capacity)
+            for s in scales:
+                records.append({"template": f.template, "first": sphere, "count": k, "mass": c["mass"] * s**3,
+                                "inertia": c["moments"] * s**5, "offsets": c["offsets"] * s, "position": None,
+                                "orientation": np.array([0.0, 0.0, 0.0, 1.0]), "velocity": np.zeros(3),
+                                "angular_velocity": np.zeros(3), "material": f.material, "active": 0})
+                radius.append(c["radii"] * s)
+                material.append(np.full(k, f.material, dtype=np.int32))
+                sphere += k
+        return records, radius, material
+
+    def _finalize_clumps(self, device, sphere_count: int, records=None):
         """(ClumpBodies, ClumpState) on ``device``, or (None, None) without clumps."""
-        if not self._clumps:
+        cs = self._clumps if records is None else records
+        if not cs:
             return None, None
         from .clumps import ClumpBodies, ClumpState, rotation_matrix
 
-        cs = self._clumps
         n = len(cs)
         templates = []
         for c in cs:
@@ -373,7 +406,8 @@ class Scene:
         mass = np.array([c["mass"] for c in cs])
         bodies = ClumpBodies(
             count=n, mass=arr(mass, float), inv_mass=arr(1.0 / mass, float),
-            inertia=arr([c["inertia"] for c in cs], wp.vec3), active=wp.ones(n, dtype=wp.int32, device=device),
+            inertia=arr([c["inertia"] for c in cs], wp.vec3),
+            active=arr([c.get("active", 1) for c in cs], wp.int32),
             first_sphere=arr([c["first"] for c in cs], wp.int32), sphere_count=arr([c["count"] for c in cs], wp.int32),
             sphere_body=arr(sphere_body, wp.int32), sphere_offset=arr(sphere_offset, wp.vec3),
             template=np.array([next(k for k, t in enumerate(templates) if t is c["template"]) for c in cs]),
@@ -405,9 +439,17 @@ class Scene:
         placed = self.particle_count
         # factory slots: inactive and parked until filled; their radii span the factory's size
         # range (the first slot the largest) so time-step and grid estimates see the sizes to come
+        # (clump factories: reserved clumps, each with its sphere slots, see _factory_clump_slots)
         slot_radius, slot_material = [np.zeros(0)], [np.zeros(0, dtype=np.int32)]
+        clump_slots, clump_radius, clump_material = self._factory_clump_slots(placed, len(self._clumps))
+        clump_radius, clump_material = iter(clump_radius), iter(clump_material)
         for f in self._factories:
             r_lo, r_hi = f.sizes.bounds()
+            if f._clump is not None:
+                for _ in range(f.capacity):
+                    slot_radius.append(next(clump_radius))
+                    slot_material.append(next(clump_material))
+                continue
             r = np.full(f.capacity, r_lo)
             r[0] = r_hi
             slot_radius.append(r)
@@ -418,7 +460,8 @@ class Scene:
         mass = 4.0 / 3.0 * math.pi * radius**3 * density
         inertia = 0.4 * mass * radius**2
         inv_mass, inv_inertia = 1.0 / mass, 1.0 / inertia
-        self._clump_members(mass, inv_mass, inv_inertia)
+        clump_records = self._clumps + clump_slots
+        self._clump_members(mass, inv_mass, inv_inertia, clump_records)
 
         count = len(self._materials)
         table = [[None] * count for _ in range(count)]
@@ -493,7 +536,9 @@ class Scene:
             time=wp.zeros(1, dtype=wp.float64, device=device),
             wall_work=wp.zeros(n, dtype=wp.float64, device=device) if self._meshes else None,
         )
-        model.bodies, state.bodies = self._finalize_clumps(device, n)
+        for c in clump_slots:  # reserved clumps wait at their first sphere's parking place
+            c["position"] = parked[c["first"] - placed]
+        model.bodies, state.bodies = self._finalize_clumps(device, n, clump_records)
         # float32 round-off of the given centres and plane points, so contacts see the exact geometry
         exact_planes = np.array([p for p, _, _ in planes], dtype=np.float64).reshape(-1, 3)
         model.plane_point_residuals = wp.array((exact_planes - exact_planes.astype(np.float32)).astype(np.float32),

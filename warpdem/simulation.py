@@ -366,6 +366,19 @@ class Simulation:
         """Orientations (x, y, z, w) of the clumps' principal axes, (clumps, 4)."""
         return self._clump_view("orientations", 4)
 
+    def clump_active(self) -> np.ndarray:
+        """Which clump slots hold a clump now (bool, (clumps,)); a clump factory's reserved
+        clumps wait inactive, removed clumps become inactive."""
+        if self.model.bodies is None:
+            return np.zeros(0, dtype=bool)
+        return self.model.bodies.active.numpy() != 0
+
+    def clump_masses(self) -> np.ndarray:
+        """Mass of each clump [kg], (clumps,) (a factory sets it when it fills the slot)."""
+        if self.model.bodies is None:
+            return np.zeros(0)
+        return self.model.bodies.host["mass"].copy()
+
     def _clump_view(self, name: str, width: int) -> np.ndarray:
         if self.state.bodies is None:
             return np.zeros((0, width))
@@ -409,14 +422,15 @@ def mechanical_energy(model, state) -> tuple[float, float, float]:
     potential = -np.sum(mass * (x @ g))
     if model.bodies is not None:
         b, bs = model.bodies, state.bodies
-        m = b.host["mass"]
-        xb = bs.positions.numpy().astype(np.float64) + bs.position_residuals.numpy()
-        vb = bs.velocities.numpy().astype(np.float64)
-        wb = bs.angular_velocities.numpy().astype(np.float64)
-        q = bs.orientations.numpy().astype(np.float64)
+        on = b.active.numpy() != 0  # factory slots not yet filled and removed clumps are left out
+        m = b.host["mass"][on]
+        xb = (bs.positions.numpy().astype(np.float64) + bs.position_residuals.numpy())[on]
+        vb = bs.velocities.numpy().astype(np.float64)[on]
+        wb = bs.angular_velocities.numpy().astype(np.float64)[on]
+        q = bs.orientations.numpy().astype(np.float64)[on]
         w_body = _rotate_inverse(q, wb)
         kinetic_t += 0.5 * np.sum(m * np.sum(vb * vb, axis=1))
-        kinetic_r += 0.5 * np.sum(b.host["inertia"] * w_body * w_body)
+        kinetic_r += 0.5 * np.sum(b.host["inertia"][on] * w_body * w_body)
         potential += -np.sum(m * (xb @ g))
     return float(kinetic_t), float(kinetic_r), float(potential)
 

@@ -11,7 +11,7 @@ import warp as wp
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import make_contact_kernel
-from .kernels.insertion import remove_particles
+from .kernels.insertion import remove_bodies, remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
 from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
 from .kernels.neighbors import count_rebuild, flag_moved_particles, make_neighbor_kernel
@@ -185,7 +185,7 @@ class Solver:
             return
         b = state.bodies
         wp.launch(scatter_bodies_to_spheres, dim=self.model.particle_count, device=self.model.device, inputs=[
-            bodies.sphere_body, bodies.sphere_offset, b.positions, b.position_residuals, b.velocities,
+            bodies.sphere_body, bodies.active, bodies.sphere_offset, b.positions, b.position_residuals, b.velocities,
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
             state.velocities, state.angular_velocities, state.orientations,
@@ -198,7 +198,7 @@ class Solver:
             return
         b = state.bodies
         wp.launch(gather_sphere_loads, dim=bodies.count, device=self.model.device, inputs=[
-            bodies.first_sphere, bodies.sphere_count, b.positions, state.positions, state.forces, state.torques,
+            bodies.active, bodies.first_sphere, bodies.sphere_count, b.positions, state.positions, state.forces, state.torques,
             b.forces, b.torques])
 
     def integrate_clumps_kick(self, state: State, dt: float):
@@ -219,15 +219,25 @@ class Solver:
             wp.launch(advance_clock, dim=1, device=self.model.device, inputs=[state.time, dt])
 
     def remove_particles(self, state: State):
-        """Deactivate particles that left the domain box or entered a sink (mass counted on the device)."""
+        """Deactivate particles that left the domain box or entered a sink (mass counted on the device);
+        a clump goes as a whole when its centre of mass does."""
         m = self.model
         if not m.features.removal:
             return
         r = m.removal
+        bodies = m.bodies
+        if bodies is not None:  # whole clumps by their centre of mass, counted once
+            b = state.bodies
+            wp.launch(remove_bodies, dim=bodies.count, device=m.device, inputs=[
+                b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.forces,
+                b.torques, bodies.mass, bodies.active, bodies.first_sphere, bodies.sphere_count, state.positions,
+                state.position_residuals, state.velocities, state.angular_velocities, state.forces, state.torques,
+                m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper, r.park_spacing,
+                r.removed_count, r.removed_mass])
         wp.launch(remove_particles, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
-            m.particle_mass, m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper,
-            r.park_spacing, r.removed_count, r.removed_mass])
+            m.particle_mass, m.particle_active, self.search._sphere_body, r.domain_lower, r.domain_upper,
+            r.sink_lower, r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
                          dt: float, report_rows):
