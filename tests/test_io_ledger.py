@@ -131,30 +131,51 @@ def test_balance_with_a_factory_and_a_sink():
     assert abs(entry.inserted - entry.removed) > 100 * abs(entry.residual)
 
 
-@pytest.mark.slow
-def test_belt_driven_balance_closes():
-    """Spheres dropped on a 2 m/s belt are dragged up to belt speed: the belt's work (integrated from
-    the contact reports every step, as the mesh kernel does not book it yet) balances the books.
-    Measured at 10 % of Rayleigh: worst frame 0.92 % (first impacts), 0.09 % at the end."""
-    if not hasattr(wd.Scene, "add_conveyor"):
-        pytest.skip("belts (issue 3) are not in this tree")
+def belt_simulation():
     mat = wd.Material(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.5, static_friction=0.5,
                       rolling_friction=0.05)
     scene = wd.Scene()
     scene.add_conveyor(length=1.0, width=0.3, speed=2.0, head_pulley_radius=0.1, material=mat)
     k = np.arange(6)
     scene.add_spheres(np.stack([0.1 + 0.03 * (k % 3), -0.03 + 0.06 * (k // 3), 0.02 + 0.01 * k], 1), 0.008, mat)
-    sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=0.1)
+    return wd.Simulation(scene, device="cpu", rayleigh_fraction=0.1)
+
+
+def test_belt_driven_balance_closes():
+    """Spheres dropped on a 2 m/s belt are dragged up to belt speed; the belt's work (State.wall_work,
+    booked by the mesh kernel each step) balances the books. Measured at 10 % of Rayleigh: worst
+    frame 0.52 % (first impacts), 0.07 % at the end."""
+    if not hasattr(wd.Scene, "add_conveyor"):
+        pytest.skip("belts (issue 3) are not in this tree")
+    sim = belt_simulation()
     ledger = EnergyLedger(sim)
     ledger.sample()
     worst = 0.0
     while sim.time < 0.25:
-        for _ in range(20):
-            sim.step(1)
-            ledger.track()
+        sim.step(20)
         entry = ledger.sample()
         worst = max(worst, abs(entry.residual_percent))
     v = sim.velocities()
     assert np.all(np.abs(v[:, 0]) > 0.5), "the belt did not carry the spheres"
     assert entry.work_external > 0.4 * entry.energy_in
-    assert worst < 1.5 and abs(entry.residual_percent) < 0.5, (worst, entry.residual_percent)
+    assert worst < 1.0 and abs(entry.residual_percent) < 0.5, (worst, entry.residual_percent)
+
+
+def test_wall_power_integral_matches_the_kernels_wall_work():
+    """The host-side estimate (used when a State has no wall_work) agrees with the kernel's books."""
+    from warpdem.ledger import wall_power
+
+    if not hasattr(wd.Scene, "add_conveyor"):
+        pytest.skip("belts (issue 3) are not in this tree")
+    sim = belt_simulation()
+    if getattr(sim.state, "wall_work", None) is None:
+        pytest.skip("the mesh kernel books no wall_work in this tree")
+    work, last = 0.0, (sim.time, wall_power(sim))
+    while sim.time < 0.1:
+        sim.step(1)
+        power = wall_power(sim)
+        work += 0.5 * (power + last[1]) * (sim.time - last[0])
+        last = (sim.time, power)
+    booked = float(sim.state.wall_work.numpy().sum())
+    assert booked > 0.01
+    assert work == pytest.approx(booked, rel=0.01)

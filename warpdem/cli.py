@@ -123,7 +123,7 @@ def _run_parser(scene_params: dict | None, prog: str) -> argparse.ArgumentParser
     p.add_argument("--frame-rate", type=float, default=None, help="output frames per simulated second")
     p.add_argument("--contacts", action="store_true", help="store every contact of every frame")
     p.add_argument("--samples-per-frame", type=int, default=4, metavar="N",
-                   help="sensor and energy samples per frame (default 4; belts' work needs one per step)")
+                   help="sensor and energy samples per frame (default 4)")
     p.add_argument("--usd", action="store_true", help="also write <name>.usdc (needs usd-core)")
     p.add_argument("--checkpoint-every", type=float, default=None, metavar="SECONDS",
                    help="write <name>.ckpt.h5 every this much simulated time (always at the end)")
