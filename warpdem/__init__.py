@@ -31,7 +31,9 @@ if not _os.path.isdir(_os.path.join(_os.path.dirname(__file__), "kernels")) and 
 
 import warp as _wp
 
-_wp.config.quiet = True
+# Warp's start-up and module-load lines are noise for users; warnings and errors still show
+if _wp.config.log_level < _wp.LOG_WARNING:
+    _wp.config.log_level = _wp.LOG_WARNING
 
 from .conveyor import Conveyor, Skirts
 from .factory import TONNE_PER_HOUR, Discrete, Factory, Fixed, Normal, Region, SizeDistribution, Uniform
