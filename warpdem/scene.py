@@ -372,8 +372,11 @@ class Scene:
             f._body_slots = first_body + len(records) + np.arange(f.capacity)
             f._body_first = sphere + k * np.arange(f.capacity)
             for s in scales:
-                records.append({"template": f.template, "first": sphere, "count": k, "mass": c["mass"] * s**3,
-                                "inertia": c["moments"] * s**5, "offsets": c["offsets"] * s, "position": None,
+                # float32-exact mass and moments, as the factory writes them (host copies = device values)
+                records.append({"template": f.template, "first": sphere, "count": k,
+                                "mass": float(np.float32(c["mass"] * s**3)),
+                                "inertia": (c["moments"] * s**5).astype(np.float32).astype(np.float64),
+                                "offsets": c["offsets"] * s, "position": None,
                                 "orientation": np.array([0.0, 0.0, 0.0, 1.0]), "velocity": np.zeros(3),
                                 "angular_velocity": np.zeros(3), "material": f.material, "active": 0})
                 radius.append(c["radii"] * s)
