@@ -517,3 +517,27 @@ def test_fast_impact_on_a_thin_mesh_wall(name, start, velocity):
         assert v[0] > 0.0 and (name == "outer_edge" or v[1] > 0.0)
     else:  # bounced back to the side it came from
         assert np.sign(x[2]) == side and np.sign(v[2]) == side
+
+
+@pytest.mark.parametrize("fraction", [0.4, 0.75])
+def test_heavily_damped_steel_on_a_mesh_floor(fraction):
+    """A 2x2x3 steel stack (e = 0.01) settling on a two-triangle mesh floor at 40 and 75 % of
+    Rayleigh: no watchdog stop, nothing sinks through, mechanical energy never above its start."""
+    steel = wd.Material(**STEEL, restitution=0.01, static_friction=0.5)
+    scene = wd.Scene()
+    half = 0.05
+    scene.add_mesh((np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]),
+                    np.array([[0, 1, 2], [0, 2, 3]])), steel)
+    r = 0.005
+    d = 2 * r * 1.05
+    scene.add_spheres(np.array([((i - 0.5) * d, (j - 0.5) * d, r * 1.05 + k * d)
+                                for i in range(2) for j in range(2) for k in range(3)]), r, steel)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, rayleigh_fraction=fraction, device="cpu")
+    e0 = mechanical(sim.energy())
+    peak, e_max = settle(sim, 0.03)
+    report(f"mesh_floor_steel_{int(fraction * 100)}pct_e0.01", "peak_overlap_over_R", peak)
+    assert sim.positions()[:, 2].min() > 0.99 * r
+    assert peak < 0.01
+    assert e_max <= e0 * (1 + 1e-6)
