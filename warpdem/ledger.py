@@ -249,24 +249,11 @@ class EnergyLedger:
 
 
 def _mechanical(model, state) -> tuple[float, float, float]:
-    """(translational kinetic, rotational kinetic, gravitational) [J] of the active particles.
+    """(translational kinetic, rotational kinetic, gravitational) [J] of the active particles, as
+    :func:`warpdem.simulation.mechanical_energy` counts them (clumps once, at their centre of mass)."""
+    from .simulation import mechanical_energy
 
-    Uses :func:`warpdem.simulation.mechanical_energy` where it exists (it counts clumps once, at
-    their centre of mass); otherwise sums free spheres from the Model's device arrays."""
-    from . import simulation
-
-    shared = getattr(simulation, "mechanical_energy", None)
-    if shared is not None:
-        return shared(model, state)
-    active = model.particle_active.numpy() != 0
-    mass = model.particle_mass.numpy().astype(np.float64)[active]
-    inertia = _inertia(model)[active]
-    x = state.positions.numpy().astype(np.float64)[active]
-    v = state.velocities.numpy().astype(np.float64)[active]
-    w = state.angular_velocities.numpy().astype(np.float64)[active]
-    g = np.asarray(model.gravity, dtype=np.float64)
-    return (float(0.5 * np.sum(mass * np.sum(v * v, axis=1))), float(0.5 * np.sum(inertia * np.sum(w * w, axis=1))),
-            float(-np.sum(mass * (x @ g))))
+    return mechanical_energy(model, state)
 
 
 def _inertia(model) -> np.ndarray:
