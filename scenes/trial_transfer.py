@@ -10,14 +10,19 @@ box of the chute; they leave the head pulley on a near-horizontal trajectory (v^
 strike the impact wall, fall down the duct and land on the receiving belt, which runs at right
 angles and carries them to a sink at its head end, where their mass is counted. The chute is the
 CAD file trial_chute.stl beside this script (millimetres; made by make_chute_stl.py), loaded
-through the same mesh import a user's chute would take. The seed's rocks are 3-sphere clumps;
-here each particle is one sphere of the same size.
+through the same mesh import a user's chute would take. The seed's rocks are 3-sphere clumps:
+``--shape rock3`` feeds them (each rock has the volume, so the mass, of a sphere of the particle
+radius, and a seeded random orientation); the default feeds spheres.
+
+    python scenes/trial_transfer.py --shape rock3 --feed-rate 100 --duration 2
 """
 
 import argparse
 import math
 import os
 import time
+
+import numpy as np
 
 import warpdem as wd
 
@@ -39,6 +44,8 @@ DURATION = 0.5  # default simulated time [s]
 RAYLEIGH_FRACTION = 0.15  # time step as a fraction of the Rayleigh time [-]
 CONTACT_MODEL = "hertz_mindlin"  # or "linear"
 SEED = 1
+SHAPE = "sphere"  # "sphere", or "rock3": the seed's 3-sphere rock (warpdem.shapes.rock3)
+ROCK_SPACING = 1.2  # rock3: centre distance of its spheres in sphere radii [-] (overlapping)
 
 ROCK = dict(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.5, static_friction=0.55,
             rolling_friction=0.1)  # [kg/m^3], [Pa], [-] ...: soft for a practical time step, as EDEM users do
@@ -52,15 +59,27 @@ PARAMETERS = {
     "feed_rate": (FEED_RATE, "particles/s"),
     "belt_speed": (BELT_SPEED, "m/s"),
     "particle_radius": (PARTICLE_RADIUS, "m"),
+    "shape": (SHAPE, "sphere or rock3 (the seed's 3-sphere rock)"),
 }
 
 
+def rock_template(particle_radius: float) -> wd.ClumpTemplate:
+    """The seed's 3-sphere rock with the volume of a sphere of ``particle_radius`` [m]."""
+    unit = wd.shapes.rock3(1.0, spacing=ROCK_SPACING)
+    sphere_radius = particle_radius * (4.0 / 3.0 * math.pi / unit.volume) ** (1.0 / 3.0)
+    return wd.shapes.rock3(sphere_radius, spacing=ROCK_SPACING)
+
+
 def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
-          duration_hint=10.0) -> wd.Simulation:
+          shape=SHAPE, duration_hint=10.0) -> wd.Simulation:
     """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
 
-    ``duration_hint`` [s] sizes the particle slots (removed particles' slots are reused).
+    ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
+    sizes spread as the spheres' are). ``duration_hint`` [s] sizes the particle slots (removed
+    particles' slots are reused).
     """
+    if shape not in ("sphere", "rock3"):
+        raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
     rock = wd.Material(name="rock", **ROCK)
     steel = wd.Material(name="steel", **STEEL)
     rubber = wd.Material(name="rubber", **RUBBER)
@@ -84,9 +103,12 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     scene.set_interaction(rock, steel, static_friction=0.4, rolling_friction=0.05)
 
     region = feed.feed_region(0.1, 0.8, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
-    sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * particle_radius, (1.0 + RADIUS_SPREAD) * particle_radius)
+    template = rock_template(particle_radius) if shape == "rock3" else None
+    size = particle_radius if template is None else template.min_radius  # radius of a sphere, or of a rock's spheres
+    sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * size, (1.0 + RADIUS_SPREAD) * size)
     scene.add_factory(region, rock, sizes, particles_per_second=feed_rate, velocity=belt_speed * feed.direction,
-                      capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=SEED, name="feed")
+                      capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=SEED, name="feed",
+                      template=template)
     head = receiving.discharge_point
     scene.add_sink((head[0] - 1.0, head[1] - 0.3, head[2] - 1.0), (head[0] + 1.0, head[1] + 1.0, head[2] + 1.0),
                    name="delivered")
@@ -98,17 +120,36 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     return sim
 
 
+def particle_centres(sim):
+    """Centres [m] and velocities [m/s] of the particles in the model: free spheres, and rocks
+    (clumps) at their centre of mass."""
+    active = sim.active()
+    if sim.model.bodies is not None:
+        active &= sim.model.bodies.host["sphere_body"] < 0
+    on = sim.clump_active()
+    x = np.concatenate([sim.positions()[active], sim.clump_positions()[on]])
+    v = np.concatenate([sim.velocities()[active], sim.clump_velocities()[on]])
+    return x, v
+
+
+def held_mass(sim) -> float:
+    """Mass in the model [kg] (each rock counted once)."""
+    free = sim.active()
+    if sim.model.bodies is not None:
+        free &= sim.model.bodies.host["sphere_body"] < 0
+    return float(sim.model.particle_mass.numpy()[free].astype(float).sum() + sim.clump_masses()[sim.clump_active()].sum())
+
+
 def summary(sim) -> dict:
     """Where the particles are [count] and what the sink took [kg]."""
-    active = sim.active()
-    x = sim.positions()[active]
+    x, _ = particle_centres(sim)
     receiving = sim.belts["receiving_belt"]
     feed_factory = sim.factories.factories[0]
     delivered, delivered_mass = sim.removed().get("delivered", (0, 0.0))
     spilled, spilled_mass = sim.removed().get("domain", (0, 0.0))
     on_receiving = int(((x[:, 2] < receiving.origin[2] + 0.3) & (x[:, 1] > receiving.origin[1])).sum())
     return {"time": sim.time, "inserted": feed_factory.inserted, "inserted_mass": feed_factory.inserted_mass,
-            "in_flight_or_on_belts": int(active.sum()), "on_receiving_belt": on_receiving,
+            "in_flight_or_on_belts": len(x), "on_receiving_belt": on_receiving,
             "delivered": delivered, "delivered_mass": delivered_mass, "spilled": spilled,
             "lowest": float(x[:, 2].min()) if len(x) else float("nan")}
 
@@ -118,9 +159,11 @@ def main():
     parser.add_argument("--feed-rate", type=float, default=FEED_RATE, help="[particles/s] (seed: 100, 200, 400)")
     parser.add_argument("--duration", type=float, default=DURATION, help="simulated time [s]")
     parser.add_argument("--device", default=None, help='"cpu", "cuda", ... (default: Warp\'s default)')
+    parser.add_argument("--shape", default=SHAPE, choices=["sphere", "rock3"],
+                        help="particle shape: spheres, or the seed's 3-sphere rocks (default %(default)s)")
     args = parser.parse_args()
-    sim = build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.duration)
-    print(f"trial transfer on {sim.model.device}: feed {args.feed_rate:g} particles/s at {BELT_SPEED:g} m/s, "
+    sim = build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.duration, shape=args.shape)
+    print(f"trial transfer on {sim.model.device}: feed {args.feed_rate:g} {args.shape} particles/s at {BELT_SPEED:g} m/s, "
           f"dt = {sim.dt:.3g} s ({sim.rayleigh_percent:.0f} % of Rayleigh), "
           f"{sim.model.meshes.points.shape[0]} mesh vertices")
     started = time.time()
