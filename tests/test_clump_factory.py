@@ -252,3 +252,59 @@ def test_clump_factory_input_errors():
     with pytest.raises(ValueError, match="bounding radius"):
         scene.add_factory(region, mat, None, template=wd.shapes.rock3(0.04), particles_per_second=10.0, stop=1.0)
     scene.add_factory(region, mat, None, template=wd.shapes.rock3(0.025), particles_per_second=10.0, stop=1.0)
+
+
+def poured_pile(shape, device, *, count=200, seed=3):
+    """Pour ``count`` particles at 200/s from one factory into a slot three diameters wide
+    (quasi-2-D: planes at y = -/+ W/2, floor at z = 0, end walls at x = -/+ 0.25 m); after 0.6 s
+    of settling, return the pile's slope angle [deg] and height [m].
+
+    Friction is static only (mu = 0.5 for every contact, rolling friction 0): the type-A rolling
+    torque has no static range, so a pile leaning on it would creep (see tests/test_clumps.py).
+    The angle: the top of the pile in columns one diameter wide, fitted by a line against |x|
+    over the columns between 20 % and 85 % of the peak height (both flanks together).
+    """
+    mat = wd.Material(density=DENSITY, shear_modulus=2.0e6, poisson_ratio=0.25, restitution=0.3,
+                      static_friction=0.5, rolling_friction=0.0)
+    rock = wd.shapes.rock3(0.004)
+    r_eq = (3.0 * rock.volume / (4.0 * math.pi)) ** (1.0 / 3.0)  # spheres of the rock's volume
+    width, half_length = 6.0 * r_eq, 0.25
+    scene = wd.Scene()
+    scene.add_plane((0, 0, 0), (0, 0, 1), mat)
+    scene.add_plane((0, -width / 2, 0), (0, 1, 0), mat)
+    scene.add_plane((0, width / 2, 0), (0, -1, 0), mat)
+    scene.add_plane((-half_length, 0, 0), (1, 0, 0), mat)
+    scene.add_plane((half_length, 0, 0), (-1, 0, 0), mat)
+    region = wd.Region.box((-0.02, -width / 2 + 5e-4, 0.10), (0.02, width / 2 - 5e-4, 0.13))
+    rate = dict(particles_per_second=200.0, stop=count / 200.0, seed=seed, interval=0.01)
+    if shape == "rock3":
+        scene.add_factory(region, mat, None, template=rock, **rate)
+    else:
+        scene.add_factory(region, mat, wd.Fixed(r_eq), **rate)
+    sim = wd.Simulation(scene, device=device, rayleigh_fraction=0.25)
+    sim.run(count / 200.0 + 0.6)
+    active = sim.active()
+    x = sim.positions()[active]
+    top = x[:, 2] + sim.model.particle_radius.numpy()[active]
+    column = np.floor(x[:, 0] / (2.0 * r_eq)).astype(int)
+    ids = np.unique(column)
+    height = np.array([top[column == k].max() for k in ids])
+    centre = (ids + 0.5) * 2.0 * r_eq
+    peak = height.max()
+    flank = (height > 0.2 * peak) & (height < 0.85 * peak)
+    slope = np.polyfit(np.abs(centre[flank]), height[flank], 1)[0]
+    assert flank.sum() >= 4, "too few columns on the flanks to fit a slope"
+    return math.degrees(math.atan(-slope)), peak
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_rock_pile_stands_steeper_than_sphere_pile(device):
+    """The same factory (region, rate, seed 3) pours 200 spheres or 200 three-sphere rocks of the
+    same volume and friction: the rocks interlock and stand steeper. Measured on the CPU: spheres
+    3.6 deg (they roll: no rolling friction), rocks 26.5 deg; seeds 5 and 11 gave 4.8 / 22.2 and
+    4.3 / 19.3 deg."""
+    spheres, spheres_height = poured_pile("sphere", device)
+    rocks, rocks_height = poured_pile("rock3", device)
+    assert rocks > spheres + 10.0
+    assert rocks > 15.0
+    assert rocks_height > 1.2 * spheres_height
