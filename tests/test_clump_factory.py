@@ -308,3 +308,53 @@ def test_rock_pile_stands_steeper_than_sphere_pile(device):
     assert rocks > spheres + 10.0
     assert rocks > 15.0
     assert rocks_height > 1.2 * spheres_height
+
+
+def test_factory_clumps_in_outputs_carry_orientation_and_scale(tmp_path):
+    """Scaled, randomly turned rocks from a factory: the run file lists one row per live rock with
+    its orientation and bounding radius, and /scene/templates holds the rock's spheres, so the
+    spheres drawn from a row (prototype scaled by radius / bounding radius, turned, moved) are
+    where the simulation has them; USD scales each rock's prototype the same way."""
+    from warpdem.output import Recorder, RunFile
+
+    rock = wd.shapes.rock3(0.01)
+    sim, factory = falling_clumps("cpu", rock, wd.Uniform(0.008, 0.012), particles_per_second=100.0, stop=0.3,
+                                  gravity=-2.0)
+    try:
+        import pxr  # noqa: F401  (usd-core: the USD part runs where it is installed)
+
+        usd = True
+    except ImportError:
+        usd = False
+    with Recorder(sim, frame_interval=0.1, hdf5=tmp_path / "run.h5", usd=tmp_path / "run.usda" if usd else None,
+                  fps=10.0) as rec:
+        rec.run(0.3)
+    on = np.flatnonzero(sim.clump_active())
+    assert len(on) == factory.inserted == 30
+    with RunFile(tmp_path / "run.h5") as run:
+        frame = run.frame(run.frame_count - 1)
+        import h5py
+
+        with h5py.File(tmp_path / "run.h5", "r") as f:
+            t1 = f["scene/templates/T1"]
+            offsets, radii, bounding = t1["offsets"][()], t1["radii"][()], float(t1.attrs["bounding_radius"])
+    assert len(frame["id"]) == 30 and np.all(frame["template"] == 1)
+    np.testing.assert_array_equal(frame["orientation"], sim.clump_orientations()[on].astype(np.float32))
+    bodies = sim.model.bodies
+    first = bodies.first_sphere.numpy()
+    xs = sim.positions()
+    for row in range(0, 30, 7):
+        b = on[row]
+        scale = frame["radius"][row] / bounding
+        drawn = frame["position"][row] + (scale * offsets) @ rotation_matrix(frame["orientation"][row]).T
+        np.testing.assert_allclose(drawn, xs[first[b]:first[b] + 3], atol=2e-6)
+        np.testing.assert_allclose(scale * radii, sim.model.particle_radius.numpy()[first[b]:first[b] + 3], rtol=1e-5)
+    if usd:
+        from pxr import Usd, UsdGeom
+
+        stage = Usd.Stage.Open(str(tmp_path / "run.usda"))
+        inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Particles"))
+        code = inst.GetScalesAttr().GetTimeSamples()[-1]
+        scales = np.array(inst.GetScalesAttr().Get(code))[:, 0]
+        np.testing.assert_allclose(scales, frame["radius"] / bounding, rtol=1e-5)
+        assert np.ptp(scales) > 0.1  # the sizes differ

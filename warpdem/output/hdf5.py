@@ -15,6 +15,10 @@ Layout (documented for users in docs/results.md)::
     /energy/<term>          (F,) float64           the energy ledger (warpdem.ledger.LedgerEntry)
     /sensors/<name>/<field> (F, ...)               each sensor's time series
     /scene/...              materials, planes, pair table, mesh walls (static, at t = 0)
+    /scene/templates/T<k>   with clumps: offsets (S, 3) [m] in the body frame and radii (S,) [m]
+                            of prototype k's spheres (T0 the unit sphere; T(k+1) clump template
+                            k); attr bounding_radius [m]. A row of template k > 0 is prototype k
+                            scaled by its radius / bounding_radius, turned by its orientation.
 
 Particle rows of all frames are concatenated (the particle count may change between frames as
 factories insert and sinks remove particles); frame k is rows offset[k] : offset[k] + count[k].
@@ -218,6 +222,15 @@ class HDF5Writer:
         planes["point"] = np.asarray(m.host["plane_point"], dtype=np.float64).reshape(-1, 3)
         planes["normal"] = np.asarray(m.host["plane_normal"], dtype=np.float64).reshape(-1, 3)
         planes["material"] = np.asarray(m.host["plane_material"], dtype=np.int32).reshape(-1)
+        if getattr(m, "bodies", None) is not None:  # clump shapes, so a reader can draw rocks
+            from .usd import _templates
+
+            group = scene.create_group("templates")
+            for k, spheres in enumerate(_templates(m)):
+                g = group.create_group(f"T{k}")
+                g["offsets"] = np.array([o for o, _ in spheres], dtype=np.float64).reshape(-1, 3)
+                g["radii"] = np.array([r for _, r in spheres], dtype=np.float64)
+                g.attrs["bounding_radius"] = float(max(np.linalg.norm(o) + r for o, r in spheres))
         geometry = mesh_geometry(m)
         if geometry:
             group = scene.create_group("meshes")

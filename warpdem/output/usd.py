@@ -8,7 +8,8 @@ time code of a frame = simulated time * fps. Prims:
                                       radius), protoIndices (template ids), ids — one time sample
                                       per frame.
 ``/World/Particles/Prototypes/T<k>``  T0 a unit sphere (scaled by each sphere's radius); T(k+1) the
-                                      spheres of clump template k in its body frame [m] (scale 1).
+                                      spheres of clump template k in its body frame [m] (scale 1, or
+                                      s for a clump a factory scaled by s).
 ``/World/Planes/Plane_<k>``           each plane as a square quad of ``plane_size`` [m].
 ``/World/Meshes/<name>``              mesh walls; a moving wall has time-sampled translate and
                                       orient ops (origin + v t, rotation omega t about origin); a
@@ -89,7 +90,12 @@ class USDWriter:
             inst = UsdGeom.PointInstancer.Define(stage, "/World/Particles")
             UsdGeom.Scope.Define(stage, "/World/Particles/Prototypes")
             targets = []
-            for k, spheres in enumerate(_templates(self.sim.model)):
+            prototypes = _templates(self.sim.model)
+            # a row's scale is its (bounding) radius over its prototype's: the radius for spheres
+            # (T0 has radius 1), 1 for clumps at the prototype's size, s for clumps a factory scaled by s
+            self._prototype_radius = np.array([max(max(float(np.linalg.norm(o)) + r for o, r in spheres), 1e-30)
+                                               for spheres in prototypes])
+            for k, spheres in enumerate(prototypes):
                 proto = UsdGeom.Xform.Define(stage, f"/World/Particles/Prototypes/T{k}")
                 for j, (offset, radius) in enumerate(spheres):
                     sphere = UsdGeom.Sphere.Define(stage, f"/World/Particles/Prototypes/T{k}/S{j}")
@@ -179,8 +185,11 @@ class USDWriter:
             q = np.asarray(p["orientation"], dtype=np.float32)  # (x, y, z, w) -> Quath (w, x, y, z)
             inst.GetOrientationsAttr().Set(
                 Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in q.tolist()]), code)
-            # spheres (template 0) scale the unit sphere by their radius; clump prototypes are in metres
-            r = np.where(np.asarray(p["template"]) == 0, np.asarray(p["radius"], dtype=np.float32), 1.0)
+            # spheres (template 0) scale the unit sphere by their radius; clump prototypes are in metres,
+            # scaled by the clump's bounding radius over the prototype's (1 unless a factory scaled it)
+            template = np.asarray(p["template"], dtype=np.int64)
+            r = np.asarray(p["radius"], dtype=np.float64) / self._prototype_radius[template]
+            r = np.where(template == 0, np.asarray(p["radius"], dtype=np.float32), r.astype(np.float32))
             inst.GetScalesAttr().Set(Vt.Vec3fArray.FromNumpy(np.repeat(r[:, None], 3, axis=1).astype(np.float32)),
                                      code)
             inst.GetProtoIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(p["template"], dtype=np.int32)), code)
