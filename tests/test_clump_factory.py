@@ -71,6 +71,8 @@ def test_clump_rate_in_kg_per_second_with_sizes_that_scale_the_template(device):
     reference = rock.body_frame(DENSITY)
     expected_mean = reference[0] * sizes.mean_cube() / 0.01**3
     assert factory.mean_particle_mass == pytest.approx(expected_mean, rel=1e-9)
+    # the Rayleigh step is the smallest sphere's the factory can make (0.008 m), reserved from the start
+    assert sim.rayleigh_time == pytest.approx(wd.rayleigh_time_step(0.008, DENSITY, 1.0e6, 0.25), rel=1e-9)
     sim.run(0.5)
     _, m0 = sim.removed()["bin"]
     sim.run(1.0)
