@@ -218,8 +218,11 @@ def test_clump_factory_with_sphere_factory_and_placed_clumps(device):
     assert np.allclose(r[active & (body < 0)], 0.008)
 
 
-def test_clump_factory_restart_is_bit_identical(tmp_path, device):
+def test_clump_factory_restart_is_bit_identical(tmp_path):
+    """On the CPU (CUDA atomics order removal sums differently: there a restart is within rounding)."""
     from warpdem.checkpoint import load_checkpoint, save_checkpoint
+
+    device = "cpu"
 
     sizes = wd.Uniform(0.008, 0.012)
 
