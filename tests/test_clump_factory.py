@@ -363,3 +363,26 @@ def test_factory_clumps_in_outputs_carry_orientation_and_scale(tmp_path):
         scales = np.array(inst.GetScalesAttr().Get(code))[:, 0]
         np.testing.assert_allclose(scales, frame["radius"] / bounding, rtol=1e-5)
         assert np.ptp(scales) > 0.1  # the sizes differ
+
+
+def test_domain_box_removes_placed_clumps_whole_by_their_centre_of_mass(device):
+    """Three rocks without gravity: one flies out of the domain box (removed whole, counted once
+    with its mass), one sits with a sphere outside the box but its centre of mass inside (kept,
+    all three spheres live), one stays inside."""
+    mat = soft_rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    rock = wd.shapes.rock3(0.01)
+    # body x along world x: the rock's spheres reach 0.0069 + 0.01 m beyond its centre of mass
+    scene.add_clumps(rock, [(0.0, 0.0, 0.0), (0.195, 0.0, 0.0), (0.0, 0.1, 0.0)], mat,
+                     velocities=[(0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 2.0, 0.0)])
+    scene.set_domain((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2))
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=2.0)
+    assert sim.positions()[:, 0].max() > 0.2, "a sphere of the second rock starts outside the box"
+    sim.run(0.1)
+    mass = sim.clump_masses()
+    assert sim.removed()["domain"][0] == 1
+    assert sim.removed()["domain"][1] == pytest.approx(mass[2], rel=1e-6)
+    np.testing.assert_array_equal(sim.clump_active(), [True, True, False])
+    np.testing.assert_array_equal(sim.active(), [True] * 6 + [False] * 3)
+    e = sim.energy()
+    assert e.kinetic == pytest.approx(0.0, abs=1e-12) and e.potential == 0.0
