@@ -11,6 +11,13 @@ Rates are tracked as a running target: at each insertion time t the factory has 
 ``rate * (t - start)`` particles (or kilograms: particles are added while the delivered mass stays
 within half a particle of the target), so the delivered rate is exact to one particle.
 
+Clump factories (``template=``): the scene reserves ``capacity`` inactive clumps, each with its
+sphere slots, parked like free slots (the clump integrator skips inactive clumps, their spheres
+are inactive). An insertion fills a reserved clump: the template scaled by the drawn size over
+its largest sphere radius, turned by a uniformly random quaternion from the factory's generator,
+placed where its bounding sphere overlaps no live sphere. Rates count clumps and clump masses.
+Removal takes a clump whole when its centre of mass leaves the domain or enters a sink
+(:func:`warpdem.kernels.insertion.remove_bodies`) and frees its slot for the same factory.
 """
 
 from __future__ import annotations
