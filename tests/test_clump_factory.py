@@ -386,3 +386,37 @@ def test_domain_box_removes_placed_clumps_whole_by_their_centre_of_mass(device):
     np.testing.assert_array_equal(sim.active(), [True] * 6 + [False] * 3)
     e = sim.energy()
     assert e.kinetic == pytest.approx(0.0, abs=1e-12) and e.potential == 0.0
+
+
+def test_inserted_clumps_carry_the_factory_velocity_and_spin(device):
+    """No gravity, no contacts: each rock keeps the factory's velocity; its spin about a random
+    axis of the body precesses, but its world angular momentum and kinetic energy stay those of
+    the factory's spin at insertion, and its spheres move as v + omega x r."""
+    mat = soft_rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    v, w = np.array([0.5, -0.2, 0.1]), np.array([3.0, -7.0, 11.0])
+    scene.add_factory(wd.Region.box((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2)), mat, None, template=wd.shapes.rock3(0.01),
+                      particles_per_second=1000.0, interval=0.01, stop=0.01, seed=9, velocity=v, angular_velocity=w)
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=1.0)
+    sim.run(0.0101)
+    on = np.flatnonzero(sim.clump_active())
+    assert len(on) == 10
+    inertia = sim.model.bodies.inertia.numpy().astype(np.float64)[on]
+    q0 = sim.clump_orientations()[on]
+    w_body = np.array([rotation_matrix(q).T @ w for q in q0])
+    l0 = np.array([rotation_matrix(q) @ (i * wb) for q, i, wb in zip(q0, inertia, w_body)])
+    e0 = 0.5 * np.sum(inertia * w_body**2)
+    sim.run(0.05)
+    np.testing.assert_allclose(sim.clump_velocities()[on], np.tile(v, (10, 1)), rtol=1e-6)
+    q1, w1 = sim.clump_orientations()[on], sim.clump_angular_velocities()[on]
+    l1 = np.array([rotation_matrix(q) @ (i * (rotation_matrix(q).T @ wk)) for q, i, wk in zip(q1, inertia, w1)])
+    np.testing.assert_allclose(l1, l0, rtol=1e-4, atol=1e-4 * np.abs(l0).max())
+    assert sim.energy().kinetic_rotational == pytest.approx(e0, rel=1e-4)
+    assert not np.allclose(w1, w, rtol=1e-2), "an asymmetric rock's spin precesses"
+    bodies = sim.model.bodies
+    first = bodies.first_sphere.numpy()
+    xs, vs = sim.positions(), sim.velocities()
+    xb = sim.clump_positions()
+    for b, wk in zip(on, w1):
+        rows = slice(first[b], first[b] + 3)
+        np.testing.assert_allclose(vs[rows], v + np.cross(wk, xs[rows] - xb[b]), atol=1e-5)
