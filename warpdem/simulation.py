@@ -107,6 +107,12 @@ class Simulation:
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
         m = self.model
+        if m.features.meshes and m.device.is_cuda and not _allow_cuda_meshes():
+            raise ValueError(
+                "mesh walls (add_mesh, add_conveyor) are not yet correct on CUDA in this version: on an H100/H200 "
+                "some sphere-triangle contacts are dropped (known bug, see docs/walls_belts_factories.md); "
+                "run this scene with device='cpu' (warpdem run --device cpu), or set WARPDEM_CUDA_MESHES=1 to "
+                "run it on CUDA anyway")
         r_min, r_max = m.min_radius, m.max_radius
         if grid_cell is None:
             grid_cell = 2.0 * r_max / r_min
@@ -274,7 +280,11 @@ class Simulation:
             self.step_count += count
             self.time = self.step_count * self.dt
             return
-        if count >= 2:  # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres)
+        # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). Not on
+        # CUDA with a neighbour skin: the conditional rebuild would hold the hash grid's sort, whose
+        # scratch allocations CUDA does not allow inside a conditional node (graph instantiation
+        # fails); there the rebuild test is read on the host each step instead.
+        if count >= 2 and not (device.is_cuda and self.solver.search.skin > 0.0):
             pairs, rest = divmod(count, 2)
             graph = self._graph()
             for _ in range(pairs):
@@ -440,3 +450,9 @@ def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     u, s = -q[:, :3], q[:, 3:4]
     t = 2.0 * np.cross(u, v)
     return v + s * t + np.cross(u, t)
+
+
+def _allow_cuda_meshes() -> bool:
+    import os
+
+    return os.environ.get("WARPDEM_CUDA_MESHES", "") == "1"
