@@ -85,49 +85,54 @@ class ClosestPoint:
 
 
 @wp.func
-def closest_point_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> ClosestPoint:
-    """The point of triangle abc closest to p, by Voronoi regions of its vertices, edges and face
-    (Ericson 2005, Real-Time Collision Detection, sec. 5.1.5), and which kind of region it is."""
-    out = ClosestPoint()
-    out.feature = 0
+def closest_point_on_segment(p: wp.vec3, a: wp.vec3, b: wp.vec3) -> ClosestPoint:
+    """The point of segment ab closest to p: an edge point (feature 1) or an end (feature 0)."""
     ab = b - a
-    ac = c - a
-    ap = p - a
-    d1 = wp.dot(ab, ap)
-    d2 = wp.dot(ac, ap)
-    if d1 <= 0.0 and d2 <= 0.0:
-        out.point = a
-        return out
-    bp = p - b
-    d3 = wp.dot(ab, bp)
-    d4 = wp.dot(ac, bp)
-    if d3 >= 0.0 and d4 <= d3:
-        out.point = b
-        return out
-    vc = d1 * d4 - d3 * d2
+    t = wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-30)
+    out = ClosestPoint()
     out.feature = 1
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        out.point = a + ab * (d1 / (d1 - d3))
-        return out
-    cp = p - c
-    d5 = wp.dot(ab, cp)
-    d6 = wp.dot(ac, cp)
-    if d6 >= 0.0 and d5 <= d6:
-        out.point = c
+    if t <= 0.0:
+        t = 0.0
         out.feature = 0
-        return out
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        out.point = a + ac * (d2 / (d2 - d6))
-        return out
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-        out.point = b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))
-        return out
-    denom = 1.0 / (va + vb + vc)
-    out.point = a + ab * (vb * denom) + ac * (vc * denom)
-    out.feature = 2
+    elif t >= 1.0:
+        t = 1.0
+        out.feature = 0
+    out.point = a + ab * t
     return out
+
+
+@wp.func
+def closest_point_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> ClosestPoint:
+    """The point of triangle abc closest to p, and which kind of region it is in.
+
+    The foot of p on the plane if it lies inside the triangle (edge functions), else the closest
+    of the three edges (each clamped to its ends). Every quantity stays bounded when p sits on an
+    edge or above a vertex, where the barycentric form of Ericson's Voronoi-region method
+    (Real-Time Collision Detection, 2005, sec. 5.1.5) divides two round-off-sized numbers.
+    """
+    n = wp.cross(b - a, c - a)
+    length = wp.length(n)
+    if length > 0.0:
+        n = n / length
+        foot = p - n * wp.dot(p - a, n)
+        if (wp.dot(wp.cross(b - a, foot - a), n) >= 0.0 and wp.dot(wp.cross(c - b, foot - b), n) >= 0.0
+                and wp.dot(wp.cross(a - c, foot - c), n) >= 0.0):
+            out = ClosestPoint()
+            out.point = foot
+            out.feature = 2
+            return out
+    best = closest_point_on_segment(p, a, b)
+    best_d = wp.length(best.point - p)
+    other = closest_point_on_segment(p, b, c)
+    d = wp.length(other.point - p)
+    if d < best_d:
+        best = other
+        best_d = d
+    other = closest_point_on_segment(p, c, a)
+    d = wp.length(other.point - p)
+    if d < best_d:
+        best = other
+    return best
 
 
 @wp.func
