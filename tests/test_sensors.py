@@ -157,3 +157,30 @@ def test_sensor_input_errors():
         WallLoadSensor("plane", 0)
     with pytest.raises(ValueError, match="sensor name"):
         ContactForceSensor(name="a/b")
+
+
+def test_mass_flow_counts_each_rock_once():
+    """A ballistic stream of 3-sphere rocks through a plane: each rock adds its mass and one
+    particle, whichever of its spheres cross first (each sphere carries a third)."""
+    mat = wd.Material(**MAT)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    rock = wd.shapes.rock3(0.002)
+    count, spacing, speed = 12, 0.012, 5.0
+    positions = [(0.0, 0.0, 0.02 + spacing * k) for k in range(count)]
+    orientations = wd.clumps.random_orientations(count, np.random.default_rng(0))
+    scene.add_clumps(rock, positions, mat, orientations=orientations, velocities=[(0.0, 0.0, -speed)] * count)
+    sim = wd.Simulation(scene, rayleigh_fraction=0.2, device="cpu")
+    sensor = MassFlowSensor((0, 0, 0), (0, 0, -1))
+    sensor.update(sim)
+    while sim.time < 0.03:
+        sim.step(10)
+        sensor.update(sim)
+    out = sensor.record(sim)
+    centres = sim.clump_positions()[:, 2]
+    passed_fully = int(np.sum(centres < -0.006))  # every sphere of these rocks is below the plane
+    untouched = int(np.sum(centres > 0.006))
+    assert passed_fully >= 5 and passed_fully + untouched >= count - 2
+    rock_mass = float(sim.clump_masses()[0])
+    assert out["mass_total_kg"] >= passed_fully * rock_mass * (1 - 1e-9)
+    assert out["mass_total_kg"] <= (count - untouched) * rock_mass * (1 + 1e-9)
+    assert passed_fully - 1e-9 <= out["particles_total"] <= count - untouched + 1e-9

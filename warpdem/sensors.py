@@ -104,7 +104,7 @@ class MassFlowSensor(Sensor):
         self._time = 0.0
         self._ids: np.ndarray | None = None
         self.total_mass = 0.0
-        self.total_count = 0
+        self.total_count = 0.0
         self._window_mass = 0.0
         self._window_start: float | None = None
 
@@ -142,10 +142,10 @@ class MassFlowSensor(Sensor):
                 mid = 0.5 * (x + self._x)
                 crossed &= np.all((mid >= self.lower) & (mid <= self.upper), axis=1)
             if crossed.any():
-                mass = sim.model.particle_mass.numpy().astype(np.float64)
+                mass, share = sphere_shares(sim)
                 sign = np.where(side[crossed], 1.0, -1.0)
                 self._window_mass += float(np.sum(sign * mass[crossed]))
-                self.total_count += int(np.sum(sign))
+                self.total_count += float(np.sum(sign * share[crossed]))
         self._side, self._x, self._active = side, x, active
         self._speed, self._time, self._ids = np.linalg.norm(v, axis=1), now, ids
 
@@ -172,7 +172,7 @@ class MassFlowSensor(Sensor):
 
     def restore_state(self, data):
         self.total_mass = float(data["total_mass"])
-        self.total_count = int(data["total_count"])
+        self.total_count = float(data["total_count"])
         self._window_mass = float(data["window_mass"])
         self._window_start = None if data["window_start"] is None else float(data["window_start"])
         if "side" in data:
@@ -226,7 +226,7 @@ class VelocityGridSensor(Sensor):
         active = _active(sim)
         x = sim.state.positions.numpy().astype(np.float64)[active]
         v = sim.state.velocities.numpy().astype(np.float64)[active]
-        m = sim.model.particle_mass.numpy().astype(np.float64)[active]
+        m = sphere_shares(sim)[0][active]
         cells = np.asarray(self.cells)
         index = np.floor((x - self.lower) / (self.upper - self.lower) * cells).astype(np.int64)
         inside = np.all((index >= 0) & (index < cells), axis=1)
@@ -466,3 +466,17 @@ def _contact_triangles(sim, first, wall, normal_force, overlap) -> np.ndarray:
     face = face.numpy()
     offsets = np.concatenate([[0], np.cumsum([m.indices.shape[0] // 3 for m in walls.meshes])])
     return np.where(face >= 0, offsets[wall] + face, -1)
+
+
+def sphere_shares(sim) -> tuple[np.ndarray, np.ndarray]:
+    """(mass [kg], particle count) that each sphere slot stands for: a free sphere its own mass and
+    1; each of a clump's n spheres 1/n of the clump's mass and of one particle, so that sums over
+    spheres (crossings of a plane, mass in a box) count a clump once."""
+    mass = sim.model.particle_mass.numpy().astype(np.float64)
+    share = np.ones_like(mass)
+    bodies = sim.model.bodies
+    if bodies is not None:
+        body = bodies.sphere_body.numpy()
+        member = body >= 0
+        share[member] = 1.0 / bodies.sphere_count.numpy()[body[member]]
+    return mass * share, share
