@@ -194,7 +194,7 @@ class Recorder:
                     rate = done / elapsed if elapsed > 0 else 0.0
                     remaining = end_step - sim.step_count
                     self.progress(Progress(time=float(sim.time), end_time=end_time,
-                                           particle_count=int((sim.model.particle_active.numpy() != 0).sum()),
+                                           particle_count=_particle_count(sim),
                                            steps_per_second=rate,
                                            eta_seconds=remaining / rate if rate > 0 else math.inf,
                                            frame=self.frame_count))
@@ -233,3 +233,11 @@ class Recorder:
         elif not self._closed:
             self._fail(exc)
         return False
+
+
+def _particle_count(sim) -> int:
+    """Particles in the simulation now: free spheres, and clumps once each."""
+    from ..sensors import sphere_shares
+
+    active = sim.model.particle_active.numpy() != 0
+    return int(round(float(sphere_shares(sim)[1][active].sum())))
