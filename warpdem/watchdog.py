@@ -53,6 +53,11 @@ class LastGoodState:
             value = getattr(m, f.name)
             if f.name.startswith("particle_") and isinstance(value, wp.array):
                 yield "model." + f.name, value
+        if m.bodies is not None:  # clump slots that factories fill and sinks empty (active, mass, inertia)
+            for f in dataclasses.fields(m.bodies):
+                value = getattr(m.bodies, f.name)
+                if isinstance(value, wp.array):
+                    yield "model.bodies." + f.name, value
 
     def capture(self, sim):
         for name, array in self._arrays(sim):
