@@ -13,6 +13,8 @@ ALARM_CONTACT_OVERFLOW = wp.constant(2)
 """atomic_max: neighbour count of a particle whose contacts did not fit its contact row."""
 ALARM_NEIGHBOR_OVERFLOW = wp.constant(3)
 """atomic_max: neighbour count that did not fit a neighbour row."""
-ALARM_COUNT = 4
+ALARM_MESH_FACE_OVERFLOW = wp.constant(4)
+"""atomic_max: triangles of one wall near one sphere beyond what a step considers (kernels/mesh.py)."""
+ALARM_COUNT = 5
 NO_PARTICLE = 2147483647
 """Initial value of the atomic_min slots."""

@@ -42,7 +42,7 @@ import math
 
 import warp as wp
 
-from .alarms import ALARM_OVERLAP
+from .alarms import ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
 from .rolling import rolling_resistance_torque
 from .tangential import tangential_spring_force
 from .types import PairProperties
@@ -56,6 +56,9 @@ MATCH_COS = wp.constant(0.5)
 ON_TRIANGLE_TOLERANCE = wp.constant(1.0e-3)
 """A point lies on a triangle if within this fraction of the sphere radius."""
 GAP_TIE = wp.constant(1.0e-6)
+MAX_NEAR_FACES = 48
+"""Triangles of one wall near one sphere that a step considers (more raises the contact-overflow alarm)."""
+FaceList = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.int32)
 """Gaps closer than this fraction of the radius are equal (float32 rounding)."""
 
 
@@ -347,9 +350,22 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             if lo[0] > wu[0] or lo[1] > wu[1] or lo[2] > wu[2] or hi[0] < wl[0] or hi[1] < wl[1] or hi[2] < wl[2]:
                 continue
             base = face_offset[w]
+            # pass 1: the wall's triangles near the sphere. Rule 1 below compares candidates among
+            # themselves (a triangle that contains a contact point lies within r of the centre, so
+            # it is in this list): no BVH query runs inside another one, which on CUDA lost
+            # triangles of the outer traversal (found on H100 and H200).
+            faces = FaceList()
+            face_count = int(0)
             query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
             f = int(0)
             while wp.mesh_query_next(query, f):
+                if face_count < wp.static(MAX_NEAR_FACES):
+                    faces[face_count] = f
+                    face_count += 1
+                else:
+                    wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, face_count + 1)
+            for slot in range(face_count):
+                f = faces[slot]
                 g = base + f
                 cand = mesh_candidate(xb, xb_prev, ri, triangle_vertex(points, indices, g, 0),
                                       triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
@@ -360,11 +376,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 genuine = bool(True)
                 tolerance = ON_TRIANGLE_TOLERANCE * ri
                 tie = GAP_TIE * ri
-                # only triangles whose box holds the contact point can contain it
-                reach = wp.vec3(tolerance)
-                query2 = wp.mesh_query_aabb(mesh_ids[w], cand.point - reach, cand.point + reach)
-                f2 = int(0)
-                while wp.mesh_query_next(query2, f2):
+                for slot2 in range(face_count):
+                    f2 = faces[slot2]
                     if f2 != f and genuine:
                         g2 = base + f2
                         a2 = triangle_vertex(points, indices, g2, 0)

@@ -14,20 +14,18 @@ def pytest_generate_tests(metafunc):
         metafunc.parametrize("device", DEVICES)
 
 
-# Mesh-wall contacts drop some sphere-triangle contacts on CUDA (found on H100 and H200, not yet
-# fixed); Simulation refuses such scenes on CUDA, so their CUDA parametrisations are skipped
-# unless WARPDEM_CUDA_MESHES=1 asks to run them (to work on the bug).
-MESH_TEST_FILES = ("test_mesh.py", "test_belt.py", "test_scenes.py", "test_clump_factory_scenes.py")
+
+# On CUDA one extreme mesh case still fails (found on an H100): an impact so soft that the overlap
+# exceeds the radius carries the centre through a thin wall. Everything else in the mesh tests
+# passes on CUDA since the rule-1 check stopped nesting BVH queries.
+CUDA_KNOWN_FAILURES = {"test_deep_impact_and_one_step_crossing_still_bounce_back"}
 
 
 def pytest_collection_modifyitems(config, items):
-    import os
-
-    if os.environ.get("WARPDEM_CUDA_MESHES", "") == "1":
-        return
-    skip = pytest.mark.skip(reason="mesh walls on CUDA: known bug (dropped contacts), see docs/walls_belts_factories.md")
+    mark = pytest.mark.xfail(reason="CUDA: a deep (overlap > radius) impact crosses a thin mesh wall; open bug",
+                             strict=False)
     for item in items:
-        if "cuda" in item.name and item.fspath.basename in MESH_TEST_FILES:
-            callspec = getattr(item, "callspec", None)
-            if callspec is not None and str(callspec.params.get("device", "")).startswith("cuda"):
-                item.add_marker(skip)
+        callspec = getattr(item, "callspec", None)
+        if callspec is not None and str(callspec.params.get("device", "")).startswith("cuda"):
+            if item.originalname in CUDA_KNOWN_FAILURES:
+                item.add_marker(mark)

@@ -107,12 +107,6 @@ class Simulation:
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
         m = self.model
-        if m.features.meshes and m.device.is_cuda and not _allow_cuda_meshes():
-            raise ValueError(
-                "mesh walls (add_mesh, add_conveyor) are not yet correct on CUDA in this version: on an H100/H200 "
-                "some sphere-triangle contacts are dropped (known bug, see docs/walls_belts_factories.md); "
-                "run this scene with device='cpu' (warpdem run --device cpu), or set WARPDEM_CUDA_MESHES=1 to "
-                "run it on CUDA anyway")
         r_min, r_max = m.min_radius, m.max_radius
         if grid_cell is None:
             grid_cell = 2.0 * r_max / r_min
@@ -315,8 +309,14 @@ class Simulation:
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
-        unstable, overlap, contact_overflow, neighbor_overflow = (int(a) for a in alarms)
+        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow = (int(a) for a in alarms)
         capacity = self.contacts_history.capacity
+        if face_overflow:
+            from .kernels.mesh import MAX_NEAR_FACES
+
+            raise CapacityError(f"a particle was near more than {MAX_NEAR_FACES} triangles of one mesh wall: "
+                                f"the mesh is much finer than the particles; decimate it (for example with "
+                                f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
         if neighbor_overflow or contact_overflow:
             needed = max(neighbor_overflow, contact_overflow)
             raise CapacityError(f"a particle had {needed} neighbours but rows hold {capacity}: pass "
@@ -450,9 +450,3 @@ def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     u, s = -q[:, :3], q[:, 3:4]
     t = 2.0 * np.cross(u, v)
     return v + s * t + np.cross(u, t)
-
-
-def _allow_cuda_meshes() -> bool:
-    import os
-
-    return os.environ.get("WARPDEM_CUDA_MESHES", "") == "1"

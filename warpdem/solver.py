@@ -360,7 +360,7 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0], dtype=np.int32))
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0], dtype=np.int32))
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()
