@@ -44,7 +44,8 @@ from .contact_models import CONTACT_MODELS, ContactModel, HertzMindlin, LinearSp
 from .errors import CapacityError, SimulationUnstableError
 from .materials import Interaction, Material
 from .scene import Scene
-from .simulation import EnergyReport, Simulation
+from .energy import EnergyReport
+from .simulation import Simulation
 from .solver import ContactReport
 from .timestep import hertz_contact_time, hertz_peak_force, hertz_peak_overlap, rayleigh_time_step
 

@@ -31,24 +31,17 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from .energy import EnergyReport, mechanical_energy
+
 ENERGY_TERM_KEYS = ("work", "inserted", "removed")
 
 
 @dataclass
-class LedgerEntry:
-    """Energies at one instant [J]."""
+class LedgerEntry(EnergyReport):
+    """Energies at one instant [J]: an :class:`EnergyReport` plus what crossed the books."""
 
     time: float
     """Simulated time [s]."""
-    kinetic_translational: float
-    kinetic_rotational: float
-    potential: float
-    """Gravitational, -sum m g.x (zero at the origin)."""
-    elastic: float
-    """Held in the normal and tangential springs of the current contacts."""
-    dissipated_normal: float
-    dissipated_sliding: float
-    dissipated_rolling: float
     work_external: float
     """Done on particles by belts and moving walls, since t = 0."""
     inserted: float
@@ -63,18 +56,6 @@ class LedgerEntry:
     and the change of kinetic energy since the first sample."""
     residual_percent: float
     """100 * residual / energy_in (0 while nothing has happened)."""
-
-    @property
-    def kinetic(self) -> float:
-        return self.kinetic_translational + self.kinetic_rotational
-
-    @property
-    def mechanical(self) -> float:
-        return self.kinetic + self.potential + self.elastic
-
-    @property
-    def dissipated(self) -> float:
-        return self.dissipated_normal + self.dissipated_sliding + self.dissipated_rolling
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -250,9 +231,7 @@ class EnergyLedger:
 
 def _mechanical(model, state) -> tuple[float, float, float]:
     """(translational kinetic, rotational kinetic, gravitational) [J] of the active particles, as
-    :func:`warpdem.simulation.mechanical_energy` counts them (clumps once, at their centre of mass)."""
-    from .simulation import mechanical_energy
-
+    :func:`warpdem.energy.mechanical_energy` counts them (clumps once, at their centre of mass)."""
     return mechanical_energy(model, state)
 
 
