@@ -136,12 +136,14 @@ def remove_bodies(
 def insert_particles(
     slots: wp.array(dtype=wp.int32),
     new_positions: wp.array(dtype=wp.vec3),
+    new_residuals: wp.array(dtype=wp.vec3),
     new_velocities: wp.array(dtype=wp.vec3),
     new_angular_velocities: wp.array(dtype=wp.vec3),
     new_radius: wp.array(dtype=float),
     new_material: wp.array(dtype=wp.int32),
     density: wp.array(dtype=float),
     positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
     velocities: wp.array(dtype=wp.vec3),
     angular_velocities: wp.array(dtype=wp.vec3),
     orientations: wp.array(dtype=wp.quat),
@@ -162,6 +164,7 @@ def insert_particles(
     mat = new_material[k]
     m = (4.0 / 3.0) * wp.pi * r * r * r * density[mat]
     positions[i] = new_positions[k]
+    position_residuals[i] = new_residuals[k]
     velocities[i] = new_velocities[k]
     angular_velocities[i] = new_angular_velocities[k]
     orientations[i] = wp.quat_identity()

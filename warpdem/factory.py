@@ -539,10 +539,11 @@ class FactoryRunner:
         r_arr = np.array(new_r)
         mats = np.array(new_mat, dtype=np.int32)
         wp.launch(insert_particles, dim=len(slots), device=device, inputs=[
-            wp.array(slots, dtype=wp.int32, device=device), v3(new_x), v3(new_v), v3(new_w),
+            wp.array(slots, dtype=wp.int32, device=device), v3(new_x),
+            v3(np.asarray(new_x, dtype=np.float64) - np.asarray(new_x, dtype=np.float32)), v3(new_v), v3(new_w),
             wp.array(r_arr.astype(np.float32), dtype=float, device=device),
             wp.array(mats, dtype=wp.int32, device=device), self.density,
-            sim.state.positions, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
+            sim.state.positions, sim.state.position_residuals, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
             sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
             m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.plane_spring])
         # host copies (energy reports read them)
