@@ -215,7 +215,7 @@ class Solver:
 
     def advance_clock(self, state: State, dt: float):
         """Device time += dt, so that moving walls sit where they are at the drifted positions' time."""
-        if state.time is not None:
+        if state.time is not None and self.model.features.meshes:  # only moving walls and belts read it
             wp.launch(advance_clock, dim=1, device=self.model.device, inputs=[state.time, dt])
 
     def remove_particles(self, state: State):
