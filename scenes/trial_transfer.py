@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 import warpdem as wd
+import warpdem.sensors  # noqa: F401  (wd.sensors)
 
 # -- parameters (SI units unless stated) -------------------------------------------------------
 BELT_SPEED = 2.0  # both belts [m/s]
@@ -38,6 +39,7 @@ FEED_BELT_LENGTH = 2.0  # tail to head pulley top [m]
 RECEIVING_BELT_LENGTH = 3.0  # [m]
 DISCHARGE_HEIGHT = 1.5  # head pulley top above the floor [m]
 DROP = 1.15  # discharge point to the receiving belt's surface [m]
+CHUTE_OUTLET_DEPTH = 1.05  # the duct's outlet below the discharge point [m] (make_chute_stl.py OUTLET)
 CHUTE_FILE = "trial_chute.stl"  # CAD chute, millimetres
 CHUTE_SCALE = 0.001  # file units to metres
 DURATION = 0.5  # default simulated time [s]
@@ -60,6 +62,11 @@ PARAMETERS = {
     "belt_speed": (BELT_SPEED, "m/s"),
     "particle_radius": (PARTICLE_RADIUS, "m"),
     "shape": (SHAPE, "sphere or rock3 (the seed's 3-sphere rock)"),
+    "contact_model": (CONTACT_MODEL, "hertz_mindlin or linear (k_n matched to Hertz at the impact speed)"),
+    "rayleigh_fraction": (RAYLEIGH_FRACTION, "time step as a fraction of the Rayleigh time"),
+    "grid_cell": (0.0, "hash-grid cell in R_min (0: the largest particle's diameter)"),
+    "seed": (SEED, "factory seed (positions, sizes, orientations)"),
+    "feed_start": (0.1, "start of the feed zone along the feed belt (fraction of its length)"),
 }
 
 
@@ -69,17 +76,60 @@ def rock_template(particle_radius: float) -> wd.ClumpTemplate:
     sphere_radius = particle_radius * (4.0 / 3.0 * math.pi / unit.volume) ** (1.0 / 3.0)
     return wd.shapes.rock3(sphere_radius, spacing=ROCK_SPACING)
 
+# the study of accuracy against cost (`warpdem sweep scenes/trial_transfer.py`): the seed report's
+# Table 1 (warpdem.study.TABLE_1_AXES, 54 cases) with Hertz-Mindlin references at 5 % of the
+# Rayleigh time; the small form feeds half the rates from nearer the head pulley, for less time
+STUDY = {
+    "seeds": [1, 2, 3],
+    "duration": 3.0,
+    "window": (1.5, 3.0),
+    "sample_interval": 0.01,
+    "small": {
+        "axes": {"rayleigh_fraction": [0.75, 0.5, 0.25], "feed_rate": [50.0, 100.0, 200.0],
+                 "grid_cell": [20.5, 30.5, 40.5], "contact_model": ["linear", "hertz_mindlin"]},
+        "seeds": [1, 2, 3],
+        "duration": 1.6,
+        "window": (0.8, 1.6),
+        "fixed": {"feed_start": 0.6},
+    },
+}
+
+
+def impact_speed(belt_speed: float = BELT_SPEED) -> float:
+    """The scene's typical impact speed [m/s]: belt speed combined with the free fall of the drop."""
+    return math.hypot(belt_speed, math.sqrt(2.0 * 9.81 * DROP))
+
+
+def contact_model_for(name: str, belt_speed: float = BELT_SPEED):
+    """The contact model called ``name``. The linear law's k_n is derived per contact so that its peak
+    overlap at the scene's impact speed equals Hertz's (:class:`warpdem.LinearSpringDashpot` with
+    ``reference_speed`` = :func:`impact_speed`): the two laws are then comparable where contacts
+    matter most, at the chute's impact wall and on the receiving belt."""
+    if name == "linear":
+        return wd.LinearSpringDashpot(reference_speed=impact_speed(belt_speed))
+    if name == "hertz_mindlin":
+        return "hertz_mindlin"
+    raise ValueError(f"trial_transfer.contact_model must be 'hertz_mindlin' or 'linear', got {name!r}")
+
 
 def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
-          shape=SHAPE, duration_hint=10.0) -> wd.Simulation:
+          shape=SHAPE, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, grid_cell=0.0, seed=SEED,
+          feed_start=0.1, duration_hint=10.0) -> wd.Simulation:
     """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
 
     ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
-    sizes spread as the spheres' are). ``duration_hint`` [s] sizes the particle slots (removed
-    particles' slots are reused).
+    sizes spread as the spheres' are). ``contact_model`` is "hertz_mindlin" or "linear" (see
+    :func:`contact_model_for`); ``rayleigh_fraction`` sets the step; ``grid_cell`` is the hash-grid
+    cell in R_min (0 or None: the engine's default, the largest diameter); ``seed`` seeds the factory;
+    ``feed_start`` (fraction of the feed belt's length, 0.1 ... 0.7) is where the 0.7-long feed zone
+    begins (a later start brings the first particles to the chute sooner). ``duration_hint`` [s]
+    sizes the particle slots (removed particles' slots are reused).
     """
     if shape not in ("sphere", "rock3"):
         raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
+    model = contact_model_for(contact_model, belt_speed)
+    if not 0.0 < feed_start <= 0.7:
+        raise ValueError(f"trial_transfer.feed_start must be in (0, 0.7], got {feed_start!r}")
     rock = wd.Material(name="rock", **ROCK)
     steel = wd.Material(name="steel", **STEEL)
     rubber = wd.Material(name="rubber", **RUBBER)
@@ -102,22 +152,43 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     scene.set_interaction(rock, rubber, static_friction=0.6, rolling_friction=0.1)
     scene.set_interaction(rock, steel, static_friction=0.4, rolling_friction=0.05)
 
-    region = feed.feed_region(0.1, 0.8, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
+    region = feed.feed_region(feed_start, feed_start + 0.7, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
     template = rock_template(particle_radius) if shape == "rock3" else None
     size = particle_radius if template is None else template.min_radius  # radius of a sphere, or of a rock's spheres
     sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * size, (1.0 + RADIUS_SPREAD) * size)
     scene.add_factory(region, rock, sizes, particles_per_second=feed_rate, velocity=belt_speed * feed.direction,
-                      capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=SEED, name="feed",
+                      capacity=int(math.ceil(feed_rate * min(duration_hint, 6.0))) + 64, seed=int(seed), name="feed",
                       template=template)
     head = receiving.discharge_point
     scene.add_sink((head[0] - 1.0, head[1] - 0.3, head[2] - 1.0), (head[0] + 1.0, head[1] + 1.0, head[2] + 1.0),
                    name="delivered")
     scene.set_domain((-FEED_BELT_LENGTH - 0.5, -1.5, top - DROP - 0.6), (1.5, RECEIVING_BELT_LENGTH + 1.0, top + 1.0))
-    sim = wd.Simulation(scene, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, device=device,
-                        expected_impact_speed=math.hypot(belt_speed, math.sqrt(2.0 * 9.81 * DROP)))
+    sim = wd.Simulation(scene, contact_model=model, rayleigh_fraction=rayleigh_fraction, device=device,
+                        grid_cell=grid_cell or None, expected_impact_speed=impact_speed(belt_speed))
     sim.surfaces = {**feed.surfaces, chute.name: chute, **receiving.surfaces}
     sim.belts = {"feed_belt": feed, "receiving_belt": receiving}
     return sim
+
+
+def sensors(sim) -> list:
+    """What the study of accuracy against cost compares (and `warpdem run` records): the mass flow
+    out of the chute, the mean velocity in the last 0.2 m of the duct and on the receiving belt
+    past the chute, and contact-force statistics."""
+    exit_z = DISCHARGE_HEIGHT - CHUTE_OUTLET_DEPTH  # the chute's discharge point is the head pulley's top
+    duct = ((0.05, -0.35), (0.55, 0.35))  # duct cross-section (x, y) [m], from make_chute_stl.py
+    receiving = sim.belts["receiving_belt"]
+    belt_z = receiving.origin[2]
+    return [
+        wd.sensors.MassFlowSensor((0.3, 0.0, exit_z + 0.1), (0.0, 0.0, -1.0),
+                                  lower=(duct[0][0], duct[0][1], exit_z), upper=(duct[1][0], duct[1][1], exit_z + 0.2),
+                                  name="chute_exit_flow"),
+        wd.sensors.VelocityGridSensor((duct[0][0], duct[0][1], exit_z), (duct[1][0], duct[1][1], exit_z + 0.2),
+                                      name="chute_exit_velocity"),
+        wd.sensors.VelocityGridSensor((receiving.origin[0] - 0.5, 0.45, belt_z - 0.1),
+                                      (receiving.origin[0] + 0.5, receiving.origin[1] + RECEIVING_BELT_LENGTH, belt_z + 0.3),
+                                      name="receiving_belt_velocity"),
+        wd.sensors.ContactForceSensor(name="contact_forces"),
+    ]
 
 
 def particle_centres(sim):

@@ -3,6 +3,7 @@
     warpdem run SCENE.py [--device cpu] [--duration 2.0] [--out DIR] [--<parameter> VALUE ...]
     warpdem info RUN.h5
     warpdem plot RUN.h5 [--out DIR]
+    warpdem sweep SCENE.py [--small] [--out DIR] [--scheduler ADDRESS] [--gpus K] [--axis NAME=V1,V2 ...]
 
 A scene file is a Python script that defines (see docs/results.md, "Scene files"):
 
@@ -451,8 +452,107 @@ def _save(fig, path, plt):
     return path
 
 
+# -- sweep -------------------------------------------------------------------------------------
+def _axis_value(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _assignment(text: str, *, many: bool):
+    name, sep, values = text.partition("=")
+    if not sep or not name.isidentifier() or not values:
+        raise CLIError(f"expected NAME={'V1,V2,...' if many else 'VALUE'}, got {text!r}")
+    parsed = [_axis_value(v.strip()) for v in values.split(",")]
+    if not many and len(parsed) != 1:
+        raise CLIError(f"expected one value in {text!r}")
+    return name, parsed if many else parsed[0]
+
+
+def sweep_command(argv: list[str]) -> int:
+    p = _Parser(prog="warpdem sweep", description=(
+        "Run a study of accuracy against cost over a scene (default: the seed report's Table 1, 54 cases, "
+        "plus reference runs) through Dask, then write report.md and plots to --out. Finished runs are "
+        "kept in OUT/runs/: running the same command again resumes."))
+    p.add_argument("scene", help="scene file (its STUDY dict sets the default axes)")
+    p.add_argument("--out", default="study", help="output folder (default: study)")
+    p.add_argument("--small", action="store_true", help="the scene's quick form (STUDY['small'])")
+    p.add_argument("--axis", action="append", default=[], metavar="NAME=V1,V2,...",
+                   help="replace or add an axis (repeatable), e.g. --axis grid_cell=1.5,3,5")
+    p.add_argument("--reference", action="append", default=[], metavar="NAME=VALUE",
+                   help="reference setting of an axis (repeatable), e.g. --reference rayleigh_fraction=0.05")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="fixed scene parameter")
+    p.add_argument("--seeds", type=int, default=None, metavar="N", help="seeds 1..N per configuration")
+    p.add_argument("--duration", type=float, default=None, help="simulated time per run [s]")
+    p.add_argument("--window", type=float, nargs=2, default=None, metavar=("START", "END"),
+                   help="measurement window [s]")
+    p.add_argument("--sample-interval", type=float, default=None, help="simulated time between samples [s]")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="send the runs to this Dask scheduler")
+    p.add_argument("--workers", type=int, default=None, help="local CPU worker processes (default: one per core)")
+    p.add_argument("--gpus", type=int, default=None, metavar="K", help="local workers pinned to GPUs 0..K-1")
+    p.add_argument("--workers-per-gpu", type=int, default=1, metavar="W", help="workers per GPU (default 1)")
+    p.add_argument("--device", default=None, help='device of every run (default: "cpu", or "cuda:0" with --gpus)')
+    p.add_argument("--report-only", action="store_true", help="write the report from the finished runs")
+    p.add_argument("--title", default=None, help="report title")
+    p.add_argument("--quiet", action="store_true", help="no line per finished run")
+    try:
+        args = p.parse_args(argv)
+    except _ArgumentError as error:
+        raise CLIError(str(error)) from None
+    from . import study
+
+    module = load_scene(args.scene)
+    try:
+        spec = study.study_from_scene(module, args.scene, small=args.small)
+        axes = dict(spec.axes)
+        for text in args.axis:
+            name, values = _assignment(text, many=True)
+            axes[name] = values
+        reference = {k: v for k, v in spec.reference.items() if k in axes}
+        reference.update(dict(_assignment(t, many=False) for t in args.reference))
+        fixed = {**spec.fixed, **dict(_assignment(t, many=False) for t in args.set)}
+        for name in axes:
+            fixed.pop(name, None)
+        spec = study.StudySpec(
+            scene=args.scene, axes=axes, reference=reference, fixed=fixed,
+            seeds=list(range(1, args.seeds + 1)) if args.seeds else spec.seeds,
+            duration=args.duration or spec.duration,
+            window=tuple(args.window) if args.window else spec.window,
+            sample_interval=args.sample_interval or spec.sample_interval)
+    except ValueError as error:
+        raise CLIError(str(error)) from None
+    for option in ("workers", "gpus"):
+        value = getattr(args, option)
+        if value is not None and value < 1:
+            raise CLIError(f"--{option} must be >= 1, got {value}")
+    if args.workers_per_gpu < 1:
+        raise CLIError(f"--workers-per-gpu must be >= 1, got {args.workers_per_gpu}")
+    _check_writable(args.out)
+    if not args.report_only:
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise CLIError("the sweep runs through Dask: pip install 'dask[distributed]'") from None
+        cases = spec.cases()
+        print(f"warpdem sweep: {len(cases)} runs ({len(spec.configurations())} configurations + "
+              f"{len(spec.reference_configurations())} references, x {len(spec.seeds)} seeds) -> {args.out}",
+              file=sys.stderr)
+        progress = (lambda *a: None) if args.quiet else None
+        study.run_study(spec, args.out, scheduler=args.scheduler, workers=args.workers, gpus=args.gpus,
+                        workers_per_gpu=args.workers_per_gpu, device=args.device, progress=progress)
+    try:
+        path = study.write_report(args.out, title=args.title)
+    except ValueError as error:
+        raise CLIError(str(error)) from None
+    print(path)
+    return 0
+
+
 # -- entry points ------------------------------------------------------------------------------
-COMMANDS = {"run": run_command, "info": info_command, "plot": plot_command}
+COMMANDS = {"run": run_command, "info": info_command, "plot": plot_command, "sweep": sweep_command}
 
 
 def _quiet_warp():
@@ -468,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
     _quiet_warp()
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__.split("\n\n")[1] if __doc__ else "")
-        print("commands: run, info, plot (warpdem COMMAND --help)")
+        print("commands: run, info, plot, sweep (warpdem COMMAND --help)")
         return 0 if argv else EXIT_USAGE
     if argv[0] == "--version":
         from . import __version__
@@ -477,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command = COMMANDS.get(argv[0])
     if command is None:
-        print(f"warpdem: error: unknown command {argv[0]!r} (run, info, plot)", file=sys.stderr)
+        print(f"warpdem: error: unknown command {argv[0]!r} (run, info, plot, sweep)", file=sys.stderr)
         return EXIT_USAGE
     try:
         return command(argv[1:])
