@@ -169,6 +169,7 @@ def run_case(case: Case | dict, device: str | None = None) -> dict:
         record["device"] = device_obj.name if device_obj.is_cuda else f"CPU ({platform.processor() or platform.machine()})"
         record["dt"] = sim.dt
         record["rayleigh_percent"] = sim.rayleigh_percent
+        record["steps_per_contact"] = sim.contact_time / sim.dt  # at the expected impact speed
         measurement = WindowMeasurement(sim, sensors)
         per_sample = max(1, int(round(case.sample_interval / sim.dt)))
         total = int(round(case.duration / sim.dt))

@@ -126,6 +126,11 @@ class Configuration:
         return float(np.mean(rates)) if rates else math.nan
 
     @property
+    def steps_per_contact(self) -> float:
+        values = [r.get("steps_per_contact", math.nan) for r in self.records]
+        return float(np.min(values)) if values else math.nan
+
+    @property
     def residual(self) -> float:
         values = [r.get("energy_residual_percent", math.nan) for r in self.ok]
         return float(np.max(values)) if values else math.nan
@@ -172,6 +177,7 @@ def build_report(out: str) -> dict:
             "finished": len(config.ok), "wall_s": config.wall, "particle_steps_per_s": config.particle_steps_per_s,
             "reference_wall_s": ref.wall if ref is not None else math.nan,
             "energy_residual_percent": config.residual, "errors": errors,
+            "steps_per_contact": config.steps_per_contact,
             "messages": sorted({r["message"].split(". ")[0] for r in config.records if r["status"] != "ok"}),
             "devices": sorted({r.get("device", "?") for r in config.records}),
         })
@@ -328,7 +334,9 @@ def write_report(out: str, *, title: str | None = None, plots: bool = True) -> s
               f"(paired by seed: a run and its reference share the factory's random numbers; Student t). A metric "
               f"*decides* at a tolerance when the seeds resolve it (median half-width in the group within the "
               f"tolerance); noisier metrics are listed but decide nothing. The worst error is the largest |error| "
-              f"over the metrics that decide at 10 %. Cost: wall time of the steps of one run (mean over seeds).", ""]
+              f"over the metrics that decide at 10 %. Cost: wall time of the steps of one run (mean over seeds). Steps per "
+              f"contact: the duration of an impact at the scene's expected impact speed over dt (the engine warns "
+              f"below 10).", ""]
     if spec.get("fixed"):
         lines += ["Fixed scene parameters: " + ", ".join(f"{k} = {v}" for k, v in spec["fixed"].items()) + ".", ""]
     lines += ["## Cheapest settings within a tolerance", ""]
@@ -356,12 +364,13 @@ def write_report(out: str, *, title: str | None = None, plots: bool = True) -> s
                 cells.append("none" if k is None else _label(_choice(rows[k]["settings"], spec)))
         lines.append(f"| {_short(metric)} | " + " | ".join(cells) + " |")
     lines += ["", "## Every configuration", ""]
-    head = "| " + " | ".join(names) + " | wall s | p-steps/s | worst error % | energy residual % | verdict |"
-    lines += [head, "|" + "---|" * len(names) + "---:|---:|---:|---:|---|"]
+    head = ("| " + " | ".join(names) + " | steps per contact | wall s | p-steps/s | worst error % | "
+            "energy residual % | verdict |")
+    lines += [head, "|" + "---|" * len(names) + "---:|---:|---:|---:|---:|---|"]
     for r in rows:
         worst = "n/a" if not math.isfinite(r["worst_error"]) else f"{100 * r['worst_error']:.1f} ({_short(r['worst_metric'])})"
         lines.append("| " + " | ".join(str(r["settings"].get(n)) for n in names)
-                     + f" | {r['wall_s']:.2f} | {r['particle_steps_per_s']:.3g} | {worst} | "
+                     + f" | {r['steps_per_contact']:.1f} | {r['wall_s']:.2f} | {r['particle_steps_per_s']:.3g} | {worst} | "
                      f"{r['energy_residual_percent']:.2f} | {r['verdict']} |")
     lines += ["", "## Errors per metric [%]", ""]
     lines += ["| setting | " + " | ".join(_short(m) for m in metrics) + " |", "|---|" + "---:|" * len(metrics)]
