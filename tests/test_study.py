@@ -230,3 +230,35 @@ def _has_matplotlib():
     except ImportError:
         return False
     return True
+
+
+def _study_values():
+    from hypothesis import strategies as st
+
+    number = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.integers(-5, 5))
+    value = st.one_of(number, st.text(max_size=3), st.none(), st.lists(number, max_size=2))
+    return st.fixed_dictionaries({
+        "axes": st.one_of(st.dictionaries(st.sampled_from(["rayleigh_fraction", "seed", "x"]),
+                                          st.lists(value, max_size=3), max_size=3), value),
+        "reference": st.dictionaries(st.sampled_from(["rayleigh_fraction", "y"]), value, max_size=2),
+        "seeds": st.one_of(st.lists(st.one_of(st.integers(-2, 3), st.booleans(), st.floats()), max_size=3), value),
+        "duration": number, "window": st.one_of(st.tuples(number, number), st.lists(number, max_size=3)),
+        "sample_interval": number,
+    })
+
+
+def test_study_settings_fuzzed_give_a_spec_or_our_error():
+    """Whatever the settings, StudySpec either accepts them or raises ValueError naming a field."""
+    from hypothesis import HealthCheck, given, settings
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(_study_values())
+    def check(values):
+        try:
+            spec = StudySpec(scene=SMALL_SCENE, **values)
+        except ValueError as error:
+            assert "study" in str(error), error
+            return
+        assert spec.cases() and all(len(c.key) == 16 for c in spec.cases())
+
+    check()

@@ -106,6 +106,12 @@ class Case:
                    sample_interval=float(data["sample_interval"]), role=data.get("role", SWEEP))
 
 
+def _seconds(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"study {name} must be a finite number of seconds, got {value!r}")
+    return float(value)
+
+
 def file_digest(path: str) -> str:
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
@@ -137,17 +143,23 @@ class StudySpec:
     fixed: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if not os.path.isfile(self.scene):
+        if not isinstance(self.scene, str) or not os.path.isfile(self.scene):
             raise ValueError(f"study scene file {self.scene!r} not found")
         self.scene = os.path.abspath(self.scene)
         if not isinstance(self.axes, dict) or not self.axes:
             raise ValueError("study axes must be a non-empty dict of parameter -> list of values")
         for name, values in self.axes.items():
+            if not isinstance(name, str) or not name.isidentifier():
+                raise ValueError(f"study axis names must be Python identifiers, got {name!r}")
             if not isinstance(values, (list, tuple)) or not values:
                 raise ValueError(f"study axis {name!r} must list at least one value, got {values!r}")
             self.axes[name] = [_canonical(v) for v in values]
             if len(set(map(json.dumps, self.axes[name]))) != len(self.axes[name]):
                 raise ValueError(f"study axis {name!r} repeats a value: {self.axes[name]}")
+        for field_name in ("reference", "fixed"):
+            if not isinstance(getattr(self, field_name), dict):
+                raise ValueError(f"study {field_name} must be a dict of parameter -> value, "
+                                 f"got {getattr(self, field_name)!r}")
         unknown = set(self.reference) - set(self.axes)
         if unknown:
             raise ValueError(f"study reference names {sorted(unknown)}, which are not axes {sorted(self.axes)}")
@@ -158,19 +170,23 @@ class StudySpec:
         if overlap:
             raise ValueError(f"study parameters {sorted(overlap)} are both fixed and axes")
         self.fixed = {k: _canonical(v) for k, v in self.fixed.items()}
-        if not self.seeds or any(not isinstance(s, int) or isinstance(s, bool) for s in self.seeds):
+        if (not isinstance(self.seeds, (list, tuple)) or not self.seeds
+                or any(not isinstance(s, int) or isinstance(s, bool) for s in self.seeds)):
             raise ValueError(f"study seeds must be a non-empty list of integers, got {self.seeds!r}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"study seeds repeat a value: {self.seeds}")
-        self.duration = float(self.duration)
-        if not (self.duration > 0.0 and math.isfinite(self.duration)):
+        self.seeds = list(self.seeds)
+        self.duration = _seconds("duration", self.duration)
+        if not self.duration > 0.0:
             raise ValueError(f"study duration must be > 0 s, got {self.duration!r}")
-        start, end = (float(t) for t in self.window)
+        if not isinstance(self.window, (list, tuple)) or len(self.window) != 2:
+            raise ValueError(f"study window must be (start, end) in s, got {self.window!r}")
+        start, end = (_seconds("window", t) for t in self.window)
         if not 0.0 <= start < end <= self.duration:
             raise ValueError(f"study window must satisfy 0 <= start < end <= duration ({self.duration:g} s), "
                              f"got ({start:g}, {end:g})")
         self.window = (start, end)
-        self.sample_interval = float(self.sample_interval)
+        self.sample_interval = _seconds("sample_interval", self.sample_interval)
         if not 0.0 < self.sample_interval <= end - start:
             raise ValueError(f"study sample_interval must be in (0, {end - start:g}] s (the window), "
                              f"got {self.sample_interval!r}")
