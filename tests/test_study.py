@@ -262,3 +262,21 @@ def test_study_settings_fuzzed_give_a_spec_or_our_error():
         assert spec.cases() and all(len(c.key) == 16 for c in spec.cases())
 
     check()
+
+
+def test_sweep_sends_runs_to_a_running_scheduler(tmp_path, capsys):
+    """--scheduler ADDRESS: the runs go to an existing Dask cluster (here one in this process)."""
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        out = str(tmp_path / "remote")
+        argv = ["sweep", SMALL_SCENE, "--out", out, "--scheduler", cluster.scheduler_address, "--device", "cpu",
+                "--axis", "rayleigh_fraction=0.4", "--axis", "contact_model=linear", "--seeds", "1"]
+        assert cli.main(argv) == 0
+        with distributed.Client(cluster.scheduler_address) as client:
+            assert len(client.scheduler_info()["workers"]) == 1  # the cluster is still there, ours to close
+    runs = os.listdir(os.path.join(out, "runs"))
+    assert len(runs) == 2  # one configuration and its reference, one seed
+    records = [json.load(open(os.path.join(out, "runs", r))) for r in runs]
+    assert sorted(r["case"]["role"] for r in records) == ["reference", "sweep"]
+    assert all(r["status"] == "ok" for r in records)
+    assert "[   2/2]" in capsys.readouterr().err
