@@ -30,6 +30,9 @@ import numpy as np
 
 from .cases import Case
 
+LEDGER_EVERY = 5
+"""Samples between energy-balance samples (each one costs a second contact report)."""
+
 FORCE_GROUPS = ("pp", "pg")
 """Particle-particle, particle-geometry."""
 
@@ -77,6 +80,7 @@ class WindowMeasurement:
         self.peak_overlap = 0.0
         self.residual = 0.0
         self.particles: list[int] = []
+        self.samples = 0
         from ..ledger import EnergyLedger
 
         self.ledger = EnergyLedger(sim)
@@ -116,12 +120,20 @@ class WindowMeasurement:
         self.potential.append(potential)
         for box in self.velocity_boxes:
             box.update(sim)
+        self.samples += 1
+        if self.samples % LEDGER_EVERY == 1:
+            self.sample_ledger()
+        self.particles.append(int(sim.active().sum()))
+
+    def sample_ledger(self):
+        """The worst energy-balance residual so far (its terms accumulate on the device, so
+        sampling it every few samples misses nothing but the instants in between)."""
         entry = self.ledger.sample()
         if math.isfinite(entry.residual_percent):
             self.residual = max(self.residual, abs(entry.residual_percent))
-        self.particles.append(int(sim.active().sum()))
 
     def metrics(self) -> dict[str, float]:
+        self.sample_ledger()
         out = {}
         for name, pool in self.forces.items():
             mean, p95 = _stats(pool.values())
@@ -196,6 +208,7 @@ def run_case(case: Case | dict, device: str | None = None) -> dict:
             record["status"] = "unstable"
             record["message"] = str(error)
         record["metrics"] = measurement.metrics() if record["status"] == "ok" else {}
+        record["samples"] = measurement.samples
         record["energy_residual_percent"] = measurement.residual
     except Exception as error:  # recorded, so the study goes on; the report lists it
         record["status"] = "failed"
