@@ -93,12 +93,15 @@ def gpu_worker_specs(gpus: int, workers_per_gpu: int, worker_class) -> dict:
 
 
 def _order(cases: list[Case]) -> list[Case]:
-    """Longest first (small steps, references), so the last runs to finish are short ones."""
+    """Seed by seed, and within a seed the longest first (small steps, references): a study cut
+    short holds whole seeds, and the last runs to finish are short ones."""
+    seeds = {seed: k for k, seed in enumerate(dict.fromkeys(c.seed for c in cases))}
+
     def cost(case: Case) -> float:
         settings = case.settings
         return case.duration / float(settings.get("rayleigh_fraction", 1.0) or 1.0) * (2.0 if case.role == "reference" else 1.0)
 
-    return sorted(cases, key=cost, reverse=True)
+    return sorted(cases, key=lambda c: (seeds[c.seed], -cost(c)))
 
 
 def run_study(spec: StudySpec, out: str, *, client=None, device: str | None = None, progress=None,
