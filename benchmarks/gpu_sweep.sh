@@ -12,9 +12,13 @@ gpus="${GPUS:-1}"
 for w in ${WPG:-8}; do
     dir="$out/study_w$w"
     start=$(date +%s.%N)
-    python3 -m warpdem.cli sweep scenes/trial_transfer.py ${SMALL:-} --out "$dir" --gpus "$gpus" \
-        --workers-per-gpu "$w" ${ARGS:-} --title "${TITLE:-Accuracy against cost (GPU)}" 2> "$dir.log"
+    timeout "${LIMIT:-3000}" python3 -m warpdem.cli sweep scenes/trial_transfer.py ${SMALL:-} --out "$dir" \
+        --gpus "$gpus" --workers-per-gpu "$w" ${ARGS:-} --title "${TITLE:-Accuracy against cost (GPU)}" 2> "$dir.log"
+    # cut short by LIMIT: the report of the runs that finished (whole seeds first)
+    test -f "$dir/report.md" || python3 -m warpdem.cli sweep scenes/trial_transfer.py ${SMALL:-} --out "$dir" \
+        ${ARGS:-} --report-only --title "${TITLE:-Accuracy against cost (GPU)} (cut short)" 2>> "$dir.log"
     end=$(date +%s.%N)
     echo "workers per GPU $w, GPUs $gpus: $(python3 -c "print(f'{$end - $start:.1f}')") s wall; $(grep -c ' ok ' "$dir.log") ok, $(grep -c 'unstable\|failed' "$dir.log") not ok"
     tail -2 "$dir.log"
+    tar czf "$out/study_w$w.tgz" -C "$out" "study_w$w" "study_w$w.log"
 done
