@@ -88,8 +88,8 @@ STUDY = {
         "axes": {"rayleigh_fraction": [0.75, 0.5, 0.25], "feed_rate": [50.0, 100.0, 200.0],
                  "grid_cell": [20.5, 30.5, 40.5], "contact_model": ["linear", "hertz_mindlin"]},
         "seeds": [1, 2, 3],
-        "duration": 1.6,
-        "window": (0.8, 1.6),
+        "duration": 2.4,
+        "window": (0.8, 2.4),
         "fixed": {"feed_start": 0.6},
     },
 }
