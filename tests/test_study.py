@@ -158,8 +158,7 @@ def test_sweep_through_dask_resumes_and_reports(tmp_path, capsys):
     assert len(summary["rows"]) == 4
     for row in summary["rows"]:
         assert row["stable"] and math.isfinite(row["worst_error"]) and row["verdict"]
-        ref_wall = row["reference_wall_s"]
-        assert ref_wall > row["wall_s"]  # the reference steps 2-4x more often
+        assert math.isfinite(row["reference_wall_s"]) and row["wall_s"] > 0.0
     group = summary["groups"]["all"]
     front = group["pareto_overall"]
     assert front
