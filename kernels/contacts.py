@@ -2,13 +2,19 @@
 
 One thread per particle gathers the forces of all its contacts (no atomics: deterministic).
 A particle pair is therefore evaluated twice, once from each side, and each side keeps its
-own copy of the tangential history in its contact row. Features the scene does not use
-(rolling friction, planes, energy bookkeeping) are removed at compile time with ``wp.static``.
+own copy of the tangential (and rolling) history in its contact row. Features the scene does
+not use (rolling friction, planes, energy bookkeeping) are removed at compile time with
+``wp.static``.
 
-Contact rows: ``contact_other[i, k]`` is the partner of the k-th contact of particle i and
-``contact_spring[i, k]`` its tangential displacement [m]. The rows are double-buffered
-(read from ``*_in``, written to ``*_out``) because a row is rebuilt from the neighbour list.
-Plane contacts keep their history in ``plane_spring[i, p]``.
+Every contact type (particle pairs and planes here, mesh walls in :mod:`.mesh`) computes only
+its geometry (normal, overlap, relative velocities at the contact, lever arm) and finds its
+history; the force response is the one ``@wp.func`` that :func:`make_contact_response` builds.
+
+Contact rows: ``contact_other[i, k]`` is the partner of the k-th contact of particle i,
+``contact_spring[i, k]`` its tangential displacement [m] and ``contact_rolling[i, k]`` its
+rolling-spring torque [N m] (EPSD rolling only). The rows are double-buffered (read from
+``*_in``, written to ``*_out``) because a row is rebuilt from the neighbour list. Plane
+contacts keep their history in ``plane_spring[i, p]`` and ``plane_rolling[i, p]``.
 """
 
 import functools
@@ -16,24 +22,139 @@ import functools
 import warp as wp
 
 from .normal import limit_damping
-from .rolling import rolling_resistance_torque
+from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rolling_spring_torque
 from .tangential import tangential_spring_force
-from .types import PairProperties
+from .types import ContactResponse, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 
 
+ROLLING_MODELS = ("constant", "epsd")
+"""Rolling-resistance laws the kernels know (see :mod:`.rolling`)."""
+
+
 @wp.func
-def find_spring(other: int, row: int, ids: wp.array2d(dtype=wp.int32), springs: wp.array2d(dtype=wp.vec3), count: int) -> wp.vec3:
-    """The stored tangential displacement of the contact with ``other`` in ``row``, or zero if new."""
+def find_contact(other: int, row: int, ids: wp.array2d(dtype=wp.int32), count: int) -> int:
+    """The column of the contact with ``other`` in ``row`` of the previous step, or -1 if new."""
     for k in range(count):
         if ids[row, k] == other:
-            return springs[row, k]
-    return wp.vec3(0.0)
+            return k
+    return -1
 
 
 @functools.cache
-def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool):
+def make_contact_response(normal_law, rolling_model, track_energy: bool):
+    """The force response of one contact, shared by pairs, planes and mesh walls.
+
+    Args:
+        normal_law: a ``@wp.func`` from :mod:`warpdem.kernels.normal`.
+        rolling_model: None (no rolling friction compiled in), ``"constant"`` or ``"epsd"``.
+        track_energy: evaluate k_t and k_r at the previous step's overlap too (for the books).
+
+    The returned ``@wp.func`` takes, for a contact between a first body (whose forces it
+    returns) and a second one:
+
+    * ``overlap`` delta [m] > 0; ``overlap_before`` [m] the previous step's (read only with
+      ``track_energy``); ``n`` the unit normal from the first body towards the second;
+      ``lever`` [m] from the first body's centre to the contact point;
+    * ``v_mid`` [m/s] relative velocity of the first body at the contact from the mid-step
+      velocities (they move the springs), ``v_rel`` [m/s] the same from the end-of-step
+      estimates (they drive the dashpots);
+    * ``w_mid``, ``w_est`` [rad/s] relative angular velocity (first minus second), mid-step and
+      estimate;
+    * ``r_eff`` R* [m], ``m_eff`` m* [kg], ``m_tangential`` [kg] the reduced mass of the
+      tangential motion at the contact with rotation (dashpot cap, :func:`limit_damping`);
+    * ``spring_old`` [m], ``rolling_old`` [N m] the history found for this contact;
+    * ``rolling_radius`` R_r [m] (the rolling lever), ``rolling_inv_inertia`` [1/(kg m^2)]
+      the constant law's one-step cap (sum over both bodies of contacts / I),
+      ``rolling_inertia`` I_r [kg m^2] the EPSD dashpot's equivalent inertia (Ai et al. 2011,
+      eq. 20);
+    * ``dt`` [s] the step (0: evaluate without advancing the history or capping).
+    """
+    law = normal_law
+    rolling_on = rolling_model is not None
+    epsd = rolling_model == "epsd"
+    if rolling_model not in (None, *ROLLING_MODELS):
+        raise ValueError(f"rolling_model must be one of {ROLLING_MODELS} or None, got {rolling_model!r}")
+
+    @wp.func
+    def contact_response(
+        overlap: float,
+        overlap_before: float,
+        n: wp.vec3,
+        lever: wp.vec3,
+        v_mid: wp.vec3,
+        v_rel: wp.vec3,
+        w_mid: wp.vec3,
+        w_est: wp.vec3,
+        r_eff: float,
+        m_eff: float,
+        m_tangential: float,
+        props: PairProperties,
+        spring_old: wp.vec3,
+        rolling_old: wp.vec3,
+        rolling_radius: float,
+        rolling_inv_inertia: float,
+        rolling_inertia: float,
+        dt: float,
+    ) -> ContactResponse:
+        approach = wp.dot(v_rel, n)
+        v_t = v_rel - n * approach
+        slip = (v_mid - n * wp.dot(v_mid, n)) * dt
+        normal = wp.static(law)(overlap, approach, r_eff, m_eff, props)
+        normal = limit_damping(normal, approach, m_eff, m_tangential, dt)
+        stiffness_before = normal.tangential_stiffness
+        secant_before = normal.elastic_force / overlap
+        if wp.static(track_energy):
+            # k_t (and k_n) at the overlap of the previous step
+            before = wp.max(overlap_before, 0.0)
+            normal_before = wp.static(law)(before, approach, r_eff, m_eff, props)
+            stiffness_before = normal_before.tangential_stiffness
+            secant_before = float(0.0)
+            if before > 0.0:
+                secant_before = normal_before.elastic_force / before
+        tang = tangential_spring_force(
+            spring_old, n, slip, v_t, dt, normal.tangential_stiffness, normal.tangential_damping,
+            normal.force, props.static_friction, stiffness_before,
+        )
+        out = ContactResponse()
+        out.normal_force = n * (-normal.force)
+        out.tangential_force = tang.force
+        out.torque = wp.cross(lever, tang.force)
+        out.spring = tang.spring
+        out.elastic_energy = normal.elastic_energy + tang.elastic_energy
+        out.loss_normal = (normal.force - normal.elastic_force) * approach * dt
+        out.loss_sliding = tang.dissipated
+        out.normal_damping = normal.normal_damping
+        out.rolling_torque = wp.vec3(0.0)
+        out.rolling_spring = wp.vec3(0.0)
+        out.rolling_stored_change = float(0.0)
+        if wp.static(rolling_on and not epsd):
+            out.rolling_torque = rolling_resistance_torque(
+                w_est, n, normal.force, props.rolling_friction, rolling_radius, rolling_inv_inertia, dt)
+        if wp.static(epsd):
+            # k_n: the secant stiffness F_el / delta of the normal spring (Hertz: 4/3 E* sqrt(R* delta))
+            k_r = rolling_spring_stiffness(normal.elastic_force / overlap, props.rolling_friction, rolling_radius)
+            k_r_before = rolling_spring_stiffness(secant_before, props.rolling_friction, rolling_radius)
+            # dashpot C_r = 2 eta_r sqrt(I_r k_r) (Ai et al. 2011, eq. 19), capped like the constant
+            # law's torque so that one step cannot reverse the relative spin of the bodies' contacts
+            damping = 2.0 * props.rolling_damping * wp.sqrt(rolling_inertia * k_r)
+            if dt > 0.0:
+                damping = wp.min(damping, 1.0 / (rolling_inv_inertia * dt))
+            roll = rolling_spring_torque(rolling_old, n, w_mid, dt, k_r, k_r_before, normal.force,
+                                         props.rolling_friction, rolling_radius, damping)
+            out.rolling_torque = roll.torque
+            out.rolling_spring = roll.spring
+            out.elastic_energy = out.elastic_energy + roll.elastic_energy
+            out.rolling_stored_change = roll.stored_change
+        out.torque = out.torque + out.rolling_torque
+        return out
+
+    return contact_response
+
+
+def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
+                        rolling_model: str = "constant"):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -44,7 +165,18 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         report: instead of stepping, evaluate the current contacts without advancing their
             history and write one record per contact (overlap, forces, stored energy); the
             partners go to ``contact_other_out``, which the caller points at scratch rows.
+        rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
+            writes the rolling history rows.
     """
+    return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=bool(track_energy),
+                   report=bool(report), rolling_model=rolling_model if rolling else None)
+
+
+@functools.cache
+def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model):
+    """The cached build (arguments normalised by the public factory)."""
+    response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
+    epsd = rolling and rolling_model == "epsd"
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_kernel(
@@ -64,15 +196,18 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         neighbor_count: wp.array(dtype=wp.int32),
         contact_other_in: wp.array2d(dtype=wp.int32),
         contact_spring_in: wp.array2d(dtype=wp.vec3),
+        contact_rolling_in: wp.array2d(dtype=wp.vec3),
         contact_count_in: wp.array(dtype=wp.int32),
         contact_other_out: wp.array2d(dtype=wp.int32),
         contact_spring_out: wp.array2d(dtype=wp.vec3),
+        contact_rolling_out: wp.array2d(dtype=wp.vec3),
         contact_count_out: wp.array(dtype=wp.int32),
         plane_point: wp.array(dtype=wp.vec3),
         plane_point_residuals: wp.array(dtype=wp.vec3),
         plane_normal: wp.array(dtype=wp.vec3),
         plane_material: wp.array(dtype=wp.int32),
         plane_spring: wp.array2d(dtype=wp.vec3),
+        plane_rolling: wp.array2d(dtype=wp.vec3),
         dt: float,
         overlap_limit: float,
         forces: wp.array(dtype=wp.vec3),
@@ -87,6 +222,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         i = wp.tid()
         if active[i] == 0:
             contact_count_out[i] = 0
+            if wp.static(epsd and planes and not report):
+                # a slot a factory refills starts without rolling history against the planes
+                for p in range(plane_rolling.shape[1]):
+                    plane_rolling[i, p] = wp.vec3(0.0)
             return
         xi = positions[i]
         xi_low = position_residuals[i]
@@ -102,6 +241,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         torque = wp.vec3(0.0)
         loss_normal = float(0.0)
         loss_sliding = float(0.0)
+        rolling_stored = float(0.0)
         rolling_torque = wp.vec3(0.0)
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
@@ -123,59 +263,59 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                 n = d / dist
                 props = pair_properties[mat_i, material[j]]
                 mj = mass[j]
+                inv_ij = inv_inertia[j]
                 lever_i = n * (ri - 0.5 * overlap)
                 lever_j = n * (-(rj - 0.5 * overlap))
-                # mid-step velocities move the spring, end-of-step estimates drive the dashpots
-                v_mid = vi + wp.cross(wi, lever_i) - velocities[j] - wp.cross(angular_velocities[j], lever_j)
+                wj = angular_velocities[j]
                 w_j_est = angular_velocity_estimates[j]
+                # mid-step velocities move the springs, end-of-step estimates drive the dashpots
+                v_mid = vi + wp.cross(wi, lever_i) - velocities[j] - wp.cross(wj, lever_j)
                 v_rel = vi_est + wp.cross(wi_est, lever_i) - velocity_estimates[j] - wp.cross(w_j_est, lever_j)
-                approach = wp.dot(v_rel, n)
-                v_t = v_rel - n * approach
-                slip = (v_mid - n * wp.dot(v_mid, n)) * dt
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
-                normal = wp.static(normal_law)(overlap, approach, r_eff, m_eff, props)
-                normal = limit_damping(normal, approach, m_eff,
-                                       1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_inertia[j]), dt)
-                spring_old = find_spring(j, i, contact_other_in, contact_spring_in, old_count)
-                stiffness_before = normal.tangential_stiffness
+                m_t = 1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_ij)
+                old = find_contact(j, i, contact_other_in, old_count)
+                spring_old = wp.vec3(0.0)
+                rolling_old = wp.vec3(0.0)
+                if old >= 0:
+                    spring_old = contact_spring_in[i, old]
+                    if wp.static(epsd):
+                        rolling_old = contact_rolling_in[i, old]
+                overlap_before = overlap
                 if wp.static(track_energy and not report):
-                    # k_t at the overlap of the previous step (positions moved by dt * velocities)
+                    # the overlap of the previous step (positions moved by dt * velocities)
                     overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
-                    stiffness_before = wp.static(normal_law)(
-                        wp.max(overlap_before, 0.0), approach, r_eff, m_eff, props).tangential_stiffness
-                tang = tangential_spring_force(
-                    spring_old, n, slip, v_t, dt, normal.tangential_stiffness, normal.tangential_damping,
-                    normal.force, props.static_friction, stiffness_before,
-                )
-                f_n = n * (-normal.force)
-                force = force + f_n + tang.force
-                torque = torque + wp.cross(lever_i, tang.force)
-                t_roll = wp.vec3(0.0)
+                rolling_cap = float(0.0)
+                rolling_inertia = float(0.0)
                 if wp.static(rolling):
-                    w_rel = wi_est - w_j_est
-                    # each body shares its cap among all the contacts it may have
-                    share_j = float(neighbor_count[j] + plane_total)
-                    t_roll = rolling_resistance_torque(
-                        w_rel, n, normal.force, props.rolling_friction, 2.0 * r_eff,
-                        inv_ii * share_i + inv_inertia[j] * share_j, dt,
-                    )
-                    torque = torque + t_roll
+                    # each body shares its (constant-law) cap among all the contacts it may have
+                    rolling_cap = inv_ii * share_i + inv_ij * float(neighbor_count[j] + plane_total)
+                    if wp.static(epsd):
+                        # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
+                        rolling_inertia = 1.0 / (1.0 / (1.0 / inv_ii + mi * ri * ri) + 1.0 / (1.0 / inv_ij + mj * rj * rj))
+                c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi - wj, wi_est - w_j_est,
+                                        r_eff, m_eff, m_t, props, spring_old, rolling_old, 2.0 * r_eff, rolling_cap,
+                                        rolling_inertia, dt)
+                force = force + c.normal_force + c.tangential_force
+                torque = torque + c.torque
                 if wp.static(report):
                     report_overlap[i, count] = overlap
-                    report_normal_force[i, count] = f_n
-                    report_tangential_force[i, count] = tang.force
-                    report_elastic_energy[i, count] = normal.elastic_energy + tang.elastic_energy
+                    report_normal_force[i, count] = c.normal_force
+                    report_tangential_force[i, count] = c.tangential_force
+                    report_elastic_energy[i, count] = c.elastic_energy
                 else:
                     if wp.static(track_energy):
                         # each side of a pair books half of the pair's losses
-                        loss_normal += 0.5 * (normal.force - normal.elastic_force) * approach * dt
-                        loss_sliding += 0.5 * tang.dissipated
-                        rolling_torque = rolling_torque + t_roll
+                        loss_normal += 0.5 * c.loss_normal
+                        loss_sliding += 0.5 * c.loss_sliding
+                        rolling_stored += 0.5 * c.rolling_stored_change
+                        rolling_torque = rolling_torque + c.rolling_torque
                     deepest = wp.max(deepest, overlap / wp.min(ri, rj))
                 contact_other_out[i, count] = j
                 if wp.static(not report):
-                    contact_spring_out[i, count] = tang.spring
+                    contact_spring_out[i, count] = c.spring
+                    if wp.static(epsd):
+                        contact_rolling_out[i, count] = c.rolling_spring
                 count += 1
             elif overlap > 0.0 and count >= capacity:
                 wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, neighbor_count[i])
@@ -193,46 +333,41 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                     lever_i = n * gap
                     v_mid = vi + wp.cross(wi, lever_i)
                     v_rel = vi_est + wp.cross(wi_est, lever_i)
-                    approach = wp.dot(v_rel, n)
-                    v_t = v_rel - n * approach
-                    slip = (v_mid - n * wp.dot(v_mid, n)) * dt
-                    normal = wp.static(normal_law)(overlap, approach, ri, mi, props)
-                    normal = limit_damping(normal, approach, mi, 1.0 / (1.0 / mi + ri * ri * inv_ii), dt)
-                    stiffness_before = normal.tangential_stiffness
+                    overlap_before = overlap
                     if wp.static(track_energy and not report):
                         overlap_before = ri - (gap - dt * wp.dot(vi, pn))
-                        stiffness_before = wp.static(normal_law)(
-                            wp.max(overlap_before, 0.0), approach, ri, mi, props).tangential_stiffness
-                    tang = tangential_spring_force(
-                        plane_spring[i, p], n, slip, v_t, dt, normal.tangential_stiffness,
-                        normal.tangential_damping, normal.force, props.static_friction, stiffness_before,
-                    )
-                    f_n = n * (-normal.force)
-                    force = force + f_n + tang.force
-                    torque = torque + wp.cross(lever_i, tang.force)
-                    t_roll = wp.vec3(0.0)
-                    if wp.static(rolling):
-                        t_roll = rolling_resistance_torque(
-                            wi_est, n, normal.force, props.rolling_friction, ri, inv_ii * share_i, dt
-                        )
-                        torque = torque + t_roll
+                    rolling_old = wp.vec3(0.0)
+                    rolling_inertia = float(0.0)
+                    if wp.static(epsd):
+                        rolling_old = plane_rolling[i, p]
+                        rolling_inertia = 1.0 / inv_ii + mi * ri * ri
+                    c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi, wi_est, ri, mi,
+                                            1.0 / (1.0 / mi + ri * ri * inv_ii), props, plane_spring[i, p],
+                                            rolling_old, ri, inv_ii * share_i, rolling_inertia, dt)
+                    force = force + c.normal_force + c.tangential_force
+                    torque = torque + c.torque
                     if wp.static(report):
                         report_overlap[i, slot] = overlap
-                        report_normal_force[i, slot] = f_n
-                        report_tangential_force[i, slot] = tang.force
-                        report_elastic_energy[i, slot] = normal.elastic_energy + tang.elastic_energy
+                        report_normal_force[i, slot] = c.normal_force
+                        report_tangential_force[i, slot] = c.tangential_force
+                        report_elastic_energy[i, slot] = c.elastic_energy
                     else:
-                        plane_spring[i, p] = tang.spring
+                        plane_spring[i, p] = c.spring
+                        if wp.static(epsd):
+                            plane_rolling[i, p] = c.rolling_spring
                         if wp.static(track_energy):
-                            loss_normal += (normal.force - normal.elastic_force) * approach * dt
-                            loss_sliding += tang.dissipated
-                            rolling_torque = rolling_torque + t_roll
+                            loss_normal += c.loss_normal
+                            loss_sliding += c.loss_sliding
+                            rolling_stored += c.rolling_stored_change
+                            rolling_torque = rolling_torque + c.rolling_torque
                         deepest = wp.max(deepest, overlap / ri)
                 else:
                     if wp.static(report):
                         report_overlap[i, slot] = 0.0
                     else:
                         plane_spring[i, p] = wp.vec3(0.0)
+                        if wp.static(epsd):
+                            plane_rolling[i, p] = wp.vec3(0.0)
 
         if wp.static(not report):
             forces[i] = force
@@ -240,8 +375,9 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             if wp.static(track_energy):
                 # rolling torques work against the spin this particle ends the step with (the
                 # second half kick adds this step's torque); the capped rolling torque changes
-                # the spin by O(1) in one step, so the estimate from the last torque would not do
-                loss_rolling = -wp.dot(rolling_torque, wi + (0.5 * dt * inv_ii) * torque) * dt
+                # the spin by O(1) in one step, so the estimate from the last torque would not do.
+                # What a rolling spring stores is not lost (EPSD: loss = work - stored change).
+                loss_rolling = -wp.dot(rolling_torque, wi + (0.5 * dt * inv_ii) * torque) * dt - rolling_stored
                 dissipated[i] = dissipated[i] + wp.vec3d(
                     wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling)
                 )

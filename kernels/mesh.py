@@ -26,9 +26,15 @@ side of that plane, the wall pushes the sphere back to its side with overlap r +
 centre's distance to the plane). Particles then bounce back even when an impact is deep enough
 to carry the centre through the wall.
 
-Tangential history is kept per (particle, contact) in rows of ``MESH_SLOTS`` entries, matched
-from step to step by the contact normal (not by triangle index), so a sphere rolling or sliding
-across many triangles keeps one continuous tangential spring.
+Tangential (and EPSD rolling) history is kept per (particle, contact) in rows of ``MESH_SLOTS``
+entries, matched from step to step by the contact normal (not by triangle index), so a sphere
+rolling or sliding across many triangles keeps one continuous tangential spring. The force
+response is the one shared with particle pairs and planes (:func:`.contacts.make_contact_response`,
+dashpot cap included).
+
+Positions: the sphere's position residual (``State.position_residuals``, the round-off of the
+compensated float32 position) enters each contact's gap along its normal, as for pairs and
+planes. The wall's vertices and its transform stay plain float32 in the wall's frame.
 
 Wall motion: a wall either moves rigidly (position ``origin + v t``, rotation by ``omega t``
 about ``origin``; vertices are stored in the wall's own frame, so the BVH is never refitted), or
@@ -43,8 +49,7 @@ import math
 import warp as wp
 
 from .alarms import ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
-from .rolling import rolling_resistance_torque
-from .tangential import tangential_spring_force
+from .contacts import make_contact_response
 from .types import PairProperties
 
 MESH_SLOTS = 8
@@ -153,6 +158,7 @@ def triangle_vertex(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.
 @wp.func
 def mesh_candidate(
     x: wp.vec3,
+    x_low: wp.vec3,
     x_prev: wp.vec3,
     r: float,
     a: wp.vec3,
@@ -164,9 +170,10 @@ def mesh_candidate(
     old_count: int,
     i: int,
 ) -> MeshCandidate:
-    """The contact of sphere (centre x [m], radius r [m]; centre x_prev one step ago) with
-    triangle abc, all in the wall's frame; ``rotation`` takes the wall frame to the world frame
-    (old normals are stored in world frame)."""
+    """The contact of sphere (centre x + x_low [m], x_low the position residual, radius r [m];
+    centre x_prev one step ago) with triangle abc, all in the wall's frame; ``rotation`` takes the
+    wall frame to the world frame (old normals are stored in world frame). The residual, a few
+    float32 spacings of x, corrects the gap along the contact normal (first order is exact there)."""
     out = MeshCandidate()
     out.hit = 0
     face_n = wp.cross(b - a, c - a)
@@ -174,7 +181,7 @@ def mesh_candidate(
     if area2 <= 0.0:
         return out
     face_n = face_n / area2
-    s = wp.dot(x - a, face_n)
+    s = wp.dot(x - a, face_n) + wp.dot(x_low, face_n)
     side = float(1.0)
     if s < 0.0:
         side = -1.0
@@ -213,16 +220,18 @@ def mesh_candidate(
     p = closest.point
     d_vec = p - x
     dist = wp.length(d_vec)
-    if dist >= r:
+    normal = face_n * (-side)
+    if dist > 1.0e-12 * r:
+        normal = d_vec / dist
+    # the true centre is x + x_low: the gap along the normal (centre towards wall) shrinks by n . x_low
+    gap = dist - wp.dot(normal, x_low)
+    if gap >= r:
         return out
     out.hit = 1
     out.point = p
-    if dist > 1.0e-12 * r:
-        out.normal = d_vec / dist
-    else:
-        out.normal = face_n * (-side)
-    out.overlap = r - dist
-    out.gap = dist
+    out.normal = normal
+    out.overlap = r - gap
+    out.gap = gap
     out.feature = closest.feature
     return out
 
@@ -243,9 +252,8 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
     return direction * speed
 
 
-@functools.cache
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
-                             report: bool):
+                             report: bool, rolling_model: str = "constant"):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -255,15 +263,27 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         belts: some wall has a belt surface velocity.
         track_energy: accumulate dissipated energy.
         report: evaluate without advancing history; write one record per contact slot.
+        rolling_model: ``"constant"`` or ``"epsd"`` (reads and writes the rolling history rows).
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
     walls on each particle (force times the wall's surface velocity, times dt) in ``wall_work``.
     """
+    return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
+                   track_energy=bool(track_energy), report=bool(report),
+                   rolling_model=rolling_model if rolling else None)
+
+
+@functools.cache
+def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model):
+    """The cached build (arguments normalised by the public factory)."""
+    response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
+    epsd = rolling and rolling_model == "epsd"
 
     @wp.kernel(enable_backward=False, module="unique")
     def mesh_contact_kernel(
         positions: wp.array(dtype=wp.vec3),
+        position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
         velocity_estimates: wp.array(dtype=wp.vec3),
@@ -293,11 +313,13 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
+        rolling_in: wp.array2d(dtype=wp.vec3),
         overlap_in: wp.array2d(dtype=float),
         count_in: wp.array(dtype=wp.int32),
         wall_out: wp.array2d(dtype=wp.int32),
         normal_out: wp.array2d(dtype=wp.vec3),
         spring_out: wp.array2d(dtype=wp.vec3),
+        rolling_out: wp.array2d(dtype=wp.vec3),
         overlap_out: wp.array2d(dtype=float),
         count_out: wp.array(dtype=wp.int32),
         dt: float,
@@ -316,6 +338,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             count_out[i] = 0
             return
         xi = positions[i]
+        xi_low = position_residuals[i]
         vi = velocities[i]
         ri = radius[i]
         # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
@@ -342,6 +365,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 shift = shift + linear_velocity[w] * t
                 shift_prev = origin[w] + linear_velocity[w] * (t - dt)
             xb = wp.quat_rotate_inv(rot, xi - shift)
+            xb_low = wp.quat_rotate_inv(rot, xi_low)
             xb_prev = wp.quat_rotate_inv(rot_prev, x_prev - shift_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
@@ -367,7 +391,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             for slot in range(face_count):
                 f = faces[slot]
                 g = base + f
-                cand = mesh_candidate(xb, xb_prev, ri, triangle_vertex(points, indices, g, 0),
+                cand = mesh_candidate(xb, xb_low, xb_prev, ri, triangle_vertex(points, indices, g, 0),
                                       triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
                                       rot, normal_in, overlap_in, old_count, i)
                 if cand.hit == 0:
@@ -385,7 +409,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                         c2 = triangle_vertex(points, indices, g2, 2)
                         on = wp.length(closest_point_on_triangle(cand.point, a2, b2, c2).point - cand.point)
                         if on < tolerance:
-                            other = mesh_candidate(xb, xb_prev, ri, a2, b2, c2, rot, normal_in, overlap_in,
+                            other = mesh_candidate(xb, xb_low, xb_prev, ri, a2, b2, c2, rot, normal_in, overlap_in,
                                                    old_count, i)
                             # gaps equal to rounding: a face contact beats an edge one, an edge a vertex
                             if other.hit != 0 and (other.gap < cand.gap - tie or (
@@ -422,10 +446,15 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         torque = wp.vec3(0.0)
         loss_normal = float(0.0)
         loss_sliding = float(0.0)
+        rolling_stored = float(0.0)
         rolling_torque = wp.vec3(0.0)
         rolling_power = float(0.0)
         work = float(0.0)
         deepest = float(0.0)
+        m_t = 1.0 / (1.0 / mi + ri * ri * inv_ii)
+        rolling_inertia = float(0.0)
+        if wp.static(epsd):
+            rolling_inertia = 1.0 / inv_ii + mi * ri * ri  # Ai et al. 2011, eq. 20, against a wall
         for k in range(count):
             w = wall_out[i, k]
             n = normal_out[i, k]
@@ -442,48 +471,42 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                                                 belt_pulley_axis[w], belt_pulley_radius[w])
             # history: the old contact with the closest normal
             spring_old = wp.vec3(0.0)
+            rolling_old = wp.vec3(0.0)
             best = float(MATCH_COS)
             for m in range(old_count):
                 alignment = wp.dot(normal_in[i, m], n)
                 if alignment > best:
                     best = alignment
                     spring_old = spring_in[i, m]
+                    if wp.static(epsd):
+                        rolling_old = rolling_in[i, m]
             props = pair_properties[mat_i, mesh_material[w]]
             v_mid = vi + wp.cross(wi, lever) - wall_v
             v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
-            approach = wp.dot(v_rel, n)
-            v_t = v_rel - n * approach
-            slip = (v_mid - n * wp.dot(v_mid, n)) * dt
-            normal = wp.static(normal_law)(overlap, approach, ri, mi, props)
-            stiffness_before = normal.tangential_stiffness
+            overlap_before = overlap
             if wp.static(track_energy and not report):
-                # k_t at the previous step's overlap (the centre moved by dt * v_mid)
-                overlap_before = wp.max(overlap - dt * wp.dot(v_mid, n), 0.0)
-                stiffness_before = wp.static(normal_law)(overlap_before, approach, ri, mi, props).tangential_stiffness
-            tang = tangential_spring_force(spring_old, n, slip, v_t, dt, normal.tangential_stiffness,
-                                           normal.tangential_damping, normal.force, props.static_friction,
-                                           stiffness_before)
-            f_n = n * (-normal.force)
-            force = force + f_n + tang.force
-            torque = torque + wp.cross(lever, tang.force)
-            t_roll = wp.vec3(0.0)
-            if wp.static(rolling):
-                t_roll = rolling_resistance_torque(wi_est - wall_w, n, normal.force, props.rolling_friction, ri,
-                                                   inv_ii, dt)
-                torque = torque + t_roll
+                # the previous step's overlap (the centre moved by dt * v_mid)
+                overlap_before = overlap - dt * wp.dot(v_mid, n)
+            c = wp.static(response)(overlap, overlap_before, n, lever, v_mid, v_rel, wi - wall_w, wi_est - wall_w,
+                                    ri, mi, m_t, props, spring_old, rolling_old, ri, inv_ii, rolling_inertia, dt)
+            force = force + c.normal_force + c.tangential_force
+            torque = torque + c.torque
             if wp.static(report):
-                report_normal_force[i, k] = f_n
-                report_tangential_force[i, k] = tang.force
-                report_elastic_energy[i, k] = normal.elastic_energy + tang.elastic_energy
+                report_normal_force[i, k] = c.normal_force
+                report_tangential_force[i, k] = c.tangential_force
+                report_elastic_energy[i, k] = c.elastic_energy
             else:
-                spring_out[i, k] = tang.spring
+                spring_out[i, k] = c.spring
+                if wp.static(epsd):
+                    rolling_out[i, k] = c.rolling_spring
                 if wp.static(track_energy and (moving or belts)):
-                    work += wp.dot(f_n + tang.force, wall_v) * dt  # the wall's force times its velocity
+                    work += wp.dot(c.normal_force + c.tangential_force, wall_v) * dt  # the wall's force times its velocity
                 if wp.static(track_energy):
-                    loss_normal += (normal.force - normal.elastic_force) * approach * dt
-                    loss_sliding += tang.dissipated
-                    rolling_power -= wp.dot(t_roll, wall_w)
-                    rolling_torque = rolling_torque + t_roll
+                    loss_normal += c.loss_normal
+                    loss_sliding += c.loss_sliding
+                    rolling_stored += c.rolling_stored_change
+                    rolling_power -= wp.dot(c.rolling_torque, wall_w)
+                    rolling_torque = rolling_torque + c.rolling_torque
                 deepest = wp.max(deepest, overlap / ri)
 
         if wp.static(not report):
@@ -494,7 +517,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
                 # rolling torques work against the spin the particle ends the step with (as in
                 # the particle contact kernel), relative to the wall's own rotation
                 w_end = wi + (0.5 * dt * inv_ii) * total_torque
-                loss_rolling = -(wp.dot(rolling_torque, w_end) + rolling_power) * dt
+                loss_rolling = -(wp.dot(rolling_torque, w_end) + rolling_power) * dt - rolling_stored
                 if wp.static(moving or belts):
                     wall_work[i] = wall_work[i] + wp.float64(work)
                 dissipated[i] = dissipated[i] + wp.vec3d(

@@ -18,6 +18,9 @@ class PairProperties:
     """Coulomb coefficient mu_s [-]."""
     rolling_friction: float
     """Rolling friction coefficient mu_r [-]."""
+    rolling_damping: float
+    """Rolling spring-dashpot (EPSD) only: viscous damping ratio eta_r [-] of the rolling
+    dashpot, C_r = 2 eta_r sqrt(I_r k_r) (Ai et al. 2011, eq. 19); 0 switches it off."""
     normal_stiffness: float
     """Linear law only: k_n [N/m]; 0 means derived per contact from Hertz at reference_speed."""
     tangential_stiffness_ratio: float
@@ -56,3 +59,47 @@ class TangentialResponse:
     """Energy stored by the tangential spring [J]."""
     dissipated: float
     """Energy dissipated this step by the tangential dashpot and by sliding [J]."""
+
+
+@wp.struct
+class RollingResponse:
+    """What a rolling-resistance law returns for one contact."""
+
+    torque: wp.vec3
+    """Rolling torque on the first body [N m] (spring, plus dashpot where one is set)."""
+    spring: wp.vec3
+    """Updated rolling-spring torque (history) [N m], in the current tangent plane; zero for
+    laws without history."""
+    elastic_energy: float
+    """Energy held by the rolling spring [J]: |M_r|^2 / (2 k_r)."""
+    stored_change: float
+    """Change of that energy this step [J] (the spring's energy before the step at the previous
+    step's stiffness), so that the kernels can book the plastic loss as work minus storage."""
+
+
+@wp.struct
+class ContactResponse:
+    """What the shared contact response (normal, tangential, rolling) returns for one contact."""
+
+    normal_force: wp.vec3
+    """Normal force on the first body [N] (-F_n n, n from the first body towards the second)."""
+    tangential_force: wp.vec3
+    """Tangential force on the first body [N]."""
+    torque: wp.vec3
+    """Torque on the first body about its centre [N m]: lever x F_t plus the rolling torque."""
+    rolling_torque: wp.vec3
+    """The rolling part of ``torque`` [N m]."""
+    spring: wp.vec3
+    """Updated tangential displacement [m] (history)."""
+    rolling_spring: wp.vec3
+    """Updated rolling-spring torque [N m] (history; zero without a rolling spring)."""
+    elastic_energy: float
+    """Energy held by the normal, tangential and rolling springs [J]."""
+    loss_normal: float
+    """Energy dissipated this step by the normal dashpot [J]."""
+    loss_sliding: float
+    """Energy dissipated this step by the tangential dashpot and by sliding [J]."""
+    rolling_stored_change: float
+    """Change this step of the rolling spring's stored energy [J] (see RollingResponse)."""
+    normal_damping: float
+    """c_n applied [N s/m] (after the dashpot cap)."""

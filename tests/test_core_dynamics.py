@@ -47,7 +47,9 @@ def test_sliding_then_rolling_then_stopping(device):
     Sphere A (mu_r = 0) rolls at 5/7 of its start speed. Sphere B (mu_r > 0) also feels the
     rolling torque mu_r m g R while sliding, so it starts rolling at t_r = v0 / (g (mu + 5/2 (mu - mu_r)))
     with v_r = v0 - mu g t_r, then decelerates at 5/7 mu_r g (solid sphere) until it stops,
-    without reversing its spin.
+    without reversing its spin. This is the constant rolling torque (EDEM type A), pinned here:
+    the default rolling spring (EPSD) recoils by its elastic angle after the stop, which
+    tests/test_rolling.py checks against its closed form.
     """
     mu, mu_r, v0, radius, g = 0.3, 0.05, 1.0, 0.01, 9.81
     floor = wd.Material(density=2500.0, youngs_modulus=1.0e7, poisson_ratio=0.3, restitution=0.3,
@@ -65,7 +67,8 @@ def test_sliding_then_rolling_then_stopping(device):
     delta = (mass * g / (4.0 / 3.0 * e_eff * math.sqrt(radius))) ** (2.0 / 3.0)
     scene.add_sphere((0.0, 0.0, radius - delta), radius, rolling_free, velocity=(v0, 0.0, 0.0))
     scene.add_sphere((0.0, 0.1, radius - delta), radius, rolling_resisted, velocity=(v0, 0.0, 0.0))
-    sim = wd.Simulation(scene, rayleigh_fraction=0.2, device=device)
+    sim = wd.Simulation(scene, rayleigh_fraction=0.2, device=device,
+                        contact_model=wd.HertzMindlin(rolling_model="constant"))
 
     t_roll_a = 2.0 * v0 / (7.0 * mu * g)
     t_roll_b = v0 / (g * (mu + 2.5 * (mu - mu_r)))

@@ -11,6 +11,21 @@ Both laws' restitution is independent of impact speed, so each has one dimension
 motion, y'' = -max(0, f(y) + c g(y) y') (f = y, g = 1 or f = y^(3/2), g = y^(1/4)), whose rebound speed depends on the damping c alone. We
 integrate it once for a table of c, and invert the table for the pair's e. The measured
 restitution then equals e (tests check 1 % over e = 0.1 ... 1.0).
+
+Rolling resistance. Every model takes ``rolling_model``: ``"epsd"`` (the default) is the
+elastic-plastic spring-dashpot (EDEM type C; Ai, Chen, Rotter & Ooi 2011, Powder Technol. 206,
+269-282, model C): a per-contact rolling spring k_r = 2.25 k_n mu_r^2 R_r^2 (their eq. 16, as in
+LIGGGHTS ``rolling_friction epsd2``) capped at mu_r R_r F_n, plus a dashpot of damping ratio
+``rolling_damping`` (eq. 19; critical by default, see :data:`ROLLING_DAMPING_DEFAULT`; 0 turns
+it off). ``"constant"`` is the constant directional torque mu_r R_r F_n (EDEM type A). EPSD is
+the default because it holds a static moment: a sphere on a slope flatter than the rolling
+limit (tan theta < mu_r, for a sphere on a plane) stays put, and a sphere stopped by rolling
+friction settles back only by the elastic recovery of its springs (R M_max / k_r + F_t / k_t,
+a few micrometres) and then holds, where the constant torque lets it roll back for ever. The constant torque
+acts like a viscous damper near rest (its one-step cap leaves almost no torque at small spin),
+so such spheres creep. R_r is the rolling lever: the sphere's radius against a wall, 2 R* for a
+particle pair (the radius, for equal spheres), as the constant law already used. k_n is the
+normal spring's secant stiffness F_el / delta (Hertz: 4/3 E* sqrt(R* delta)).
 """
 
 from __future__ import annotations
@@ -81,11 +96,43 @@ def calibrated_damping(restitution: float, law: str) -> float:
     return float(np.interp(-math.log(restitution), -np.log(e), c))
 
 
+ROLLING_MODELS = ("epsd", "constant")
+"""Rolling-resistance laws (see the module docstring); the first is the default."""
+ROLLING_DAMPING_DEFAULT = 1.0
+"""EPSD rolling dashpot's damping ratio eta_r when none is given: critical for the rocking of a
+sphere about its contact point (I_r = I + m r^2), so a sphere stopped by rolling friction
+settles back by the springs' elastic recovery without oscillating. Without it (eta_r = 0) the
+stopped sphere rocks on its rolling spring for ever (measured: spin amplitude 0.26 rad/s, still
+0.03 rad/s 0.07 s later, mu_r = 0.5, R = 10 mm rock). The dashpot is capped (one step cannot
+reverse the relative spin), which keeps it stable in dense piles."""
+
+
 class ContactModel:
-    """Base class: a normal force law and the constants it needs per material pair."""
+    """Base class: a normal force law and the constants it needs per material pair.
+
+    Args:
+        rolling_model: ``"epsd"`` (rolling spring with a plastic limit, default) or
+            ``"constant"`` (EDEM type A); used where a pair has mu_r > 0.
+        rolling_damping: EPSD only: damping ratio eta_r [-] of the rolling dashpot, in [0, 1]
+            (0: none; default :data:`ROLLING_DAMPING_DEFAULT`). Refused with ``"constant"``,
+            which has no dashpot.
+    """
 
     name = ""
     normal_law = None
+
+    def __init__(self, *, rolling_model: str = "epsd", rolling_damping: float | None = None):
+        if rolling_damping is None:
+            rolling_damping = ROLLING_DAMPING_DEFAULT if rolling_model == "epsd" else 0.0
+        if rolling_model not in ROLLING_MODELS:
+            raise ValueError(f"{type(self).__name__}.rolling_model must be one of {ROLLING_MODELS}, "
+                             f"got {rolling_model!r}")
+        self.rolling_model = rolling_model
+        self.rolling_damping = check.in_range(f"{type(self).__name__}.rolling_damping", rolling_damping, 0.0, 1.0,
+                                              low_open=False, high_open=False)
+        if rolling_model != "epsd" and self.rolling_damping > 0.0:
+            raise ValueError(f"{type(self).__name__}.rolling_damping applies to rolling_model='epsd' only "
+                             f"(got {self.rolling_damping:g} with {rolling_model!r}); set it to 0")
 
     def pair_properties(self, a: Material, b: Material, interaction: Interaction) -> dict:
         """Fields of :class:`warpdem.kernels.types.PairProperties` for materials a and b."""
@@ -95,6 +142,7 @@ class ContactModel:
             "damping": self.damping(interaction.restitution),
             "static_friction": interaction.static_friction,
             "rolling_friction": interaction.rolling_friction,
+            "rolling_damping": self.rolling_damping,
             "normal_stiffness": 0.0,
             "tangential_stiffness_ratio": 0.0,
             "reference_speed": 0.0,
@@ -134,13 +182,15 @@ class LinearSpringDashpot(ContactModel):
         tangential_stiffness_ratio: k_t / k_n [-], in (0, 1]; 2/7 gives the tangential and
             normal oscillations of a sphere the same period.
         reference_speed: impact speed [m/s] at which a derived k_n matches Hertz.
+        rolling_model, rolling_damping: as for :class:`ContactModel`.
     """
 
     name = "linear"
     normal_law = normal_laws.linear_spring_dashpot_normal
 
     def __init__(self, *, normal_stiffness: float | None = None, tangential_stiffness_ratio: float = 2.0 / 7.0,
-                 reference_speed: float = 1.0):
+                 reference_speed: float = 1.0, rolling_model: str = "epsd", rolling_damping: float | None = None):
+        super().__init__(rolling_model=rolling_model, rolling_damping=rolling_damping)
         self.normal_stiffness = None if normal_stiffness is None else check.positive(
             "LinearSpringDashpot.normal_stiffness", normal_stiffness, "N/m")
         self.tangential_stiffness_ratio = check.in_range(

@@ -116,7 +116,12 @@ class State:
 
 @dataclass
 class ContactHistory:
-    """Per-particle contact rows (tangential springs), double-buffered, and plane springs."""
+    """Per-particle contact rows (tangential and rolling springs), double-buffered, and plane springs.
+
+    The rolling rows (``rolling``, ``plane_rolling``, ``mesh_rolling``) hold the EPSD rolling
+    spring's torque [N m] on the particle; they have no columns (shape (particle_count, 0))
+    unless the scene uses the EPSD rolling law (``ContactModel(rolling_model="epsd")`` and some
+    mu_r > 0)."""
 
     other: list
     """Two int32 (particle_count, capacity) arrays: partner of each contact."""
@@ -126,6 +131,10 @@ class ContactHistory:
     """Two int32 (particle_count,) arrays."""
     plane_spring: wp.array
     """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
+    rolling: list | None = None
+    """Two vec3 (particle_count, capacity or 0) arrays: rolling-spring torque of each contact [N m]."""
+    plane_rolling: wp.array | None = None
+    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane [N m]."""
     current: int = 0
     """Index of the buffer holding the latest history."""
     mesh_wall: list | None = None
@@ -138,12 +147,17 @@ class ContactHistory:
     """Two float arrays: overlap of each mesh contact [m]."""
     mesh_count: list | None = None
     """Two int32 (particle_count,) arrays."""
+    mesh_rolling: list | None = None
+    """Two vec3 arrays: rolling-spring torque of each mesh contact [N m] (no columns without EPSD)."""
 
     @classmethod
     def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
-                 mesh_slots: int = 0) -> "ContactHistory":
-        def rows(dtype):
-            return wp.zeros((particle_count, capacity), dtype=dtype, device=device)
+                 mesh_slots: int = 0, rolling_history: bool = False) -> "ContactHistory":
+        def rows(dtype, columns=capacity):
+            return wp.zeros((particle_count, columns), dtype=dtype, device=device)
+
+        def rolling_rows(columns):
+            return rows(wp.vec3, columns if rolling_history else 0)
 
         def mesh_rows(dtype, shape=None):
             shape = (particle_count, mesh_slots) if shape is None else shape
@@ -154,6 +168,9 @@ class ContactHistory:
             spring=[rows(wp.vec3), rows(wp.vec3)],
             count=[wp.zeros(particle_count, dtype=wp.int32, device=device) for _ in range(2)],
             plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
+            rolling=[rolling_rows(capacity), rolling_rows(capacity)],
+            plane_rolling=rolling_rows(max(plane_count, 1)),
+            mesh_rolling=[rolling_rows(mesh_slots), rolling_rows(mesh_slots)] if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
             mesh_normal=mesh_rows(wp.vec3),
             mesh_spring=mesh_rows(wp.vec3),

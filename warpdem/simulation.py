@@ -104,8 +104,9 @@ class Simulation:
             speed_limit = max(100.0, 10.0 * self.expected_impact_speed)
         self.speed_limit = check.positive("speed_limit", speed_limit, "m/s")
 
-        self.contacts_history = ContactHistory.allocate(m.particle_count, capacity, m.plane_count, m.device,
-                                                        mesh_slots=MESH_SLOTS if m.features.meshes else 0)
+        self.contacts_history = ContactHistory.allocate(
+            m.particle_count, capacity, m.plane_count, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
+            rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd")
         skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
                              neighbor_capacity=capacity if skin == 0.0 else capacity + max(8, capacity // 2),

@@ -125,10 +125,13 @@ class Solver:
         self.reset_alarms()
         f = model.features
         law = model.contact_model.normal_law
+        rolling_model = getattr(model.contact_model, "rolling_model", "constant")
         self._contact_kernel = make_contact_kernel(
-            law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False)
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
+            rolling_model=rolling_model)
         self._report_kernel = make_contact_kernel(
-            law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True)
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
+            rolling_model=rolling_model)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -142,10 +145,10 @@ class Solver:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
-                track_energy=track_energy, report=False)
+                track_energy=track_energy, report=False, rolling_model=rolling_model)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
-                track_energy=False, report=True)
+                track_energy=False, report=True, rolling_model=rolling_model)
 
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):
@@ -245,12 +248,13 @@ class Solver:
         m = self.model
         w = m.meshes
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, state.velocities, state.angular_velocities, *estimates, m.particle_radius,
+            state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
+            m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
             w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.linear_velocity,
             w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
             w.belt_pulley_radius, state.time,
-            contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src],
+            contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src], contacts.mesh_rolling[src],
             contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
             dt, self.overlap_limit, state.forces, state.torques, state.dissipated, state.wall_work, self.alarms,
             *report_rows])
@@ -272,12 +276,12 @@ class Solver:
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
         self._launch_contacts(self._contact_kernel, state, estimates, contacts, src,
-                              (contacts.other[dst], contacts.spring[dst], contacts.count[dst]), dt,
+                              (contacts.other[dst], contacts.spring[dst], contacts.rolling[dst], contacts.count[dst]), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
         if self.model.features.meshes:
             self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts, src,
                                   (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
-                                   contacts.mesh_overlap[dst], contacts.mesh_count[dst]), dt,
+                                   contacts.mesh_rolling[dst], contacts.mesh_overlap[dst], contacts.mesh_count[dst]), dt,
                                   (self._empty_vec2, self._empty_vec2, self._empty_float2))
         contacts.current = dst
 
@@ -290,8 +294,9 @@ class Solver:
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
-            contacts.other[src], contacts.spring[src], contacts.count[src], *out_rows,
+            contacts.other[src], contacts.spring[src], contacts.rolling[src], contacts.count[src], *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
+            contacts.plane_rolling,
             dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms,
             overlap, fn, ft, energy])
 
@@ -309,10 +314,11 @@ class Solver:
         energy = wp.zeros((n, slots), dtype=float, device=device)
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         spring_scratch = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
+        rolling_scratch = wp.zeros((n, 0), dtype=wp.vec3, device=device)
         count = wp.zeros(n, dtype=wp.int32, device=device)
         self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities),
                               contacts, contacts.current,
-                              (other, spring_scratch, count), 0.0, overlap, fn, ft, energy)
+                              (other, spring_scratch, rolling_scratch, count), 0.0, overlap, fn, ft, energy)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
         rows, cols = np.nonzero(np.arange(capacity)[None, :] < count_h[:, None])
@@ -343,10 +349,12 @@ class Solver:
             return wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device)
 
         wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
+        rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # the report writes no history
         count = wp.zeros(n, dtype=wp.int32, device=device)
         fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
         self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, contacts.current, (wall, normal, spring, overlap, count), 0.0, (fn, ft, energy))
+                              contacts, contacts.current, (wall, normal, spring, rolling, overlap, count), 0.0,
+                              (fn, ft, energy))
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(
             kind=np.concatenate([report.kind, np.array(["mesh"] * len(r))]),
