@@ -24,7 +24,7 @@ import warp as wp
 from .normal import limit_damping
 from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rolling_spring_torque
 from .tangential import tangential_spring_force
-from .types import ContactResponse, PairProperties
+from .types import ContactResponse, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 
@@ -40,6 +40,70 @@ def find_contact(other: int, row: int, ids: wp.array2d(dtype=wp.int32), count: i
         if ids[row, k] == other:
             return k
     return -1
+
+
+@wp.func
+def add_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3, stored_share: float) -> LossTerms:
+    """The particle's loss terms plus one contact's forces on the particle (``lever`` [m] from its
+    centre to the contact) and ``stored_share`` of its springs' stored-energy change."""
+    terms.normal_force = terms.normal_force + c.damping_force
+    terms.normal_torque = terms.normal_torque + wp.cross(lever, c.damping_force)
+    terms.tangential_force = terms.tangential_force + c.tangential_force
+    terms.tangential_torque = terms.tangential_torque + wp.cross(lever, c.tangential_force)
+    terms.rolling_torque = terms.rolling_torque + c.rolling_torque
+    terms.stored_tangential = terms.stored_tangential + stored_share * c.tangential_stored_change
+    terms.stored_rolling = terms.stored_rolling + stored_share * c.rolling_stored_change
+    return terms
+
+
+@functools.cache
+def make_stored_energy(normal_law, epsd: bool):
+    """``stored(overlap, r_eff, m_eff, props, spring, rolling_spring, rolling_radius) -> vec2``: the
+    energy [J] a contact's tangential spring (displacement ``spring`` [m]) and rolling spring
+    (torque ``rolling_spring`` [N m]) hold at ``overlap`` [m]: 1/2 k_t |spring|^2 and
+    |M_r|^2 / (2 k_r). The kernels book it as lost when a contact ends (the history goes)."""
+    law = normal_law
+
+    @wp.func
+    def stored_energy(overlap: float, r_eff: float, m_eff: float, props: PairProperties, spring: wp.vec3,
+                      rolling_spring: wp.vec3, rolling_radius: float) -> wp.vec2:
+        if overlap <= 0.0:
+            return wp.vec2(0.0)
+        normal = wp.static(law)(overlap, 0.0, r_eff, m_eff, props)
+        out = wp.vec2(0.5 * normal.tangential_stiffness * wp.dot(spring, spring), 0.0)
+        if wp.static(epsd):
+            k_r = rolling_spring_stiffness(normal.elastic_force / overlap, props.rolling_friction, rolling_radius)
+            if k_r > 0.0:
+                out[1] = 0.5 * wp.dot(rolling_spring, rolling_spring) / k_r
+        return out
+
+    return stored_energy
+
+
+@wp.kernel(enable_backward=False)
+def book_contact_losses(
+    losses: wp.array(dtype=LossTerms),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    dt: float,
+    dissipated: wp.array(dtype=wp.vec3d),
+):
+    """dissipated[i] += (normal damping, sliding, rolling) losses of this step [J] (see
+    :class:`LossTerms`): minus the work of each channel's forces at the velocities the particle
+    ends the step with (launch after the second half kick), plus the walls' work, minus what the
+    springs stored."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    t = losses[i]
+    v = velocities[i]
+    w = angular_velocities[i]
+    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
+    sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
+        - t.stored_tangential
+    rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling
+    dissipated[i] = dissipated[i] + wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
 
 
 @functools.cache
@@ -123,8 +187,8 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
         out.torque = wp.cross(lever, tang.force)
         out.spring = tang.spring
         out.elastic_energy = normal.elastic_energy + tang.elastic_energy
-        out.loss_normal = (normal.force - normal.elastic_force) * approach * dt
-        out.loss_sliding = tang.dissipated
+        out.damping_force = n * (normal.elastic_force - normal.force)
+        out.tangential_stored_change = tang.stored_change
         out.normal_damping = normal.normal_damping
         out.rolling_torque = wp.vec3(0.0)
         out.rolling_spring = wp.vec3(0.0)
@@ -177,6 +241,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     """The cached build (arguments normalised by the public factory)."""
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
+    stored_energy = make_stored_energy(normal_law, epsd)
+    books = track_energy and not report
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_kernel(
@@ -212,7 +278,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         overlap_limit: float,
         forces: wp.array(dtype=wp.vec3),
         torques: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.vec3d),
+        losses: wp.array(dtype=LossTerms),
         alarms: wp.array(dtype=wp.int32),
         report_overlap: wp.array2d(dtype=float),
         report_normal_force: wp.array2d(dtype=wp.vec3),
@@ -239,10 +305,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         mat_i = material[i]
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
-        loss_normal = float(0.0)
-        loss_sliding = float(0.0)
-        rolling_stored = float(0.0)
-        rolling_torque = wp.vec3(0.0)
+        terms = LossTerms()
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
         plane_total = int(0)
@@ -305,11 +368,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     report_elastic_energy[i, count] = c.elastic_energy
                 else:
                     if wp.static(track_energy):
-                        # each side of a pair books half of the pair's losses
-                        loss_normal += 0.5 * c.loss_normal
-                        loss_sliding += 0.5 * c.loss_sliding
-                        rolling_stored += 0.5 * c.rolling_stored_change
-                        rolling_torque = rolling_torque + c.rolling_torque
+                        # each side books the work done on its own body, and half of what the
+                        # pair's springs stored
+                        terms = add_loss_terms(terms, c, lever_i, 0.5)
                     deepest = wp.max(deepest, overlap / wp.min(ri, rj))
                 contact_other_out[i, count] = j
                 if wp.static(not report):
@@ -320,6 +381,27 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             elif overlap > 0.0 and count >= capacity:
                 wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, neighbor_count[i])
         contact_count_out[i] = count
+        if wp.static(books):
+            # contacts of the last step that ended in this one: their springs' energy leaves the
+            # books' elastic energy, so it is booked as lost (half per side of the pair)
+            for k in range(old_count):
+                j = contact_other_in[i, k]
+                kept = bool(False)
+                for m in range(count):
+                    if contact_other_out[i, m] == j:
+                        kept = True
+                if not kept:
+                    rj = radius[j]
+                    d = (positions[j] - xi) + (position_residuals[j] - xi_low)
+                    overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
+                    rolling_old = wp.vec3(0.0)
+                    if wp.static(epsd):
+                        rolling_old = contact_rolling_in[i, k]
+                    lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
+                                                    pair_properties[mat_i, material[j]], contact_spring_in[i, k],
+                                                    rolling_old, 2.0 * ri * rj / (ri + rj))
+                    terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
+                    terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
 
         if wp.static(planes):
             for p in range(plane_point.shape[0]):
@@ -356,15 +438,22 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         if wp.static(epsd):
                             plane_rolling[i, p] = c.rolling_spring
                         if wp.static(track_energy):
-                            loss_normal += c.loss_normal
-                            loss_sliding += c.loss_sliding
-                            rolling_stored += c.rolling_stored_change
-                            rolling_torque = rolling_torque + c.rolling_torque
+                            terms = add_loss_terms(terms, c, lever_i, 1.0)
                         deepest = wp.max(deepest, overlap / ri)
                 else:
                     if wp.static(report):
                         report_overlap[i, slot] = 0.0
                     else:
+                        if wp.static(books):
+                            # an ending contact: its springs' energy is booked as lost
+                            rolling_old = wp.vec3(0.0)
+                            if wp.static(epsd):
+                                rolling_old = plane_rolling[i, p]
+                            lost = wp.static(stored_energy)(ri - (gap - dt * wp.dot(vi, pn)), ri, mi,
+                                                            pair_properties[mat_i, plane_material[p]],
+                                                            plane_spring[i, p], rolling_old, ri)
+                            terms.stored_tangential = terms.stored_tangential - lost[0]
+                            terms.stored_rolling = terms.stored_rolling - lost[1]
                         plane_spring[i, p] = wp.vec3(0.0)
                         if wp.static(epsd):
                             plane_rolling[i, p] = wp.vec3(0.0)
@@ -373,14 +462,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             forces[i] = force
             torques[i] = torque
             if wp.static(track_energy):
-                # rolling torques work against the spin this particle ends the step with (the
-                # second half kick adds this step's torque); the capped rolling torque changes
-                # the spin by O(1) in one step, so the estimate from the last torque would not do.
-                # What a rolling spring stores is not lost (EPSD: loss = work - stored change).
-                loss_rolling = -wp.dot(rolling_torque, wi + (0.5 * dt * inv_ii) * torque) * dt - rolling_stored
-                dissipated[i] = dissipated[i] + wp.vec3d(
-                    wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling)
-                )
+                losses[i] = terms  # booked after the second half kick (book_contact_losses)
             if deepest > overlap_limit:
                 wp.atomic_min(alarms, ALARM_OVERLAP, i)
 

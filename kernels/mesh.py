@@ -49,8 +49,8 @@ import math
 import warp as wp
 
 from .alarms import ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
-from .contacts import make_contact_response
-from .types import PairProperties
+from .contacts import add_loss_terms, make_contact_response, make_stored_energy
+from .types import LossTerms, PairProperties
 
 MESH_SLOTS = 8
 """Distinct mesh contacts (normals more than MERGE_ANGLE apart) one particle can hold."""
@@ -279,6 +279,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
     """The cached build (arguments normalised by the public factory)."""
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
+    stored_energy = make_stored_energy(normal_law, epsd)
 
     @wp.kernel(enable_backward=False, module="unique")
     def mesh_contact_kernel(
@@ -326,7 +327,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         overlap_limit: float,
         forces: wp.array(dtype=wp.vec3),
         torques: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.vec3d),
+        losses: wp.array(dtype=LossTerms),
         wall_work: wp.array(dtype=wp.float64),
         alarms: wp.array(dtype=wp.int32),
         report_normal_force: wp.array2d(dtype=wp.vec3),
@@ -444,17 +445,16 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         mat_i = material[i]
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
-        loss_normal = float(0.0)
-        loss_sliding = float(0.0)
-        rolling_stored = float(0.0)
-        rolling_torque = wp.vec3(0.0)
-        rolling_power = float(0.0)
+        terms = LossTerms()
+        if wp.static(track_energy and not report):
+            terms = losses[i]  # the particle contact kernel wrote this step's terms of the other contacts
         work = float(0.0)
         deepest = float(0.0)
         m_t = 1.0 / (1.0 / mi + ri * ri * inv_ii)
         rolling_inertia = float(0.0)
         if wp.static(epsd):
             rolling_inertia = 1.0 / inv_ii + mi * ri * ri  # Ai et al. 2011, eq. 20, against a wall
+        matched = int(0)  # bit m: old contact m continues in this step
         for k in range(count):
             w = wall_out[i, k]
             n = normal_out[i, k]
@@ -473,13 +473,17 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             spring_old = wp.vec3(0.0)
             rolling_old = wp.vec3(0.0)
             best = float(MATCH_COS)
+            best_m = int(-1)
             for m in range(old_count):
                 alignment = wp.dot(normal_in[i, m], n)
                 if alignment > best:
                     best = alignment
+                    best_m = m
                     spring_old = spring_in[i, m]
                     if wp.static(epsd):
                         rolling_old = rolling_in[i, m]
+            if best_m >= 0:
+                matched = matched | (1 << best_m)
             props = pair_properties[mat_i, mesh_material[w]]
             v_mid = vi + wp.cross(wi, lever) - wall_v
             v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
@@ -502,26 +506,33 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 if wp.static(track_energy and (moving or belts)):
                     work += wp.dot(c.normal_force + c.tangential_force, wall_v) * dt  # the wall's force times its velocity
                 if wp.static(track_energy):
-                    loss_normal += c.loss_normal
-                    loss_sliding += c.loss_sliding
-                    rolling_stored += c.rolling_stored_change
-                    rolling_power -= wp.dot(c.rolling_torque, wall_w)
-                    rolling_torque = rolling_torque + c.rolling_torque
+                    terms = add_loss_terms(terms, c, lever, 1.0)
+                    # what the wall's motion puts into each channel (booked as wall work too)
+                    terms.wall_power = terms.wall_power + wp.vec3(
+                        wp.dot(c.damping_force, wall_v), wp.dot(c.tangential_force, wall_v),
+                        wp.dot(c.rolling_torque, wall_w))
                 deepest = wp.max(deepest, overlap / ri)
+
+        if wp.static(track_energy and not report):
+            # old contacts no new one continues: their springs' energy is booked as lost
+            for m in range(old_count):
+                if (matched & (1 << m)) == 0:
+                    rolling_old = wp.vec3(0.0)
+                    if wp.static(epsd):
+                        rolling_old = rolling_in[i, m]
+                    lost = wp.static(stored_energy)(overlap_in[i, m], ri, mi,
+                                                    pair_properties[mat_i, mesh_material[wall_in[i, m]]],
+                                                    spring_in[i, m], rolling_old, ri)
+                    terms.stored_tangential = terms.stored_tangential - lost[0]
+                    terms.stored_rolling = terms.stored_rolling - lost[1]
 
         if wp.static(not report):
             forces[i] = forces[i] + force
-            total_torque = torques[i] + torque
-            torques[i] = total_torque
+            torques[i] = torques[i] + torque
             if wp.static(track_energy):
-                # rolling torques work against the spin the particle ends the step with (as in
-                # the particle contact kernel), relative to the wall's own rotation
-                w_end = wi + (0.5 * dt * inv_ii) * total_torque
-                loss_rolling = -(wp.dot(rolling_torque, w_end) + rolling_power) * dt - rolling_stored
                 if wp.static(moving or belts):
                     wall_work[i] = wall_work[i] + wp.float64(work)
-                dissipated[i] = dissipated[i] + wp.vec3d(
-                    wp.float64(loss_normal), wp.float64(loss_sliding), wp.float64(loss_rolling))
+                losses[i] = terms  # booked after the second half kick (book_contact_losses)
             if deepest > overlap_limit:
                 wp.atomic_min(alarms, ALARM_OVERLAP, i)
 

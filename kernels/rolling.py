@@ -93,7 +93,8 @@ def rolling_spring_torque(
         # fully mobilised: spring and dashpot together carry mu_r R_r F_n, all of it in the spring
         if magnitude > 0.0:
             torque = torque * (limit / magnitude)
-        spring = torque
+        if dt > 0.0:  # an evaluation without a step (reports) leaves the spring as stored
+            spring = torque
     r = RollingResponse()
     r.torque = torque
     r.spring = spring

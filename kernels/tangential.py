@@ -33,9 +33,15 @@ def tangential_spring_force(
 
     delta_t += slip (the tangential displacement of this step [m], after rotating delta_t into the
     current tangent plane), F_t = -k_t delta_t - c_t v_t, and where |F_t| > mu_s F_n the force is
-    scaled to mu_s F_n and the spring reset to -F_t / k_t (sliding: the dashpot does no work).
+    scaled to mu_s F_n and the spring reset to -F_t / k_t (sliding: the dashpot does no work),
+    shortened to no more than its stretch before the reset. Without that limit a heavily damped
+    contact that opens with c_n d(delta)/dt >> k_n delta (restitution 0.01, the dashpot capped at
+    m/dt) had its spring reset to mu_s F_n / k_t of that dashpot force, 100x its stretch, storing
+    energy the contact never received (found by the energy ledger: 5-10 % of the energy put in).
     ``v_t`` [m/s] is the tangential velocity at the end of the step; ``dt`` [s] only weighs the
-    dissipated power. A zero slip and dt evaluate the force without advancing the history.
+    dissipated power. A zero slip and dt evaluate the force without advancing the history: the
+    force is capped, the spring (and the elastic energy reported) stays as stored, since the
+    dashpot part at the evaluation's velocities is not what the step applied.
 
     ``stiffness_before`` is k_t at the previous step's overlap. Hertz-Mindlin's k_t grows with
     sqrt(overlap), so the stored 1/2 k_t |delta_t|^2 changes with the overlap although the
@@ -53,13 +59,21 @@ def tangential_spring_force(
             force = force * (limit / magnitude)
         else:
             force = wp.vec3(0.0)
-        if stiffness > 0.0:
-            spring = -force / stiffness
-        else:
-            spring = wp.vec3(0.0)
+        if dt > 0.0:  # an evaluation without a step (dt = 0: reports) leaves the spring as stored
+            stretch = wp.length(spring)
+            if stiffness > 0.0:
+                spring = -force / stiffness
+            else:
+                spring = wp.vec3(0.0)
+            # the spring takes the sliding force, but never more stretch than it had: the
+            # dashpot's share of the force is not elastic
+            reset = wp.length(spring)
+            if reset > stretch:
+                spring = spring * (stretch / reset)
     r = TangentialResponse()
     r.force = force
     r.spring = spring
     r.elastic_energy = 0.5 * stiffness * wp.dot(spring, spring)
-    r.dissipated = -wp.dot(force, tangential_velocity) * dt - (r.elastic_energy - stored_before)
+    r.stored_change = r.elastic_energy - stored_before
+    r.dissipated = -wp.dot(force, tangential_velocity) * dt - r.stored_change
     return r

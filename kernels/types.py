@@ -58,7 +58,11 @@ class TangentialResponse:
     elastic_energy: float
     """Energy stored by the tangential spring [J]."""
     dissipated: float
-    """Energy dissipated this step by the tangential dashpot and by sliding [J]."""
+    """Energy dissipated this step by the tangential dashpot and by sliding [J], from the
+    end-of-step velocity estimate (the kernels book the work with the step's final velocities
+    instead: see :class:`LossTerms`)."""
+    stored_change: float
+    """Change this step of the spring's stored energy [J] (before: at the previous step's k_t)."""
 
 
 @wp.struct
@@ -95,11 +99,44 @@ class ContactResponse:
     """Updated rolling-spring torque [N m] (history; zero without a rolling spring)."""
     elastic_energy: float
     """Energy held by the normal, tangential and rolling springs [J]."""
-    loss_normal: float
-    """Energy dissipated this step by the normal dashpot [J]."""
-    loss_sliding: float
-    """Energy dissipated this step by the tangential dashpot and by sliding [J]."""
+    damping_force: wp.vec3
+    """The part of ``normal_force`` beyond the elastic force [N] (dashpot and clipping at zero):
+    the losses book its work."""
+    tangential_stored_change: float
+    """Change this step of the tangential spring's stored energy [J]."""
     rolling_stored_change: float
     """Change this step of the rolling spring's stored energy [J] (see RollingResponse)."""
     normal_damping: float
     """c_n applied [N s/m] (after the dashpot cap)."""
+
+
+@wp.struct
+class LossTerms:
+    """What one particle's contacts did this step, for the energy books (written by the contact
+    kernels, booked by ``book_contact_losses`` after the second half kick).
+
+    The loss of a channel is minus the work its forces do on the particle over the step,
+    W = (F . v + tau . omega) dt with v, omega the velocities the particle ends the step with,
+    plus the work the walls did on that channel (moving walls, belts), minus what its springs
+    stored. In velocity Verlet, F_n . v_n dt is exactly the kinetic energy F_n adds between the
+    mid-steps n - 1/2 and n + 1/2, so the booked losses match the kinetic energy the kicks remove
+    to within a non-accumulating boundary term; the end-of-step estimate v + dt/2 a_(n-1) that the
+    dashpots use overshoots where damping is heavy (restitution 0.01: 3-6x)."""
+
+    normal_force: wp.vec3
+    """Sum of the normal dashpot (and clipping) forces on the particle [N]."""
+    normal_torque: wp.vec3
+    """Their torque about the particle's centre [N m]."""
+    tangential_force: wp.vec3
+    """Sum of the tangential forces [N]."""
+    tangential_torque: wp.vec3
+    """Their torque [N m]."""
+    rolling_torque: wp.vec3
+    """Sum of the rolling torques [N m]."""
+    wall_power: wp.vec3
+    """Power [W] the walls' surface velocities put into the (normal, tangential, rolling) forces:
+    F . v_wall and tau_r . omega_wall, summed over mesh contacts."""
+    stored_tangential: float
+    """Change of the tangential springs' energy this step [J] (half of each pair's per side)."""
+    stored_rolling: float
+    """Change of the rolling springs' energy this step [J] (half of each pair's per side)."""

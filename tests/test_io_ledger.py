@@ -179,3 +179,55 @@ def test_wall_power_integral_matches_the_kernels_wall_work():
     booked = float(sim.state.wall_work.numpy().sum())
     assert booked > 0.01
     assert work == pytest.approx(booked, rel=0.01)
+
+
+def test_balance_with_a_clump_factory_and_a_sink():
+    """Three-sphere rocks from a factory fall into a sink (the factory books no energy_terms): each
+    clump enters and leaves the books once, with its energy at its centre of mass (each of its
+    spheres carries 1/3; a clump sphere's Model mass is the whole clump's, so booking spheres as
+    free spheres counted each clump three times). The residual stays within 0.1 % of the energy
+    put in, every frame."""
+    if not hasattr(wd, "shapes") or not hasattr(wd, "Region"):
+        pytest.skip("clump factories are not in this tree")
+    mat = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5, static_friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    scene.add_factory(wd.Region.box((-0.15, -0.15, 0.0), (0.15, 0.15, 0.1)), mat, None, template=wd.shapes.rock3(0.01),
+                      particles_per_second=200.0, velocity=(0.3, 0.0, -0.5), angular_velocity=(0.0, 5.0, 0.0),
+                      stop=0.4, seed=5, interval=0.02)
+    scene.add_sink((-1.0, -1.0, -1.0), (1.0, 1.0, -0.3), name="bin")
+    scene.set_domain((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
+    sim = wd.Simulation(scene, device="cpu", expected_impact_speed=3.0)
+    ledger = EnergyLedger(sim)
+    ledger.sample()
+    worst = 0.0
+    for _ in range(16):
+        for _ in range(5):
+            sim.run(0.01)
+            ledger.track()
+        entry = ledger.sample()
+        worst = max(worst, abs(entry.residual_percent))
+    removed_count = sim.removed()["bin"][0]
+    assert removed_count >= 10 and sim.model.bodies is not None
+    assert entry.inserted > 0.0 and entry.removed > 0.0
+    print(f"ledger.clump_factory.worst_residual_percent {worst:.3g}")
+    assert worst < 0.1, f"residual reached {worst:.3f} % of the energy put in"
+
+
+@pytest.mark.parametrize("contact_model", ["hertz_mindlin", "linear"])
+def test_heavily_damped_pile_balance_closes(contact_model):
+    """Restitution 0.01: the dashpots (damping ratio ~5, capped at m/dt) take nearly all of the
+    energy. Their losses are booked with the velocities each particle ends the step with, which
+    is the kinetic energy velocity Verlet's kicks remove; the residual stays within 1 % of the
+    energy put in at every frame (the end-of-step estimate the dashpots use booked 3-6x the
+    released energy on a steel pile)."""
+    sim = pile_simulation((3, 3, 3), contact_model=contact_model, rayleigh_fraction=0.2, restitution=0.01)
+    ledger = EnergyLedger(sim)
+    ledger.sample()
+    worst = 0.0
+    for _ in range(12):
+        sim.run(0.01)
+        entry = ledger.sample()
+        worst = max(worst, abs(entry.residual_percent))
+    print(f"ledger.restitution_0.01.{contact_model}.worst_residual_percent {worst:.3g}")
+    assert entry.dissipated_normal > 0.3 * entry.energy_in
+    assert worst < 1.0, f"residual reached {worst:.3f} % of the energy put in"

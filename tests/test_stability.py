@@ -67,7 +67,9 @@ def settle(sim, duration, chunk_steps=500):
 def test_steel_pile_is_stable(fraction, restitution):
     """E = 200 GPa, a dense 3x3x6 pile falling 5 % of a diameter and settling, at 20/40/75 % of
     Rayleigh (75 % is the seed's step). Stable: no watchdog stop, peak overlap < 1 % of R, the
-    mechanical energy never exceeds its start, and the energy balance closes."""
+    mechanical energy never exceeds its start, and the energy balance closes within 2 % of the
+    released energy, heavily damped (e = 0.01) too (measured: 1.3 % at 75 %, e = 0.5; before the
+    losses were booked with the step's final velocities e = 0.01 was off by 3-6x)."""
     steel = wd.Material(**STEEL, restitution=restitution, static_friction=0.5)
     scene = column(steel, nx=3, ny=3, layers=6, radius=0.005)
     with warnings.catch_warnings():
@@ -83,8 +85,7 @@ def test_steel_pile_is_stable(fraction, restitution):
     report(case, "balance_error_over_released", (e1.total - e0.total) / released)
     assert peak < 0.01
     assert e_max <= mechanical(e0) + 1e-4 * released
-    if restitution >= 0.5:  # the ledger overstates the dashpot loss of heavily damped contacts (docs)
-        assert abs(e1.total - e0.total) < 0.05 * released
+    assert abs(e1.total - e0.total) < 0.02 * released
 
 
 def test_heavily_damped_steel_was_unstable_without_the_dashpot_cap():
@@ -146,7 +147,9 @@ def test_size_ratio_ten_in_one_pile():
     """A 10 mm sphere dropped 2 mm onto a two-layer bed of 1 mm spheres (10:1) in a box: nothing
     leaves the box or pops out faster than 10x the impact speed (a small sphere squeezed out
     sideways from under the big one is legitimately faster than it), peak overlap stays < 5 % of
-    the small radius, and the mechanical energy never exceeds its start."""
+    the small radius, the mechanical energy never exceeds its start, and the energy balance closes
+    within 2 % of the energy dissipated (it was 14x the released energy, as sliding loss, while
+    the losses were booked with the end-of-step velocity estimate)."""
     rock = wd.Material(**ROCK, restitution=0.3, static_friction=0.5)
     scene = wd.Scene()
     r, big, width = 0.001, 0.01, 0.024
@@ -158,7 +161,8 @@ def test_size_ratio_ten_in_one_pile():
     scene.add_spheres(bed, r, rock)
     scene.add_sphere((0.012, 0.012, 2 * d + big + 0.002), big, rock)
     sim = wd.Simulation(scene, rayleigh_fraction=0.3, device="cpu")
-    e0 = mechanical(sim.energy())
+    start = sim.energy()
+    e0 = mechanical(start)
     impact = math.sqrt(2 * 9.81 * 0.002)
     peak, e_max, v_max = 0.0, -math.inf, 0.0
     for _ in range(24):
@@ -172,6 +176,9 @@ def test_size_ratio_ten_in_one_pile():
     report("size_ratio_10", "peak_overlap_over_r_small", peak)
     report("size_ratio_10", "max_speed_over_impact_speed", v_max / impact)
     report("size_ratio_10", "mechanical_gain_over_start", (e_max - e0) / e0)
+    end = sim.energy()
+    report("size_ratio_10", "balance_error_over_dissipated", (end.total - start.total) / end.dissipated)
+    assert abs(end.total - start.total) < 0.02 * end.dissipated
     assert inside
     assert v_max < 10 * impact
     assert peak < 0.05
@@ -302,7 +309,7 @@ def test_extreme_friction_slides_or_grips(friction):
     assert e_max <= e0 * (1 + 1e-5)
 
 
-def roll_to_a_stop(rolling_friction):
+def roll_to_a_stop(rolling_friction, rolling_model="epsd"):
     """A sphere rolling at 0.5 m/s (omega r = v) with rolling friction mu_r, sampled 300 times
     over 1.5 x the closed-form stopping time v / (5/7 mu_r g). Returns (spins, energy rises)."""
     rock = wd.Material(**ROCK, restitution=0.5, static_friction=0.8, rolling_friction=rolling_friction)
@@ -313,7 +320,7 @@ def roll_to_a_stop(rolling_friction):
     e_star = rock.youngs_modulus / (2 * (1 - 0.25**2))
     delta = (m * 9.81 / (4 / 3 * e_star * math.sqrt(r))) ** (2 / 3)
     scene.add_sphere((0.0, 0.0, r - delta), r, rock, velocity=(0.5, 0.0, 0.0), angular_velocity=(0.0, 50.0, 0.0))
-    sim = wd.Simulation(scene, device="cpu")
+    sim = wd.Simulation(scene, device="cpu", contact_model=wd.HertzMindlin(rolling_model=rolling_model))
     spins, e_last, rises = [], mechanical(sim.energy()), 0
     t_stop = 0.5 / (5.0 / 7.0 * rolling_friction * 9.81)
     chunk = math.ceil(1.5 * t_stop / sim.dt / 300)
@@ -326,28 +333,46 @@ def roll_to_a_stop(rolling_friction):
     return np.array(spins), rises
 
 
+@pytest.mark.parametrize("rolling_model", ["epsd", "constant"])
 @pytest.mark.parametrize("rolling_friction", [0.1, 0.5])
-def test_rolling_friction_stops_without_energy_gain(rolling_friction):
-    """Rolling friction up to 0.5: the spin falls by 99.9 % within 1.5 x the closed-form
-    stopping time and the mechanical energy never rises between samples."""
-    spins, rises = roll_to_a_stop(rolling_friction)
-    report(f"rolling_{rolling_friction:g}", "min_spin_rad_s", spins.min())
-    report(f"rolling_{rolling_friction:g}", "final_spin_rad_s", spins[-1])
+def test_rolling_friction_stops_without_energy_gain(rolling_friction, rolling_model):
+    """Rolling friction up to 0.5, both rolling laws: the spin falls by 99.9 % within 1.5 x the
+    closed-form stopping time and the mechanical energy never rises between samples."""
+    spins, rises = roll_to_a_stop(rolling_friction, rolling_model)
+    report(f"rolling_{rolling_model}_{rolling_friction:g}", "min_spin_rad_s", spins.min())
+    report(f"rolling_{rolling_model}_{rolling_friction:g}", "final_spin_rad_s", spins[-1])
     assert np.abs(spins[-30:]).max() < 0.05  # from 50 rad/s
     assert rises == 0
 
 
-@pytest.mark.xfail(strict=True, reason="core bug, reported to the lead: after stopping, the tangential spring "
-                   "recoils and the sphere keeps creeping backwards at omega ~ -3e-3 rad/s (mu_r = 0.5); "
-                   "docs/stability.md gives the figures")
+@pytest.mark.xfail(strict=True, reason="the constant rolling torque (EDEM type A): after stopping, the tangential "
+                   "spring recoils and the sphere keeps creeping backwards at omega ~ -3e-3 rad/s (mu_r = 0.5), "
+                   "nothing holds it; the EPSD law (default) does: docs/stability.md")
 @pytest.mark.parametrize("rolling_friction", [0.5])
-def test_rolling_friction_stops_without_spin_reversal_or_chatter(rolling_friction):
+def test_constant_rolling_torque_stops_without_spin_reversal_or_chatter(rolling_friction):
     """The spin decreases to zero, never changes sign, and stays zero (no chatter)."""
-    spins, _ = roll_to_a_stop(rolling_friction)
+    spins, _ = roll_to_a_stop(rolling_friction, "constant")
     stopped = int(np.argmax(np.abs(spins) < 1e-6)) if np.any(np.abs(spins) < 1e-6) else len(spins)
     assert spins.min() >= -1e-6  # never reversed
     assert stopped < len(spins)
     assert np.abs(spins[stopped:]).max() < 1e-6  # stays stopped
+
+
+@pytest.mark.parametrize("rolling_friction", [0.1, 0.5])
+def test_rolling_spring_stops_with_one_elastic_recoil_and_holds(rolling_friction):
+    """EPSD: after the spin first reaches zero the sphere turns back once, by no more than the
+    elastic recovery of its springs (R M_max / k_r + F_t / k_t, tests/test_rolling.py checks it
+    to 10 %), without oscillating, and then stays stopped: no spin above 1e-6 rad/s over the
+    last quarter of the run. (A spring cannot unload without turning back: the strict "never
+    changes sign" of the constant law's test does not apply.)"""
+    spins, _ = roll_to_a_stop(rolling_friction, "epsd")
+    first = int(np.argmax(spins < 1e-6))
+    after = spins[first:]
+    sign_changes = int(np.sum(np.abs(np.diff(np.sign(after[np.abs(after) > 1e-6])))) // 2)
+    report(f"rolling_epsd_{rolling_friction:g}", "recoil_sign_changes", sign_changes)
+    assert 0 < first < 225
+    assert sign_changes == 0  # one recoil, no rocking
+    assert np.abs(spins[225:]).max() < 1e-6
 
 
 # -- far from the origin ---------------------------------------------------------------------

@@ -130,7 +130,8 @@ class EnergyLedger:
         a slot that went inactive takes the energy it had at the last call minus what it
         dissipated since. A slot emptied and refilled between two calls (it jumps further than
         1.5 x its speed x the interval + 2 radii, or its ``model.particle_id`` changed) counts as
-        both. Free spheres only (clumps that factories insert need their own terms).
+        both. A sphere of a clump carries 1/n of its clump's energy (n the clump's sphere count), so
+        a clump that a factory inserts or a sink removes is booked once, at its centre of mass.
         """
         self._track_wall_work()
         if not self._tracks_slots():
@@ -140,11 +141,7 @@ class EnergyLedger:
         active = model.particle_active.numpy() != 0
         x = state.positions.numpy().astype(np.float64)
         v = state.velocities.numpy().astype(np.float64)
-        w = state.angular_velocities.numpy().astype(np.float64)
-        mass = model.particle_mass.numpy().astype(np.float64)
-        inertia = _inertia(model)
-        g = np.asarray(model.gravity, dtype=np.float64)
-        energy = 0.5 * mass * np.sum(v * v, axis=1) + 0.5 * inertia * np.sum(w * w, axis=1) - mass * (x @ g)
+        energy = _slot_energies(model, state)
         lost = state.dissipated.numpy().astype(np.float64).sum(axis=1)
         ids = getattr(model, "particle_id", None)
         ids = None if ids is None else (ids.numpy() if hasattr(ids, "numpy") else np.asarray(ids))
@@ -233,6 +230,41 @@ def _mechanical(model, state) -> tuple[float, float, float]:
     """(translational kinetic, rotational kinetic, gravitational) [J] of the active particles, as
     :func:`warpdem.energy.mechanical_energy` counts them (clumps once, at their centre of mass)."""
     return mechanical_energy(model, state)
+
+
+def _slot_energies(model, state) -> np.ndarray:
+    """Kinetic + gravitational energy [J] of each particle slot: a free sphere's own, and for each
+    sphere of a clump 1/n of its clump's (translation and rotation of the clump at its centre of
+    mass, n its sphere count). A clump sphere's Model mass is its whole clump's (for m* in the
+    contact laws), so counting it as a free sphere would book each clump n times."""
+    x = state.positions.numpy().astype(np.float64)
+    if state.position_residuals is not None:
+        x += state.position_residuals.numpy()
+    v = state.velocities.numpy().astype(np.float64)
+    w = state.angular_velocities.numpy().astype(np.float64)
+    mass = model.particle_mass.numpy().astype(np.float64)
+    inertia = _inertia(model)
+    g = np.asarray(model.gravity, dtype=np.float64)
+    energy = 0.5 * mass * np.sum(v * v, axis=1) + 0.5 * inertia * np.sum(w * w, axis=1) - mass * (x @ g)
+    bodies = getattr(model, "bodies", None)
+    if bodies is None:
+        return energy
+    sphere_body = np.asarray(bodies.host["sphere_body"])
+    member = sphere_body >= 0
+    if not member.any():
+        return energy
+    from .energy import _rotate_inverse
+
+    b = state.bodies
+    m = np.asarray(bodies.host["mass"], dtype=np.float64)
+    xb = b.positions.numpy().astype(np.float64) + b.position_residuals.numpy()
+    vb = b.velocities.numpy().astype(np.float64)
+    w_body = _rotate_inverse(b.orientations.numpy().astype(np.float64), b.angular_velocities.numpy().astype(np.float64))
+    clump = (0.5 * m * np.sum(vb * vb, axis=1) + 0.5 * np.sum(np.asarray(bodies.host["inertia"]) * w_body * w_body,
+                                                                 axis=1) - m * (xb @ g))
+    count = np.bincount(sphere_body[member], minlength=len(m))
+    energy[member] = clump[sphere_body[member]] / count[sphere_body[member]]
+    return energy
 
 
 def _inertia(model) -> np.ndarray:

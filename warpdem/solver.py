@@ -10,11 +10,12 @@ import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
-from .kernels.contacts import make_contact_kernel
+from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies, remove_particles
 from .kernels.integrate import integrate_kick, integrate_kick_drift
 from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
 from .kernels.neighbors import count_rebuild, flag_moved_particles, make_neighbor_kernel
+from .kernels.types import LossTerms
 from .model import ContactHistory, Model, State
 
 
@@ -139,6 +140,8 @@ class Solver:
         clumps = model.bodies.count if model.bodies is not None else 0
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
+        # what each particle's contacts did this step, booked as losses after the second kick
+        self._losses = wp.zeros(n if track_energy else 0, dtype=LossTerms, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         if f.meshes:
@@ -161,6 +164,7 @@ class Solver:
         self.eval_contact_forces(state, contacts, dt)
         self.integrate_kick(state, dt)
         self.integrate_clumps_kick(state, dt)
+        self.book_contact_losses(state, dt)
 
     def integrate_kick_drift(self, state: State, dt: float):
         m = self.model
@@ -242,6 +246,15 @@ class Solver:
             m.particle_mass, m.particle_active, self.search._sphere_body, r.domain_lower, r.domain_upper,
             r.sink_lower, r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass])
 
+    def book_contact_losses(self, state: State, dt: float):
+        """Book this step's contact losses with the velocities the particles end it with (the
+        exact kinetic-energy change of velocity Verlet between mid-steps; see kernels.types.LossTerms)."""
+        if not self.track_energy:
+            return
+        m = self.model
+        wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, inputs=[
+            self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
+
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
                          dt: float, report_rows):
         """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
@@ -256,7 +269,7 @@ class Solver:
             w.belt_pulley_radius, state.time,
             contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src], contacts.mesh_rolling[src],
             contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
-            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, state.wall_work, self.alarms,
+            dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
             *report_rows])
 
     def integrate_kick(self, state: State, dt: float):
@@ -297,7 +310,7 @@ class Solver:
             contacts.other[src], contacts.spring[src], contacts.rolling[src], contacts.count[src], *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
             contacts.plane_rolling,
-            dt, self.overlap_limit, state.forces, state.torques, state.dissipated, self.alarms,
+            dt, self.overlap_limit, state.forces, state.torques, self._losses, self.alarms,
             overlap, fn, ft, energy])
 
     # -- outputs -----------------------------------------------------------------------------
