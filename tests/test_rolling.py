@@ -139,7 +139,7 @@ def roll_to_a_stop(law, device, mu_r, **rolling):
 def test_stopped_sphere_settles_back_by_its_elastic_recovery_and_holds(law, mu_r, device):
     """The sphere stops where v^2 / (2 a) puts it (a = 5/7 mu_r g, 1 %); then it moves back by the
     elastic recovery of its two springs, R M_max / k_r + F_t / k_t with M_max = mu_r R F_n and
-    F_t = 5/7 M_max / R, within 10 %; then it holds: over the last quarter of the run its spin
+    F_t = 5/7 M_max / R, within 2 % (measured 0.2 % or better); then it holds: over the last quarter of the run its spin
     stays below 1e-6 rad/s and it moves < 1e-9 m (no rocking, no creeping back)."""
     sim, t, x, w, furthest = roll_to_a_stop(law, device, mu_r)
     f_n, delta, k_n, k_t = springs(sim)
@@ -151,7 +151,7 @@ def test_stopped_sphere_settles_back_by_its_elastic_recovery_and_holds(law, mu_r
     back = float(furthest - x[-1])
     print(f"rolling.stop.{law}.mu_r{mu_r:g}.recovery_over_closed_form {back / recovery:.4f}")
     print(f"rolling.stop.{law}.mu_r{mu_r:g}.min_spin_rad_s {w.min():.3g}")
-    assert back == pytest.approx(recovery, rel=0.1)
+    assert back == pytest.approx(recovery, rel=0.02)
     tail = slice(225, 300)
     assert np.abs(w[tail]).max() < 1e-6
     assert np.ptp(x[tail]) < 1e-9
@@ -194,7 +194,8 @@ def test_rolling_spring_energy_is_stored_then_the_plastic_part_is_dissipated(law
 
 @pytest.mark.parametrize("law", LAWS)
 def test_ledger_closes_while_a_sphere_rolls_to_a_stop(law, device):
-    """The balance of a sphere rolled to a stop by the EPSD law closes within 0.5 % every frame."""
+    """The balance of a sphere rolled to a stop by the EPSD law closes within 0.1 % every frame
+    (measured 0.02 %)."""
     sim = sphere_on_floor(law, device, mu_r=0.3, velocity=(0.5, 0.0, 0.0), spin=0.5 / R)
     ledger = EnergyLedger(sim)
     ledger.sample()
@@ -206,7 +207,7 @@ def test_ledger_closes_while_a_sphere_rolls_to_a_stop(law, device):
         worst = max(worst, abs(entry.residual_percent))
     print(f"rolling.ledger.{law}.worst_residual_percent {worst:.3g}")
     assert entry.dissipated_rolling > 0.9 * entry.energy_in
-    assert worst < 0.5
+    assert worst < 0.1
 
 
 def test_rolling_model_choices_are_checked():

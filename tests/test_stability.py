@@ -362,7 +362,7 @@ def test_constant_rolling_torque_stops_without_spin_reversal_or_chatter(rolling_
 def test_rolling_spring_stops_with_one_elastic_recoil_and_holds(rolling_friction):
     """EPSD: after the spin first reaches zero the sphere turns back once, by no more than the
     elastic recovery of its springs (R M_max / k_r + F_t / k_t, tests/test_rolling.py checks it
-    to 10 %), without oscillating, and then stays stopped: no spin above 1e-6 rad/s over the
+    to 2 %), without oscillating, and then stays stopped: no spin above 1e-6 rad/s over the
     last quarter of the run. (A spring cannot unload without turning back: the strict "never
     changes sign" of the constant law's test does not apply.)"""
     spins, _ = roll_to_a_stop(rolling_friction, "epsd")
