@@ -243,3 +243,43 @@ def test_pair_rolling_springs_hold_a_two_sphere_tower(law, device):
     print(f"rolling.tower.{law}.offset_over_R {held / R:.3g}")
     assert abs(held) < 1e-3 * R
     assert abs(tower(law, device, 0.0)) > 0.1 * R
+
+
+def on_floor(kind, law, device, *, incline_deg, velocity=(0.0, 0.0, 0.0), spin=0.0, mu_r=0.5):
+    """A sphere on a plane floor or on a two-triangle mesh floor (same material), gravity tilted."""
+    rock = wd.Material(**ROCK, restitution=0.5, static_friction=0.8, rolling_friction=mu_r)
+    theta = math.radians(incline_deg)
+    scene = wd.Scene(gravity=(G * math.sin(theta), 0.0, -G * math.cos(theta)))
+    if kind == "plane":
+        scene.add_plane((0, 0, 0), (0, 0, 1), rock)
+    else:
+        half = 0.5
+        scene.add_mesh((np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]),
+                        np.array([[0, 1, 2], [0, 2, 3]])), rock)
+    mass = 4.0 / 3.0 * math.pi * R**3 * rock.density
+    e_star = rock.youngs_modulus / (2.0 * (1.0 - rock.poisson_ratio**2))
+    delta = (mass * G * math.cos(theta) / (4.0 / 3.0 * e_star * math.sqrt(R))) ** (2.0 / 3.0)
+    scene.add_sphere((0.0, 0.0, R - delta), R, rock, velocity=velocity, angular_velocity=(0.0, spin, 0.0))
+    return wd.Simulation(scene, device=device, contact_model=contact_model(law))
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_mesh_floor_gives_the_plane_floors_rolling_response(law, device):
+    """Mesh walls share the contact response (and keep EPSD rolling history per mesh contact): a
+    sphere rolled to a stop on a mesh floor stops where it stops on a plane (within 1e-6 m of
+    0.036 m) and holds on the 12 deg incline (< 1e-6 m over 0.5 s) as on the plane."""
+    ends = {}
+    for kind in ("plane", "mesh"):
+        sim = on_floor(kind, law, device, incline_deg=0.0, velocity=(0.5, 0.0, 0.0), spin=0.5 / R)
+        sim.run(0.25)
+        ends[kind] = float(sim.positions()[0, 0])
+        still = on_floor(kind, law, device, incline_deg=12.0)
+        still.run(0.05)
+        x0 = still.positions()[0].copy()
+        still.run(0.5)
+        moved = float(np.linalg.norm(still.positions()[0] - x0))
+        print(f"rolling.{kind}_floor.{law}.incline_displacement_m {moved:.3g}")
+        assert moved < 1e-6
+    print(f"rolling.mesh_vs_plane.{law}.stop_difference_m {ends['mesh'] - ends['plane']:.3g}")
+    assert ends["plane"] == pytest.approx(0.5**2 / (2.0 * 5.0 / 7.0 * 0.5 * G), rel=0.01)
+    assert abs(ends["mesh"] - ends["plane"]) < 1e-6
