@@ -36,6 +36,23 @@ def removal_bin(x: wp.vec3, domain_lower: wp.vec3, domain_upper: wp.vec3, sink_l
     return where
 
 
+@wp.func
+def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3),
+                    angular_velocities: wp.array(dtype=wp.vec3), forces: wp.array(dtype=wp.vec3),
+                    torques: wp.array(dtype=wp.vec3), mass: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
+                    park_spacing: float, removed_count: wp.array(dtype=wp.int32),
+                    removed_mass: wp.array(dtype=wp.float64)):
+    """Deactivate and park particle i, adding it and its mass [kg] to removal bin ``where``."""
+    active[i] = 0
+    wp.atomic_add(removed_count, where, 1)
+    wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
+    positions[i] = park_position(i, park_spacing)
+    velocities[i] = wp.vec3(0.0)
+    angular_velocities[i] = wp.vec3(0.0)
+    forces[i] = wp.vec3(0.0)
+    torques[i] = wp.vec3(0.0)
+
+
 @wp.kernel(enable_backward=False)
 def remove_particles(
     positions: wp.array(dtype=wp.vec3),
@@ -65,14 +82,8 @@ def remove_particles(
             return
     where = removal_bin(positions[i], domain_lower, domain_upper, sink_lower, sink_upper)
     if where >= 0:
-        active[i] = 0
-        wp.atomic_add(removed_count, where, 1)
-        wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
-        positions[i] = park_position(i, park_spacing)
-        velocities[i] = wp.vec3(0.0)
-        angular_velocities[i] = wp.vec3(0.0)
-        forces[i] = wp.vec3(0.0)
-        torques[i] = wp.vec3(0.0)
+        remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass, active,
+                        park_spacing, removed_count, removed_mass)
 
 
 @wp.kernel(enable_backward=False)

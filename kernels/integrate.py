@@ -3,58 +3,104 @@
 Contact forces are evaluated at the drifted positions with the half-step velocities.
 """
 
+import functools
+
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
+from .insertion import remove_particle, removal_bin
 
 
-@wp.kernel(enable_backward=False)
-def integrate_kick_drift(
-    positions: wp.array(dtype=wp.vec3),
-    position_residuals: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    orientations: wp.array(dtype=wp.quat),
-    forces: wp.array(dtype=wp.vec3),
-    torques: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
-    inv_inertia: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    gravity: wp.vec3,
-    dt: float,
-    velocity_estimates: wp.array(dtype=wp.vec3),
-    angular_velocity_estimates: wp.array(dtype=wp.vec3),
-):
-    """First half kick of v and omega with the last forces, then a full drift of x and q.
+@functools.cache
+def make_kick_drift_kernel(removal: bool):
+    """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
+    free spheres right after their drift (what ``remove_particles`` does, one launch less)."""
 
-    Also writes v and omega extrapolated to the end of the step with the last accelerations
-    (v_n + dt a_n). Dashpots use them, which keeps velocity-dependent forces second order in dt
-    and the dissipated energy consistent with the kinetic energy the kicks remove.
-    """
-    i = wp.tid()
-    if active[i] == 0:
-        return
-    im = inv_mass[i]
-    g = gravity
-    if im == 0.0:
-        g = wp.vec3(0.0)
-    v = velocities[i] + (0.5 * dt) * (forces[i] * im + g)
-    w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
-    velocities[i] = v
-    angular_velocities[i] = w
-    velocity_estimates[i] = v + (0.5 * dt) * (forces[i] * im + g)
-    angular_velocity_estimates[i] = w + (0.5 * dt) * (torques[i] * inv_inertia[i])
-    # Compensated drift (Fast2Sum): the float32 round-off of x + dt v is kept in
-    # position_residuals, so steps far smaller than the spacing of float32 numbers at x
-    # (stiff steel at rest; scenes 1 km from the origin) are not lost or biased.
-    x = positions[i]
-    y = position_residuals[i] + dt * v
-    t = x + y
-    position_residuals[i] = y - (t - x)
-    positions[i] = t
-    q = orientations[i]
-    dq = wp.quat(w[0], w[1], w[2], 0.0) * q
-    orientations[i] = wp.normalize(q + dq * (0.5 * dt))
+    @wp.kernel(enable_backward=False, module="unique")
+    def integrate_kick_drift(
+        positions: wp.array(dtype=wp.vec3),
+        position_residuals: wp.array(dtype=wp.vec3),
+        velocities: wp.array(dtype=wp.vec3),
+        angular_velocities: wp.array(dtype=wp.vec3),
+        orientations: wp.array(dtype=wp.quat),
+        forces: wp.array(dtype=wp.vec3),
+        torques: wp.array(dtype=wp.vec3),
+        inv_mass: wp.array(dtype=float),
+        inv_inertia: wp.array(dtype=float),
+        active: wp.array(dtype=wp.int32),
+        gravity: wp.vec3,
+        dt: float,
+        velocity_estimates: wp.array(dtype=wp.vec3),
+        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        time: wp.array(dtype=wp.float64),
+        reference_positions: wp.array(dtype=wp.vec3),
+        max_displacement_squared: float,
+        rebuild_flag: wp.array(dtype=wp.int32),
+        mass: wp.array(dtype=float),
+        sphere_body: wp.array(dtype=wp.int32),
+        domain_lower: wp.vec3,
+        domain_upper: wp.vec3,
+        sink_lower: wp.array(dtype=wp.vec3),
+        sink_upper: wp.array(dtype=wp.vec3),
+        park_spacing: float,
+        removed_count: wp.array(dtype=wp.int32),
+        removed_mass: wp.array(dtype=wp.float64),
+    ):
+        """First half kick of v and omega with the last forces, then a full drift of x and q.
+
+        Also writes v and omega extrapolated to the end of the step with the last accelerations
+        (v_n + dt a_n). Dashpots use them, which keeps velocity-dependent forces second order in dt
+        and the dissipated energy consistent with the kinetic energy the kicks remove.
+
+        Folded in so that a step needs fewer launches: thread 0 advances the device clock
+        ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere
+        (``sphere_body[i] < 0`` or the array empty) whose drifted centre left the domain box or
+        entered a sink is removed as :func:`warpdem.kernels.insertion.remove_particles` does;
+        with ``reference_positions`` not empty, ``rebuild_flag[0]`` is set when a particle
+        moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build.
+        """
+        i = wp.tid()
+        if i == 0 and time.shape[0] > 0:
+            time[0] = time[0] + wp.float64(dt)
+        if active[i] == 0:
+            return
+        im = inv_mass[i]
+        g = gravity
+        if im == 0.0:
+            g = wp.vec3(0.0)
+        v = velocities[i] + (0.5 * dt) * (forces[i] * im + g)
+        w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
+        velocities[i] = v
+        angular_velocities[i] = w
+        velocity_estimates[i] = v + (0.5 * dt) * (forces[i] * im + g)
+        angular_velocity_estimates[i] = w + (0.5 * dt) * (torques[i] * inv_inertia[i])
+        # Compensated drift (Fast2Sum): the float32 round-off of x + dt v is kept in
+        # position_residuals, so steps far smaller than the spacing of float32 numbers at x
+        # (stiff steel at rest; scenes 1 km from the origin) are not lost or biased.
+        x = positions[i]
+        y = position_residuals[i] + dt * v
+        t = x + y
+        position_residuals[i] = y - (t - x)
+        positions[i] = t
+        q = orientations[i]
+        dq = wp.quat(w[0], w[1], w[2], 0.0) * q
+        orientations[i] = wp.normalize(q + dq * (0.5 * dt))
+        if wp.static(removal):
+            free = True
+            if sphere_body.shape[0] > 0:
+                free = sphere_body[i] < 0
+            if free:
+                where = removal_bin(t, domain_lower, domain_upper, sink_lower, sink_upper)
+                if where >= 0:
+                    remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
+                                    active, park_spacing, removed_count, removed_mass)
+                    return
+        if reference_positions.shape[0] > 0:
+            d = t - reference_positions[i]
+            if wp.dot(d, d) > max_displacement_squared:
+                rebuild_flag[0] = 1
+
+    return integrate_kick_drift
 
 
 @wp.kernel(enable_backward=False)

@@ -1,10 +1,92 @@
-"""Neighbour search on Warp's hash grid."""
+"""Neighbour search: a hashed cell list with preallocated storage, and the neighbour rows.
+
+The cell list is a linked list per hash bucket: ``cell_head[b]`` is the last particle inserted
+into bucket b (or -1) and ``cell_next[i]`` the particle inserted before i into the same bucket.
+A build is three launches with no allocation and no host synchronisation (clear the buckets,
+insert every active particle with an atomic exchange, then list the neighbours), so it can sit
+inside a CUDA graph, also in the conditional node of a neighbour skin.
+
+Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed into a power-of-two
+table of at least twice as many buckets as particle slots. Inactive (parked) slots are never
+inserted. A query visits the cells that overlap the box x_i -/+ (r_i + r_max + skin), whatever
+the cell width (at most 2 per axis once w >= 2 (r_i + r_max + skin)), and takes a candidate only
+from its own cell, so bucket collisions and cells visited twice through the hash add no
+duplicates. Rows come out sorted by partner index, which makes them independent of the
+(nondeterministic on GPUs) order of the atomic insertions.
+"""
 
 import functools
 
 import warp as wp
 
 from .alarms import ALARM_NEIGHBOR_OVERFLOW
+
+EMPTY = wp.constant(-1)
+"""An empty bucket or the end of a bucket's list."""
+CELL_LIMIT = wp.constant(1073741824.0)
+"""Cell coordinates are clamped to -/+ 2^30 (particles that left for infinity stay finite)."""
+MAX_QUERY_SPAN = wp.constant(1023)
+"""Most cells a query visits along one axis, minus one: only a particle whose coordinates have
+blown up (the watchdog stops the run) reaches it; scenes need a few tens at most."""
+
+
+@wp.func
+def cell_coordinate(v: float) -> int:
+    """floor(v) as an int, clamped to -/+ 2^30 (NaN maps to 0)."""
+    c = wp.floor(v)
+    if c > CELL_LIMIT:
+        return int(CELL_LIMIT)
+    if c < -CELL_LIMIT:
+        return -int(CELL_LIMIT)
+    if c >= -CELL_LIMIT:
+        return int(c)
+    return 0
+
+
+@wp.func
+def cell_bucket(cx: int, cy: int, cz: int, mask: int) -> int:
+    """Bucket of cell (cx, cy, cz) in a table of mask + 1 (a power of two) buckets."""
+    h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663)) ^ (
+        wp.uint32(cz) * wp.uint32(83492791))
+    return int(h & wp.uint32(mask))
+
+
+@wp.kernel(enable_backward=False)
+def clear_cells(cell_head: wp.array(dtype=wp.int32)):
+    """Empty every bucket."""
+    cell_head[wp.tid()] = EMPTY
+
+
+@wp.kernel(enable_backward=False)
+def insert_cells(
+    positions: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    cell_head: wp.array(dtype=wp.int32),
+    cell_next: wp.array(dtype=wp.int32),
+    reference_positions: wp.array(dtype=wp.vec3),
+    rebuild_flag: wp.array(dtype=wp.int32),
+    rebuild_count: wp.array(dtype=wp.int32),
+):
+    """Push each active particle onto its cell's bucket list (cells of width 1 / inv_cell [m]).
+
+    Also the bookkeeping of a build: thread 0 counts it and clears ``rebuild_flag``; with a
+    skin (``reference_positions`` not empty) each slot's position is kept as the reference of
+    the displacement check.
+    """
+    i = wp.tid()
+    if i == 0:
+        rebuild_count[0] = rebuild_count[0] + 1
+        if rebuild_flag.shape[0] > 0:
+            rebuild_flag[0] = 0
+    x = positions[i]
+    if reference_positions.shape[0] > 0:
+        reference_positions[i] = x
+    if active[i] == 0:
+        return
+    b = cell_bucket(cell_coordinate(x[0] * inv_cell), cell_coordinate(x[1] * inv_cell),
+                    cell_coordinate(x[2] * inv_cell), cell_head.shape[0] - 1)
+    cell_next[i] = wp.atomic_exch(cell_head, b, i)
 
 
 @functools.cache
@@ -13,25 +95,26 @@ def make_neighbor_kernel(exclude_same_body: bool):
 
     @wp.kernel(enable_backward=False, module="unique")
     def build_neighbor_lists(
-        grid: wp.uint64,
         positions: wp.array(dtype=wp.vec3),
         radius: wp.array(dtype=float),
         active: wp.array(dtype=wp.int32),
         sphere_body: wp.array(dtype=wp.int32),
+        cell_head: wp.array(dtype=wp.int32),
+        cell_next: wp.array(dtype=wp.int32),
+        inv_cell: float,
         max_radius: float,
         skin: float,
         neighbors: wp.array2d(dtype=wp.int32),
         neighbor_count: wp.array(dtype=wp.int32),
         alarms: wp.array(dtype=wp.int32),
     ):
-        """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin.
+        """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin, ascending in j.
 
-        The grid's cell width may be any size: the query visits every cell within
-        r_i + r_max + skin of x_i, so the list is exact for polydisperse sizes.
+        Visits the cells within r_i + r_max + skin [m] of x_i (padded for float32 round-off),
+        so the list is exact for polydisperse sizes and any cell width.
         ``alarms[ALARM_NEIGHBOR_OVERFLOW]`` receives the largest neighbour count that did not fit.
         """
-        tid = wp.tid()
-        i = wp.hash_grid_point_id(grid, tid)
+        i = wp.tid()
         if active[i] == 0:
             neighbor_count[i] = 0
             return
@@ -41,20 +124,45 @@ def make_neighbor_kernel(exclude_same_body: bool):
         if wp.static(exclude_same_body):
             body_i = sphere_body[i]
         capacity = neighbors.shape[1]
+        mask = cell_head.shape[0] - 1
+        # query half-width, padded so that float32 rounding of x -/+ q never skips a cell
+        scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
+        q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+        lo_x = cell_coordinate((xi[0] - q) * inv_cell)
+        lo_y = cell_coordinate((xi[1] - q) * inv_cell)
+        lo_z = cell_coordinate((xi[2] - q) * inv_cell)
+        hi_x = cell_coordinate((xi[0] + q) * inv_cell)
+        hi_y = cell_coordinate((xi[1] + q) * inv_cell)
+        hi_z = cell_coordinate((xi[2] + q) * inv_cell)
+        # a particle far out of the scene (about to be flagged unstable) must not stall the search
+        hi_x = wp.min(hi_x, lo_x + MAX_QUERY_SPAN)
+        hi_y = wp.min(hi_y, lo_y + MAX_QUERY_SPAN)
+        hi_z = wp.min(hi_z, lo_z + MAX_QUERY_SPAN)
         count = int(0)
-        query = wp.hash_grid_query(grid, xi, ri + max_radius + skin)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            candidate = j != i and active[j] != 0
-            if wp.static(exclude_same_body):
-                candidate = candidate and sphere_body[j] != body_i
-            if candidate:
-                reach = ri + radius[j] + skin
-                d = positions[j] - xi
-                if wp.dot(d, d) < reach * reach:
-                    if count < capacity:
-                        neighbors[i, count] = j
-                    count += 1
+        for cz in range(lo_z, hi_z + 1):
+            for cy in range(lo_y, hi_y + 1):
+                for cx in range(lo_x, hi_x + 1):
+                    j = cell_head[cell_bucket(cx, cy, cz, mask)]
+                    while j != EMPTY:
+                        xj = positions[j]
+                        candidate = j != i
+                        if wp.static(exclude_same_body):
+                            candidate = candidate and sphere_body[j] != body_i
+                        # only from its own cell: other cells sharing the bucket are visited on their own
+                        if (candidate and cell_coordinate(xj[0] * inv_cell) == cx
+                                and cell_coordinate(xj[1] * inv_cell) == cy
+                                and cell_coordinate(xj[2] * inv_cell) == cz):
+                            reach = ri + radius[j] + skin
+                            d = xj - xi
+                            if wp.dot(d, d) < reach * reach:
+                                if count < capacity:  # insertion keeps the row ascending
+                                    k = count
+                                    while k > 0 and neighbors[i, k - 1] > j:
+                                        neighbors[i, k] = neighbors[i, k - 1]
+                                        k -= 1
+                                    neighbors[i, k] = j
+                                count += 1
+                        j = cell_next[j]
         if count > capacity:
             wp.atomic_max(alarms, ALARM_NEIGHBOR_OVERFLOW, count)
             count = capacity
@@ -71,7 +179,8 @@ def flag_moved_particles(
     max_displacement_squared: float,
     rebuild: wp.array(dtype=wp.int32),
 ):
-    """Set ``rebuild[0]`` when some particle moved more than half the skin since the last build."""
+    """Set ``rebuild[0]`` when some particle moved more than half the skin since the last build
+    (used where the drift kernel cannot check it: clump spheres are placed after the drift)."""
     i = wp.tid()
     if active[i] == 0:
         return
@@ -80,6 +189,9 @@ def flag_moved_particles(
         rebuild[0] = 1
 
 
-@wp.kernel(enable_backward=False)
-def count_rebuild(counter: wp.array(dtype=wp.int32)):
-    counter[0] = counter[0] + 1
+def bucket_count(particle_count: int) -> int:
+    """Buckets of the cell table: the power of two >= 2 x slots (at least 64)."""
+    count = 64
+    while count < 2 * particle_count:
+        count *= 2
+    return count

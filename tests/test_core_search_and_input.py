@@ -34,7 +34,7 @@ def brute_force_pairs(centers, radii, skin=0.0):
     return set(zip(i.tolist(), j.tolist()))
 
 
-@pytest.mark.parametrize("cell_in_r_min", [0.7, 2.0, 5.0, 12.0, 40.5])
+@pytest.mark.parametrize("cell_in_r_min", [0.7, 2.0, 5.0, 12.0, 20.5, 40.5])
 def test_neighbor_search_matches_brute_force(device, cell_in_r_min):
     """Exactly the pairs an O(N^2) check finds, for a 6:1 size ratio and any cell size."""
     rng = np.random.default_rng(11)

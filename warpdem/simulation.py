@@ -237,7 +237,6 @@ class Simulation:
             count -= chunk
 
     def _steps(self, count: int):
-        device = self.model.device
         if self.relaxation.active:
             for _ in range(count):
                 self.solver.step(self.state, self.contacts_history, self.dt)
@@ -245,11 +244,10 @@ class Simulation:
             self.step_count += count
             self.time = self.step_count * self.dt
             return
-        # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). Not on
-        # CUDA with a neighbour skin: the conditional rebuild would hold the hash grid's sort, whose
-        # scratch allocations CUDA does not allow inside a conditional node (graph instantiation
-        # fails); there the rebuild test is read on the host each step instead.
-        if count >= 2 and not (device.is_cuda and self.solver.search.skin > 0.0):
+        # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). With a
+        # neighbour skin the rebuild is a conditional node (wp.capture_if); the cell list allocates
+        # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
+        if count >= 2:
             pairs, rest = divmod(count, 2)
             graph = self._graph()
             for _ in range(pairs):
@@ -302,6 +300,7 @@ class Simulation:
             last_good = getattr(self, "last_good", None)
             if last_good is not None and last_good.time is not None:
                 last_good.restore(self)
+                self.solver.search.invalidate()  # positions went back: rows and skin reference with them
                 self.solver.reset_alarms()
                 last_good_time = last_good.time
                 message += f" The simulation was put back to its last good state, t = {last_good_time:.6g} s"

@@ -11,10 +11,10 @@ import warp as wp
 from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import make_contact_kernel
-from .kernels.insertion import remove_bodies, remove_particles
-from .kernels.integrate import integrate_kick, integrate_kick_drift
-from .kernels.mesh import MESH_SLOTS, advance_clock, make_mesh_contact_kernel
-from .kernels.neighbors import count_rebuild, flag_moved_particles, make_neighbor_kernel
+from .kernels.insertion import remove_bodies
+from .kernels.integrate import integrate_kick, make_kick_drift_kernel
+from .kernels.mesh import MESH_SLOTS, make_mesh_contact_kernel
+from .kernels.neighbors import bucket_count, clear_cells, flag_moved_particles, insert_cells, make_neighbor_kernel
 from .model import ContactHistory, Model, State
 
 
@@ -43,12 +43,15 @@ class ContactReport:
 
 
 class NeighborSearch:
-    """Hash grid (cell = ``cell_size``) and per-particle neighbour rows.
+    """Hashed cell list (cell = ``cell_size`` [m]) and per-particle neighbour rows.
 
-    Rows hold every pair closer than r_i + r_j + ``skin`` [m]. With skin = 0 they are rebuilt
-    every step. With a skin they are rebuilt only when some particle has moved more than half the
-    skin since the last build (checked on the device; the rebuild is a conditional node when the
-    step runs inside a CUDA graph), which keeps every contact in the rows in between.
+    Rows hold every pair closer than r_i + r_j + ``skin`` [m], each row ascending in partner
+    index. With skin = 0 they are rebuilt every step. With a skin they are rebuilt only when
+    some particle has moved more than half the skin since the last build (checked on the device,
+    by the drift kernel where it can: ``drift_checks_displacement``), which keeps every contact
+    in the rows in between; the rebuild is a conditional node when the step runs in a graph.
+    All storage is allocated here, so a rebuild allocates nothing (see
+    :mod:`warpdem.kernels.neighbors`).
     """
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, skin: float = 0.0):
@@ -56,47 +59,55 @@ class NeighborSearch:
         self.cell_size = float(cell_size)
         self.skin = float(skin)
         n = model.particle_count
-        dim = int(min(256, max(8, round((2.0 * n) ** (1.0 / 3.0)))))
-        self.grid = wp.HashGrid(dim, dim, dim, device=model.device)
-        self.grid.reserve(n)
-        self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=model.device)
-        self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=model.device)
+        device = model.device
+        self.cell_head = wp.zeros(bucket_count(n), dtype=wp.int32, device=device)
+        """First particle of each hash bucket's list, int32 (buckets,)."""
+        self.cell_next = wp.zeros(n, dtype=wp.int32, device=device)
+        """Next particle in the same bucket, int32 (particle_count,)."""
+        self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=device)
+        self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=device)
         bodies = getattr(model, "bodies", None)
-        self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32,
-                                                                                   device=model.device)
+        self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32, device=device)
         self._kernel = make_neighbor_kernel(bodies is not None)
-        self.reference_positions = wp.zeros(n, dtype=wp.vec3, device=model.device)
-        self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=model.device)
-        self._rebuilds = wp.zeros(1, dtype=wp.int32, device=model.device)
+        self.reference_positions = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.vec3, device=device)
+        """Positions at the last build [m] (empty without a skin)."""
+        self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=device)
+        self._rebuilds = wp.zeros(1, dtype=wp.int32, device=device)
+        self.drift_checks_displacement = self.skin > 0.0 and bodies is None
+        """The kick-drift kernel sets ``rebuild_flag`` (clump spheres move after it: then a kernel of its own)."""
+
+    @property
+    def max_displacement_squared(self) -> float:
+        """(skin / 2)^2 [m^2]: a rebuild is due when a particle moved farther since the last one."""
+        return (0.5 * self.skin) ** 2
 
     def invalidate(self):
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
         self.rebuild_flag.fill_(1)
 
     def update(self, state: State, alarms: wp.array):
+        """Rebuild the rows if due (always without a skin); no host synchronisation."""
         if self.skin <= 0.0:
             self.rebuild(state, alarms)
             return
         m = self.model
-        wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, self.reference_positions, m.particle_active, (0.5 * self.skin) ** 2,
-            self.rebuild_flag])
+        if not self.drift_checks_displacement:
+            wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, inputs=[
+                state.positions, self.reference_positions, m.particle_active, self.max_displacement_squared,
+                self.rebuild_flag])
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
+        """Clear the buckets, insert the active particles, list the neighbours (three launches)."""
         m = self.model
-        self.grid.build(state.positions, self.cell_size)
-        wp.launch(
-            self._kernel,
-            dim=m.particle_count,
-            inputs=[self.grid.id, state.positions, m.particle_radius, m.particle_active, self._sphere_body,
-                    m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms],
-            device=m.device,
-        )
-        if self.skin > 0.0:
-            wp.copy(self.reference_positions, state.positions)
-            self.rebuild_flag.zero_()
-        wp.launch(count_rebuild, dim=1, device=m.device, inputs=[self._rebuilds])
+        inv_cell = 1.0 / self.cell_size
+        wp.launch(clear_cells, dim=self.cell_head.shape[0], device=m.device, inputs=[self.cell_head])
+        wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, m.particle_active, inv_cell, self.cell_head, self.cell_next, self.reference_positions,
+            self.rebuild_flag, self._rebuilds])
+        wp.launch(self._kernel, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, m.particle_radius, m.particle_active, self._sphere_body, self.cell_head, self.cell_next,
+            inv_cell, m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms])
 
     @property
     def rebuild_count(self) -> int:
@@ -138,6 +149,10 @@ class Solver:
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
+        self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
+        self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)
+        self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
+        self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         if f.meshes:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
@@ -150,21 +165,38 @@ class Solver:
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):
         """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation."""
-        self.integrate_kick_drift(state, dt)
+        self.integrate_kick_drift(state, dt)  # also: device clock, free spheres' removal, skin check
         self.integrate_clumps_kick_drift(state, dt)
-        self.advance_clock(state, dt)
-        self.remove_particles(state)
+        self.remove_clumps(state)
         self.search.update(state, self.alarms)
         self.eval_contact_forces(state, contacts, dt)
         self.integrate_kick(state, dt)
         self.integrate_clumps_kick(state, dt)
 
     def integrate_kick_drift(self, state: State, dt: float):
+        """Half kick and drift of every sphere, with what needs the drifted positions folded in
+        (one launch): the device clock advances by dt where moving walls read it, free spheres
+        that left the domain or entered a sink are removed, and the neighbour skin's
+        displacement check runs (see :class:`NeighborSearch`)."""
         m = self.model
-        wp.launch(integrate_kick_drift, dim=m.particle_count, device=m.device, inputs=[
+        search = self.search
+        if search.drift_checks_displacement:
+            check = (search.reference_positions, search.max_displacement_squared, search.rebuild_flag)
+        else:
+            check = (self._empty_vec, 0.0, self._empty_int)
+        clock = state.time if state.time is not None and m.features.meshes else self._empty_time
+        r = m.removal
+        if r is not None:
+            removal = (m.particle_mass, search._sphere_body, r.domain_lower, r.domain_upper, r.sink_lower,
+                       r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass)
+        else:
+            removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
+                       self._empty_vec, 1.0, self._empty_int, self._empty_time)
+        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
-            m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates])
+            m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
+            clock, *check, *removal])
 
     def integrate_clumps_kick_drift(self, state: State, dt: float):
         """Clumps: half kick, drift (principal-axis rotation splitting), then place their spheres."""
@@ -213,31 +245,21 @@ class Solver:
             bodies.inv_mass, bodies.inertia, bodies.active, self._gravity, dt, self.speed_limit, self.alarms])
         self.place_clump_spheres(state, with_estimates=False)
 
-    def advance_clock(self, state: State, dt: float):
-        """Device time += dt, so that moving walls sit where they are at the drifted positions' time."""
-        if state.time is not None and self.model.features.meshes:  # only moving walls and belts read it
-            wp.launch(advance_clock, dim=1, device=self.model.device, inputs=[state.time, dt])
-
-    def remove_particles(self, state: State):
-        """Deactivate particles that left the domain box or entered a sink (mass counted on the device);
-        a clump goes as a whole when its centre of mass does."""
+    def remove_clumps(self, state: State):
+        """Deactivate clumps whose centre of mass left the domain box or entered a sink, as a whole
+        (mass counted on the device); free spheres are removed by the drift kernel."""
         m = self.model
-        if not m.features.removal:
+        bodies = m.bodies
+        if not m.features.removal or bodies is None:
             return
         r = m.removal
-        bodies = m.bodies
-        if bodies is not None:  # whole clumps by their centre of mass, counted once
-            b = state.bodies
-            wp.launch(remove_bodies, dim=bodies.count, device=m.device, inputs=[
-                b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.forces,
-                b.torques, bodies.mass, bodies.active, bodies.first_sphere, bodies.sphere_count, state.positions,
-                state.position_residuals, state.velocities, state.angular_velocities, state.forces, state.torques,
-                m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper, r.park_spacing,
-                r.removed_count, r.removed_mass])
-        wp.launch(remove_particles, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
-            m.particle_mass, m.particle_active, self.search._sphere_body, r.domain_lower, r.domain_upper,
-            r.sink_lower, r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass])
+        b = state.bodies
+        wp.launch(remove_bodies, dim=bodies.count, device=m.device, inputs=[
+            b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.forces,
+            b.torques, bodies.mass, bodies.active, bodies.first_sphere, bodies.sphere_count, state.positions,
+            state.position_residuals, state.velocities, state.angular_velocities, state.forces, state.torques,
+            m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper, r.park_spacing,
+            r.removed_count, r.removed_mass])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
                          dt: float, report_rows):
@@ -282,6 +304,8 @@ class Solver:
         contacts.current = dst
 
     def update_neighbors(self, state: State):
+        """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
+        self.search.invalidate()
         self.search.update(state, self.alarms)
 
     def _launch_contacts(self, kernel, state, estimates, contacts, src, out_rows, dt, overlap, fn, ft, energy):

@@ -1,0 +1,189 @@
+"""The hashed cell list (kernels/neighbors.py) against brute force, and the step it serves:
+sorted rows, parked slots and hash collisions, no allocation in a rebuild, the skin's conditional
+rebuild inside a graph, and how many launches a step takes."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpdem as wd
+from warpdem.kernels.alarms import ALARM_COUNT
+from warpdem.kernels.insertion import PARK_OFFSET
+from warpdem.solver import NeighborSearch
+
+
+def rock(**kw):
+    values = dict(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25)
+    values.update(kw)
+    return wd.Material(**values)
+
+
+def brute_force_pairs(centers, radii, skin=0.0, live=None):
+    d = np.linalg.norm(centers[:, None, :] - centers[None, :, :], axis=2)
+    reach = radii[:, None] + radii[None, :] + skin
+    close = (d < reach) & ~np.eye(len(radii), dtype=bool)
+    if live is not None:
+        close &= live[:, None] & live[None, :]
+    i, j = np.nonzero(close)
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def rows_of(search, count):
+    rows, counts = search.neighbors.numpy(), search.neighbor_count.numpy()
+    return [rows[i, :counts[i]].tolist() for i in range(count)]
+
+
+def f32(a):
+    return np.asarray(a).astype(np.float32).astype(np.float64)
+
+
+@pytest.mark.parametrize("cell_in_r_min", [0.7, 3.0, 12.0, 20.5, 30.5, 40.5])
+@pytest.mark.parametrize("skin_in_r_min", [0.0, 0.4])
+def test_rows_equal_brute_force_and_ascend(device, cell_in_r_min, skin_in_r_min):
+    """6:1 size ratio, cells from 0.7 to 40.5 R_min, with and without a skin: exactly the pairs
+    of an O(N^2) check, each row ascending in partner index."""
+    rng = np.random.default_rng(3)
+    count, r_min = 400, 0.002
+    radii = r_min * np.exp(rng.uniform(0.0, math.log(6.0), count))
+    radii[0], radii[1] = r_min, 6.0 * r_min
+    centers = rng.uniform(-0.04, 0.05, (count, 3))  # both signs of the cell coordinates
+    scene = wd.Scene()
+    scene.add_spheres(centers, radii, rock())
+    model, state = scene.finalize(device=device)
+    skin = skin_in_r_min * r_min
+    search = NeighborSearch(model, cell_size=cell_in_r_min * r_min, capacity=96, skin=skin)
+    alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
+    search.update(state, alarms)
+    assert alarms.numpy()[3] == 0
+    rows = rows_of(search, count)
+    assert all(row == sorted(row) for row in rows)
+    found = {(i, j) for i, row in enumerate(rows) for j in row}
+    expected = brute_force_pairs(f32(centers), f32(radii), float(np.float32(skin)))
+    assert len(expected) > 300
+    assert found == expected
+    assert search.rebuild_count == 1
+
+
+def test_sparse_scene_with_parked_slots_and_hash_collisions(device):
+    """Live spheres spread over 20 m (far more cells than buckets, so buckets are shared) and half
+    the slots parked: rows list live partners only and equal brute force."""
+    rng = np.random.default_rng(5)
+    count, radius = 600, 0.01
+    # small clusters scattered over a large box, so there are contacts to find
+    seeds = rng.uniform(-10.0, 10.0, (count // 6, 3))
+    centers = np.repeat(seeds, 6, axis=0) + rng.uniform(-0.02, 0.02, (count, 3))
+    scene = wd.Scene()
+    scene.add_spheres(centers, radius, rock())
+    model, state = scene.finalize(device=device)
+    live = np.ones(count, dtype=bool)
+    live[1::2] = False
+    x = centers.copy()
+    slots = np.flatnonzero(~live)
+    x[slots] = PARK_OFFSET + 4.0 * radius * np.stack([slots % 64, (slots // 64) % 64, slots // 4096], axis=1)
+    state.positions.assign(x.astype(np.float32))
+    model.particle_active.assign(live.astype(np.int32))
+    search = NeighborSearch(model, cell_size=2.0 * radius, capacity=32)
+    # the hash of kernels/neighbors.py: distinct occupied cells do share buckets here
+    cells = np.unique(np.floor(f32(x[live]) / (2.0 * radius)).astype(np.int64), axis=0).astype(np.uint32)
+    mixed = (cells[:, 0] * np.uint32(73856093)) ^ (cells[:, 1] * np.uint32(19349663)) ^ (cells[:, 2] * np.uint32(83492791))
+    buckets = mixed & np.uint32(search.cell_head.shape[0] - 1)
+    assert len(np.unique(buckets)) < len(cells)
+    alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
+    search.update(state, alarms)
+    rows = rows_of(search, count)
+    assert all(rows[i] == [] for i in slots)
+    found = {(i, j) for i, row in enumerate(rows) for j in row}
+    expected = brute_force_pairs(f32(x), np.full(count, radius), live=live)
+    assert len(expected) > 100
+    assert found == expected
+
+
+def test_rebuild_creates_no_arrays(device, monkeypatch):
+    """A rebuild only launches kernels on preallocated storage (so it may sit in a conditional
+    graph node, where CUDA forbids allocations)."""
+    rng = np.random.default_rng(1)
+    scene = wd.Scene()
+    scene.add_spheres(rng.uniform(0.0, 0.05, (200, 3)), 0.003, rock())
+    model, state = scene.finalize(device=device)
+    search = NeighborSearch(model, cell_size=0.006, capacity=32, skin=0.001)
+    alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
+    search.rebuild(state, alarms)  # compile first
+    created, launches = [], []
+    original_init, original_launch = wp.array.__init__, wp.launch
+
+    def counting_init(self, *args, **kwargs):
+        created.append(1)
+        original_init(self, *args, **kwargs)
+
+    def counting_launch(*args, **kwargs):
+        launches.append(1)
+        return original_launch(*args, **kwargs)
+
+    monkeypatch.setattr(wp.array, "__init__", counting_init)
+    monkeypatch.setattr(wp, "launch", counting_launch)
+    search.rebuild(state, alarms)
+    assert created == []
+    assert len(launches) == 3
+
+
+def settling_box(device, skin):
+    rng = np.random.default_rng(4)
+    mat = rock(restitution=0.5, static_friction=0.5, rolling_friction=0.02)
+    scene = wd.Scene()
+    scene.add_box((0.0, 0.0, 0.0), (0.06, 0.06, 0.5), mat)
+    k = np.arange(120)
+    centers = np.stack([k % 5, (k // 5) % 5, k // 25], axis=1) * 0.0115 + 0.008
+    scene.add_spheres(centers + rng.uniform(-5e-4, 5e-4, centers.shape), rng.uniform(0.004, 0.005, len(k)), mat)
+    return wd.Simulation(scene, rayleigh_fraction=0.2, device=device, neighbor_skin=skin)
+
+
+@pytest.mark.parametrize("skin", [0.0, 0.4])
+def test_graph_steps_equal_eager_steps(device, skin):
+    """The step captured in a graph (with a skin: the rebuild as a conditional node) gives the
+    same positions, bit for bit, and the same number of rebuilds as the step launched eagerly."""
+    graphed, eager = settling_box(device, skin), settling_box(device, skin)
+    for _ in range(5):
+        graphed.step(400)  # 200 replays of the two-step graph
+        for _ in range(400):
+            eager.solver.step(eager.state, eager.contacts_history, eager.dt)
+    assert graphed._graphs  # the graph path ran
+    assert np.array_equal(graphed.state.positions.numpy(), eager.state.positions.numpy())
+    assert np.array_equal(graphed.state.velocities.numpy(), eager.state.velocities.numpy())
+    rebuilds = graphed.solver.search.rebuild_count
+    assert rebuilds == eager.solver.search.rebuild_count
+    if skin > 0.0:
+        assert 3 <= rebuilds < 2000 / 10  # rebuilt now and then, not every step
+    else:
+        assert rebuilds == 2001  # the first evaluation and every step
+
+
+def count_step_launches(sim) -> int:
+    launches = []
+    original = wp.launch
+
+    def counting(*args, **kwargs):
+        launches.append(args[0] if args else kwargs.get("kernel"))
+        return original(*args, **kwargs)
+
+    wp.launch = counting
+    try:
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    finally:
+        wp.launch = original
+    return len(launches)
+
+
+def test_a_plain_step_is_six_launches():
+    """Spheres and planes, no skin: kick-drift, clear, insert, neighbour rows, contacts, kick."""
+    sim = settling_box("cpu", 0.0)
+    assert count_step_launches(sim) == 6
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        skinned = settling_box("cpu", 0.4)
+    skinned.step(2)
+    # no rebuild due: kick-drift (with the displacement check), contacts, kick
+    assert skinned.solver.search.rebuild_flag.numpy()[0] == 0
+    assert count_step_launches(skinned) in (3, 6)
