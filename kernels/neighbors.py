@@ -7,7 +7,7 @@ insert every active particle with an atomic exchange, then list the neighbours),
 inside a CUDA graph, also in the conditional node of a neighbour skin.
 
 Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed into a power-of-two
-table of at least twice as many buckets as particle slots. Inactive (parked) slots are never
+table of at least as many buckets as particle slots. Inactive (parked) slots are never
 inserted. A query visits the cells that overlap the box x_i -/+ (r_i + r_max + skin), whatever
 the cell width (at most 2 per axis once w >= 2 (r_i + r_max + skin)), and takes a candidate only
 from its own cell, so bucket collisions and cells visited twice through the hash add no
@@ -190,8 +190,9 @@ def flag_moved_particles(
 
 
 def bucket_count(particle_count: int) -> int:
-    """Buckets of the cell table: the power of two >= 2 x slots (at least 64)."""
+    """Buckets of the cell table: the power of two >= the slots (at least 64), so at most one
+    occupied cell per bucket on average (4 to 8 bytes per slot)."""
     count = 64
-    while count < 2 * particle_count:
+    while count < particle_count:
         count *= 2
     return count

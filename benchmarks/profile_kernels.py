@@ -1,0 +1,215 @@
+"""Profile one step: launches per step, time per kernel, and device memory per array.
+
+Builds the dense settling block of bench_settling.py (``--scene settling``) or the trial transfer
+scene (``--scene trial``), runs it a while, then
+
+* counts what one step launches (kernels, memsets, copies), by wrapping Warp's entry points
+  while the step runs eagerly;
+* times each kernel: on CUDA with Warp's activity timing (``wp.timing_begin``, device time of
+  every kernel, memset and memcpy of ``--steps`` eager steps); on the CPU, where launches are
+  synchronous, with a wall clock around each launch;
+* lists every device array the simulation holds (model, state, contact history, solver,
+  neighbour search, watchdog copy), its bytes and bytes per particle slot (``array_bytes``).
+
+    python benchmarks/profile_kernels.py --device cuda --scene trial
+    python benchmarks/profile_kernels.py --device cuda --scene settling --count 1000000 --skin 0.4
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import importlib.util
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+import warp as wp
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+import bench_settling  # noqa: E402
+
+import warpdem as wd  # noqa: E402
+
+
+def load_trial_scene():
+    path = os.path.join(HERE, "..", "scenes", "trial_transfer.py")
+    spec = importlib.util.spec_from_file_location("trial_transfer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def build(args) -> wd.Simulation:
+    if args.scene == "trial":
+        sim = load_trial_scene().build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+        sim.run(args.fill)
+        return sim
+    sim = bench_settling.build(args.count, args.device, args.skin)
+    sim.step(args.settle_steps)
+    return sim
+
+
+# -- memory ------------------------------------------------------------------------------------
+def _arrays_in(value, name, seen_objects, depth=0):
+    """(name, array) for every wp.array reachable from ``value`` through attributes, lists, dicts."""
+    if isinstance(value, wp.array):
+        yield name, value
+        return
+    if depth > 4 or id(value) in seen_objects or isinstance(value, (str, bytes, int, float, np.ndarray)):
+        return
+    seen_objects.add(id(value))
+    if isinstance(value, (list, tuple)):
+        for k, item in enumerate(value):
+            yield from _arrays_in(item, f"{name}[{k}]", seen_objects, depth + 1)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _arrays_in(item, f"{name}[{key!r}]", seen_objects, depth + 1)
+    elif dataclasses.is_dataclass(value) or hasattr(value, "__dict__"):
+        fields = vars(value) if hasattr(value, "__dict__") else {}
+        for key, item in fields.items():
+            if key in ("model", "simulation", "sim", "solver", "last_good") and depth > 0:
+                continue  # back-references: listed from the simulation itself
+            yield from _arrays_in(item, f"{name}.{key}", seen_objects, depth + 1)
+
+
+def array_bytes(sim: wd.Simulation, *, host_copies: bool = False) -> list[tuple[str, int, tuple]]:
+    """(name, bytes, shape) of every distinct array ``sim`` holds on its device, largest first;
+    with ``host_copies``, instead the watchdog's copy of the last good state (host memory)."""
+    roots = {"model": sim.model, "state": sim.state, "contacts": sim.contacts_history, "solver": sim.solver,
+             "factories": sim.factories, "relaxation": sim.relaxation}
+    if host_copies:
+        roots = {"last_good": sim.last_good}
+    seen_objects, seen_pointers, rows = set(), set(), []
+    for root, value in roots.items():
+        for name, array in _arrays_in(value, root, seen_objects):
+            on_device = array.device == sim.model.device
+            if (not host_copies and not on_device) or array.ptr is None or array.ptr in seen_pointers:
+                continue
+            seen_pointers.add(array.ptr)
+            rows.append((name, int(array.capacity), tuple(array.shape)))
+    return sorted(rows, key=lambda r: -r[1])
+
+
+# -- launches ----------------------------------------------------------------------------------
+class LaunchRecorder:
+    """Wraps wp.launch, wp.copy, array.fill_ and array.zero_ while active; on the CPU also
+    times each launch (CPU launches run synchronously)."""
+
+    def __init__(self, time_launches: bool):
+        self.time_launches = time_launches
+        self.events = []  # (kind, name, seconds or None)
+
+    def __enter__(self):
+        self._launch, self._copy = wp.launch, wp.copy
+        self._fill, self._zero = wp.array.fill_, wp.array.zero_
+        recorder = self
+
+        def launch(kernel, *args, **kwargs):
+            t0 = time.perf_counter()
+            out = recorder._launch(kernel, *args, **kwargs)
+            recorder.events.append(("kernel", kernel.key, time.perf_counter() - t0 if recorder.time_launches else None))
+            return out
+
+        def copy(*args, **kwargs):
+            recorder.events.append(("copy", "wp.copy", None))
+            return recorder._copy(*args, **kwargs)
+
+        def fill(self, *args, **kwargs):
+            recorder.events.append(("memset", "array.fill_", None))
+            return recorder._fill(self, *args, **kwargs)
+
+        def zero(self, *args, **kwargs):
+            recorder.events.append(("memset", "array.zero_", None))
+            return recorder._zero(self, *args, **kwargs)
+
+        wp.launch, wp.copy = launch, copy
+        wp.array.fill_, wp.array.zero_ = fill, zero
+        return self
+
+    def __exit__(self, *exc):
+        wp.launch, wp.copy = self._launch, self._copy
+        wp.array.fill_, wp.array.zero_ = self._fill, self._zero
+
+
+def eager_steps(sim: wd.Simulation, steps: int):
+    for _ in range(steps):
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--scene", choices=["settling", "trial"], default="settling")
+    parser.add_argument("--count", type=int, default=10000, help="settling: spheres")
+    parser.add_argument("--skin", type=float, default=0.0, help="settling: neighbour skin [R_min]")
+    parser.add_argument("--settle-steps", type=int, default=200)
+    parser.add_argument("--feed-rate", type=float, default=400.0, help="trial: particles/s")
+    parser.add_argument("--fill", type=float, default=1.0, help="trial: simulated seconds before profiling")
+    parser.add_argument("--steps", type=int, default=20, help="eager steps profiled")
+    args = parser.parse_args(argv)
+    wp.init()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = build(args)
+    device = sim.model.device
+    n = sim.model.particle_count
+    live = int(sim.active().sum())
+    name = device.name if device.is_cuda else "CPU (1 thread)"
+    print(f"scene {args.scene}, device {name}, {live} particles in {n} slots, skin "
+          f"{sim.solver.search.skin / sim.model.min_radius:g} R_min, cell {sim.solver.search.cell_size:.4g} m, "
+          f"{getattr(sim.solver.search, 'cell_head', np.zeros(0)).shape[0]} buckets")
+
+    eager_steps(sim, 2)  # compile everything a step launches
+    wp.synchronize_device(device)
+    with LaunchRecorder(time_launches=not device.is_cuda) as one:
+        eager_steps(sim, 1)
+    kinds = collections.Counter(kind for kind, _, _ in one.events)
+    print(f"\nlaunches in one step: {len(one.events)} ({', '.join(f'{v} {k}' for k, v in kinds.items())})")
+    for kind, key, _ in one.events:
+        print(f"  {kind:7} {key}")
+
+    per_kernel = collections.defaultdict(list)
+    if device.is_cuda:
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        eager_steps(sim, args.steps)
+        wp.synchronize_device(device)
+        for r in wp.timing_end():
+            per_kernel[r.name].append(r.elapsed * 1e-3)  # ms -> s
+        source = "device time (CUDA activity timing)"
+    else:
+        with LaunchRecorder(time_launches=True) as rec:
+            eager_steps(sim, args.steps)
+        for kind, key, seconds in rec.events:
+            if seconds is not None:
+                per_kernel[key].append(seconds)
+        source = "wall time per launch (synchronous CPU launches)"
+    total = sum(sum(v) for v in per_kernel.values()) / args.steps
+    print(f"\nper step over {args.steps} eager steps, {source}: {total * 1e6:.1f} us")
+    print(f"{'kernel':>60} {'calls/step':>10} {'us/step':>9}")
+    for key, v in sorted(per_kernel.items(), key=lambda kv: -sum(kv[1])):
+        print(f"{key[:60]:>60} {len(v) / args.steps:>10.2f} {sum(v) / args.steps * 1e6:>9.1f}")
+
+    rows = array_bytes(sim)
+    total_bytes = sum(b for _, b, _ in rows)
+    print(f"\ndevice memory: {total_bytes / 2**20:.1f} MiB, {total_bytes / n:.1f} bytes per particle slot")
+    print(f"{'array':>50} {'shape':>16} {'MiB':>9} {'B/slot':>8}")
+    for array_name, b, shape in rows[:40]:
+        if b / n >= 1.0:
+            print(f"{array_name[:50]:>50} {str(shape):>16} {b / 2**20:>9.2f} {b / n:>8.1f}")
+    groups = collections.defaultdict(int)
+    for array_name, b, _ in rows:
+        groups[array_name.split(".")[0].split("[")[0]] += b
+    print("by owner: " + ", ".join(f"{k} {v / n:.1f} B/slot" for k, v in sorted(groups.items(), key=lambda kv: -kv[1])))
+    host = sum(b for _, b, _ in array_bytes(sim, host_copies=True))
+    print(f"watchdog's last good state (host memory{', pinned' if device.is_cuda else ''}): {host / n:.1f} bytes per slot")
+
+
+if __name__ == "__main__":
+    main()
