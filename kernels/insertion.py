@@ -281,3 +281,70 @@ def insert_clump_spheres(
     active[i] = 1
     for p in range(plane_spring.shape[1]):
         plane_spring[i, p] = wp.vec3(0.0)
+
+
+# -- factory queries: what an insertion needs from the device, without reading every slot ----------
+@wp.kernel(enable_backward=False)
+def flag_free_slots(
+    slots: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    sphere_body: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+):
+    """``flags[k] = 1`` where slot ``slots[k]`` (k itself if ``slots`` is empty) is inactive and,
+    with ``sphere_body`` not empty, holds no clump sphere (clump factories keep their own)."""
+    k = wp.tid()
+    i = k
+    if slots.shape[0] > 0:
+        i = slots[k]
+    free = active[i] == 0
+    if sphere_body.shape[0] > 0:
+        free = free and sphere_body[i] < 0
+    flags[k] = wp.where(free, 1, 0)
+
+
+@wp.kernel(enable_backward=False)
+def compact_flagged_slots(
+    slots: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    ranks: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=wp.int32),
+    total: wp.array(dtype=wp.int32),
+):
+    """Flagged slots in ascending order of k (``ranks`` is the exclusive scan of ``flags``);
+    ``total[0]`` receives how many there are."""
+    k = wp.tid()
+    i = k
+    if slots.shape[0] > 0:
+        i = slots[k]
+    if flags[k] != 0:
+        out[ranks[k]] = i
+    if k == flags.shape[0] - 1:
+        total[0] = ranks[k] + flags[k]
+
+
+@wp.kernel(enable_backward=False)
+def gather_near_particles(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    center: wp.vec3,
+    reach: float,
+    count: wp.array(dtype=wp.int32),
+    near_positions: wp.array(dtype=wp.vec3),
+    near_radius: wp.array(dtype=float),
+):
+    """Active particles whose centre is within ``reach`` + r_i [m] of ``center`` (padded by
+    0.1 % and 1e-6 |center| for round-off: the caller applies the exact test), appended in any
+    order; ``count[0]`` receives how many."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    x = positions[i]
+    d = x - center
+    scale = wp.max(wp.max(wp.abs(center[0]), wp.abs(center[1])), wp.abs(center[2]))
+    limit = (reach + radius[i]) * 1.001 + 1.0e-6 * scale
+    if wp.dot(d, d) < limit * limit:
+        k = wp.atomic_add(count, 0, 1)
+        near_positions[k] = x
+        near_radius[k] = radius[i]

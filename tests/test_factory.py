@@ -198,3 +198,80 @@ def test_factory_input_errors():
         scene.add_sink((0, 0, 0), (0, 1, 1))
     with pytest.raises(ValueError, match="Region.box.upper"):
         wd.Region.box((0, 0, 0), (0, 1, 1))
+
+
+def test_free_slots_and_near_particles_match_a_host_reference(device):
+    """The device queries of an insertion give what reading every slot would: the free slots in
+    ascending order (all slots, or a clump factory's reserved list) and the live particles near
+    a region."""
+    import warp as wp
+
+    from warpdem.factory import FreeSlots
+
+    rng = np.random.default_rng(2)
+    n = 3000
+    active = (rng.uniform(size=n) < 0.6).astype(np.int32)
+    sphere_body = np.where(rng.uniform(size=n) < 0.2, rng.integers(0, 50, n), -1).astype(np.int32)
+    d_active = wp.array(active, dtype=wp.int32, device=device)
+    d_body = wp.array(sphere_body, dtype=wp.int32, device=device)
+    none = wp.zeros(0, dtype=wp.int32, device=device)
+    free = FreeSlots(d_active, d_body, none)
+    taken = [free.pop() for _ in range(700)]  # crosses batch boundaries
+    assert taken == np.flatnonzero((active == 0) & (sphere_body < 0))[:700].tolist()
+    rest = []
+    while free:
+        rest.append(free.pop())
+    assert taken + rest == np.flatnonzero((active == 0) & (sphere_body < 0)).tolist()
+    reserved = np.array([5, 17, 18, 400, 2999, 1200], dtype=np.int32)
+    listed = FreeSlots(d_active, none, wp.array(reserved, dtype=wp.int32, device=device))
+    order = []
+    while listed:
+        order.append(listed.pop())
+    assert order == [int(b) for b in reserved if active[b] == 0]
+
+    # near particles: the settled box of a factory scene, against numpy over every slot
+    mat = soft_rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    k = np.arange(512)
+    lattice = np.stack([k % 8, (k // 8) % 8, k // 64], axis=1) * 0.045 - 0.16
+    scene.add_spheres(lattice + rng.uniform(-0.002, 0.002, lattice.shape), rng.uniform(0.005, 0.02, len(k)), mat)
+    scene.add_factory(wd.Region.box((-0.1, -0.1, -0.1), (0.1, 0.1, 0.1)), mat, wd.Fixed(0.01),
+                      particles_per_second=10.0, stop=1.0, seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, device=device, expected_impact_speed=1.0)
+    center, reach = np.array([0.02, -0.01, 0.0]), 0.15
+    x_near, r_near = sim.factories._near_particles(center, reach)
+    x = sim.state.positions.numpy().astype(np.float64)
+    r = sim.model.particle_radius.numpy().astype(np.float64)
+    near = (sim.model.particle_active.numpy() != 0) & (np.linalg.norm(x - center, axis=1) < reach + r)
+    assert 20 < near.sum() < 400
+    key = np.lexsort(x_near.T)
+    ref = np.lexsort(x[near].T)
+    assert np.array_equal(x_near[key], x[near][ref]) and np.array_equal(r_near[key], r[near][ref])
+
+
+def test_insertion_reads_back_what_it_inserts_not_every_slot(device, monkeypatch):
+    """A factory with 20,000 slots inserting a few particles per event copies no per-slot array
+    to the host."""
+    import warp as wp
+
+    mat = soft_rock()
+    scene = wd.Scene()
+    scene.add_factory(wd.Region.box((-0.15, -0.15, 0.0), (0.15, 0.15, 0.1)), mat, wd.Fixed(0.01),
+                      particles_per_second=200.0, stop=1.0, seed=7, capacity=20000)
+    sim = wd.Simulation(scene, device=device, expected_impact_speed=3.0)
+    sim.run(0.2)
+    largest = []
+    original = wp.array.numpy
+
+    def recording(self):
+        largest.append(int(np.prod(self.shape)))
+        return original(self)
+
+    before = int(sim.active().sum())
+    monkeypatch.setattr(wp.array, "numpy", recording)
+    sim.factories.insert_due(sim.factories.next_time())
+    monkeypatch.undo()
+    assert int(sim.active().sum()) > before  # it did insert
+    assert largest and max(largest) < 1000

@@ -1,8 +1,10 @@
 """Particle factories (insertion at a rate), size distributions, and removal (domain box, sinks).
 
 Insertion runs on the host between chunks of substeps: once per factory ``interval``, the
-simulation stops stepping, reads which slots are free and where the live particles are, places
-the particles due by then at random non-overlapping spots in the factory's region (bounded
+simulation stops stepping, finds the free slots and the live particles near the factory's region
+on the device and reads back only those (:class:`FreeSlots`, ``FactoryRunner._near_particles``:
+the cost on the host grows with what is inserted and what is near, not with the slot count),
+places the particles due by then at random non-overlapping spots in the region (bounded
 attempts, seeded generator), and writes them to free slots with one kernel launch. The substeps
 between insertions stay free of host synchronisation (and can be captured in a CUDA graph).
 Removal runs on the device every step (:mod:`warpdem.kernels.insertion`).
@@ -30,6 +32,7 @@ import numpy as np
 import warp as wp
 
 from . import _validate as check
+from .kernels.insertion import compact_flagged_slots, flag_free_slots, gather_near_particles
 
 TONNE_PER_HOUR = 1000.0 / 3600.0
 """1 t/h in kg/s."""
@@ -427,6 +430,55 @@ class SinkSpec:
     upper: np.ndarray
 
 
+class FreeSlots:
+    """Free slots in ascending order, found on the device and read back as they are taken.
+
+    ``pop()`` gives the next lowest free slot; ``bool(slots)`` says whether any is left. The
+    flags and their scan run once (on the first use), on the device; the host reads the total
+    and then only the slots it takes, in batches.
+    """
+
+    BATCH = 256
+
+    def __init__(self, active: wp.array, sphere_body: wp.array, slots: wp.array):
+        """Slots are ``slots[k]`` (or every index of ``active`` if ``slots`` is empty) where
+        ``active`` is 0 and, with ``sphere_body`` not empty, ``sphere_body`` is negative."""
+        self._active, self._sphere_body, self._slots = active, sphere_body, slots
+        self._compact = None
+        self._total = 0
+        self._taken = 0
+        self._batch = np.zeros(0, dtype=np.int64)
+
+    def _find(self):
+        device = self._active.device
+        n = self._slots.shape[0] if self._slots.shape[0] > 0 else self._active.shape[0]
+        flags = wp.empty(n, dtype=wp.int32, device=device)
+        ranks = wp.empty(n, dtype=wp.int32, device=device)
+        self._compact = wp.empty(n, dtype=wp.int32, device=device)
+        total = wp.zeros(1, dtype=wp.int32, device=device)
+        if n:
+            wp.launch(flag_free_slots, dim=n, device=device, inputs=[self._slots, self._active, self._sphere_body, flags])
+            wp.utils.array_scan(flags, ranks, inclusive=False)
+            wp.launch(compact_flagged_slots, dim=n, device=device, inputs=[self._slots, flags, ranks, self._compact,
+                                                                             total])
+        self._total = int(total.numpy()[0])
+
+    def __bool__(self) -> bool:
+        if self._compact is None:
+            self._find()
+        return self._taken < self._total
+
+    def pop(self) -> int:
+        if not self:
+            raise IndexError("no free slot left")
+        start = self._taken - (self._taken % self.BATCH)
+        if self._taken % self.BATCH == 0:
+            self._batch = self._compact[start:min(start + self.BATCH, self._total)].numpy().astype(np.int64)
+        slot = int(self._batch[self._taken - start])
+        self._taken += 1
+        return slot
+
+
 class FactoryRunner:
     """Host side of the factories of one simulation: decides when to insert and where."""
 
@@ -436,13 +488,48 @@ class FactoryRunner:
         m = simulation.model
         self.density = wp.array(np.array([mat.density for mat in m.materials], dtype=np.float32),
                                 dtype=float, device=m.device)
+        self._no_slots = wp.zeros(0, dtype=wp.int32, device=m.device)
+        self._reserved: dict[int, wp.array] = {}
+        self._near_count = wp.zeros(1, dtype=wp.int32, device=m.device)
+
+    def _reserved_bodies(self, f: Factory) -> wp.array:
+        """The clump slots reserved for factory ``f``, on the device (int32)."""
+        key = id(f)
+        if key not in self._reserved:
+            self._reserved[key] = wp.array(np.asarray(f._body_slots, dtype=np.int32), dtype=wp.int32,
+                                           device=self.simulation.model.device)
+        return self._reserved[key]
+
+    def _near_particles(self, center: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """Centres [m] (k, 3) and radii [m] (k,) of the live particles with |x - center| < reach + r,
+        gathered on the device (only these k cross to the host), exact test in float64 here."""
+        sim = self.simulation
+        m = sim.model
+        n = m.particle_count
+        x = wp.empty(n, dtype=wp.vec3, device=m.device)
+        r = wp.empty(n, dtype=float, device=m.device)
+        self._near_count.zero_()
+        wp.launch(gather_near_particles, dim=n, device=m.device, inputs=[
+            sim.state.positions, m.particle_radius, m.particle_active, wp.vec3(*np.asarray(center, dtype=np.float32)),
+            float(reach), self._near_count, x, r])
+        k = int(self._near_count.numpy()[0])
+        if k == 0:
+            return np.zeros((0, 3)), np.zeros(0)
+        x_near = x[:k].numpy().astype(np.float64)
+        r_near = r[:k].numpy().astype(np.float64)
+        keep = np.linalg.norm(x_near - center, axis=1) < reach + r_near
+        return x_near[keep], r_near[keep]
 
     def next_time(self) -> float:
         times = [f.next_time() for f in self.factories if not f.finished()]
         return min(times) if times else math.inf
 
     def insert_due(self, now: float):
-        """Run every insertion event due at simulated time ``now`` [s]."""
+        """Run every insertion event due at simulated time ``now`` [s].
+
+        Reads from the device only what the events need: the free slots they fill (found and
+        compacted on the device, lowest index first) and the live particles near each region.
+        """
         # an event is due when the clock is within half a step of it (whole steps rarely hit it exactly)
         slack = 0.5 * self.simulation.dt
         due = [f for f in self.factories if not f.finished() and f.next_time() <= now + slack]
@@ -450,19 +537,16 @@ class FactoryRunner:
             return
         sim = self.simulation
         m = sim.model
-        active = m.particle_active.numpy()
-        positions = sim.state.positions.numpy().astype(np.float64)
-        radius = m.particle_radius.numpy().astype(np.float64)
         bodies = m.bodies
-        sphere_body = bodies.host["sphere_body"] if bodies is not None else np.full(len(active), -1)
-        body_active = bodies.active.numpy() if bodies is not None else np.zeros(0, dtype=np.int32)
         # free sphere slots (clump factories keep their own reserved clumps and their spheres)
-        free = list(np.flatnonzero((active == 0) & (sphere_body < 0))[::-1])
-        live = active != 0
+        sphere_body = bodies.sphere_body if bodies is not None else self._no_slots
+        free = FreeSlots(m.particle_active, sphere_body, self._no_slots)
         new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
         clumps = []  # (factory, body, centre, orientation quaternion (x, y, z, w) of the template, size)
         for f in due:
-            free_bodies = [] if f._clump is None else [int(b) for b in f._body_slots[::-1] if body_active[b] == 0]
+            free_bodies = None
+            if f._clump is not None:
+                free_bodies = FreeSlots(bodies.active, self._no_slots, self._reserved_bodies(f))
             while not f.finished() and f.next_time() <= now + slack:
                 until = f.next_time()  # what fell due by this insertion time
                 if f.stop is not None:
@@ -471,10 +555,9 @@ class FactoryRunner:
                 f.events += 1
                 region = f.region
                 reach = f.extent(f.sizes.bounds()[1])
-                near = live & (np.linalg.norm(positions - region.center, axis=1)
-                               < region.bounding_radius + radius + 2.0 * reach)
-                others_x = [positions[near]]
-                others_r = [radius[near]]
+                near_x, near_r = self._near_particles(region.center, region.bounding_radius + 2.0 * reach)
+                others_x = [near_x]
+                others_r = [near_r]
                 placed = 0
                 rng = f._rng
                 slots_left = free if f._clump is None else free_bodies
@@ -565,7 +648,6 @@ class FactoryRunner:
         m = sim.model
         bodies, bs = m.bodies, sim.state.bodies
         device = m.device
-        first_sphere = bodies.first_sphere.numpy()
         b_slot, b_x, b_v, b_l, b_w, b_q, b_m, b_i = [], [], [], [], [], [], [], []
         s_slot, s_x, s_v, s_w, s_q, s_off, s_r, s_m, s_ii, s_mat = [], [], [], [], [], [], [], [], [], []
         for f, b, centre, q_turn, size in clumps:
@@ -587,7 +669,8 @@ class FactoryRunner:
             b_m.append(mass)
             b_i.append(moments)
             k = len(offsets)
-            s_slot.extend(range(int(first_sphere[b]), int(first_sphere[b]) + k))
+            first = int(f._body_first[int(np.searchsorted(f._body_slots, b))])  # the reserved clump's first sphere
+            s_slot.extend(range(first, first + k))
             s_x.extend(centre + arms)
             s_v.extend(f.velocity + np.cross(w, arms))
             s_w.extend([w] * k)
