@@ -35,6 +35,7 @@ sys.path.insert(0, HERE)
 import bench_settling  # noqa: E402
 
 import warpdem as wd  # noqa: E402
+from warpdem.kernels.neighbors import cell_bucket, cell_coordinate  # noqa: E402
 
 
 def load_trial_scene():
@@ -94,6 +95,71 @@ def array_bytes(sim: wd.Simulation, *, host_copies: bool = False) -> list[tuple[
             seen_pointers.add(array.ptr)
             rows.append((name, int(array.capacity), tuple(array.shape)))
     return sorted(rows, key=lambda r: -r[1])
+
+
+# -- neighbour queries ---------------------------------------------------------------------------
+@wp.kernel(enable_backward=False)
+def _query_statistics(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    cell_head: wp.array(dtype=wp.int32),
+    cell_next: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    max_radius: float,
+    skin: float,
+    stats: wp.array2d(dtype=wp.int32),
+):
+    """Per active particle: cells visited, list entries walked, entries of the visited cell
+    itself, neighbours found (the walk of kernels/neighbors.py, counted)."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    xi = positions[i]
+    ri = radius[i]
+    scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
+    q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+    lo = wp.vec3i(cell_coordinate((xi[0] - q) * inv_cell), cell_coordinate((xi[1] - q) * inv_cell),
+                  cell_coordinate((xi[2] - q) * inv_cell))
+    hi = wp.vec3i(cell_coordinate((xi[0] + q) * inv_cell), cell_coordinate((xi[1] + q) * inv_cell),
+                  cell_coordinate((xi[2] + q) * inv_cell))
+    cells = int(0)
+    walked = int(0)
+    own = int(0)
+    found = int(0)
+    mask = cell_head.shape[0] - 1
+    for cz in range(lo[2], hi[2] + 1):
+        for cy in range(lo[1], hi[1] + 1):
+            for cx in range(lo[0], hi[0] + 1):
+                cells += 1
+                j = cell_head[cell_bucket(cx, cy, cz, mask)]
+                while j >= 0:
+                    walked += 1
+                    xj = positions[j]
+                    if (cell_coordinate(xj[0] * inv_cell) == cx and cell_coordinate(xj[1] * inv_cell) == cy
+                            and cell_coordinate(xj[2] * inv_cell) == cz):
+                        own += 1
+                        reach = ri + radius[j] + skin
+                        if j != i and wp.length_sq(xj - xi) < reach * reach:
+                            found += 1
+                    j = cell_next[j]
+    stats[i, 0] = cells
+    stats[i, 1] = walked
+    stats[i, 2] = own
+    stats[i, 3] = found
+
+
+def query_statistics(sim: wd.Simulation) -> dict[str, tuple[float, int]]:
+    """(mean, max) over active particles of what one neighbour query visits (rebuilds the rows)."""
+    search, m = sim.solver.search, sim.model
+    sim.solver.update_neighbors(sim.state)
+    stats = wp.zeros((m.particle_count, 4), dtype=wp.int32, device=m.device)
+    wp.launch(_query_statistics, dim=m.particle_count, device=m.device, inputs=[
+        sim.state.positions, m.particle_radius, m.particle_active, search.cell_head, search.cell_next,
+        1.0 / search.cell_size, m.max_radius, search.skin, stats])
+    rows = stats.numpy()[sim.active()]
+    names = ["cells visited", "entries walked", "entries in their own cell", "neighbours"]
+    return {name: (float(rows[:, k].mean()), int(rows[:, k].max())) for k, name in enumerate(names)}
 
 
 # -- launches ----------------------------------------------------------------------------------
@@ -164,6 +230,9 @@ def main(argv=None):
     print(f"scene {args.scene}, device {name}, {live} particles in {n} slots, skin "
           f"{sim.solver.search.skin / sim.model.min_radius:g} R_min, cell {sim.solver.search.cell_size:.4g} m, "
           f"{getattr(sim.solver.search, 'cell_head', np.zeros(0)).shape[0]} buckets")
+
+    print("one neighbour query, mean (max) per active particle: " + ", ".join(
+        f"{name} {mean:.1f} ({peak})" for name, (mean, peak) in query_statistics(sim).items()))
 
     eager_steps(sim, 2)  # compile everything a step launches
     wp.synchronize_device(device)

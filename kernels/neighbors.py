@@ -6,8 +6,9 @@ A build is three launches with no allocation and no host synchronisation (clear 
 insert every active particle with an atomic exchange, then list the neighbours), so it can sit
 inside a CUDA graph, also in the conditional node of a neighbour skin.
 
-Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed into a power-of-two
-table of at least as many buckets as particle slots. Inactive (parked) slots are never
+Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed (in blocks of
+4 x 4 x 4 cells, see :func:`cell_bucket`) into a power-of-two table of at least twice as many
+buckets as particle slots. Inactive (parked) slots are never
 inserted. A query visits the cells that overlap the box x_i -/+ (r_i + r_max + skin), whatever
 the cell width (at most 2 per axis once w >= 2 (r_i + r_max + skin)), and takes a candidate only
 from its own cell, so bucket collisions and cells visited twice through the hash add no
@@ -45,10 +46,18 @@ def cell_coordinate(v: float) -> int:
 
 @wp.func
 def cell_bucket(cx: int, cy: int, cz: int, mask: int) -> int:
-    """Bucket of cell (cx, cy, cz) in a table of mask + 1 (a power of two) buckets."""
-    h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663)) ^ (
-        wp.uint32(cz) * wp.uint32(83492791))
-    return int(h & wp.uint32(mask))
+    """Bucket of cell (cx, cy, cz) in a table of mask + 1 (a power of two >= 64) buckets.
+
+    Cells are grouped in blocks of 4 x 4 x 4: a block's 64 cells take 64 consecutive buckets
+    (neighbouring cells, hence neighbouring queries, read nearby memory), and blocks are spread
+    by a multiplicative hash (no systematic collisions along a long or tall domain, as a grid
+    wrapped modulo its dimensions has)."""
+    bx = wp.uint32(cx >> 2)
+    by = wp.uint32(cy >> 2)
+    bz = wp.uint32(cz >> 2)
+    h = (bx * wp.uint32(73856093)) ^ (by * wp.uint32(19349663)) ^ (bz * wp.uint32(83492791))
+    local = wp.uint32(((cz & 3) << 4) | ((cy & 3) << 2) | (cx & 3))
+    return int(((h << wp.uint32(6)) | local) & wp.uint32(mask))
 
 
 @wp.kernel(enable_backward=False)
@@ -189,10 +198,14 @@ def flag_moved_particles(
         rebuild[0] = 1
 
 
+MIN_BUCKETS = 32768
+"""Smallest cell table (128 KiB): small scenes spread over a large domain then rarely share buckets."""
+
+
 def bucket_count(particle_count: int) -> int:
-    """Buckets of the cell table: the power of two >= the slots (at least 64), so at most one
-    occupied cell per bucket on average (4 to 8 bytes per slot)."""
-    count = 64
-    while count < particle_count:
+    """Buckets of the cell table: the power of two >= 2 x slots and >= MIN_BUCKETS (8 to 16
+    bytes per slot at large counts)."""
+    count = MIN_BUCKETS
+    while count < 2 * particle_count:
         count *= 2
     return count

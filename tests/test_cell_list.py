@@ -87,9 +87,12 @@ def test_sparse_scene_with_parked_slots_and_hash_collisions(device):
     model.particle_active.assign(live.astype(np.int32))
     search = NeighborSearch(model, cell_size=2.0 * radius, capacity=32)
     # the hash of kernels/neighbors.py: distinct occupied cells do share buckets here
-    cells = np.unique(np.floor(f32(x[live]) / (2.0 * radius)).astype(np.int64), axis=0).astype(np.uint32)
-    mixed = (cells[:, 0] * np.uint32(73856093)) ^ (cells[:, 1] * np.uint32(19349663)) ^ (cells[:, 2] * np.uint32(83492791))
-    buckets = mixed & np.uint32(search.cell_head.shape[0] - 1)
+    cells = np.unique(np.floor(f32(x[live]) / (2.0 * radius)).astype(np.int64), axis=0)
+    blocks = (cells >> 2).astype(np.uint32)
+    mixed = (blocks[:, 0] * np.uint32(73856093)) ^ (blocks[:, 1] * np.uint32(19349663)) ^ (
+        blocks[:, 2] * np.uint32(83492791))
+    local = ((cells[:, 2] & 3) << 4 | (cells[:, 1] & 3) << 2 | (cells[:, 0] & 3)).astype(np.uint32)
+    buckets = ((mixed << np.uint32(6)) | local) & np.uint32(search.cell_head.shape[0] - 1)
     assert len(np.unique(buckets)) < len(cells)
     alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
     search.update(state, alarms)
@@ -112,7 +115,7 @@ def test_rebuild_creates_no_arrays(device, monkeypatch):
     alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
     search.rebuild(state, alarms)  # compile first
     created, launches = [], []
-    original_init, original_launch = wp.array.__init__, wp.launch
+    original_init, original_launch, original_fill = wp.array.__init__, wp.launch, wp.array.fill_
 
     def counting_init(self, *args, **kwargs):
         created.append(1)
@@ -122,11 +125,16 @@ def test_rebuild_creates_no_arrays(device, monkeypatch):
         launches.append(1)
         return original_launch(*args, **kwargs)
 
+    def counting_fill(self, *args, **kwargs):
+        launches.append(1)
+        return original_fill(self, *args, **kwargs)
+
     monkeypatch.setattr(wp.array, "__init__", counting_init)
     monkeypatch.setattr(wp, "launch", counting_launch)
+    monkeypatch.setattr(wp.array, "fill_", counting_fill)
     search.rebuild(state, alarms)
     assert created == []
-    assert len(launches) == 3
+    assert len(launches) == 3  # clear (a kernel, or a memset on the CPU), insert, rows
 
 
 def settling_box(device, skin):
@@ -176,14 +184,15 @@ def count_step_launches(sim) -> int:
     return len(launches)
 
 
-def test_a_plain_step_is_six_launches():
-    """Spheres and planes, no skin: kick-drift, clear, insert, neighbour rows, contacts, kick."""
+def test_a_plain_step_is_five_kernel_launches_on_the_cpu():
+    """Spheres and planes, no skin: kick-drift, insert, neighbour rows, contacts, kick (and a
+    memset that clears the buckets; on CUDA that is a sixth kernel)."""
     sim = settling_box("cpu", 0.0)
-    assert count_step_launches(sim) == 6
+    assert count_step_launches(sim) == 5
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         skinned = settling_box("cpu", 0.4)
     skinned.step(2)
     # no rebuild due: kick-drift (with the displacement check), contacts, kick
     assert skinned.solver.search.rebuild_flag.numpy()[0] == 0
-    assert count_step_launches(skinned) in (3, 6)
+    assert count_step_launches(skinned) in (3, 5)

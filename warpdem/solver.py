@@ -98,10 +98,14 @@ class NeighborSearch:
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
-        """Clear the buckets, insert the active particles, list the neighbours (three launches)."""
+        """Clear the buckets, insert the active particles, list the neighbours (three launches or, on
+        the CPU, a memset and two launches)."""
         m = self.model
         inv_cell = 1.0 / self.cell_size
-        wp.launch(clear_cells, dim=self.cell_head.shape[0], device=m.device, inputs=[self.cell_head])
+        if m.device.is_cuda:  # a kernel node: sure to be allowed in a conditional graph node
+            wp.launch(clear_cells, dim=self.cell_head.shape[0], device=m.device, inputs=[self.cell_head])
+        else:  # a memset beats a one-thread loop over the buckets
+            self.cell_head.fill_(-1)
         wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[
             state.positions, m.particle_active, inv_cell, self.cell_head, self.cell_next, self.reference_positions,
             self.rebuild_flag, self._rebuilds])
