@@ -9,6 +9,7 @@ import warp as wp
 
 from .alarms import ALARM_UNSTABLE
 from .insertion import remove_particle, removal_bin
+from .neighbors import clear_cells_strided, insert_into_cell
 
 
 @functools.cache
@@ -45,6 +46,9 @@ def make_kick_drift_kernel(removal: bool):
         park_spacing: float,
         removed_count: wp.array(dtype=wp.int32),
         removed_mass: wp.array(dtype=wp.float64),
+        cell_head: wp.array(dtype=wp.int32),
+        cell_next: wp.array(dtype=wp.int32),
+        inv_cell: float,
     ):
         """First half kick of v and omega with the last forces, then a full drift of x and q.
 
@@ -57,7 +61,9 @@ def make_kick_drift_kernel(removal: bool):
         (``sphere_body[i] < 0`` or the array empty) whose drifted centre left the domain box or
         entered a sink is removed as :func:`warpdem.kernels.insertion.remove_particles` does;
         with ``reference_positions`` not empty, ``rebuild_flag[0]`` is set when a particle
-        moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build.
+        moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build;
+        with ``cell_head`` not empty, each particle still active is pushed onto the neighbour
+        cell list at its drifted position (cells of width 1 / ``inv_cell`` [m]).
         """
         i = wp.tid()
         if i == 0 and time.shape[0] > 0:
@@ -95,6 +101,8 @@ def make_kick_drift_kernel(removal: bool):
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
                                     active, park_spacing, removed_count, removed_mass)
                     return
+        if cell_head.shape[0] > 0:
+            insert_into_cell(i, t, inv_cell, cell_head, cell_next)
         if reference_positions.shape[0] > 0:
             d = t - reference_positions[i]
             if wp.dot(d, d) > max_displacement_squared:
@@ -117,9 +125,16 @@ def integrate_kick(
     dt: float,
     speed_limit: float,
     alarms: wp.array(dtype=wp.int32),
+    cell_head: wp.array(dtype=wp.int32),
 ):
-    """Second half kick with the new forces; flags the first particle that is non-finite or too fast."""
+    """Second half kick with the new forces; flags the first particle that is non-finite or too fast.
+
+    With ``cell_head`` not empty, also empties the neighbour cell list's buckets (filled by the
+    drift kernel of the same step, read by the neighbour rows since).
+    """
     i = wp.tid()
+    if cell_head.shape[0] > 0:
+        clear_cells_strided(i, active.shape[0], cell_head)
     if active[i] == 0:
         return
     im = inv_mass[i]

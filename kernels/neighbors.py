@@ -2,9 +2,12 @@
 
 The cell list is a linked list per hash bucket: ``cell_head[b]`` is the last particle inserted
 into bucket b (or -1) and ``cell_next[i]`` the particle inserted before i into the same bucket.
-A build is three launches with no allocation and no host synchronisation (clear the buckets,
-insert every active particle with an atomic exchange, then list the neighbours), so it can sit
-inside a CUDA graph, also in the conditional node of a neighbour skin.
+A build inserts every active particle with an atomic exchange, lists the neighbours, and
+empties the buckets again, with no allocation and no host synchronisation, so it can sit inside
+a CUDA graph, also in the conditional node of a neighbour skin. Buckets are empty between
+builds. Where the rows are rebuilt every step, the drift kernel inserts each particle as it
+moves it and the closing kick empties the buckets (:func:`insert_into_cell`,
+:func:`clear_cells_strided`), so the rows take one launch of their own.
 
 Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed (in blocks of
 4 x 4 x 4 cells, see :func:`cell_bucket`) into a power-of-two table of at least twice as many
@@ -66,6 +69,22 @@ def clear_cells(cell_head: wp.array(dtype=wp.int32)):
     cell_head[wp.tid()] = EMPTY
 
 
+@wp.func
+def insert_into_cell(i: int, x: wp.vec3, inv_cell: float, cell_head: wp.array(dtype=wp.int32),
+                     cell_next: wp.array(dtype=wp.int32)):
+    """Push particle i at x [m] onto its cell's bucket list (cells of width 1 / inv_cell [m])."""
+    b = cell_bucket(cell_coordinate(x[0] * inv_cell), cell_coordinate(x[1] * inv_cell),
+                    cell_coordinate(x[2] * inv_cell), cell_head.shape[0] - 1)
+    cell_next[i] = wp.atomic_exch(cell_head, b, i)
+
+
+@wp.func
+def clear_cells_strided(t: int, threads: int, cell_head: wp.array(dtype=wp.int32)):
+    """Thread t of ``threads`` empties buckets t, t + threads, ... (a clear folded into another kernel)."""
+    for b in range(t, cell_head.shape[0], threads):
+        cell_head[b] = EMPTY
+
+
 @wp.kernel(enable_backward=False)
 def insert_cells(
     positions: wp.array(dtype=wp.vec3),
@@ -75,27 +94,21 @@ def insert_cells(
     cell_next: wp.array(dtype=wp.int32),
     reference_positions: wp.array(dtype=wp.vec3),
     rebuild_flag: wp.array(dtype=wp.int32),
-    rebuild_count: wp.array(dtype=wp.int32),
 ):
-    """Push each active particle onto its cell's bucket list (cells of width 1 / inv_cell [m]).
+    """Push each active particle onto its cell's bucket list (buckets empty before).
 
-    Also the bookkeeping of a build: thread 0 counts it and clears ``rebuild_flag``; with a
-    skin (``reference_positions`` not empty) each slot's position is kept as the reference of
-    the displacement check.
+    With a skin (``reference_positions`` not empty) also keeps each slot's position as the
+    reference of the displacement check and clears ``rebuild_flag`` (thread 0).
     """
     i = wp.tid()
-    if i == 0:
-        rebuild_count[0] = rebuild_count[0] + 1
-        if rebuild_flag.shape[0] > 0:
-            rebuild_flag[0] = 0
     x = positions[i]
     if reference_positions.shape[0] > 0:
         reference_positions[i] = x
+        if i == 0:
+            rebuild_flag[0] = 0
     if active[i] == 0:
         return
-    b = cell_bucket(cell_coordinate(x[0] * inv_cell), cell_coordinate(x[1] * inv_cell),
-                    cell_coordinate(x[2] * inv_cell), cell_head.shape[0] - 1)
-    cell_next[i] = wp.atomic_exch(cell_head, b, i)
+    insert_into_cell(i, x, inv_cell, cell_head, cell_next)
 
 
 @functools.cache
@@ -115,15 +128,19 @@ def make_neighbor_kernel(exclude_same_body: bool):
         skin: float,
         neighbors: wp.array2d(dtype=wp.int32),
         neighbor_count: wp.array(dtype=wp.int32),
+        rebuild_count: wp.array(dtype=wp.int32),
         alarms: wp.array(dtype=wp.int32),
     ):
         """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin, ascending in j.
 
         Visits the cells within r_i + r_max + skin [m] of x_i (padded for float32 round-off),
         so the list is exact for polydisperse sizes and any cell width.
-        ``alarms[ALARM_NEIGHBOR_OVERFLOW]`` receives the largest neighbour count that did not fit.
+        ``alarms[ALARM_NEIGHBOR_OVERFLOW]`` receives the largest neighbour count that did not fit;
+        thread 0 counts the build in ``rebuild_count[0]``.
         """
         i = wp.tid()
+        if i == 0:
+            rebuild_count[0] = rebuild_count[0] + 1
         if active[i] == 0:
             neighbor_count[i] = 0
             return
@@ -134,6 +151,7 @@ def make_neighbor_kernel(exclude_same_body: bool):
             body_i = sphere_body[i]
         capacity = neighbors.shape[1]
         mask = cell_head.shape[0] - 1
+        slots = cell_next.shape[0]
         # query half-width, padded so that float32 rounding of x -/+ q never skips a cell
         scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
         q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
@@ -152,7 +170,9 @@ def make_neighbor_kernel(exclude_same_body: bool):
             for cy in range(lo_y, hi_y + 1):
                 for cx in range(lo_x, hi_x + 1):
                     j = cell_head[cell_bucket(cx, cy, cz, mask)]
-                    while j != EMPTY:
+                    walked = int(0)
+                    while j != EMPTY and walked < slots:  # a list holds each slot at most once
+                        walked += 1
                         xj = positions[j]
                         candidate = j != i
                         if wp.static(exclude_same_body):

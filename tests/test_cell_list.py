@@ -134,7 +134,7 @@ def test_rebuild_creates_no_arrays(device, monkeypatch):
     monkeypatch.setattr(wp.array, "fill_", counting_fill)
     search.rebuild(state, alarms)
     assert created == []
-    assert len(launches) == 3  # clear (a kernel, or a memset on the CPU), insert, rows
+    assert len(launches) == 3  # insert, rows, clear (a kernel, or a memset on the CPU)
 
 
 def settling_box(device, skin):
@@ -184,15 +184,37 @@ def count_step_launches(sim) -> int:
     return len(launches)
 
 
-def test_a_plain_step_is_five_kernel_launches_on_the_cpu():
-    """Spheres and planes, no skin: kick-drift, insert, neighbour rows, contacts, kick (and a
-    memset that clears the buckets; on CUDA that is a sixth kernel)."""
+def test_a_plain_step_is_four_launches():
+    """Spheres and planes: without a skin kick-drift (filling the cell list), neighbour rows,
+    contacts, kick (emptying it); with a skin and no rebuild due, kick-drift (with the
+    displacement check), contacts, kick; a due rebuild adds insert, rows, clear."""
     sim = settling_box("cpu", 0.0)
-    assert count_step_launches(sim) == 5
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        skinned = settling_box("cpu", 0.4)
+    assert count_step_launches(sim) == 4
+    assert np.all(sim.solver.search.cell_head.numpy() == -1)  # emptied again by the kick
+    skinned = settling_box("cpu", 0.4)
     skinned.step(2)
-    # no rebuild due: kick-drift (with the displacement check), contacts, kick
     assert skinned.solver.search.rebuild_flag.numpy()[0] == 0
-    assert count_step_launches(skinned) in (3, 5)
+    assert count_step_launches(skinned) == 3
+    skinned.solver.search.invalidate()
+    launches = count_step_launches(skinned)
+    assert launches == 5  # 3 + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
+    assert np.all(skinned.solver.search.cell_head.numpy() == -1)
+
+
+def test_a_step_interrupted_between_drift_and_kick_leaves_the_cell_list_empty(monkeypatch):
+    """Where the drift fills the cell list, an exception before the kick (a keyboard interrupt
+    in an eager step) still leaves the buckets empty, so the next step lists no particle twice."""
+    sim = settling_box("cpu", 0.0)
+    reference = settling_box("cpu", 0.0)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sim.solver, "eval_contact_forces", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    monkeypatch.undo()
+    assert np.all(sim.solver.search.cell_head.numpy() == -1)
+    sim.solver.search.update(sim.state, sim.solver.alarms)
+    reference.solver.step(reference.state, reference.contacts_history, reference.dt)
+    assert rows_of(sim.solver.search, 120) == rows_of(reference.solver.search, 120)

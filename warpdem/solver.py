@@ -60,8 +60,8 @@ class NeighborSearch:
         self.skin = float(skin)
         n = model.particle_count
         device = model.device
-        self.cell_head = wp.zeros(bucket_count(n), dtype=wp.int32, device=device)
-        """First particle of each hash bucket's list, int32 (buckets,)."""
+        self.cell_head = wp.full(bucket_count(n), -1, dtype=wp.int32, device=device)
+        """First particle of each hash bucket's list, int32 (buckets,); all -1 (empty) between builds."""
         self.cell_next = wp.zeros(n, dtype=wp.int32, device=device)
         """Next particle in the same bucket, int32 (particle_count,)."""
         self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=device)
@@ -75,6 +75,9 @@ class NeighborSearch:
         self._rebuilds = wp.zeros(1, dtype=wp.int32, device=device)
         self.drift_checks_displacement = self.skin > 0.0 and bodies is None
         """The kick-drift kernel sets ``rebuild_flag`` (clump spheres move after it: then a kernel of its own)."""
+        self.drift_inserts = self.skin <= 0.0 and bodies is None
+        """In ``Solver.step`` the kick-drift kernel fills the cell list and the kick empties it (rows
+        rebuilt every step, no clump spheres placed after the drift): the rows are one launch."""
 
     @property
     def max_displacement_squared(self) -> float:
@@ -98,20 +101,29 @@ class NeighborSearch:
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
-        """Clear the buckets, insert the active particles, list the neighbours (three launches or, on
-        the CPU, a memset and two launches)."""
+        """Insert the active particles, list the neighbours, empty the buckets (three launches or,
+        on the CPU, two and a memset)."""
         m = self.model
-        inv_cell = 1.0 / self.cell_size
-        if m.device.is_cuda:  # a kernel node: sure to be allowed in a conditional graph node
-            wp.launch(clear_cells, dim=self.cell_head.shape[0], device=m.device, inputs=[self.cell_head])
-        else:  # a memset beats a one-thread loop over the buckets
-            self.cell_head.fill_(-1)
         wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[
-            state.positions, m.particle_active, inv_cell, self.cell_head, self.cell_next, self.reference_positions,
-            self.rebuild_flag, self._rebuilds])
+            state.positions, m.particle_active, 1.0 / self.cell_size, self.cell_head, self.cell_next,
+            self.reference_positions, self.rebuild_flag])
+        self.list_inserted(state, alarms)
+        self.clear()
+
+    def list_inserted(self, state: State, alarms: wp.array):
+        """The rows from the particles in the cell list (inserted by ``rebuild`` or by the drift)."""
+        m = self.model
         wp.launch(self._kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, m.particle_radius, m.particle_active, self._sphere_body, self.cell_head, self.cell_next,
-            inv_cell, m.max_radius, self.skin, self.neighbors, self.neighbor_count, alarms])
+            1.0 / self.cell_size, m.max_radius, self.skin, self.neighbors, self.neighbor_count, self._rebuilds,
+            alarms])
+
+    def clear(self):
+        """Empty every bucket."""
+        if self.model.device.is_cuda:  # a kernel node: sure to be allowed in a conditional graph node
+            wp.launch(clear_cells, dim=self.cell_head.shape[0], device=self.model.device, inputs=[self.cell_head])
+        else:  # a memset beats a one-thread loop over the buckets
+            self.cell_head.fill_(-1)
 
     @property
     def rebuild_count(self) -> int:
@@ -168,20 +180,34 @@ class Solver:
 
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):
-        """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation."""
-        self.integrate_kick_drift(state, dt)  # also: device clock, free spheres' removal, skin check
-        self.integrate_clumps_kick_drift(state, dt)
-        self.remove_clumps(state)
-        self.search.update(state, self.alarms)
-        self.eval_contact_forces(state, contacts, dt)
-        self.integrate_kick(state, dt)
-        self.integrate_clumps_kick(state, dt)
+        """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation.
 
-    def integrate_kick_drift(self, state: State, dt: float):
+        Where the rows are rebuilt every step (``NeighborSearch.drift_inserts``), the drift fills
+        the cell list and the kick empties it, so the neighbour stage is the rows alone.
+        """
+        fused = self.search.drift_inserts
+        try:
+            self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
+            self.integrate_clumps_kick_drift(state, dt)
+            self.remove_clumps(state)
+            if fused:
+                self.search.list_inserted(state, self.alarms)
+            else:
+                self.search.update(state, self.alarms)
+            self.eval_contact_forces(state, contacts, dt)
+            self.integrate_kick(state, dt, empty_cells=fused)
+            self.integrate_clumps_kick(state, dt)
+        except BaseException:
+            if fused:  # interrupted between the drift and the kick: the buckets must be empty again
+                self.search.clear()
+            raise
+
+    def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
         (one launch): the device clock advances by dt where moving walls read it, free spheres
         that left the domain or entered a sink are removed, and the neighbour skin's
-        displacement check runs (see :class:`NeighborSearch`)."""
+        displacement check runs (see :class:`NeighborSearch`). ``fill_cells``: also insert each
+        particle into the neighbour cell list (``Solver.step`` only: the kick must empty it)."""
         m = self.model
         search = self.search
         if search.drift_checks_displacement:
@@ -200,7 +226,11 @@ class Solver:
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
-            clock, *check, *removal])
+            clock, *check, *removal, *(self._cell_args() if fill_cells else (self._empty_int, self._empty_int, 1.0))])
+
+    def _cell_args(self):
+        search = self.search
+        return search.cell_head, search.cell_next, 1.0 / search.cell_size
 
     def integrate_clumps_kick_drift(self, state: State, dt: float):
         """Clumps: half kick, drift (principal-axis rotation splitting), then place their spheres."""
@@ -281,12 +311,13 @@ class Solver:
             dt, self.overlap_limit, state.forces, state.torques, state.dissipated, state.wall_work, self.alarms,
             *report_rows])
 
-    def integrate_kick(self, state: State, dt: float):
+    def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False):
+        """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``)."""
         m = self.model
         wp.launch(integrate_kick, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
-            self.speed_limit, self.alarms])
+            self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int])
 
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
         """Contact forces and torques at the current positions; advances the contact history by dt.
