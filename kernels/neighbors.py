@@ -11,12 +11,12 @@ moves it and the closing kick empties the buckets (:func:`insert_into_cell`,
 
 Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed (in blocks of
 4 x 4 x 4 cells, see :func:`cell_bucket`) into a power-of-two table of at least twice as many
-buckets as particle slots. Inactive (parked) slots are never
-inserted. A query visits the cells that overlap the box x_i -/+ (r_i + r_max + skin), whatever
-the cell width (at most 2 per axis once w >= 2 (r_i + r_max + skin)), and takes a candidate only
-from its own cell, so bucket collisions and cells visited twice through the hash add no
-duplicates. Rows come out sorted by partner index, which makes them independent of the
-(nondeterministic on GPUs) order of the atomic insertions.
+buckets as particle slots. Inactive (parked) slots are never inserted. A query visits the cells
+that overlap the box x_i -/+ (r_i + r_max + skin), whatever the cell width (at most 2 per axis
+once w >= 2 (r_i + r_max + skin)); where the box is wide enough for two of its cells to share a
+bucket, it takes a candidate only from its own cell, so bucket collisions add no duplicates.
+Rows come out sorted by partner index, which makes them independent of the (nondeterministic
+on GPUs) order of the atomic insertions.
 """
 
 import functools
@@ -165,6 +165,11 @@ def make_neighbor_kernel(exclude_same_body: bool):
         hi_x = wp.min(hi_x, lo_x + MAX_QUERY_SPAN)
         hi_y = wp.min(hi_y, lo_y + MAX_QUERY_SPAN)
         hi_z = wp.min(hi_z, lo_z + MAX_QUERY_SPAN)
+        # Two cells of the box share a bucket only if they are 4 or more cells apart on an axis
+        # (the 64 cells of a block have distinct buckets): only then can a bucket be walked twice,
+        # and a candidate must then be taken from its own cell alone. Otherwise every bucket is
+        # walked once, and the distance test rejects particles of other cells sharing it.
+        check_cell = hi_x - lo_x >= 4 or hi_y - lo_y >= 4 or hi_z - lo_z >= 4
         count = int(0)
         for cz in range(lo_z, hi_z + 1):
             for cy in range(lo_y, hi_y + 1):
@@ -178,9 +183,11 @@ def make_neighbor_kernel(exclude_same_body: bool):
                         if wp.static(exclude_same_body):
                             candidate = candidate and sphere_body[j] != body_i
                         # only from its own cell: other cells sharing the bucket are visited on their own
-                        if (candidate and cell_coordinate(xj[0] * inv_cell) == cx
-                                and cell_coordinate(xj[1] * inv_cell) == cy
-                                and cell_coordinate(xj[2] * inv_cell) == cz):
+                        if candidate and check_cell:
+                            candidate = (cell_coordinate(xj[0] * inv_cell) == cx
+                                         and cell_coordinate(xj[1] * inv_cell) == cy
+                                         and cell_coordinate(xj[2] * inv_cell) == cz)
+                        if candidate:
                             reach = ri + radius[j] + skin
                             d = xj - xi
                             if wp.dot(d, d) < reach * reach:
