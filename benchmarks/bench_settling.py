@@ -3,18 +3,29 @@ rolling friction). The block starts as a slightly compressed simple-cubic packin
 sphere has about 6 contacts from the first step (the dense case of issue 8).
 
 Prints one table row per particle count: device, N, steps, particle-steps per second, mean
-contacts per particle, and the median time of each stage of the step (each stage timed
-separately with device synchronisation). The throughput column times the whole step as a
-simulation runs it (on CUDA: replaying the captured graph). Warp's own DEM example
-(warp/examples/core/example_dem.py, 65,536 spheres, linear spring, no tangential history, grid
-rebuilt once per 64 substeps) runs on the same device in the same process as the baseline.
+particle-particle contacts per particle, device bytes per sphere (the arrays the simulation
+holds; on CUDA also the memory pool's high-water mark, which includes the transient arrays of
+the initial contact report), and the median time of each stage of the step (each stage timed
+separately with device synchronisation, neighbours as the stage would run alone: insert, rows,
+clear). The throughput column times the whole step as a simulation runs it (on CUDA: replaying
+the captured graph). Warp's own DEM example (warp/examples/core/example_dem.py, 65,536 spheres,
+linear spring, no tangential history, grid rebuilt once per 64 substeps) runs on the same device
+in the same process as the baseline.
 
     python benchmarks/bench_settling.py --device cuda --sizes 1000 10000 100000 1000000
+    python benchmarks/bench_settling.py --device cuda --scaling --skins 0.4 --max-bytes 75e9 \
+        --settle-steps 50 --steps 50 --repeats 3 --stage-steps 5 --no-baseline
+
+``--scaling`` runs N = 1e4, 1e5, ... 1e8; a size whose arrays would exceed ``--max-bytes`` (from
+the bytes per sphere of the size before) is skipped, and an allocation failure ends the table
+with a row that says so.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import gc
 import json
 import math
 import platform
@@ -53,12 +64,50 @@ def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
                              neighbor_skin=skin)
 
 
+def _arrays_in(value, name, seen, depth=0):
+    """(name, array) for every wp.array reachable from ``value`` through attributes, lists, dicts."""
+    if isinstance(value, wp.array):
+        yield name, value
+        return
+    if depth > 4 or id(value) in seen or isinstance(value, (str, bytes, int, float, np.ndarray)):
+        return
+    seen.add(id(value))
+    if isinstance(value, (list, tuple)):
+        for k, item in enumerate(value):
+            yield from _arrays_in(item, f"{name}[{k}]", seen, depth + 1)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _arrays_in(item, f"{name}[{key!r}]", seen, depth + 1)
+    elif dataclasses.is_dataclass(value) or hasattr(value, "__dict__"):
+        for key, item in (vars(value) if hasattr(value, "__dict__") else {}).items():
+            if key in ("model", "simulation", "sim", "solver", "last_good") and depth > 0:
+                continue  # back-references, and the watchdog's copy (host memory): see the roots
+            yield from _arrays_in(item, f"{name}.{key}", seen, depth + 1)
+
+
+def array_bytes(sim: wd.Simulation, *, host_copies: bool = False) -> list[tuple[str, int, tuple]]:
+    """(name, bytes, shape) of every distinct array ``sim`` holds on its device, largest first;
+    with ``host_copies``, instead the watchdog's copy of the last good state (host memory)."""
+    roots = {"model": sim.model, "state": sim.state, "contacts": sim.contacts_history, "solver": sim.solver,
+             "factories": sim.factories, "relaxation": sim.relaxation}
+    if host_copies:
+        roots = {"last_good": sim.last_good}
+    seen, pointers, rows = set(), set(), []
+    for root, value in roots.items():
+        for name, array in _arrays_in(value, root, seen):
+            if (not host_copies and array.device != sim.model.device) or array.ptr is None or array.ptr in pointers:
+                continue
+            pointers.add(array.ptr)
+            rows.append((name, int(array.capacity), tuple(array.shape)))
+    return sorted(rows, key=lambda r: -r[1])
+
+
 def time_stages(sim: wd.Simulation, steps: int) -> dict[str, float]:
     """Median seconds per step of each stage, each closed by a device synchronisation."""
     s, state, contacts, dt = sim.solver, sim.state, sim.contacts_history, sim.dt
     stages = {
         "kick_drift": lambda: s.integrate_kick_drift(state, dt),
-        "neighbors": lambda: s.update_neighbors(state),
+        "neighbors": lambda: s.search.update(state, s.alarms),
         "contacts": lambda: s.eval_contact_forces(state, contacts, dt),
         "kick": lambda: s.integrate_kick(state, dt),
     }
@@ -106,9 +155,10 @@ def warp_example_baseline(device: str, frames: int) -> dict:
 
 
 def mean_contacts(sim: wd.Simulation) -> float:
-    c = sim.contacts()
-    n = sim.model.particle_count
-    return (2.0 * np.sum(c.kind == "particle") + np.sum(c.kind == "plane")) / n
+    """Particle-particle contacts per particle (each pair counted from both sides), from the
+    contact rows' counts (no report arrays: they would not fit beside 1e8 spheres)."""
+    h = sim.contacts_history
+    return float(h.count[h.current].numpy().astype(np.float64).mean())
 
 
 def device_name(device: str) -> str:
@@ -116,6 +166,37 @@ def device_name(device: str) -> str:
     if d.is_cuda:
         return d.name
     return f"CPU ({platform.processor() or platform.machine()}, 1 thread)"
+
+
+def run_size(count: int, device: str, skin: float, args) -> dict:
+    """Build, settle and time one block of ``count`` spheres; the row of the table."""
+    d = wp.get_device(device)
+    pool = d.is_cuda and wp.is_mempool_enabled(d)
+    if pool:
+        wp.synchronize_device(d)
+        base = wp.get_mempool_used_mem_current(d)
+    sim = build(count, device, skin)
+    sim.step(args.settle_steps)
+    per_step = time_steps(sim, args.steps, args.repeats)
+    stages = time_stages(sim, args.stage_steps)
+    held = sum(b for _, b, _ in array_bytes(sim))
+    peak = (wp.get_mempool_used_mem_high(d) - base) / count if pool else None
+    row = {"device": device_name(device), "N": count, "skin": skin, "steps": args.steps * args.repeats,
+           "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
+           "contacts_per_particle": mean_contacts(sim), "bytes_per_sphere": held / count,
+           "peak_bytes_per_sphere": peak, "stages_s": stages}
+    del sim
+    return row
+
+
+def print_row(r: dict, stage_names: list[str]):
+    if "skipped" in r:
+        print(f"{r['N']:>10} {r['skin']:>5.2f} skipped: {r['skipped']}", flush=True)
+        return
+    peak = f"{r['peak_bytes_per_sphere']:>10.0f}" if r["peak_bytes_per_sphere"] else f"{'-':>10}"
+    print(f"{r['N']:>10} {r['skin']:>5.2f} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} "
+          f"{r['seconds_per_step'] * 1e6:>9.1f} {r['contacts_per_particle']:>6.2f} {r['bytes_per_sphere']:>6.0f} "
+          f"{peak} | " + " ".join(f"{r['stages_s'][name] * 1e6:>14.1f}" for name in stage_names), flush=True)
 
 
 def main(argv=None):
@@ -131,33 +212,43 @@ def main(argv=None):
     parser.add_argument("--baseline-frames", type=int, default=5)
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--json", help="write the results to this file")
+    parser.add_argument("--scaling", action="store_true", help="N = 1e4, 1e5, ... 1e8 (instead of --sizes)")
+    parser.add_argument("--max-bytes", type=float, default=None,
+                        help="skip sizes whose arrays would exceed this many bytes (from the size before)")
     args = parser.parse_args(argv)
 
     wp.init()
     device = str(wp.get_device(args.device))
-    rows = []
-    for count in args.sizes:
-        for skin in args.skins:
-            sim = build(count, device, skin)
-            sim.step(args.settle_steps)
-            per_step = time_steps(sim, args.steps, args.repeats)
-            stages = time_stages(sim, args.stage_steps)
-            rows.append({"device": device_name(device), "N": count, "skin": skin, "steps": args.steps * args.repeats,
-                         "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
-                         "contacts_per_particle": mean_contacts(sim), "stages_s": stages})
-    baseline = None if args.no_baseline else warp_example_baseline(device, args.baseline_frames)
-
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
         commit = ""
     print(f"warpdem {wd.__version__} (commit {commit or '?'}), warp {wp.__version__}, device {device_name(device)}")
-    header = f"{'N':>9} {'skin':>5} {'steps':>6} {'p-steps/s':>10} {'us/step':>9} {'cont/p':>6} | " + " ".join(
-        f"{name + ' us':>14}" for name in rows[0]["stages_s"])
-    print(header)
-    for r in rows:
-        print(f"{r['N']:>9} {r['skin']:>5.2f} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
-              f"{r['contacts_per_particle']:>6.2f} | " + " ".join(f"{v * 1e6:>14.1f}" for v in r["stages_s"].values()))
+    stage_names = ["kick_drift", "neighbors", "contacts", "kick"]
+    print(f"{'N':>10} {'skin':>5} {'steps':>6} {'p-steps/s':>10} {'us/step':>9} {'pp-c/p':>6} {'B/sph':>6} "
+          f"{'peak B/sph':>10} | " + " ".join(f"{name + ' us':>14}" for name in stage_names), flush=True)
+    sizes = [10**k for k in range(4, 9)] if args.scaling else args.sizes
+    rows = []
+    bytes_per_sphere = None
+    stop = False
+    for count in sizes:
+        for skin in args.skins:
+            if stop:
+                break
+            if args.max_bytes and bytes_per_sphere and bytes_per_sphere * count > args.max_bytes:
+                rows.append({"N": count, "skin": skin, "skipped": f"needs ~{bytes_per_sphere * count / 1e9:.1f} GB "
+                                                                  f"> --max-bytes {args.max_bytes / 1e9:.1f} GB"})
+            else:
+                try:
+                    rows.append(run_size(count, device, skin, args))
+                    bytes_per_sphere = rows[-1]["bytes_per_sphere"]
+                except (RuntimeError, MemoryError) as error:  # Warp raises RuntimeError when an allocation fails
+                    rows.append({"N": count, "skin": skin, "skipped": f"allocation failed ({str(error)[:80]})"})
+                    stop = True
+                gc.collect()
+                wp.synchronize_device(device)
+            print_row(rows[-1], stage_names)
+    baseline = None if args.no_baseline else warp_example_baseline(device, args.baseline_frames)
     if baseline:
         print(f"baseline warp example_dem: N={baseline['N']}, {baseline['particle_steps_per_s']:.3g} particle-steps/s "
               f"({baseline['seconds_per_frame'] * 1e3:.2f} ms per frame of {baseline['substeps_per_frame']} substeps)")

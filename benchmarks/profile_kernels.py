@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import importlib.util
 import os
 import sys
@@ -33,6 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import bench_settling  # noqa: E402
+from bench_settling import array_bytes  # noqa: E402
 
 import warpdem as wd  # noqa: E402
 from warpdem.kernels.neighbors import cell_bucket, cell_coordinate  # noqa: E402
@@ -54,47 +54,6 @@ def build(args) -> wd.Simulation:
     sim = bench_settling.build(args.count, args.device, args.skin)
     sim.step(args.settle_steps)
     return sim
-
-
-# -- memory ------------------------------------------------------------------------------------
-def _arrays_in(value, name, seen_objects, depth=0):
-    """(name, array) for every wp.array reachable from ``value`` through attributes, lists, dicts."""
-    if isinstance(value, wp.array):
-        yield name, value
-        return
-    if depth > 4 or id(value) in seen_objects or isinstance(value, (str, bytes, int, float, np.ndarray)):
-        return
-    seen_objects.add(id(value))
-    if isinstance(value, (list, tuple)):
-        for k, item in enumerate(value):
-            yield from _arrays_in(item, f"{name}[{k}]", seen_objects, depth + 1)
-    elif isinstance(value, dict):
-        for key, item in value.items():
-            yield from _arrays_in(item, f"{name}[{key!r}]", seen_objects, depth + 1)
-    elif dataclasses.is_dataclass(value) or hasattr(value, "__dict__"):
-        fields = vars(value) if hasattr(value, "__dict__") else {}
-        for key, item in fields.items():
-            if key in ("model", "simulation", "sim", "solver", "last_good") and depth > 0:
-                continue  # back-references: listed from the simulation itself
-            yield from _arrays_in(item, f"{name}.{key}", seen_objects, depth + 1)
-
-
-def array_bytes(sim: wd.Simulation, *, host_copies: bool = False) -> list[tuple[str, int, tuple]]:
-    """(name, bytes, shape) of every distinct array ``sim`` holds on its device, largest first;
-    with ``host_copies``, instead the watchdog's copy of the last good state (host memory)."""
-    roots = {"model": sim.model, "state": sim.state, "contacts": sim.contacts_history, "solver": sim.solver,
-             "factories": sim.factories, "relaxation": sim.relaxation}
-    if host_copies:
-        roots = {"last_good": sim.last_good}
-    seen_objects, seen_pointers, rows = set(), set(), []
-    for root, value in roots.items():
-        for name, array in _arrays_in(value, root, seen_objects):
-            on_device = array.device == sim.model.device
-            if (not host_copies and not on_device) or array.ptr is None or array.ptr in seen_pointers:
-                continue
-            seen_pointers.add(array.ptr)
-            rows.append((name, int(array.capacity), tuple(array.shape)))
-    return sorted(rows, key=lambda r: -r[1])
 
 
 # -- neighbour queries ---------------------------------------------------------------------------
