@@ -275,3 +275,40 @@ def test_insertion_reads_back_what_it_inserts_not_every_slot(device, monkeypatch
     monkeypatch.undo()
     assert int(sim.active().sum()) > before  # it did insert
     assert largest and max(largest) < 1000
+
+
+def test_particles_keep_persistent_ids_through_removal_slot_reuse_and_restart(tmp_path):
+    """Ids follow particles (not slots), are never reused when a sink frees a slot, and a
+    checkpoint restart continues the numbering."""
+    from warpdem.checkpoint import load_checkpoint, save_checkpoint
+
+    def build():
+        mat = soft_rock()
+        scene = wd.Scene()
+        scene.add_sphere((2.0, 0.0, 0.5), 0.01, mat)  # a scene particle: id 0 (it falls out of the domain)
+        scene.add_factory(wd.Region.box((-0.15, -0.15, 0.0), (0.15, 0.15, 0.1)), mat, wd.Fixed(0.01),
+                          particles_per_second=200.0, stop=3.0, seed=7, capacity=60)
+        scene.add_sink((-1.0, -1.0, -1.0), (1.0, 1.0, -0.3), name="bin")
+        scene.set_domain((-3.0, -3.0, -3.0), (3.0, 3.0, 3.0))
+        return wd.Simulation(scene, device="cpu", expected_impact_speed=3.0)
+
+    sim = build()
+    seen = {}  # id -> slot
+    for _ in range(12):
+        sim.run(0.1)
+        ids = sim.particle_ids()
+        live = np.flatnonzero(ids >= 0)
+        assert len(set(ids[live])) == len(live)
+        for slot in live:
+            assert seen.setdefault(int(ids[slot]), int(slot)) == slot  # an id never moves to another slot
+    assert seen[0] == 0
+    inserted = sim.factories.factories[0].inserted
+    assert sim.removed()["bin"][0] > 0  # slots were freed and refilled
+    assert len(seen) == inserted + 1 > 60  # more ids than slots: none reused
+    path = str(tmp_path / "ids.ckpt.h5")
+    save_checkpoint(sim, path)
+    sim.run(0.2)
+    restarted = build()
+    load_checkpoint(restarted, path)
+    restarted.run(0.2)
+    assert np.array_equal(restarted.particle_ids(), sim.particle_ids())

@@ -608,6 +608,11 @@ class FactoryRunner:
         if clumps:
             self._insert_clumps(clumps)
 
+    def _number(self, slots) -> None:
+        """Give the particles now in ``slots`` the next persistent ids (one past the largest so far)."""
+        ids = self.simulation.model.host["particle_id"]
+        ids[np.asarray(slots, dtype=np.int64)] = int(ids.max()) + 1 + np.arange(len(slots))
+
     def _insert_spheres(self, new_slots, new_x, new_v, new_w, new_r, new_mat):
         from .kernels.insertion import insert_particles
 
@@ -637,6 +642,7 @@ class FactoryRunner:
         m.host["mass"][slots] = mass
         m.host["inertia"][slots] = 0.4 * mass * r32**2
         m.host["material"][slots] = mats
+        self._number(slots)
 
     def _insert_clumps(self, clumps):
         """Fill reserved clump slots: the template scaled by size / its largest radius, turned by the
@@ -718,6 +724,7 @@ class FactoryRunner:
         m.host["material"][slots] = mats
         bodies.host["mass"][b_slot] = b_m
         bodies.host["inertia"][b_slot] = np.array(b_i)
+        self._number(slots)
 
     # -- checkpoints (warpdem.checkpoint) ----------------------------------------------------
     def checkpoint_state(self) -> dict:

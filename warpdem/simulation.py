@@ -78,6 +78,10 @@ class Simulation:
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
         m = self.model
+        # persistent ids (host only: they change only where the host inserts): the scene's
+        # particles 0, 1, ... in slot order; factories number theirs on from the largest id
+        initially = m.particle_active.numpy() != 0
+        m.host["particle_id"] = np.where(initially, np.cumsum(initially) - 1, -1).astype(np.int64)
         r_min, r_max = m.min_radius, m.max_radius
         if grid_cell is None:
             grid_cell = 2.0 * r_max / r_min
@@ -217,6 +221,15 @@ class Simulation:
     def active(self) -> np.ndarray:
         """Which particle slots hold a particle now (bool, (n,)); factory slots wait inactive."""
         return self.model.particle_active.numpy() != 0
+
+    def particle_ids(self) -> np.ndarray:
+        """Persistent id of the particle in each slot (int64, (n,)), -1 for an empty slot.
+
+        A particle keeps its id for its life; ids are never reused (a refilled slot gets a new
+        one). Scene particles are numbered 0, 1, ... in slot order, factory particles on from
+        there in insertion order (each sphere of a clump has its own id). Checkpoints keep them.
+        """
+        return np.where(self.active(), self.model.host["particle_id"], -1)
 
     def removed(self) -> dict:
         """{"domain" or sink name: (particles removed, mass removed [kg])} so far."""
