@@ -35,8 +35,9 @@ class Simulation:
         dt: time step [s]; if ``None``, ``rayleigh_fraction`` of the Rayleigh time of the
             smallest particle.
         rayleigh_fraction: step as a fraction of the Rayleigh time, in (0, 1]; used when dt is None.
-        grid_cell: hash-grid cell size as a multiple of R_min (> 0); default: the largest
-            particle's diameter.
+        grid_cell: neighbour cell-list cell size as a multiple of R_min (> 0); default: the
+            largest particle's diameter. Any size is exact; a query visits the cells within
+            r_i + r_max + skin, so cells much larger than that make each query scan more particles.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
         max_contacts_per_particle: size of each particle's neighbour and contact rows; default
             from the size ratio (16 for equal spheres).
