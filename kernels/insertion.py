@@ -1,8 +1,9 @@
 """Particle insertion (factories) and removal (domain box, sinks) on pre-allocated slots.
 
 Slots hold ``active = 0`` until a factory fills them and again once a particle is removed.
-Inactive slots are parked far from the scene, each in its own hash-grid cell, so they never
-crowd a cell that live particles query.
+Inactive slots are parked far from the scene (the neighbour cell list leaves them out). Free
+spheres are removed by the drift kernel (:func:`remove_particle`, see
+:func:`warpdem.kernels.integrate.make_kick_drift_kernel`), clumps by :func:`remove_bodies`.
 """
 
 import warp as wp
@@ -51,39 +52,6 @@ def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velo
     angular_velocities[i] = wp.vec3(0.0)
     forces[i] = wp.vec3(0.0)
     torques[i] = wp.vec3(0.0)
-
-
-@wp.kernel(enable_backward=False)
-def remove_particles(
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    forces: wp.array(dtype=wp.vec3),
-    torques: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    sphere_body: wp.array(dtype=wp.int32),
-    domain_lower: wp.vec3,
-    domain_upper: wp.vec3,
-    sink_lower: wp.array(dtype=wp.vec3),
-    sink_upper: wp.array(dtype=wp.vec3),
-    park_spacing: float,
-    removed_count: wp.array(dtype=wp.int32),
-    removed_mass: wp.array(dtype=wp.float64),
-):
-    """Deactivate particles whose centre left the domain box (bin 0) or entered sink k (bin k + 1),
-    adding their count and mass [kg] to that bin. Spheres of clumps (``sphere_body[i] >= 0``;
-    the array may be empty without clumps) are left to :func:`remove_bodies`."""
-    i = wp.tid()
-    if active[i] == 0:
-        return
-    if sphere_body.shape[0] > 0:
-        if sphere_body[i] >= 0:
-            return
-    where = removal_bin(positions[i], domain_lower, domain_upper, sink_lower, sink_upper)
-    if where >= 0:
-        remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass, active,
-                        park_spacing, removed_count, removed_mass)
 
 
 @wp.kernel(enable_backward=False)

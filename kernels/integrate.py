@@ -15,7 +15,8 @@ from .neighbors import clear_cells_strided, insert_into_cell
 @functools.cache
 def make_kick_drift_kernel(removal: bool):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
-    free spheres right after their drift (what ``remove_particles`` does, one launch less)."""
+    free spheres right after their drift (no launch of its own: clumps go whole, by their centre
+    of mass, in :func:`warpdem.kernels.insertion.remove_bodies`)."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_kick_drift(
@@ -58,8 +59,9 @@ def make_kick_drift_kernel(removal: bool):
 
         Folded in so that a step needs fewer launches: thread 0 advances the device clock
         ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere
-        (``sphere_body[i] < 0`` or the array empty) whose drifted centre left the domain box or
-        entered a sink is removed as :func:`warpdem.kernels.insertion.remove_particles` does;
+        (``sphere_body[i] < 0`` or the array empty) whose drifted centre left the domain box (bin
+        0) or entered sink k (bin k + 1) is deactivated, parked, and counted with its mass [kg] in
+        that bin (:func:`warpdem.kernels.insertion.remove_particle`);
         with ``reference_positions`` not empty, ``rebuild_flag[0]`` is set when a particle
         moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build;
         with ``cell_head`` not empty, each particle still active is pushed onto the neighbour
