@@ -2,8 +2,9 @@
 
 Fills the chute for ``--fill`` simulated seconds, then times ``--steps`` steps two ways: the
 whole loop as a run does it (factory insertion on the host every insertion interval included),
-and the steps alone between insertions (the captured graph). Prints device, particles, steps,
-microseconds per step and particle-steps per second.
+and the steps alone between insertions (replays of the captured graph of
+``warpdem.simulation.GRAPH_STEPS`` steps). Prints device, particles, steps, microseconds per
+step and particle-steps per second.
 
     python benchmarks/bench_trial_transfer.py --device cuda --feed-rate 400 --fill 2.0
 """
@@ -51,22 +52,25 @@ def main(argv=None):
     sim.step(args.steps)
     wp.synchronize_device(device)
     loop = (time.perf_counter() - t0) / args.steps
-    # steps alone (no factory stop): replay the graph of two steps
-    graph = sim._graph()
+    # steps alone (no factory stop): replay the long step graph, as Simulation.step does
+    from warpdem.simulation import GRAPH_STEPS
+
+    graph = sim._graph(GRAPH_STEPS)
+    replays = max(1, args.steps // GRAPH_STEPS)
     per_step = []
     for _ in range(args.repeats):
         wp.synchronize_device(device)
         t0 = time.perf_counter()
-        for _ in range(args.steps // 2):
+        for _ in range(replays):
             wp.capture_launch(graph)
         wp.synchronize_device(device)
-        per_step.append((time.perf_counter() - t0) / (2 * (args.steps // 2)))
+        per_step.append((time.perf_counter() - t0) / (GRAPH_STEPS * replays))
     steps_only = statistics.median(per_step)
     name = device.name if device.is_cuda else "CPU (1 thread)"
     print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s")
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
-    print(f"{'steps (graph)':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
+    print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,

@@ -154,18 +154,18 @@ def test_graph_steps_equal_eager_steps(device, skin):
     same positions, bit for bit, and the same number of rebuilds as the step launched eagerly."""
     graphed, eager = settling_box(device, skin), settling_box(device, skin)
     for _ in range(5):
-        graphed.step(400)  # 200 replays of the two-step graph
-        for _ in range(400):
+        graphed.step(397)  # 24 replays of the long graph, 6 of the two-step graph, 1 eager step
+        for _ in range(397):
             eager.solver.step(eager.state, eager.contacts_history, eager.dt)
-    assert graphed._graphs  # the graph path ran
+    assert {steps for _, steps in graphed._graphs} == {2, 16}  # both graphs ran
     assert np.array_equal(graphed.state.positions.numpy(), eager.state.positions.numpy())
     assert np.array_equal(graphed.state.velocities.numpy(), eager.state.velocities.numpy())
     rebuilds = graphed.solver.search.rebuild_count
     assert rebuilds == eager.solver.search.rebuild_count
     if skin > 0.0:
-        assert 3 <= rebuilds < 2000 / 10  # rebuilt now and then, not every step
+        assert 3 <= rebuilds < 1985 / 10  # rebuilt now and then, not every step
     else:
-        assert rebuilds == 2001  # the first evaluation and every step
+        assert rebuilds == 1986  # the first evaluation and every step
 
 
 def count_step_launches(sim) -> int:

@@ -22,6 +22,8 @@ from .solver import ContactReport, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
 
+GRAPH_STEPS = 16
+"""Steps in the long step graph (even: see ``Simulation._graph``)."""
 RAYLEIGH_WARN_FRACTION = 0.4
 MIN_STEPS_PER_CONTACT = 10
 
@@ -117,7 +119,7 @@ class Simulation:
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
-        self._graphs: dict[int, object] = {}
+        self._graphs: dict[tuple[int, int], object] = {}
         from .factory import FactoryRunner
 
         self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
@@ -261,13 +263,18 @@ class Simulation:
         # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). With a
         # neighbour skin the rebuild is a conditional node (wp.capture_if); the cell list allocates
         # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
-        if count >= 2:
-            pairs, rest = divmod(count, 2)
-            graph = self._graph()
+        # Long runs replay a graph of GRAPH_STEPS steps (fewer graph launches: small scenes are
+        # bound by launch latency), the rest a graph of two, an odd last step runs eagerly.
+        runs, rest = divmod(count, GRAPH_STEPS)
+        if runs:
+            graph = self._graph(GRAPH_STEPS)
+            for _ in range(runs):
+                wp.capture_launch(graph)
+        pairs, rest = divmod(rest, 2)
+        if pairs:
+            graph = self._graph(2)
             for _ in range(pairs):
                 wp.capture_launch(graph)
-        else:
-            rest = count
         for _ in range(rest):
             self.solver.step(self.state, self.contacts_history, self.dt)
         self.step_count += count
@@ -280,15 +287,18 @@ class Simulation:
         if steps:
             self.step(steps)
 
-    def _graph(self):
-        """A CUDA graph of two steps (the contact rows swap twice, so it replays from either parity)."""
-        parity = self.contacts_history.current
-        if parity not in self._graphs:
+    def _graph(self, steps: int = 2):
+        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the contact rows
+        swap each step, so it replays from the parity it was captured at)."""
+        if steps < 2 or steps % 2:
+            raise ValueError(f"a step graph holds an even number of steps >= 2, got {steps}")
+        key = (self.contacts_history.current, steps)
+        if key not in self._graphs:
             with wp.ScopedCapture(device=self.model.device) as capture:
-                self.solver.step(self.state, self.contacts_history, self.dt)
-                self.solver.step(self.state, self.contacts_history, self.dt)
-            self._graphs[parity] = capture.graph
-        return self._graphs[parity]
+                for _ in range(steps):
+                    self.solver.step(self.state, self.contacts_history, self.dt)
+            self._graphs[key] = capture.graph
+        return self._graphs[key]
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
