@@ -35,7 +35,7 @@ import bench_settling  # noqa: E402
 from bench_settling import array_bytes  # noqa: E402
 
 import warpdem as wd  # noqa: E402
-from warpdem.kernels.neighbors import cell_bucket, cell_coordinate  # noqa: E402
+from warpdem.kernels.neighbors import cell_bucket, cell_coordinate, insert_cells  # noqa: E402
 
 
 def load_trial_scene():
@@ -113,9 +113,13 @@ def query_statistics(sim: wd.Simulation) -> dict[str, tuple[float, int]]:
     search, m = sim.solver.search, sim.model
     sim.solver.update_neighbors(sim.state)
     stats = wp.zeros((m.particle_count, 4), dtype=wp.int32, device=m.device)
+    wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[  # the buckets are empty between builds
+        sim.state.positions, m.particle_active, 1.0 / search.cell_size, search.cell_head, search.cell_next,
+        search.reference_positions, search.rebuild_flag])
     wp.launch(_query_statistics, dim=m.particle_count, device=m.device, inputs=[
         sim.state.positions, m.particle_radius, m.particle_active, search.cell_head, search.cell_next,
         1.0 / search.cell_size, m.max_radius, search.skin, stats])
+    search.clear()
     rows = stats.numpy()[sim.active()]
     names = ["cells visited", "entries walked", "entries in their own cell", "neighbours"]
     return {name: (float(rows[:, k].mean()), int(rows[:, k].max())) for k, name in enumerate(names)}

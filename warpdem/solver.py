@@ -183,19 +183,23 @@ class Solver:
         """Advance ``state`` and ``contacts`` by ``dt`` [s]. No host synchronisation.
 
         Where the rows are rebuilt every step (``NeighborSearch.drift_inserts``), the drift fills
-        the cell list and the kick empties it, so the neighbour stage is the rows alone.
+        the cell list and the kick empties it (on CUDA; a memset after the rows on the CPU), so
+        the neighbour stage is the rows alone.
         """
         fused = self.search.drift_inserts
+        kick_empties = fused and self.model.device.is_cuda  # on the CPU a memset is cheaper than the loop
         try:
             self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
             self.integrate_clumps_kick_drift(state, dt)
             self.remove_clumps(state)
             if fused:
                 self.search.list_inserted(state, self.alarms)
+                if not kick_empties:
+                    self.search.clear()
             else:
                 self.search.update(state, self.alarms)
             self.eval_contact_forces(state, contacts, dt)
-            self.integrate_kick(state, dt, empty_cells=fused)
+            self.integrate_kick(state, dt, empty_cells=kick_empties)
             self.integrate_clumps_kick(state, dt)
         except BaseException:
             if fused:  # interrupted between the drift and the kick: the buckets must be empty again
