@@ -7,7 +7,8 @@ empties the buckets again, with no allocation and no host synchronisation, so it
 a CUDA graph, also in the conditional node of a neighbour skin. Buckets are empty between
 builds. Where the rows are rebuilt every step, the drift kernel inserts each particle as it
 moves it and the closing kick empties the buckets (:func:`insert_into_cell`,
-:func:`clear_cells_strided`), so the rows take one launch of their own.
+:func:`clear_cells_strided`; on the CPU a memset after the rows), so the rows take one launch
+of their own.
 
 Cells are cubes of width w [m] at integer coordinates floor(x / w), hashed (in blocks of
 4 x 4 x 4 cells, see :func:`cell_bucket`) into a power-of-two table of at least twice as many
@@ -29,9 +30,10 @@ EMPTY = wp.constant(-1)
 """An empty bucket or the end of a bucket's list."""
 CELL_LIMIT = wp.constant(1073741824.0)
 """Cell coordinates are clamped to -/+ 2^30 (particles that left for infinity stay finite)."""
-MAX_QUERY_SPAN = wp.constant(1023)
-"""Most cells a query visits along one axis, minus one: only a particle whose coordinates have
-blown up (the watchdog stops the run) reaches it; scenes need a few tens at most."""
+MAX_QUERY_SPAN = 1023
+"""Most cells a query visits along one axis, minus one. NeighborSearch refuses cells so small
+that a query could need more, so only a particle whose coordinates have blown up (the watchdog
+stops the run) reaches it; scenes need a few tens at most."""
 
 
 @wp.func

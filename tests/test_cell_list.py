@@ -218,3 +218,14 @@ def test_a_step_interrupted_between_drift_and_kick_leaves_the_cell_list_empty(mo
     sim.solver.search.update(sim.state, sim.solver.alarms)
     reference.solver.step(reference.state, reference.contacts_history, reference.dt)
     assert rows_of(sim.solver.search, 120) == rows_of(reference.solver.search, 120)
+
+
+def test_cells_too_small_for_the_largest_query_are_refused(device):
+    """A query may span at most MAX_QUERY_SPAN cells along an axis; smaller cells are refused
+    with the smallest cell that works, instead of truncating the query."""
+    scene = wd.Scene()
+    scene.add_spheres([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]], [0.01, 0.01], rock())
+    model, _ = scene.finalize(device=device)
+    with pytest.raises(ValueError, match=r"grid cell .* too small .* use a cell of at least"):
+        NeighborSearch(model, cell_size=0.01 / 300.0, capacity=8)
+    NeighborSearch(model, cell_size=0.01 / 200.0, capacity=8)  # 802 cells per axis: allowed

@@ -14,7 +14,8 @@ from .kernels.contacts import make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, make_mesh_contact_kernel
-from .kernels.neighbors import bucket_count, clear_cells, flag_moved_particles, insert_cells, make_neighbor_kernel
+from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, flag_moved_particles, insert_cells,
+                                make_neighbor_kernel)
 from .model import ContactHistory, Model, State
 
 
@@ -60,6 +61,11 @@ class NeighborSearch:
         self.skin = float(skin)
         n = model.particle_count
         device = model.device
+        span = 2.0 * (2.0 * model.max_radius + self.skin) * 1.0001 / self.cell_size + 2.0
+        if span > MAX_QUERY_SPAN:
+            raise ValueError(f"grid cell {self.cell_size:.3g} m is too small for particles up to {model.max_radius:.3g} m: "
+                             f"a query would span {span:.0f} cells along an axis (at most {MAX_QUERY_SPAN}); "
+                             f"use a cell of at least {2.0 * (2.0 * model.max_radius + self.skin) / (MAX_QUERY_SPAN - 2):.3g} m")
         self.cell_head = wp.full(bucket_count(n), -1, dtype=wp.int32, device=device)
         """First particle of each hash bucket's list, int32 (buckets,); all -1 (empty) between builds."""
         self.cell_next = wp.zeros(n, dtype=wp.int32, device=device)
