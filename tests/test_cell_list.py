@@ -229,3 +229,18 @@ def test_cells_too_small_for_the_largest_query_are_refused(device):
     with pytest.raises(ValueError, match=r"grid cell .* too small .* use a cell of at least"):
         NeighborSearch(model, cell_size=0.01 / 300.0, capacity=8)
     NeighborSearch(model, cell_size=0.01 / 200.0, capacity=8)  # 802 cells per axis: allowed
+
+
+@pytest.mark.parametrize("kick_empties", [False, True])
+def test_the_kick_or_a_memset_empties_the_cells_with_the_same_result(kick_empties):
+    """Both ways of emptying the buckets a drift filled (the kick's strided clear, used on CUDA,
+    and the memset after the rows, used on the CPU) leave them empty and give the same steps."""
+    sim, reference = settling_box("cpu", 0.0), settling_box("cpu", 0.0)
+    sim.solver.kick_empties_cells = kick_empties
+    reference.solver.kick_empties_cells = not kick_empties
+    for _ in range(30):
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+        reference.solver.step(reference.state, reference.contacts_history, reference.dt)
+    assert np.all(sim.solver.search.cell_head.numpy() == -1)
+    assert np.array_equal(sim.state.positions.numpy(), reference.state.positions.numpy())
+    assert rows_of(sim.solver.search, 120) == rows_of(reference.solver.search, 120)

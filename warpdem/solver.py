@@ -175,6 +175,9 @@ class Solver:
         self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
+        self.kick_empties_cells = model.device.is_cuda
+        """Where the drift fills the cell list: the kick empties it (CUDA), else a memset after the
+        rows (the CPU, where a memset beats one thread's loop over the buckets)."""
         if f.meshes:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
@@ -193,7 +196,7 @@ class Solver:
         the neighbour stage is the rows alone.
         """
         fused = self.search.drift_inserts
-        kick_empties = fused and self.model.device.is_cuda  # on the CPU a memset is cheaper than the loop
+        kick_empties = fused and self.kick_empties_cells
         try:
             self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
             self.integrate_clumps_kick_drift(state, dt)
