@@ -14,12 +14,8 @@ case "$part" in
 tests)
     python3 -m pytest -q -p no:benchmark -p no:cacheprovider -k "cuda" tests/ 2>&1 | tail -25 | tee "$out/pytest_cuda.log" ;;
 profile)
-    python3 benchmarks/profile_kernels.py --device cuda:0 --scene trial --fill 1.0 --steps 50 2>&1 \
-        | grep -v "^Module" | tee "$out/profile_trial_cuda.log"
-    for skin in 0 0.4; do
-        python3 benchmarks/profile_kernels.py --device cuda:0 --scene settling --count 1000000 --skin $skin \
-            --settle-steps 100 --steps 20 2>&1 | grep -v "^Module" | tee "$out/profile_settling_1M_skin${skin}_cuda.log"
-    done ;;
+    python3 benchmarks/profile_kernels.py --device cuda:0 --dense 1000000 --feed-rate 400 --fill 1.0 --steps 20 2>&1 \
+        | grep -v "^Module" | tee "$out/profile_kernels_cuda.log" ;;
 bench)
     python3 benchmarks/bench_neighbors.py --device cuda:0 --sizes 1000 100000 1000000 --repeats 50 2>&1 \
         | grep -v "^Module" | tee "$out/bench_neighbors_cuda.log"

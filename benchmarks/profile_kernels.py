@@ -1,18 +1,22 @@
 """Profile one step: launches per step, time per kernel, and device memory per array.
 
-Builds the dense settling block of bench_settling.py (``--scene settling``) or the trial transfer
-scene (``--scene trial``), runs it a while, then
+Profiles the trial transfer scene (``--scene trial``), the dense settling block of
+bench_settling.py (``--scene settling``, each of ``--dense`` counts with skins 0 and 0.4 R_min
+unless ``--skin`` is given), or both (``--scene all``, the default). For each it
 
 * counts what one step launches (kernels, memsets, copies), by wrapping Warp's entry points
   while the step runs eagerly;
 * times each kernel: on CUDA with Warp's activity timing (``wp.timing_begin``, device time of
   every kernel, memset and memcpy of ``--steps`` eager steps); on the CPU, where launches are
-  synchronous, with a wall clock around each launch;
+  synchronous, with a wall clock around each launch; and the wall time per step replaying the
+  simulation's long step graph;
 * lists every device array the simulation holds (model, state, contact history, solver,
-  neighbour search, watchdog copy), its bytes and bytes per particle slot (``array_bytes``).
+  neighbour search), its bytes and bytes per particle slot (``bench_settling.array_bytes``), and
+  the watchdog's copy of the last good state (host memory);
+* for the neighbour search, what one query visits (cells, list entries walked, neighbours).
 
-    python benchmarks/profile_kernels.py --device cuda --scene trial
-    python benchmarks/profile_kernels.py --device cuda --scene settling --count 1000000 --skin 0.4
+    python benchmarks/profile_kernels.py --device cuda:0 --dense 1000000 --feed-rate 400 --fill 1.0
+    python benchmarks/profile_kernels.py --device cpu --scene settling --dense 20000 --skin 0.4
 """
 
 from __future__ import annotations
@@ -46,12 +50,14 @@ def load_trial_scene():
     return module
 
 
-def build(args) -> wd.Simulation:
-    if args.scene == "trial":
-        sim = load_trial_scene().build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
-        sim.run(args.fill)
-        return sim
-    sim = bench_settling.build(args.count, args.device, args.skin)
+def build_trial(args) -> wd.Simulation:
+    sim = load_trial_scene().build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    sim.run(args.fill)
+    return sim
+
+
+def build_settling(args, count: int, skin: float) -> wd.Simulation:
+    sim = bench_settling.build(count, args.device, skin)
     sim.step(args.settle_steps)
     return sim
 
@@ -171,66 +177,67 @@ def eager_steps(sim: wd.Simulation, steps: int):
         sim.solver.step(sim.state, sim.contacts_history, sim.dt)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--scene", choices=["settling", "trial"], default="settling")
-    parser.add_argument("--count", type=int, default=10000, help="settling: spheres")
-    parser.add_argument("--skin", type=float, default=0.0, help="settling: neighbour skin [R_min]")
-    parser.add_argument("--settle-steps", type=int, default=200)
-    parser.add_argument("--feed-rate", type=float, default=400.0, help="trial: particles/s")
-    parser.add_argument("--fill", type=float, default=1.0, help="trial: simulated seconds before profiling")
-    parser.add_argument("--steps", type=int, default=20, help="eager steps profiled")
-    args = parser.parse_args(argv)
-    wp.init()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        sim = build(args)
+def graph_wall_time(sim: wd.Simulation, replays: int) -> float:
+    """Wall seconds per step replaying the simulation's long step graph."""
+    from warpdem.simulation import GRAPH_STEPS
+
+    graph = sim._graph(GRAPH_STEPS)
+    wp.capture_launch(graph)
+    wp.synchronize_device(sim.model.device)
+    t0 = time.perf_counter()
+    for _ in range(replays):
+        wp.capture_launch(graph)
+    wp.synchronize_device(sim.model.device)
+    return (time.perf_counter() - t0) / (replays * GRAPH_STEPS)
+
+
+def report(sim: wd.Simulation, title: str, steps: int):
     device = sim.model.device
     n = sim.model.particle_count
     live = int(sim.active().sum())
     name = device.name if device.is_cuda else "CPU (1 thread)"
-    print(f"scene {args.scene}, device {name}, {live} particles in {n} slots, skin "
-          f"{sim.solver.search.skin / sim.model.min_radius:g} R_min, cell {sim.solver.search.cell_size:.4g} m, "
-          f"{getattr(sim.solver.search, 'cell_head', np.zeros(0)).shape[0]} buckets")
-
+    search = sim.solver.search
+    print(f"\n== {title}, device {name}: {live} particles in {n} slots, skin "
+          f"{search.skin / sim.model.min_radius:g} R_min, cell {search.cell_size:.4g} m, "
+          f"{search.cell_head.shape[0]} buckets")
     print("one neighbour query, mean (max) per active particle: " + ", ".join(
-        f"{name} {mean:.1f} ({peak})" for name, (mean, peak) in query_statistics(sim).items()))
+        f"{key} {mean:.1f} ({peak})" for key, (mean, peak) in query_statistics(sim).items()))
 
     eager_steps(sim, 2)  # compile everything a step launches
     wp.synchronize_device(device)
     with LaunchRecorder(time_launches=not device.is_cuda) as one:
         eager_steps(sim, 1)
     kinds = collections.Counter(kind for kind, _, _ in one.events)
-    print(f"\nlaunches in one step: {len(one.events)} ({', '.join(f'{v} {k}' for k, v in kinds.items())})")
-    for kind, key, _ in one.events:
-        print(f"  {kind:7} {key}")
+    print(f"launches in one step: {len(one.events)} ({', '.join(f'{v} {k}' for k, v in kinds.items())}): "
+          + ", ".join(key for _, key, _ in one.events))
 
     per_kernel = collections.defaultdict(list)
     if device.is_cuda:
         wp.synchronize_device(device)
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-        eager_steps(sim, args.steps)
+        eager_steps(sim, steps)
         wp.synchronize_device(device)
         for r in wp.timing_end():
             per_kernel[r.name].append(r.elapsed * 1e-3)  # ms -> s
         source = "device time (CUDA activity timing)"
     else:
         with LaunchRecorder(time_launches=True) as rec:
-            eager_steps(sim, args.steps)
-        for kind, key, seconds in rec.events:
+            eager_steps(sim, steps)
+        for _, key, seconds in rec.events:
             if seconds is not None:
                 per_kernel[key].append(seconds)
         source = "wall time per launch (synchronous CPU launches)"
-    total = sum(sum(v) for v in per_kernel.values()) / args.steps
-    print(f"\nper step over {args.steps} eager steps, {source}: {total * 1e6:.1f} us")
+    total = sum(sum(v) for v in per_kernel.values()) / steps
+    wall = graph_wall_time(sim, max(1, 2000 // (16 * max(1, n // 1000))))
+    print(f"per step over {steps} eager steps, {source}: {total * 1e6:.1f} us; "
+          f"replaying the step graph: {wall * 1e6:.1f} wall us/step")
     print(f"{'kernel':>60} {'calls/step':>10} {'us/step':>9}")
     for key, v in sorted(per_kernel.items(), key=lambda kv: -sum(kv[1])):
-        print(f"{key[:60]:>60} {len(v) / args.steps:>10.2f} {sum(v) / args.steps * 1e6:>9.1f}")
+        print(f"{key[:60]:>60} {len(v) / steps:>10.2f} {sum(v) / steps * 1e6:>9.1f}")
 
     rows = array_bytes(sim)
     total_bytes = sum(b for _, b, _ in rows)
-    print(f"\ndevice memory: {total_bytes / 2**20:.1f} MiB, {total_bytes / n:.1f} bytes per particle slot")
+    print(f"device memory: {total_bytes / 2**20:.1f} MiB, {total_bytes / n:.1f} bytes per particle slot")
     print(f"{'array':>50} {'shape':>16} {'MiB':>9} {'B/slot':>8}")
     for array_name, b, shape in rows[:40]:
         if b / n >= 1.0:
@@ -241,6 +248,31 @@ def main(argv=None):
     print("by owner: " + ", ".join(f"{k} {v / n:.1f} B/slot" for k, v in sorted(groups.items(), key=lambda kv: -kv[1])))
     host = sum(b for _, b, _ in array_bytes(sim, host_copies=True))
     print(f"watchdog's last good state (host memory{', pinned' if device.is_cuda else ''}): {host / n:.1f} bytes per slot")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--scene", choices=["all", "trial", "settling"], default="all")
+    parser.add_argument("--dense", type=int, nargs="*", default=[1000000], help="settling: sphere counts")
+    parser.add_argument("--skin", type=float, default=None,
+                        help="settling: neighbour skin [R_min] (default: 0 and 0.4)")
+    parser.add_argument("--settle-steps", type=int, default=20, help="settling: steps run before profiling")
+    parser.add_argument("--feed-rate", type=float, default=400.0, help="trial: particles/s")
+    parser.add_argument("--fill", type=float, default=1.0, help="trial: simulated seconds before profiling")
+    parser.add_argument("--steps", type=int, default=20, help="eager steps profiled")
+    args = parser.parse_args(argv)
+    wp.init()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if args.scene in ("all", "trial"):
+            report(build_trial(args), f"trial transfer, {args.feed_rate:g} particles/s", args.steps)
+        if args.scene in ("all", "settling"):
+            for count in args.dense:
+                for skin in ([args.skin] if args.skin is not None else [0.0, 0.4]):
+                    sim = build_settling(args, count, skin)
+                    report(sim, f"dense block, {count} spheres", args.steps)
+                    del sim
 
 
 if __name__ == "__main__":
