@@ -1,110 +1,278 @@
-"""Profile: CUDA time of every kernel and memory copy in a step, for the trial transfer scene and
-the dense settling block (Warp's activity timing, eager launches, no graph).
+"""Profile one step: launches per step, time per kernel, and device memory per array.
 
-Prints, per scene, each kernel's launches and device microseconds per step, sorted by time, and
-the device memory the simulation holds per sphere (bytes).
+Profiles the trial transfer scene (``--scene trial``), the dense settling block of
+bench_settling.py (``--scene settling``, each of ``--dense`` counts with skins 0 and 0.4 R_min
+unless ``--skin`` is given), or both (``--scene all``, the default). For each it
+
+* counts what one step launches (kernels, memsets, copies), by wrapping Warp's entry points
+  while the step runs eagerly;
+* times each kernel: on CUDA with Warp's activity timing (``wp.timing_begin``, device time of
+  every kernel, memset and memcpy of ``--steps`` eager steps); on the CPU, where launches are
+  synchronous, with a wall clock around each launch; and the wall time per step replaying the
+  simulation's long step graph;
+* lists every device array the simulation holds (model, state, contact history, solver,
+  neighbour search), its bytes and bytes per particle slot (``bench_settling.array_bytes``), and
+  the watchdog's copy of the last good state (host memory);
+* for the neighbour search, what one query visits (cells, list entries walked, neighbours).
 
     python benchmarks/profile_kernels.py --device cuda:0 --dense 1000000 --feed-rate 400 --fill 1.0
+    python benchmarks/profile_kernels.py --device cpu --scene settling --dense 20000 --skin 0.4
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import importlib.util
 import os
 import sys
+import time
+import warnings
 
+import numpy as np
 import warp as wp
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+import bench_settling  # noqa: E402
+from bench_settling import array_bytes  # noqa: E402
 
-def profile(step, steps: int, device) -> list[tuple[str, int, float]]:
-    """[(kernel name, launches per step, device µs per step)], largest first."""
-    step()  # compile and warm up
-    wp.synchronize_device(device)
-    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+import warpdem as wd  # noqa: E402
+from warpdem.kernels.neighbors import cell_bucket, cell_coordinate, insert_cells  # noqa: E402
+
+
+def load_trial_scene():
+    path = os.path.join(HERE, "..", "scenes", "trial_transfer.py")
+    spec = importlib.util.spec_from_file_location("trial_transfer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def build_trial(args) -> wd.Simulation:
+    sim = load_trial_scene().build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    sim.run(args.fill)
+    return sim
+
+
+def build_settling(args, count: int, skin: float) -> wd.Simulation:
+    sim = bench_settling.build(count, args.device, skin)
+    sim.step(args.settle_steps)
+    return sim
+
+
+# -- neighbour queries ---------------------------------------------------------------------------
+@wp.kernel(enable_backward=False)
+def _query_statistics(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    cell_head: wp.array(dtype=wp.int32),
+    cell_next: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    max_radius: float,
+    skin: float,
+    stats: wp.array2d(dtype=wp.int32),
+):
+    """Per active particle: cells visited, list entries walked, entries of the visited cell
+    itself, neighbours found (the walk of kernels/neighbors.py, counted)."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    xi = positions[i]
+    ri = radius[i]
+    scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
+    q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+    lo = wp.vec3i(cell_coordinate((xi[0] - q) * inv_cell), cell_coordinate((xi[1] - q) * inv_cell),
+                  cell_coordinate((xi[2] - q) * inv_cell))
+    hi = wp.vec3i(cell_coordinate((xi[0] + q) * inv_cell), cell_coordinate((xi[1] + q) * inv_cell),
+                  cell_coordinate((xi[2] + q) * inv_cell))
+    cells = int(0)
+    walked = int(0)
+    own = int(0)
+    found = int(0)
+    mask = cell_head.shape[0] - 1
+    for cz in range(lo[2], hi[2] + 1):
+        for cy in range(lo[1], hi[1] + 1):
+            for cx in range(lo[0], hi[0] + 1):
+                cells += 1
+                j = cell_head[cell_bucket(cx, cy, cz, mask)]
+                while j >= 0:
+                    walked += 1
+                    xj = positions[j]
+                    if (cell_coordinate(xj[0] * inv_cell) == cx and cell_coordinate(xj[1] * inv_cell) == cy
+                            and cell_coordinate(xj[2] * inv_cell) == cz):
+                        own += 1
+                        reach = ri + radius[j] + skin
+                        if j != i and wp.length_sq(xj - xi) < reach * reach:
+                            found += 1
+                    j = cell_next[j]
+    stats[i, 0] = cells
+    stats[i, 1] = walked
+    stats[i, 2] = own
+    stats[i, 3] = found
+
+
+def query_statistics(sim: wd.Simulation) -> dict[str, tuple[float, int]]:
+    """(mean, max) over active particles of what one neighbour query visits (rebuilds the rows)."""
+    search, m = sim.solver.search, sim.model
+    sim.solver.update_neighbors(sim.state)
+    stats = wp.zeros((m.particle_count, 4), dtype=wp.int32, device=m.device)
+    wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[  # the buckets are empty between builds
+        sim.state.positions, m.particle_active, 1.0 / search.cell_size, search.cell_head, search.cell_next,
+        search.reference_positions, search.rebuild_flag])
+    wp.launch(_query_statistics, dim=m.particle_count, device=m.device, inputs=[
+        sim.state.positions, m.particle_radius, m.particle_active, search.cell_head, search.cell_next,
+        1.0 / search.cell_size, m.max_radius, search.skin, stats])
+    search.clear()
+    rows = stats.numpy()[sim.active()]
+    names = ["cells visited", "entries walked", "entries in their own cell", "neighbours"]
+    return {name: (float(rows[:, k].mean()), int(rows[:, k].max())) for k, name in enumerate(names)}
+
+
+# -- launches ----------------------------------------------------------------------------------
+class LaunchRecorder:
+    """Wraps wp.launch, wp.copy, array.fill_ and array.zero_ while active; on the CPU also
+    times each launch (CPU launches run synchronously)."""
+
+    def __init__(self, time_launches: bool):
+        self.time_launches = time_launches
+        self.events = []  # (kind, name, seconds or None)
+
+    def __enter__(self):
+        self._launch, self._copy = wp.launch, wp.copy
+        self._fill, self._zero = wp.array.fill_, wp.array.zero_
+        recorder = self
+
+        def launch(kernel, *args, **kwargs):
+            t0 = time.perf_counter()
+            out = recorder._launch(kernel, *args, **kwargs)
+            recorder.events.append(("kernel", kernel.key, time.perf_counter() - t0 if recorder.time_launches else None))
+            return out
+
+        def copy(*args, **kwargs):
+            recorder.events.append(("copy", "wp.copy", None))
+            return recorder._copy(*args, **kwargs)
+
+        def fill(self, *args, **kwargs):
+            recorder.events.append(("memset", "array.fill_", None))
+            return recorder._fill(self, *args, **kwargs)
+
+        def zero(self, *args, **kwargs):
+            recorder.events.append(("memset", "array.zero_", None))
+            return recorder._zero(self, *args, **kwargs)
+
+        wp.launch, wp.copy = launch, copy
+        wp.array.fill_, wp.array.zero_ = fill, zero
+        return self
+
+    def __exit__(self, *exc):
+        wp.launch, wp.copy = self._launch, self._copy
+        wp.array.fill_, wp.array.zero_ = self._fill, self._zero
+
+
+def eager_steps(sim: wd.Simulation, steps: int):
     for _ in range(steps):
-        step()
-    results = wp.timing_end()
-    launches = collections.Counter()
-    elapsed = collections.Counter()
-    for r in results:
-        launches[r.name] += 1
-        elapsed[r.name] += r.elapsed  # ms
-    rows = [(name, launches[name] / steps, 1e3 * elapsed[name] / steps) for name in elapsed]
-    return sorted(rows, key=lambda row: -row[2])
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
 
 
-def print_rows(title: str, rows, wall_us: float | None = None):
-    total = sum(r[2] for r in rows)
-    print(f"\n{title}: {sum(r[1] for r in rows):.0f} launches/step, {total:.1f} device µs/step"
-          + (f", {wall_us:.1f} wall µs/step (graph)" if wall_us else ""))
-    for name, count, us in rows:
-        print(f"  {us:9.2f} µs  {count:5.1f}x  {name[:90]}")
+def graph_wall_time(sim: wd.Simulation, replays: int) -> float:
+    """Wall seconds per step replaying the simulation's long step graph."""
+    from warpdem.simulation import GRAPH_STEPS
+
+    graph = sim._graph(GRAPH_STEPS)
+    wp.capture_launch(graph)
+    wp.synchronize_device(sim.model.device)
+    t0 = time.perf_counter()
+    for _ in range(replays):
+        wp.capture_launch(graph)
+    wp.synchronize_device(sim.model.device)
+    return (time.perf_counter() - t0) / (replays * GRAPH_STEPS)
 
 
-def array_bytes(*roots) -> int:
-    """Bytes of every distinct Warp array reachable from ``roots`` through attributes, dicts,
-    lists and tuples (the simulation's device memory, hash grid excluded)."""
-    seen_objects, seen_arrays, total = set(), set(), 0
-    stack = list(roots)
-    while stack:
-        obj = stack.pop()
-        if id(obj) in seen_objects or obj is None or isinstance(obj, (int, float, str, bytes, bool)):
-            continue
-        seen_objects.add(id(obj))
-        if isinstance(obj, wp.array):
-            if obj.ptr is not None and obj.ptr not in seen_arrays:
-                seen_arrays.add(obj.ptr)
-                total += obj.capacity if obj.capacity else obj.size * wp.types.type_size_in_bytes(obj.dtype)
-            continue
-        if isinstance(obj, dict):
-            stack.extend(obj.values())
-        elif isinstance(obj, (list, tuple)):
-            stack.extend(obj)
-        elif hasattr(obj, "__dict__") and type(obj).__module__.startswith(("warpdem", "kernels")):
-            stack.extend(vars(obj).values())
-    return total
+def report(sim: wd.Simulation, title: str, steps: int):
+    device = sim.model.device
+    n = sim.model.particle_count
+    live = int(sim.active().sum())
+    name = device.name if device.is_cuda else "CPU (1 thread)"
+    search = sim.solver.search
+    print(f"\n== {title}, device {name}: {live} particles in {n} slots, skin "
+          f"{search.skin / sim.model.min_radius:g} R_min, cell {search.cell_size:.4g} m, "
+          f"{search.cell_head.shape[0]} buckets")
+    print("one neighbour query, mean (max) per active particle: " + ", ".join(
+        f"{key} {mean:.1f} ({peak})" for key, (mean, peak) in query_statistics(sim).items()))
+
+    eager_steps(sim, 2)  # compile everything a step launches
+    wp.synchronize_device(device)
+    with LaunchRecorder(time_launches=not device.is_cuda) as one:
+        eager_steps(sim, 1)
+    kinds = collections.Counter(kind for kind, _, _ in one.events)
+    print(f"launches in one step: {len(one.events)} ({', '.join(f'{v} {k}' for k, v in kinds.items())}): "
+          + ", ".join(key for _, key, _ in one.events))
+
+    per_kernel = collections.defaultdict(list)
+    if device.is_cuda:
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        eager_steps(sim, steps)
+        wp.synchronize_device(device)
+        for r in wp.timing_end():
+            per_kernel[r.name].append(r.elapsed * 1e-3)  # ms -> s
+        source = "device time (CUDA activity timing)"
+    else:
+        with LaunchRecorder(time_launches=True) as rec:
+            eager_steps(sim, steps)
+        for _, key, seconds in rec.events:
+            if seconds is not None:
+                per_kernel[key].append(seconds)
+        source = "wall time per launch (synchronous CPU launches)"
+    total = sum(sum(v) for v in per_kernel.values()) / steps
+    wall = graph_wall_time(sim, max(1, 2000 // (16 * max(1, n // 1000))))
+    print(f"per step over {steps} eager steps, {source}: {total * 1e6:.1f} us; "
+          f"replaying the step graph: {wall * 1e6:.1f} wall us/step")
+    print(f"{'kernel':>60} {'calls/step':>10} {'us/step':>9}")
+    for key, v in sorted(per_kernel.items(), key=lambda kv: -sum(kv[1])):
+        print(f"{key[:60]:>60} {len(v) / steps:>10.2f} {sum(v) / steps * 1e6:>9.1f}")
+
+    rows = array_bytes(sim)
+    total_bytes = sum(b for _, b, _ in rows)
+    print(f"device memory: {total_bytes / 2**20:.1f} MiB, {total_bytes / n:.1f} bytes per particle slot")
+    print(f"{'array':>50} {'shape':>16} {'MiB':>9} {'B/slot':>8}")
+    for array_name, b, shape in rows[:40]:
+        if b / n >= 1.0:
+            print(f"{array_name[:50]:>50} {str(shape):>16} {b / 2**20:>9.2f} {b / n:>8.1f}")
+    groups = collections.defaultdict(int)
+    for array_name, b, _ in rows:
+        groups[array_name.split(".")[0].split("[")[0]] += b
+    print("by owner: " + ", ".join(f"{k} {v / n:.1f} B/slot" for k, v in sorted(groups.items(), key=lambda kv: -kv[1])))
+    host = sum(b for _, b, _ in array_bytes(sim, host_copies=True))
+    print(f"watchdog's last good state (host memory{', pinned' if device.is_cuda else ''}): {host / n:.1f} bytes per slot")
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda:0")
-    parser.add_argument("--dense", type=int, nargs="*", default=[1000000])
-    parser.add_argument("--feed-rate", type=float, default=400.0)
-    parser.add_argument("--fill", type=float, default=1.0)
-    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--scene", choices=["all", "trial", "settling"], default="all")
+    parser.add_argument("--dense", type=int, nargs="*", default=[1000000], help="settling: sphere counts")
+    parser.add_argument("--skin", type=float, default=None,
+                        help="settling: neighbour skin [R_min] (default: 0 and 0.4)")
+    parser.add_argument("--settle-steps", type=int, default=20, help="settling: steps run before profiling")
+    parser.add_argument("--feed-rate", type=float, default=400.0, help="trial: particles/s")
+    parser.add_argument("--fill", type=float, default=1.0, help="trial: simulated seconds before profiling")
+    parser.add_argument("--steps", type=int, default=20, help="eager steps profiled")
     args = parser.parse_args(argv)
     wp.init()
-    device = wp.get_device(args.device)
-    import time
-
-    import bench_settling
-    import bench_trial_transfer
-
-    scene = bench_trial_transfer.load_scene()
-    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
-    sim.run(args.fill)
-    n = int(sim.active().sum())
-    rows = profile(lambda: sim.solver.step(sim.state, sim.contacts_history, sim.dt), args.steps, device)
-    graph = sim._graph()
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(500):
-        wp.capture_launch(graph)
-    wp.synchronize_device(device)
-    print_rows(f"trial transfer, {n} particles, {device.name}", rows, (time.perf_counter() - t0) / 1000 * 1e6)
-    for count in args.dense:
-        for skin in (0.0, 0.4):
-            sim = bench_settling.build(count, args.device, skin=skin)
-            sim.step(20)
-            held = array_bytes(sim.model, sim.state, sim.contacts_history, sim.solver)
-            rows = profile(lambda: sim.solver.step(sim.state, sim.contacts_history, sim.dt), args.steps, device)
-            print_rows(f"dense block, {count} spheres, skin {skin} R_min, {device.name}, "
-                       f"{held / count:.0f} bytes/sphere held", rows)
-            del sim
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if args.scene in ("all", "trial"):
+            report(build_trial(args), f"trial transfer, {args.feed_rate:g} particles/s", args.steps)
+        if args.scene in ("all", "settling"):
+            for count in args.dense:
+                for skin in ([args.skin] if args.skin is not None else [0.0, 0.4]):
+                    sim = build_settling(args, count, skin)
+                    report(sim, f"dense block, {count} spheres", args.steps)
+                    del sim
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """Particle insertion (factories) and removal (domain box, sinks) on pre-allocated slots.
 
 Slots hold ``active = 0`` until a factory fills them and again once a particle is removed.
-Inactive slots are parked far from the scene, each in its own hash-grid cell, so they never
-crowd a cell that live particles query.
+Inactive slots are parked far from the scene (the neighbour cell list leaves them out). Free
+spheres are removed by the drift kernel (:func:`remove_particle`, see
+:func:`warpdem.kernels.integrate.make_kick_drift_kernel`), clumps by :func:`remove_bodies`.
 """
 
 import warp as wp
@@ -36,43 +37,21 @@ def removal_bin(x: wp.vec3, domain_lower: wp.vec3, domain_upper: wp.vec3, sink_l
     return where
 
 
-@wp.kernel(enable_backward=False)
-def remove_particles(
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    forces: wp.array(dtype=wp.vec3),
-    torques: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    sphere_body: wp.array(dtype=wp.int32),
-    domain_lower: wp.vec3,
-    domain_upper: wp.vec3,
-    sink_lower: wp.array(dtype=wp.vec3),
-    sink_upper: wp.array(dtype=wp.vec3),
-    park_spacing: float,
-    removed_count: wp.array(dtype=wp.int32),
-    removed_mass: wp.array(dtype=wp.float64),
-):
-    """Deactivate particles whose centre left the domain box (bin 0) or entered sink k (bin k + 1),
-    adding their count and mass [kg] to that bin. Spheres of clumps (``sphere_body[i] >= 0``;
-    the array may be empty without clumps) are left to :func:`remove_bodies`."""
-    i = wp.tid()
-    if active[i] == 0:
-        return
-    if sphere_body.shape[0] > 0:
-        if sphere_body[i] >= 0:
-            return
-    where = removal_bin(positions[i], domain_lower, domain_upper, sink_lower, sink_upper)
-    if where >= 0:
-        active[i] = 0
-        wp.atomic_add(removed_count, where, 1)
-        wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
-        positions[i] = park_position(i, park_spacing)
-        velocities[i] = wp.vec3(0.0)
-        angular_velocities[i] = wp.vec3(0.0)
-        forces[i] = wp.vec3(0.0)
-        torques[i] = wp.vec3(0.0)
+@wp.func
+def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3),
+                    angular_velocities: wp.array(dtype=wp.vec3), forces: wp.array(dtype=wp.vec3),
+                    torques: wp.array(dtype=wp.vec3), mass: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
+                    park_spacing: float, removed_count: wp.array(dtype=wp.int32),
+                    removed_mass: wp.array(dtype=wp.float64)):
+    """Deactivate and park particle i, adding it and its mass [kg] to removal bin ``where``."""
+    active[i] = 0
+    wp.atomic_add(removed_count, where, 1)
+    wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
+    positions[i] = park_position(i, park_spacing)
+    velocities[i] = wp.vec3(0.0)
+    angular_velocities[i] = wp.vec3(0.0)
+    forces[i] = wp.vec3(0.0)
+    torques[i] = wp.vec3(0.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -270,3 +249,70 @@ def insert_clump_spheres(
     active[i] = 1
     for p in range(plane_spring.shape[1]):
         plane_spring[i, p] = wp.vec3(0.0)
+
+
+# -- factory queries: what an insertion needs from the device, without reading every slot ----------
+@wp.kernel(enable_backward=False)
+def flag_free_slots(
+    slots: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    sphere_body: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+):
+    """``flags[k] = 1`` where slot ``slots[k]`` (k itself if ``slots`` is empty) is inactive and,
+    with ``sphere_body`` not empty, holds no clump sphere (clump factories keep their own)."""
+    k = wp.tid()
+    i = k
+    if slots.shape[0] > 0:
+        i = slots[k]
+    free = active[i] == 0
+    if sphere_body.shape[0] > 0:
+        free = free and sphere_body[i] < 0
+    flags[k] = wp.where(free, 1, 0)
+
+
+@wp.kernel(enable_backward=False)
+def compact_flagged_slots(
+    slots: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    ranks: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=wp.int32),
+    total: wp.array(dtype=wp.int32),
+):
+    """Flagged slots in ascending order of k (``ranks`` is the exclusive scan of ``flags``);
+    ``total[0]`` receives how many there are."""
+    k = wp.tid()
+    i = k
+    if slots.shape[0] > 0:
+        i = slots[k]
+    if flags[k] != 0:
+        out[ranks[k]] = i
+    if k == flags.shape[0] - 1:
+        total[0] = ranks[k] + flags[k]
+
+
+@wp.kernel(enable_backward=False)
+def gather_near_particles(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    center: wp.vec3,
+    reach: float,
+    count: wp.array(dtype=wp.int32),
+    near_positions: wp.array(dtype=wp.vec3),
+    near_radius: wp.array(dtype=float),
+):
+    """Active particles whose centre is within ``reach`` + r_i [m] of ``center`` (padded by
+    0.1 % and 1e-6 |center| for round-off: the caller applies the exact test), appended in any
+    order; ``count[0]`` receives how many."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    x = positions[i]
+    d = x - center
+    scale = wp.max(wp.max(wp.abs(center[0]), wp.abs(center[1])), wp.abs(center[2]))
+    limit = (reach + radius[i]) * 1.001 + 1.0e-6 * scale
+    if wp.dot(d, d) < limit * limit:
+        k = wp.atomic_add(count, 0, 1)
+        near_positions[k] = x
+        near_radius[k] = radius[i]

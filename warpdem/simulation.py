@@ -22,6 +22,8 @@ from .solver import ContactReport, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
 
+GRAPH_STEPS = 16
+"""Steps in the long step graph (even: see ``Simulation._graph``)."""
 RAYLEIGH_WARN_FRACTION = 0.4
 MIN_STEPS_PER_CONTACT = 10
 
@@ -35,8 +37,9 @@ class Simulation:
         dt: time step [s]; if ``None``, ``rayleigh_fraction`` of the Rayleigh time of the
             smallest particle.
         rayleigh_fraction: step as a fraction of the Rayleigh time, in (0, 1]; used when dt is None.
-        grid_cell: hash-grid cell size as a multiple of R_min (> 0); default: the largest
-            particle's diameter.
+        grid_cell: neighbour cell-list cell size as a multiple of R_min (> 0); default: the
+            largest particle's diameter. Any size is exact; a query visits the cells within
+            r_i + r_max + skin, so cells much larger than that make each query scan more particles.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
         max_contacts_per_particle: size of each particle's neighbour and contact rows; default
             from the size ratio (16 for equal spheres).
@@ -78,6 +81,10 @@ class Simulation:
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
         m = self.model
+        # persistent ids (host only: they change only where the host inserts): the scene's
+        # particles 0, 1, ... in slot order; factories number theirs on from the largest id
+        initially = m.particle_active.numpy() != 0
+        m.host["particle_id"] = np.where(initially, np.cumsum(initially) - 1, -1).astype(np.int64)
         r_min, r_max = m.min_radius, m.max_radius
         if grid_cell is None:
             grid_cell = 2.0 * r_max / r_min
@@ -113,7 +120,7 @@ class Simulation:
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
-        self._graphs: dict[int, object] = {}
+        self._graphs: dict[tuple[int, int], object] = {}
         from .factory import FactoryRunner
 
         self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
@@ -219,6 +226,15 @@ class Simulation:
         """Which particle slots hold a particle now (bool, (n,)); factory slots wait inactive."""
         return self.model.particle_active.numpy() != 0
 
+    def particle_ids(self) -> np.ndarray:
+        """Persistent id of the particle in each slot (int64, (n,)), -1 for an empty slot.
+
+        A particle keeps its id for its life; ids are never reused (a refilled slot gets a new
+        one). Scene particles are numbered 0, 1, ... in slot order, factory particles on from
+        there in insertion order (each sphere of a clump has its own id). Checkpoints keep them.
+        """
+        return np.where(self.active(), self.model.host["particle_id"], -1)
+
     def removed(self) -> dict:
         """{"domain" or sink name: (particles removed, mass removed [kg])} so far."""
         if self.model.removal is None:
@@ -238,7 +254,6 @@ class Simulation:
             count -= chunk
 
     def _steps(self, count: int):
-        device = self.model.device
         if self.relaxation.active:
             for _ in range(count):
                 self.solver.step(self.state, self.contacts_history, self.dt)
@@ -246,17 +261,21 @@ class Simulation:
             self.step_count += count
             self.time = self.step_count * self.dt
             return
-        # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). Not on
-        # CUDA with a neighbour skin: the conditional rebuild would hold the hash grid's sort, whose
-        # scratch allocations CUDA does not allow inside a conditional node (graph instantiation
-        # fails); there the rebuild test is read on the host each step instead.
-        if count >= 2 and not (device.is_cuda and self.solver.search.skin > 0.0):
-            pairs, rest = divmod(count, 2)
-            graph = self._graph()
+        # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). With a
+        # neighbour skin the rebuild is a conditional node (wp.capture_if); the cell list allocates
+        # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
+        # Long runs replay a graph of GRAPH_STEPS steps (fewer graph launches: small scenes are
+        # bound by launch latency), the rest a graph of two, an odd last step runs eagerly.
+        runs, rest = divmod(count, GRAPH_STEPS)
+        if runs:
+            graph = self._graph(GRAPH_STEPS)
+            for _ in range(runs):
+                wp.capture_launch(graph)
+        pairs, rest = divmod(rest, 2)
+        if pairs:
+            graph = self._graph(2)
             for _ in range(pairs):
                 wp.capture_launch(graph)
-        else:
-            rest = count
         for _ in range(rest):
             self.solver.step(self.state, self.contacts_history, self.dt)
         self.step_count += count
@@ -269,15 +288,18 @@ class Simulation:
         if steps:
             self.step(steps)
 
-    def _graph(self):
-        """A CUDA graph of two steps (the contact rows swap twice, so it replays from either parity)."""
-        parity = self.contacts_history.current
-        if parity not in self._graphs:
+    def _graph(self, steps: int = 2):
+        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the contact rows
+        swap each step, so it replays from the parity it was captured at)."""
+        if steps < 2 or steps % 2:
+            raise ValueError(f"a step graph holds an even number of steps >= 2, got {steps}")
+        key = (self.contacts_history.current, steps)
+        if key not in self._graphs:
             with wp.ScopedCapture(device=self.model.device) as capture:
-                self.solver.step(self.state, self.contacts_history, self.dt)
-                self.solver.step(self.state, self.contacts_history, self.dt)
-            self._graphs[parity] = capture.graph
-        return self._graphs[parity]
+                for _ in range(steps):
+                    self.solver.step(self.state, self.contacts_history, self.dt)
+            self._graphs[key] = capture.graph
+        return self._graphs[key]
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
@@ -303,6 +325,7 @@ class Simulation:
             last_good = getattr(self, "last_good", None)
             if last_good is not None and last_good.time is not None:
                 last_good.restore(self)
+                self.solver.search.invalidate()  # positions went back: rows and skin reference with them
                 self.solver.reset_alarms()
                 last_good_time = last_good.time
                 message += f" The simulation was put back to its last good state, t = {last_good_time:.6g} s"
