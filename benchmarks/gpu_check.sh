@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# One device call after a merge: CUDA tests, the trial scene's kernel profile and speed, and the
+# settling block (with Warp's example as the baseline), each under its own time limit.
+# Assumes PYTHONPATH holds warp and trimesh (../shared/gpu/README.md). Logs go to $OUT.
+set -u
+out="${OUT:-/tmp/out}"
+mkdir -p "$out"
+python3 -c "import warp as wp; wp.init(); print(wp.get_device('cuda:0').name)" 2>&1 | tail -1
+timeout "${T_TESTS:-200}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -15 > "$out/pytest_cuda.log"
+tail -6 "$out/pytest_cuda.log"
+timeout "${T_PROFILE:-70}" python3 benchmarks/profile_kernels.py --device cuda:0 --scene trial --fill 1.0 --steps 50 2>&1 \
+    | grep -v "^Module" > "$out/profile_trial_cuda.log"; tail -14 "$out/profile_trial_cuda.log"
+timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 --steps 2000 \
+    --repeats 3 --json "$out/bench_trial_cuda.json" 2>&1 | grep -v "^Module" | tail -4 | tee "$out/bench_trial_cuda.log"
+timeout "${T_SETTLE:-160}" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SIZES:-10000 1000000} --skins 0 0.4 \
+    --settle-steps 100 --steps 200 --repeats 3 --stage-steps 10 --baseline-frames 10 \
+    --json "$out/bench_settling_cuda.json" 2>&1 | grep -v "^Module\|^step took" | tee "$out/bench_settling_cuda.log" | tail -12
+tar czf "$out/logs.tgz" -C "$out" --exclude logs.tgz . 2>/dev/null
