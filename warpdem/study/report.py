@@ -255,12 +255,11 @@ def _classify(summary: dict):
         cheapest = {}
         for tol in TOLERANCES:
             name = f"{100 * tol:g}%"
-            entry = {"overall": _cheapest(rows, usable, lambda r, ms=resolved[name]: _worst(r, ms)[0] if ms else math.nan,
-                                          tol)}
+            entry = {"overall": _cheapest(rows, usable, lambda r: r["worst_error"], tol)}
             for metric in metrics:
                 entry[metric] = _cheapest(rows, usable, lambda r, m=metric: abs(r["errors"][m][0]), tol)
             cheapest[name] = entry
-        summary["groups"][label] = {"rows": members, "resolved": resolved, "pareto_overall": front,
+        summary["groups"][label] = {"rows": members, "resolved": resolved, "deciding": deciding, "pareto_overall": front,
                                     "pareto": fronts, "cheapest": cheapest}
         for k in members:
             row = rows[k]
@@ -332,21 +331,22 @@ def write_report(out: str, *, title: str | None = None, plots: bool = True) -> s
     lines += [f"Reference: {ref_text}, one for each value of the other axes (a *group*). An error is (mean over "
               f"seeds − reference mean) / |reference mean|; after ± the half-width of its 95 % confidence interval "
               f"(paired by seed: a run and its reference share the factory's random numbers; Student t). A metric "
-              f"*decides* at a tolerance when the seeds resolve it (median half-width in the group within the "
-              f"tolerance); noisier metrics are listed but decide nothing. The worst error is the largest |error| "
-              f"over the metrics that decide at 10 %. Cost: wall time of the steps of one run (mean over seeds). Steps per "
+              f"*decides* when the seeds resolve it to 10 % (median half-width in the group within 10 %); noisier "
+              f"metrics are listed but decide nothing. The worst error is the largest |error| over the deciding "
+              f"metrics; 'within 1 %' is then a point estimate for those deciding metrics whose interval is wider "
+              f"than 1 % (listed). Cost: wall time of the steps of one run (mean over seeds). Steps per "
               f"contact: the duration of an impact at the scene's expected impact speed over dt (the engine warns "
               f"below 10).", ""]
     if spec.get("fixed"):
         lines += ["Fixed scene parameters: " + ", ".join(f"{k} = {v}" for k, v in spec["fixed"].items()) + ".", ""]
     lines += ["## Cheapest settings within a tolerance", ""]
     lines += ["| group | tolerance | cheapest within it on every deciding metric | wall s | speed-up vs reference | "
-              "deciding metrics (the seeds resolve them at this tolerance) |", "|---|---|---|---:|---:|---|"]
+              "deciding metrics the seeds do not resolve at this tolerance |", "|---|---|---|---:|---:|---|"]
     for label, group in summary["groups"].items():
         for tol, entry in group["cheapest"].items():
             k = entry["overall"]
-            deciding = [_short(m) for m in metrics if m in group["resolved"][tol]]
-            noisy_text = ", ".join(deciding) if deciding else "none"
+            noisy = [_short(m) for m in group["deciding"] if m not in group["resolved"][tol]]
+            noisy_text = ", ".join(noisy) if noisy else "none"
             if k is None:
                 lines.append(f"| {label} | {tol} | none | | | {noisy_text} |")
             else:
