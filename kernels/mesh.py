@@ -61,10 +61,17 @@ MATCH_COS = wp.constant(0.5)
 ON_TRIANGLE_TOLERANCE = wp.constant(1.0e-3)
 """A point lies on a triangle if within this fraction of the sphere radius."""
 GAP_TIE = wp.constant(1.0e-6)
-MAX_NEAR_FACES = 48
-"""Triangles of one wall near one sphere that a step considers (more raises the contact-overflow alarm)."""
-FaceList = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.int32)
 """Gaps closer than this fraction of the radius are equal (float32 rounding)."""
+MAX_NEAR_FACES = 48
+"""Triangles of one wall touching one sphere that a step considers (more raises the face-overflow alarm)."""
+HitInts = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.int32)
+HitFloats = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.float32)
+HitVectors = wp.types.matrix(shape=(MAX_NEAR_FACES, 3), dtype=wp.float32)
+"""Per-thread lists of the triangles touching the sphere (one row a triangle)."""
+SlotInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
+SlotFloats = wp.types.vector(length=MESH_SLOTS, dtype=wp.float32)
+SlotVectors = wp.types.matrix(shape=(MESH_SLOTS, 3), dtype=wp.float32)
+"""Per-thread copies of a particle's contact rows (one row a contact)."""
 
 
 @wp.struct
@@ -164,16 +171,15 @@ def mesh_candidate(
     a: wp.vec3,
     b: wp.vec3,
     c: wp.vec3,
-    rotation: wp.quat,
-    old_normal: wp.array2d(dtype=wp.vec3),
-    old_overlap: wp.array2d(dtype=float),
+    old_normal: SlotVectors,
+    old_point: SlotVectors,
     old_count: int,
-    i: int,
 ) -> MeshCandidate:
     """The contact of sphere (centre x + x_low [m], x_low the position residual, radius r [m];
-    centre x_prev one step ago) with triangle abc, all in the wall's frame; ``rotation`` takes the
-    wall frame to the world frame (old normals are stored in world frame). The residual, a few
-    float32 spacings of x, corrects the gap along the contact normal (first order is exact there)."""
+    centre x_prev one step ago) with triangle abc, all in the wall's frame. Rows ``k < old_count``
+    of ``old_normal`` and ``old_point`` are the particle's contacts of the last step in the wall's
+    frame: their normals, and their contact points as they were one step ago [m]. The residual, a
+    few float32 spacings of x, corrects the gap along the contact normal (first order is exact there)."""
     out = MeshCandidate()
     out.hit = 0
     face_n = wp.cross(b - a, c - a)
@@ -190,10 +196,8 @@ def mesh_candidate(
     ref_side = side
     remembered = bool(False)
     for k in range(old_count):
-        n_old = wp.quat_rotate_inv(rotation, old_normal[i, k])
-        along = wp.dot(n_old, face_n)
-        point_old = x_prev + n_old * (r - old_overlap[i, k])  # where it was, one step ago
-        if wp.abs(along) > 0.9 and wp.abs(wp.dot(point_old - a, face_n)) < 0.25 * r:
+        along = wp.dot(old_normal[k], face_n)
+        if wp.abs(along) > 0.9 and wp.abs(wp.dot(old_point[k] - a, face_n)) < 0.25 * r:
             # n_old points from the centre to the wall: a particle on the + side has along < 0
             remembered = True
             if along > 0.0:
@@ -216,6 +220,11 @@ def mesh_candidate(
             out.gap = -wp.abs(s)
             out.feature = 2
         return out
+    # the gap below is at least |s| - 2 |x_low| (the plane is no farther than the triangle): a plane
+    # farther than r, by more than float32 rounding of the coordinates, leaves no contact
+    slack = 1.0e-5 * (r + wp.abs(x[0]) + wp.abs(x[1]) + wp.abs(x[2]) + wp.abs(a[0]) + wp.abs(a[1]) + wp.abs(a[2]))
+    if wp.abs(s) - 2.0 * wp.length(x_low) > r + slack:
+        return out
     closest = closest_point_on_triangle(x, a, b, c)
     p = closest.point
     d_vec = p - x
@@ -233,6 +242,136 @@ def mesh_candidate(
     out.overlap = r - gap
     out.gap = gap
     out.feature = closest.feature
+    return out
+
+
+@wp.struct
+class KeptContacts:
+    """A particle's mesh contacts of this step so far (rows ``k < count``), in the world frame."""
+
+    count: int
+    wall: SlotInts
+    normal: SlotVectors
+    """Unit normals from the sphere centre towards the wall."""
+    overlap: SlotFloats
+    """delta [m]."""
+
+
+@wp.func
+def collect_wall_contacts(
+    kept: KeptContacts,
+    w: int,
+    mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=wp.int32),
+    base: int,
+    lo: wp.vec3,
+    hi: wp.vec3,
+    xb: wp.vec3,
+    xb_low: wp.vec3,
+    xb_prev: wp.vec3,
+    r: float,
+    rot: wp.quat,
+    old_n: SlotVectors,
+    old_o: SlotFloats,
+    old_count: int,
+    alarms: wp.array(dtype=wp.int32),
+) -> KeptContacts:
+    """Add the genuine contacts of wall ``w`` (BVH ``mesh``, its triangles from ``base`` on in
+    ``indices``) with the sphere (in the wall's frame: centre xb, residual xb_low, centre one step
+    ago xb_prev, radius r [m]; search box lo..hi) to ``kept`` (rules 1 and 2 of the module's
+    docstring). ``rot`` takes the wall's frame to the world frame; ``old_n``, ``old_o``: the
+    particle's contacts of the last step (world normals, overlaps [m]).
+
+    Each triangle's candidate is computed once, in the BVH traversal; rule 1 then compares the
+    stored candidates of the triangles that touch the sphere (a triangle that contains a contact
+    point lies within r of the centre, so it touches too), and tests containment only against a
+    triangle that would win. No BVH query runs inside another one, which on CUDA lost triangles
+    of the outer traversal (found on H100 and H200). Kept in a function so that the per-thread
+    lists below are set up only for the walls whose box the sphere's box overlaps.
+    """
+    # the old contacts in this wall's frame: normals, and contact points one step ago
+    old_nb = SlotVectors()
+    old_pb = SlotVectors()
+    for k in range(old_count):
+        n_old = wp.quat_rotate_inv(rot, old_n[k])
+        old_nb[k] = n_old
+        old_pb[k] = xb_prev + n_old * (r - old_o[k])
+    # pass 1: the candidate of every triangle near the sphere, kept if it touches
+    hit_face = HitInts()
+    hit_feature = HitInts()
+    hit_gap = HitFloats()
+    hit_overlap = HitFloats()
+    hit_point = HitVectors()
+    hit_normal = HitVectors()
+    hits = int(0)
+    query = wp.mesh_query_aabb(mesh, lo, hi)
+    f = int(0)
+    while wp.mesh_query_next(query, f):
+        g = base + f
+        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
+                              triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                              old_nb, old_pb, old_count)
+        if cand.hit != 0:
+            if hits < wp.static(MAX_NEAR_FACES):
+                hit_face[hits] = f
+                hit_feature[hits] = cand.feature
+                hit_gap[hits] = cand.gap
+                hit_overlap[hits] = cand.overlap
+                hit_point[hits] = cand.point
+                hit_normal[hits] = cand.normal
+                hits += 1
+            else:
+                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+    tolerance = ON_TRIANGLE_TOLERANCE * r
+    tie = GAP_TIE * r
+    count = kept.count
+    kept_w = kept.wall
+    kept_n = kept.normal
+    kept_o = kept.overlap
+    for h in range(hits):
+        f = hit_face[h]
+        gap = hit_gap[h]
+        feature = hit_feature[h]
+        p = hit_point[h]
+        # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
+        # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
+        genuine = bool(True)
+        for h2 in range(hits):
+            if genuine and h2 != h:
+                f2 = hit_face[h2]
+                gap2 = hit_gap[h2]
+                feature2 = hit_feature[h2]
+                if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
+                        feature2 == feature and f2 < f))):
+                    g2 = base + f2
+                    q = closest_point_on_triangle(p, triangle_vertex(points, indices, g2, 0),
+                                                  triangle_vertex(points, indices, g2, 1),
+                                                  triangle_vertex(points, indices, g2, 2)).point
+                    if wp.length(q - p) < tolerance:
+                        genuine = False
+        if genuine:
+            # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
+            n_world = wp.quat_rotate(rot, hit_normal[h])
+            overlap_h = hit_overlap[h]
+            merged = bool(False)
+            for k in range(count):
+                if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
+                    merged = True
+                    if overlap_h > kept_o[k]:
+                        kept_w[k] = w
+                        kept_n[k] = n_world
+                        kept_o[k] = overlap_h
+            if not merged and count < wp.static(MESH_SLOTS):
+                kept_w[count] = w
+                kept_n[count] = n_world
+                kept_o[count] = overlap_h
+                count += 1
+    out = KeptContacts()
+    out.count = count
+    out.wall = kept_w
+    out.normal = kept_n
+    out.overlap = kept_o
     return out
 
 
@@ -348,7 +487,14 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         t = float(0.0)
         if wp.static(moving):
             t = float(time[0])
-        count = int(0)
+        # the contact rows of the last step, read once
+        old_n = SlotVectors()
+        old_o = SlotFloats()
+        for k in range(old_count):
+            old_n[k] = normal_in[i, k]
+            old_o[k] = overlap_in[i, k]
+        kept = KeptContacts()
+        kept.count = 0
 
         # -- collect the genuine contacts of every wall ---------------------------------------
         for w in range(mesh_ids.shape[0]):
@@ -374,66 +520,16 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             wu = upper[w]
             if lo[0] > wu[0] or lo[1] > wu[1] or lo[2] > wu[2] or hi[0] < wl[0] or hi[1] < wl[1] or hi[2] < wl[2]:
                 continue
-            base = face_offset[w]
-            # pass 1: the wall's triangles near the sphere. Rule 1 below compares candidates among
-            # themselves (a triangle that contains a contact point lies within r of the centre, so
-            # it is in this list): no BVH query runs inside another one, which on CUDA lost
-            # triangles of the outer traversal (found on H100 and H200).
-            faces = FaceList()
-            face_count = int(0)
-            query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
-            f = int(0)
-            while wp.mesh_query_next(query, f):
-                if face_count < wp.static(MAX_NEAR_FACES):
-                    faces[face_count] = f
-                    face_count += 1
-                else:
-                    wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, face_count + 1)
-            for slot in range(face_count):
-                f = faces[slot]
-                g = base + f
-                cand = mesh_candidate(xb, xb_low, xb_prev, ri, triangle_vertex(points, indices, g, 0),
-                                      triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
-                                      rot, normal_in, overlap_in, old_count, i)
-                if cand.hit == 0:
-                    continue
-                # rule 1: dropped if a closer triangle contains this contact point
-                genuine = bool(True)
-                tolerance = ON_TRIANGLE_TOLERANCE * ri
-                tie = GAP_TIE * ri
-                for slot2 in range(face_count):
-                    f2 = faces[slot2]
-                    if f2 != f and genuine:
-                        g2 = base + f2
-                        a2 = triangle_vertex(points, indices, g2, 0)
-                        b2 = triangle_vertex(points, indices, g2, 1)
-                        c2 = triangle_vertex(points, indices, g2, 2)
-                        on = wp.length(closest_point_on_triangle(cand.point, a2, b2, c2).point - cand.point)
-                        if on < tolerance:
-                            other = mesh_candidate(xb, xb_low, xb_prev, ri, a2, b2, c2, rot, normal_in, overlap_in,
-                                                   old_count, i)
-                            # gaps equal to rounding: a face contact beats an edge one, an edge a vertex
-                            if other.hit != 0 and (other.gap < cand.gap - tie or (
-                                    other.gap <= cand.gap + tie and (other.feature > cand.feature or (
-                                        other.feature == cand.feature and f2 < f)))):
-                                genuine = False
-                if not genuine:
-                    continue
-                # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-                n_world = wp.quat_rotate(rot, cand.normal)
-                merged = bool(False)
-                for k in range(count):
-                    if not merged and wp.dot(normal_out[i, k], n_world) > MERGE_COS:
-                        merged = True
-                        if cand.overlap > overlap_out[i, k]:
-                            wall_out[i, k] = w
-                            normal_out[i, k] = n_world
-                            overlap_out[i, k] = cand.overlap
-                if not merged and count < wp.static(MESH_SLOTS):
-                    wall_out[i, count] = w
-                    normal_out[i, count] = n_world
-                    overlap_out[i, count] = cand.overlap
-                    count += 1
+            kept = collect_wall_contacts(kept, w, mesh_ids[w], points, indices, face_offset[w], lo, hi, xb, xb_low,
+                                         xb_prev, ri, rot, old_n, old_o, old_count, alarms)
+        count = kept.count
+        kept_w = kept.wall
+        kept_n = kept.normal
+        kept_o = kept.overlap
+        for k in range(count):
+            wall_out[i, k] = kept_w[k]
+            normal_out[i, k] = kept_n[k]
+            overlap_out[i, k] = kept_o[k]
         count_out[i] = count
 
         # -- forces of the kept contacts ------------------------------------------------------
@@ -456,9 +552,9 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             rolling_inertia = 1.0 / inv_ii + mi * ri * ri  # Ai et al. 2011, eq. 20, against a wall
         matched = int(0)  # bit m: old contact m continues in this step
         for k in range(count):
-            w = wall_out[i, k]
-            n = normal_out[i, k]
-            overlap = overlap_out[i, k]
+            w = kept_w[k]
+            n = kept_n[k]
+            overlap = kept_o[k]
             lever = n * (ri - overlap)
             contact = xi + lever
             wall_v = wp.vec3(0.0)
@@ -475,15 +571,15 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             best = float(MATCH_COS)
             best_m = int(-1)
             for m in range(old_count):
-                alignment = wp.dot(normal_in[i, m], n)
+                alignment = wp.dot(old_n[m], n)
                 if alignment > best:
                     best = alignment
                     best_m = m
-                    spring_old = spring_in[i, m]
-                    if wp.static(epsd):
-                        rolling_old = rolling_in[i, m]
             if best_m >= 0:
                 matched = matched | (1 << best_m)
+                spring_old = spring_in[i, best_m]
+                if wp.static(epsd):
+                    rolling_old = rolling_in[i, best_m]
             props = pair_properties[mat_i, mesh_material[w]]
             v_mid = vi + wp.cross(wi, lever) - wall_v
             v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
@@ -520,7 +616,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
                         rolling_old = rolling_in[i, m]
-                    lost = wp.static(stored_energy)(overlap_in[i, m], ri, mi,
+                    lost = wp.static(stored_energy)(old_o[m], ri, mi,
                                                     pair_properties[mat_i, mesh_material[wall_in[i, m]]],
                                                     spring_in[i, m], rolling_old, ri)
                     terms.stored_tangential = terms.stored_tangential - lost[0]

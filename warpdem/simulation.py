@@ -308,7 +308,7 @@ class Simulation:
         if face_overflow:
             from .kernels.mesh import MAX_NEAR_FACES
 
-            raise CapacityError(f"a particle was near more than {MAX_NEAR_FACES} triangles of one mesh wall: "
+            raise CapacityError(f"a particle touched more than {MAX_NEAR_FACES} triangles of one mesh wall: "
                                 f"the mesh is much finer than the particles; decimate it (for example with "
                                 f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
         if neighbor_overflow or contact_overflow:
