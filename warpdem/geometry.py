@@ -166,7 +166,11 @@ class MeshWalls:
             local = (spec.vertices - spec.origin).astype(np.float32)
             points = wp.array(local, dtype=wp.vec3, device=device)
             idx = spec.faces.reshape(-1).astype(np.int32)
-            meshes.append(wp.Mesh(points=points, indices=wp.array(idx, dtype=wp.int32, device=device)))
+            # SAH on every device: the best tree for AABB queries (CUDA's default, LBVH, builds
+            # faster but walks slower), and the same tree, so the same order of the triangles a
+            # query returns, on the CPU and on CUDA (the walls are built once, never refitted)
+            meshes.append(wp.Mesh(points=points, indices=wp.array(idx, dtype=wp.int32, device=device),
+                                  bvh_constructor="sah"))
             all_points.append(local)
             all_indices.append(idx + vertex_base)
             offsets.append(face_base)
