@@ -151,10 +151,16 @@ def closest_point_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) ->
 
 
 @wp.func
-def inside_triangle(q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, n: wp.vec3) -> bool:
-    """Whether q, a point in the plane of abc (unit normal n), lies inside the triangle."""
-    return (wp.dot(wp.cross(b - a, q - a), n) >= 0.0 and wp.dot(wp.cross(c - b, q - b), n) >= 0.0
-            and wp.dot(wp.cross(a - c, q - c), n) >= 0.0)
+def inside_triangle(q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, n: wp.vec3, slack: float) -> bool:
+    """Whether q, a point in the plane of abc (unit normal n), lies inside the triangle or within
+    ``slack`` [m] outside an edge (an edge function is the edge's length times the distance to
+    its line). A point on an edge that two triangles share must count as inside at least one of
+    them: with exact zeros (the CPU) both say inside, but CUDA fuses a * b - c * d into one
+    multiply-add, whose rounding can make the edge function a tiny negative number for both (a
+    sphere moving along the diagonal of a square then found no triangle to push it back)."""
+    return (wp.dot(wp.cross(b - a, q - a), n) >= -slack * wp.length(b - a)
+            and wp.dot(wp.cross(c - b, q - b), n) >= -slack * wp.length(c - b)
+            and wp.dot(wp.cross(a - c, q - c), n) >= -slack * wp.length(a - c))
 
 
 @wp.func
@@ -208,11 +214,11 @@ def mesh_candidate(
         s_prev = wp.dot(x_prev - a, face_n)
         if s_prev * s < 0.0:
             q = x_prev + (x - x_prev) * (s_prev / (s_prev - s))
-            if inside_triangle(q, a, b, c, face_n):
+            if inside_triangle(q, a, b, c, face_n, ON_TRIANGLE_TOLERANCE * r):
                 ref_side = -side
     if ref_side != side:
         foot = x - face_n * s
-        if inside_triangle(foot, a, b, c, face_n):
+        if inside_triangle(foot, a, b, c, face_n, ON_TRIANGLE_TOLERANCE * r):
             out.hit = 1
             out.point = foot
             out.normal = face_n * (-ref_side)

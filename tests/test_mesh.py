@@ -253,6 +253,31 @@ def test_deep_impact_and_one_step_crossing_still_bounce_back(device):
     assert float(sim.state.positions.numpy()[0, 0]) < 0.0
 
 
+def test_deep_impact_through_a_hairline_seam_still_bounces_back(device):
+    """The CPU twin of the CUDA failure of the deep-impact test: there the sphere moves along the
+    diagonal the square's two triangles share, and fused multiply-adds made the point on that edge
+    fall outside both triangles, so no triangle pushed the centre back once it had crossed the
+    plane. Here the two triangles are pulled apart by a seam far narrower than float32 noise at
+    this scale matters to the contact (1e-6 R), so the centre's foot lies outside both on every
+    device; the inside test's slack (a fraction of R) keeps the push-back."""
+    seam = 1.0e-6 * RADIUS
+    lower = np.array([[0.0, -0.2, -0.2], [0.0, 0.2, -0.2], [0.0, 0.2, 0.2]]) + [0.0, seam, -seam]
+    upper = np.array([[0.0, -0.2, -0.2], [0.0, 0.2, 0.2], [0.0, -0.2, 0.2]]) + [0.0, -seam, seam]
+    wall = np.concatenate([lower, upper])
+    soft = rock(shear_modulus=3.0e5, restitution=0.9, friction=0.0)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_mesh((wall, [(0, 1, 2), (3, 4, 5)]), soft)
+    scene.add_sphere((-RADIUS - 0.001, 0.0, 0.0), RADIUS, soft, velocity=(10.0, 0.0, 0.0))
+    with pytest.warns(UserWarning, match="steps per contact"):  # deliberately coarse
+        sim = wd.Simulation(scene, device=device, overlap_limit=1.0, expected_impact_speed=10.0)
+    x_max = -1.0
+    for _ in range(400):
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+        x_max = max(x_max, float(sim.state.positions.numpy()[0, 0]))
+    assert x_max > 0.0, "the centre went through the wall's plane (the test needs a deep impact)"
+    assert sim.state.positions.numpy()[0, 0] < -RADIUS and sim.state.velocities.numpy()[0, 0] < -5.0
+
+
 def test_fast_moving_thin_plate_hits_a_resting_sphere(device):
     """A zero-thickness plate at 20 m/s strikes a sphere at rest: in the plate's frame an impact at
     20 m/s with restitution e, so the sphere leaves at (1 + e) 20 m/s, ahead of the plate."""
