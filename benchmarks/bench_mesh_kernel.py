@@ -1,0 +1,135 @@
+"""Benchmark: the mesh-wall contact kernel alone, on a filled trial transfer scene.
+
+Fills the trial transfer scene for ``--fill`` simulated seconds (saved as a checkpoint in
+``--cache`` so later runs, e.g. of another kernel version, start from the same state), then
+launches the mesh contact kernel ``--launches`` times on that state (it reads the state and
+writes the next contact rows, so every launch does the same work) and prints the time per
+launch (wall, and the launching thread's CPU time, which a busy machine disturbs less). ``--dump`` writes the kernel's outputs (rows, counts, forces) to an .npz for comparing
+two kernel versions exactly (``--compare`` another dump). On the CPU (one thread per particle,
+run serially) the time is the kernel's total work; on CUDA with ~400 threads it follows the
+longest thread's chain.
+
+    python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --feed-rate 400
+    python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --dump new.npz --compare old.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from profile_kernels import load_trial_scene  # noqa: E402
+
+from warpdem.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+
+
+def build(args):
+    scene = load_trial_scene()
+    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    path = os.path.join(args.cache, f"trial_{args.feed_rate:g}_{args.fill:g}.h5")
+    if os.path.exists(path):
+        load_checkpoint(sim, path)
+    else:
+        sim.run(args.fill)
+        os.makedirs(args.cache, exist_ok=True)
+        save_checkpoint(sim, path)
+    return sim
+
+
+def launch(sim, kernel):
+    solver, state, contacts = sim.solver, sim.state, sim.contacts_history
+    src = contacts.current
+    dst = 1 - src
+    solver.eval_mesh_forces(kernel, state, (solver.velocity_estimates, solver.angular_velocity_estimates), contacts,
+                            src, (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
+                                  contacts.mesh_rolling[dst], contacts.mesh_overlap[dst], contacts.mesh_count[dst]),
+                            sim.dt, (solver._empty_vec2, solver._empty_vec2, solver._empty_float2))
+
+
+def outputs(sim):
+    contacts = sim.contacts_history
+    dst = 1 - contacts.current
+    out = {name: getattr(contacts, name)[dst].numpy().copy() for name in
+           ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap", "mesh_count")}
+    count = out["mesh_count"]
+    slots = np.arange(out["mesh_wall"].shape[1])[None, :] < count[:, None]
+    for name in ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap"):
+        value = out[name]
+        out[name] = np.where(slots.reshape(slots.shape + (1,) * (value.ndim - 2)), value, 0)
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--feed-rate", type=float, default=400.0)
+    parser.add_argument("--fill", type=float, default=1.0, help="simulated seconds before timing")
+    parser.add_argument("--launches", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--cache", default=os.path.join(HERE, "..", ".bench_cache"))
+    parser.add_argument("--dump")
+    parser.add_argument("--compare")
+    args = parser.parse_args(argv)
+    wp.init()
+    sim = build(args)
+    kernel = sim.solver._mesh_kernel
+    device = sim.model.device
+    # outputs of one launch, forces from zero
+    sim.state.forces.zero_()
+    sim.state.torques.zero_()
+    launch(sim, kernel)
+    wp.synchronize_device(device)
+    out = outputs(sim)
+    out["forces"] = sim.state.forces.numpy().copy()  # on the CPU numpy() is a view
+    out["torques"] = sim.state.torques.numpy().copy()
+    times, cpu_times = [], []
+    for _ in range(args.repeats):
+        wp.synchronize_device(device)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for _ in range(args.launches):
+            launch(sim, kernel)
+        wp.synchronize_device(device)
+        times.append((time.perf_counter() - t0) / args.launches)
+        cpu_times.append((time.thread_time() - c0) / args.launches)
+    # the launch's own cost (Python argument packing, the thread loop): every particle inactive
+    saved = sim.model.particle_active.numpy().copy()
+    sim.model.particle_active.zero_()
+    base = []
+    for _ in range(args.repeats):
+        wp.synchronize_device(device)
+        c0 = time.thread_time()
+        for _ in range(args.launches):
+            launch(sim, kernel)
+        wp.synchronize_device(device)
+        base.append((time.thread_time() - c0) / args.launches)
+    sim.model.particle_active.assign(saved)
+    active = int(sim.active().sum())
+    contacts = int(out["mesh_count"].sum())
+    print(f"device {device}, {active} particles, {contacts} mesh contacts: mesh kernel "
+          f"{statistics.median(times) * 1e6:.1f} us/launch wall (median of {args.repeats}, min {min(times) * 1e6:.1f}), "
+          f"{statistics.median(cpu_times) * 1e6:.1f} us/launch thread CPU time (min {min(cpu_times) * 1e6:.1f}; "
+          f"{statistics.median(base) * 1e6:.1f} of it with no particle active)")
+    if args.dump:
+        np.savez(args.dump, **out)
+    if args.compare:
+        ref = np.load(args.compare)
+        worst = 0.0
+        for name in out:
+            same = np.array_equal(ref[name], out[name])
+            diff = float(np.max(np.abs(ref[name].astype(float) - out[name].astype(float)))) if ref[name].size else 0.0
+            worst = max(worst, diff)
+            print(f"  {name}: {'identical' if same else f'max |difference| {diff:.3g}'}")
+        print("outputs identical" if worst == 0.0 else f"outputs differ (max {worst:.3g})")
+
+
+if __name__ == "__main__":
+    main()
