@@ -19,6 +19,11 @@ from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, flag_
 from .kernels.types import LossTerms
 from .model import ContactHistory, Model, State
 
+MESH_BLOCK_DIM = 64
+"""Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
+with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
+counts 64 still fills an SM: 32 blocks of 2 warps)."""
+
 
 @dataclass
 class ContactReport:
@@ -329,7 +334,7 @@ class Solver:
         """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
         m = self.model
         w = m.meshes
-        wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
