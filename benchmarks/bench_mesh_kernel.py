@@ -64,6 +64,8 @@ def outputs(sim):
     slots = np.arange(out["mesh_wall"].shape[1])[None, :] < count[:, None]
     for name in ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap"):
         value = out[name]
+        if value.size == 0:  # e.g. no rolling history rows without EPSD rolling
+            continue
         out[name] = np.where(slots.reshape(slots.shape + (1,) * (value.ndim - 2)), value, 0)
     return out
 

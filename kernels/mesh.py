@@ -1,7 +1,8 @@
 """Sphere-triangle-mesh wall contacts (CAD chutes, belts), built by a cached factory.
 
-One thread per particle visits every mesh wall, queries the wall's BVH (``wp.Mesh``) for the
-triangles near the sphere, and turns them into contacts. The rules that give ONE smooth contact
+One thread per particle visits every mesh wall whose box its (swept) box overlaps, queries the
+wall's BVH (``wp.Mesh``) for the triangles near the sphere, computes each one's candidate contact
+once, and turns them into contacts (:func:`collect_wall_contacts`). The rules that give ONE smooth contact
 on a flat or gently curved surface split into many triangles:
 
 1. Each triangle near the sphere yields its closest point c (face, edge or vertex) and the
