@@ -158,7 +158,7 @@ def mean_contacts(sim: wd.Simulation) -> float:
     """Particle-particle contacts per particle (each pair counted from both sides), from the
     contact rows' counts (no report arrays: they would not fit beside 1e8 spheres)."""
     h = sim.contacts_history
-    return float(h.count[h.current].numpy().astype(np.float64).mean())
+    return float(h.count.numpy().astype(np.float64).mean())
 
 
 def device_name(device: str) -> str:

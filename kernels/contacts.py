@@ -12,9 +12,12 @@ history; the force response is the one ``@wp.func`` that :func:`make_contact_res
 
 Contact rows: ``contact_other[i, k]`` is the partner of the k-th contact of particle i,
 ``contact_spring[i, k]`` its tangential displacement [m] and ``contact_rolling[i, k]`` its
-rolling-spring torque [N m] (EPSD rolling only). The rows are double-buffered (read from
-``*_in``, written to ``*_out``) because a row is rebuilt from the neighbour list. Plane
-contacts keep their history in ``plane_spring[i, p]`` and ``plane_rolling[i, p]``.
+rolling-spring torque [N m] (EPSD rolling only). A step rebuilds each row from the neighbour
+list in place: the thread copies its particle's old row (at most ``capacity`` entries, a
+compile-time size) into thread-local storage first, then writes the new row over it, so the
+history is held once (the stepping kernel is passed the same arrays as ``*_in`` and ``*_out``;
+the report passes scratch rows as ``*_out``). Plane contacts keep their history in
+``plane_spring[i, p]`` and ``plane_rolling[i, p]``.
 """
 
 import functools
@@ -31,15 +34,6 @@ from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 
 ROLLING_MODELS = ("constant", "epsd")
 """Rolling-resistance laws the kernels know (see :mod:`.rolling`)."""
-
-
-@wp.func
-def find_contact(other: int, row: int, ids: wp.array2d(dtype=wp.int32), count: int) -> int:
-    """The column of the contact with ``other`` in ``row`` of the previous step, or -1 if new."""
-    for k in range(count):
-        if ids[row, k] == other:
-            return k
-    return -1
 
 
 @wp.func
@@ -218,7 +212,7 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
 
 
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
-                        rolling_model: str = "constant"):
+                        rolling_model: str = "constant", capacity: int = 16):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -231,14 +225,18 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             partners go to ``contact_other_out``, which the caller points at scratch rows.
         rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
             writes the rolling history rows.
+        capacity: columns of the contact rows (the size of the thread-local copy of a row).
     """
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=bool(track_energy),
-                   report=bool(report), rolling_model=rolling_model if rolling else None)
+                   report=bool(report), rolling_model=rolling_model if rolling else None, capacity=int(capacity))
 
 
 @functools.cache
-def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model):
+def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity):
     """The cached build (arguments normalised by the public factory)."""
+    row_columns = capacity
+    row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
+    row_vectors = wp.types.matrix(shape=(row_columns, 3), dtype=wp.float32)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -312,7 +310,17 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         if wp.static(planes):
             plane_total = plane_point.shape[0]
         share_i = float(neighbor_count[i] + plane_total)
-        old_count = contact_count_in[i]
+        # the old row, copied before the new one is written over it (in place)
+        old_count = wp.min(contact_count_in[i], wp.static(row_columns))
+        old_ids = row_ids()
+        old_springs = row_vectors()
+        for k in range(old_count):
+            old_ids[k] = contact_other_in[i, k]
+            old_springs[k] = contact_spring_in[i, k]
+        if wp.static(epsd):
+            old_rolling = row_vectors()
+            for k in range(old_count):
+                old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
 
         for s in range(neighbor_count[i]):
@@ -337,13 +345,16 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
                 m_t = 1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_ij)
-                old = find_contact(j, i, contact_other_in, old_count)
+                old = int(-1)  # this contact's column in the old row, -1 if new
+                for k in range(old_count):
+                    if old < 0 and old_ids[k] == j:
+                        old = k
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
-                    spring_old = contact_spring_in[i, old]
+                    spring_old = wp.vec3(old_springs[old])
                     if wp.static(epsd):
-                        rolling_old = contact_rolling_in[i, old]
+                        rolling_old = wp.vec3(old_rolling[old])
                 overlap_before = overlap
                 if wp.static(track_energy and not report):
                     # the overlap of the previous step (positions moved by dt * velocities)
@@ -385,7 +396,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             # contacts of the last step that ended in this one: their springs' energy leaves the
             # books' elastic energy, so it is booked as lost (half per side of the pair)
             for k in range(old_count):
-                j = contact_other_in[i, k]
+                j = old_ids[k]
                 kept = bool(False)
                 for m in range(count):
                     if contact_other_out[i, m] == j:
@@ -396,9 +407,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
-                        rolling_old = contact_rolling_in[i, k]
+                        rolling_old = wp.vec3(old_rolling[k])
                     lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
-                                                    pair_properties[mat_i, material[j]], contact_spring_in[i, k],
+                                                    pair_properties[mat_i, material[j]], wp.vec3(old_springs[k]),
                                                     rolling_old, 2.0 * ri * rj / (ri + rj))
                     terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]

@@ -13,10 +13,9 @@ from test_io_scenes import pile_simulation
 
 def history_arrays(sim):
     h = sim.contacts_history
-    cur = h.current
-    count = h.count[cur].numpy()
-    other = h.other[cur].numpy()
-    spring = h.spring[cur].numpy()
+    count = h.count.numpy()
+    other = h.other.numpy()
+    spring = h.spring.numpy()
     mask = np.arange(other.shape[1])[None, :] < count[:, None]
     return count, np.where(mask, other, -1), np.where(mask[..., None], spring, 0.0), h.plane_spring.numpy()
 
@@ -82,8 +81,7 @@ def test_restart_without_checkpoint_diverges(tmp_path):
     partial = pile_simulation((4, 4, 3))
     load_checkpoint(partial, path)
     partial.contacts_history.plane_spring.zero_()
-    for rows in partial.contacts_history.spring:
-        rows.zero_()
+    partial.contacts_history.spring.zero_()
     partial.step(800)
     assert not np.array_equal(partial.state.positions.numpy(), reference.state.positions.numpy())
 

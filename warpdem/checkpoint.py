@@ -41,7 +41,7 @@ import numpy as np
 import warp as wp
 
 FORMAT = "warpdem-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the particle contact rows are held once (other, spring, ...)
 
 
 @runtime_checkable

@@ -116,27 +116,28 @@ class State:
 
 @dataclass
 class ContactHistory:
-    """Per-particle contact rows (tangential and rolling springs), double-buffered, and plane springs.
+    """Per-particle contact rows (tangential and rolling springs), held once and rebuilt in place
+    each step, plane springs, and the mesh-contact rows (double-buffered).
 
     The rolling rows (``rolling``, ``plane_rolling``, ``mesh_rolling``) hold the EPSD rolling
     spring's torque [N m] on the particle; they have no columns (shape (particle_count, 0))
     unless the scene uses the EPSD rolling law (``ContactModel(rolling_model="epsd")`` and some
     mu_r > 0)."""
 
-    other: list
-    """Two int32 (particle_count, capacity) arrays: partner of each contact."""
-    spring: list
-    """Two vec3 (particle_count, capacity) arrays: tangential displacement [m]."""
-    count: list
-    """Two int32 (particle_count,) arrays."""
+    other: wp.array
+    """int32 (particle_count, capacity): partner of each contact, ascending."""
+    spring: wp.array
+    """vec3 (particle_count, capacity): tangential displacement [m]."""
+    count: wp.array
+    """int32 (particle_count,): contacts in each row."""
     plane_spring: wp.array
     """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
-    rolling: list | None = None
-    """Two vec3 (particle_count, capacity or 0) arrays: rolling-spring torque of each contact [N m]."""
+    rolling: wp.array | None = None
+    """vec3 (particle_count, capacity or 0): rolling-spring torque of each contact [N m]."""
     plane_rolling: wp.array | None = None
     """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane [N m]."""
     current: int = 0
-    """Index of the buffer holding the latest history."""
+    """Index of the mesh-row buffer holding the latest mesh history."""
     mesh_wall: list | None = None
     """Two int32 (particle_count, MESH_SLOTS) arrays: wall of each mesh contact (None without meshes)."""
     mesh_normal: list | None = None
@@ -164,11 +165,11 @@ class ContactHistory:
             return [wp.zeros(shape, dtype=dtype, device=device) for _ in range(2)] if mesh_slots else None
 
         return cls(
-            other=[rows(wp.int32), rows(wp.int32)],
-            spring=[rows(wp.vec3), rows(wp.vec3)],
-            count=[wp.zeros(particle_count, dtype=wp.int32, device=device) for _ in range(2)],
+            other=rows(wp.int32),
+            spring=rows(wp.vec3),
+            count=wp.zeros(particle_count, dtype=wp.int32, device=device),
             plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
-            rolling=[rolling_rows(capacity), rolling_rows(capacity)],
+            rolling=rolling_rows(capacity),
             plane_rolling=rolling_rows(max(plane_count, 1)),
             mesh_rolling=[rolling_rows(mesh_slots), rolling_rows(mesh_slots)] if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
@@ -180,7 +181,7 @@ class ContactHistory:
 
     @property
     def capacity(self) -> int:
-        return self.other[0].shape[1]
+        return self.other.shape[1]
 
 
 def as_numpy(array: wp.array) -> np.ndarray:

@@ -289,8 +289,9 @@ class Simulation:
             self.step(steps)
 
     def _graph(self, steps: int = 2):
-        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the contact rows
-        swap each step, so it replays from the parity it was captured at)."""
+        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the mesh-contact
+        rows swap each step, so it replays from the parity it was captured at; the particle rows
+        are rebuilt in place)."""
         if steps < 2 or steps % 2:
             raise ValueError(f"a step graph holds an even number of steps >= 2, got {steps}")
         key = (self.contacts_history.current, steps)

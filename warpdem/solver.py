@@ -162,10 +162,10 @@ class Solver:
         rolling_model = getattr(model.contact_model, "rolling_model", "constant")
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model)
+            rolling_model=rolling_model, capacity=capacity)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model)
+            rolling_model=rolling_model, capacity=capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -352,14 +352,15 @@ class Solver:
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
         """Contact forces and torques at the current positions; advances the contact history by dt.
 
-        With dt = 0 (the first evaluation) the dashpots see the state's own velocities.
+        With dt = 0 (the first evaluation) the dashpots see the state's own velocities. The
+        particle rows are rebuilt in place; the mesh rows swap buffers (``contacts.current``).
         """
         src = contacts.current
         dst = 1 - src
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
-        self._launch_contacts(self._contact_kernel, state, estimates, contacts, src,
-                              (contacts.other[dst], contacts.spring[dst], contacts.rolling[dst], contacts.count[dst]), dt,
+        self._launch_contacts(self._contact_kernel, state, estimates, contacts,
+                              (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
         if self.model.features.meshes:
             self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts, src,
@@ -373,13 +374,13 @@ class Solver:
         self.search.invalidate()
         self.search.update(state, self.alarms)
 
-    def _launch_contacts(self, kernel, state, estimates, contacts, src, out_rows, dt, overlap, fn, ft, energy):
+    def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy):
         m = self.model
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
-            contacts.other[src], contacts.spring[src], contacts.rolling[src], contacts.count[src], *out_rows,
+            contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
             contacts.plane_rolling,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, self.alarms,
@@ -401,8 +402,7 @@ class Solver:
         spring_scratch = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
         rolling_scratch = wp.zeros((n, 0), dtype=wp.vec3, device=device)
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, contacts.current,
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
                               (other, spring_scratch, rolling_scratch, count), 0.0, overlap, fn, ft, energy)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
