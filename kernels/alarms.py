@@ -10,7 +10,7 @@ ALARM_UNSTABLE = wp.constant(0)
 ALARM_OVERLAP = wp.constant(1)
 """atomic_min: first particle whose deepest overlap exceeds the limit (fraction of radius)."""
 ALARM_CONTACT_OVERFLOW = wp.constant(2)
-"""atomic_max: neighbour count of a particle whose contacts did not fit its contact row."""
+"""atomic_max: contact count of a particle whose contacts did not fit its contact row."""
 ALARM_NEIGHBOR_OVERFLOW = wp.constant(3)
 """atomic_max: neighbour count that did not fit a neighbour row."""
 ALARM_MESH_FACE_OVERFLOW = wp.constant(4)

@@ -322,6 +322,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             for k in range(old_count):
                 old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
+        overflow = int(0)  # contacts that did not fit the row
 
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
@@ -390,7 +391,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         contact_rolling_out[i, count] = c.rolling_spring
                 count += 1
             elif overlap > 0.0 and count >= capacity:
-                wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, neighbor_count[i])
+                overflow += 1
+        if overflow > 0:
+            wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
         contact_count_out[i] = count
         if wp.static(books):
             # contacts of the last step that ended in this one: their springs' energy leaves the

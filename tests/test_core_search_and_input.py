@@ -88,6 +88,38 @@ def test_neighbor_overflow_is_reported_with_the_size_needed():
             wd.Simulation(scene, device="cpu", max_contacts_per_particle=8, overlap_limit=1.0)
 
 
+def test_neighbor_row_overflow_names_its_own_setting():
+    """Neighbour rows can be sized apart from contact rows: a full neighbour row asks for
+    max_neighbors_per_particle, with the count needed."""
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    # 3 x 3 x 3 lattice, slightly overlapping: the centre sphere has 6 neighbours, all in contact
+    centers = np.stack(np.meshgrid(*[np.arange(3) * 0.0099] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    scene.add_spheres(centers, 0.005, rock())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, device="cpu", max_contacts_per_particle=6, max_neighbors_per_particle=6)
+        assert sim.contacts_history.capacity == 6 and sim.solver.search.neighbors.shape[1] == 6
+    with pytest.raises(wd.CapacityError, match=r"neighbour rows hold 5: pass max_neighbors_per_particle >= 6"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5)
+    with pytest.raises(wd.CapacityError, match=r"6 contacts but contact rows hold 4: pass max_contacts_per_particle >= 6"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6)
+
+
+def test_default_rows_of_equal_spheres():
+    """Equal spheres: contact rows of 12 (their kissing number); neighbour rows as many without a
+    skin (the neighbours are then the contacts), 16 + 8 with one."""
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
+    sim = wd.Simulation(scene, device="cpu")
+    assert sim.contacts_history.capacity == 12 and sim.solver.search.neighbors.shape[1] == 12
+    sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
+    assert sim.contacts_history.capacity == 12 and sim.solver.search.neighbors.shape[1] == 24
+
+
 def test_rayleigh_time_step_formula():
     """T_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766)."""
     t = wd.rayleigh_time_step(radius=0.005, density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25)
@@ -145,6 +177,8 @@ def test_bad_input_names_the_field(make, field):
     (dict(dt=0.0), "dt"), (dict(dt=-1e-6), "dt"), (dict(rayleigh_fraction=0.0), "rayleigh_fraction"),
     (dict(rayleigh_fraction=1.5), "rayleigh_fraction"), (dict(grid_cell=0.0), "grid_cell"),
     (dict(contact_model="hooke"), "contact_model"), (dict(max_contacts_per_particle=0), "max_contacts_per_particle"),
+    (dict(max_neighbors_per_particle=0), "max_neighbors_per_particle"),
+    (dict(max_contacts_per_particle=8, max_neighbors_per_particle=6), "max_neighbors_per_particle"),
 ])
 def test_bad_simulation_settings_name_the_field(settings, field):
     scene = wd.Scene()
@@ -168,7 +202,8 @@ def test_only_the_effects_a_scene_uses_are_compiled():
     from warpdem.kernels.normal import hertz_mindlin_normal
 
     assert sim.solver._contact_kernel is make_contact_kernel(
-        hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False)
+        hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
+        capacity=sim.contacts_history.capacity)
     rolling = wd.Scene()
     rolling.add_plane((0, 0, 0), (0, 0, 1), rock(rolling_friction=0.1))
     rolling.add_sphere((0, 0, 0.02), 0.01, rock(rolling_friction=0.1))

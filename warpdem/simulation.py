@@ -41,11 +41,16 @@ class Simulation:
             largest particle's diameter. Any size is exact; a query visits the cells within
             r_i + r_max + skin, so cells much larger than that make each query scan more particles.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
-        max_contacts_per_particle: size of each particle's neighbour and contact rows; default
-            from the size ratio (16 for equal spheres).
+        max_contacts_per_particle: size of each particle's contact rows (the contact history,
+            28 bytes a column with EPSD rolling, 16 without); default from the size ratio (12 for
+            equal spheres, their kissing number).
+        max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
+            >= max_contacts_per_particle; default: max_contacts_per_particle without a skin (the
+            neighbours are then the pairs within r_i + r_j, the contacts), else from the size
+            ratio (16 for equal spheres).
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
-            of it (faster on GPUs; rows then hold max_contacts_per_particle + max(8, half) entries).
+            of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
         expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
@@ -60,7 +65,8 @@ class Simulation:
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
-                 max_contacts_per_particle: int | None = None, neighbor_skin: float = 0.0,
+                 max_contacts_per_particle: int | None = None, max_neighbors_per_particle: int | None = None,
+                 neighbor_skin: float = 0.0,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
@@ -93,10 +99,23 @@ class Simulation:
             warnings.warn(f"grid_cell = {self.grid_cell:g} R_min is small for particles up to "
                           f"{r_max / r_min:.3g} R_min: each neighbour query visits "
                           f"{grid_query_cells(self.grid_cell * r_min, r_max)} cells (slow but correct)")
+        size_factor = ((1.0 + r_max / r_min) / 2.0) ** 2  # more and smaller neighbours around a large sphere
         if max_contacts_per_particle is None:
-            ratio = r_max / r_min
-            max_contacts_per_particle = int(min(512, math.ceil(16 * ((1.0 + ratio) / 2.0) ** 2)))
+            max_contacts_per_particle = int(min(512, math.ceil(12 * size_factor)))
         capacity = check.positive_int("max_contacts_per_particle", max_contacts_per_particle)
+        skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
+        self._neighbor_setting = "max_neighbors_per_particle"
+        """The setting that sizes the neighbour rows (named when they overflow)."""
+        if max_neighbors_per_particle is None:
+            if skin == 0.0:
+                max_neighbors_per_particle = capacity
+                self._neighbor_setting = "max_contacts_per_particle"
+            else:
+                max_neighbors_per_particle = max(capacity, int(min(512, math.ceil(16 * size_factor))))
+        neighbor_capacity = check.positive_int("max_neighbors_per_particle", max_neighbors_per_particle)
+        if neighbor_capacity < capacity:
+            raise ValueError(f"max_neighbors_per_particle ({neighbor_capacity}) must be >= max_contacts_per_particle "
+                             f"({capacity}): contacts are found among the neighbours")
 
         self.rayleigh_time = min(
             rayleigh_time_step(float(r), mat.density, mat.shear_modulus, mat.poisson_ratio)
@@ -114,9 +133,9 @@ class Simulation:
         self.contacts_history = ContactHistory.allocate(
             m.particle_count, capacity, m.plane_count, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
             rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd")
-        skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
-                             neighbor_capacity=capacity if skin == 0.0 else capacity + max(8, capacity // 2),
+                             neighbor_capacity=neighbor_capacity if skin == 0.0
+                             else neighbor_capacity + max(8, neighbor_capacity // 2),
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
@@ -312,10 +331,16 @@ class Simulation:
             raise CapacityError(f"a particle was near more than {MAX_NEAR_FACES} triangles of one mesh wall: "
                                 f"the mesh is much finer than the particles; decimate it (for example with "
                                 f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
-        if neighbor_overflow or contact_overflow:
-            needed = max(neighbor_overflow, contact_overflow)
-            raise CapacityError(f"a particle had {needed} neighbours but rows hold {capacity}: pass "
-                                f"max_contacts_per_particle >= {needed} to Simulation")
+        # a full neighbour row also hides contacts: its count is the one to fix first
+        if neighbor_overflow:
+            rows = self.solver.search.neighbors.shape[1]
+            skin = " (with the skin, rows hold max_neighbors_per_particle plus max(8, half of it))" \
+                if self.solver.search.skin > 0.0 else ""
+            raise CapacityError(f"a particle had {neighbor_overflow} neighbours but neighbour rows hold {rows}: pass "
+                                f"{self._neighbor_setting} >= {neighbor_overflow} to Simulation{skin}")
+        if contact_overflow:
+            raise CapacityError(f"a particle had {contact_overflow} contacts but contact rows hold {capacity}: pass "
+                                f"max_contacts_per_particle >= {contact_overflow} to Simulation")
         if unstable != NO_PARTICLE or overlap != NO_PARTICLE:
             k = unstable if unstable != NO_PARTICLE else overlap
             what, cause = diagnose(self, k, "unstable" if unstable != NO_PARTICLE else "overlap")
