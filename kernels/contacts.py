@@ -16,8 +16,9 @@ rolling-spring torque [N m] (EPSD rolling only). A step rebuilds each row from t
 list in place: the thread copies its particle's old row (at most ``capacity`` entries, a
 compile-time size) into thread-local storage first, then writes the new row over it, so the
 history is held once (the stepping kernel is passed the same arrays as ``*_in`` and ``*_out``;
-the report passes scratch rows as ``*_out``). Plane contacts keep their history in
-``plane_spring[i, p]`` and ``plane_rolling[i, p]``.
+the report passes scratch rows as ``*_out``). Plane contacts are held the same way, in a few
+columns per particle: ``plane_other[i, k]`` is the k-th plane particle i touches (ascending),
+``plane_spring[i, k]`` and ``plane_rolling[i, k]`` its history, ``plane_count[i]`` how many.
 """
 
 import functools
@@ -29,7 +30,7 @@ from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rollin
 from .tangential import tangential_spring_force
 from .types import ContactResponse, LossTerms, PairProperties
 
-from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
+from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP, ALARM_PLANE_OVERFLOW
 
 
 ROLLING_MODELS = ("constant", "epsd")
@@ -212,7 +213,7 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
 
 
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
-                        rolling_model: str = "constant", capacity: int = 16):
+                        rolling_model: str = "constant", capacity: int = 12, plane_slots: int = 3):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -226,17 +227,22 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
             writes the rolling history rows.
         capacity: columns of the contact rows (the size of the thread-local copy of a row).
+        plane_slots: columns of the plane rows (planes a particle touches at once).
     """
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=bool(track_energy),
-                   report=bool(report), rolling_model=rolling_model if rolling else None, capacity=int(capacity))
+                   report=bool(report), rolling_model=rolling_model if rolling else None, capacity=int(capacity),
+                   plane_slots=int(plane_slots) if planes else 0)
 
 
 @functools.cache
-def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity):
+def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, plane_slots):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
     row_vectors = wp.types.matrix(shape=(row_columns, 3), dtype=wp.float32)
+    plane_columns = max(int(plane_slots), 1)
+    plane_ids = wp.types.vector(length=plane_columns, dtype=wp.int32)  # thread-local copy of a plane row
+    plane_vectors = wp.types.matrix(shape=(plane_columns, 3), dtype=wp.float32)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -270,8 +276,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         plane_point_residuals: wp.array(dtype=wp.vec3),
         plane_normal: wp.array(dtype=wp.vec3),
         plane_material: wp.array(dtype=wp.int32),
+        plane_other: wp.array2d(dtype=wp.int32),
         plane_spring: wp.array2d(dtype=wp.vec3),
         plane_rolling: wp.array2d(dtype=wp.vec3),
+        plane_count: wp.array(dtype=wp.int32),
         dt: float,
         overlap_limit: float,
         forces: wp.array(dtype=wp.vec3),
@@ -286,10 +294,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         i = wp.tid()
         if active[i] == 0:
             contact_count_out[i] = 0
-            if wp.static(epsd and planes and not report):
-                # a slot a factory refills starts without rolling history against the planes
-                for p in range(plane_rolling.shape[1]):
-                    plane_rolling[i, p] = wp.vec3(0.0)
+            if wp.static(planes and not report):
+                plane_count[i] = 0  # a slot a factory refills starts without history against the planes
             return
         xi = positions[i]
         xi_low = position_residuals[i]
@@ -418,11 +424,34 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
 
         if wp.static(planes):
+            # the old plane row (planes touched, ascending, and their springs), copied before the
+            # new one is written over it
+            old_plane_count = wp.min(plane_count[i], wp.static(plane_columns))
+            old_planes = plane_ids()
+            old_plane_springs = plane_vectors()
+            for k in range(old_plane_count):
+                old_planes[k] = plane_other[i, k]
+                old_plane_springs[k] = plane_spring[i, k]
+            if wp.static(epsd):
+                old_plane_rolling = plane_vectors()
+                for k in range(old_plane_count):
+                    old_plane_rolling[k] = plane_rolling[i, k]
+            plane_contacts = int(0)
             for p in range(plane_point.shape[0]):
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
                 slot = capacity + p
+                old = int(-1)  # this plane's column in the old row, -1 if it was not touched
+                for k in range(old_plane_count):
+                    if old < 0 and old_planes[k] == p:
+                        old = k
+                spring_old = wp.vec3(0.0)
+                rolling_old = wp.vec3(0.0)
+                if old >= 0:
+                    spring_old = wp.vec3(old_plane_springs[old])
+                    if wp.static(epsd):
+                        rolling_old = wp.vec3(old_plane_rolling[old])
                 if overlap > 0.0:
                     n = -pn
                     props = pair_properties[mat_i, plane_material[p]]
@@ -432,13 +461,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     overlap_before = overlap
                     if wp.static(track_energy and not report):
                         overlap_before = ri - (gap - dt * wp.dot(vi, pn))
-                    rolling_old = wp.vec3(0.0)
                     rolling_inertia = float(0.0)
                     if wp.static(epsd):
-                        rolling_old = plane_rolling[i, p]
                         rolling_inertia = 1.0 / inv_ii + mi * ri * ri
                     c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi, wi_est, ri, mi,
-                                            1.0 / (1.0 / mi + ri * ri * inv_ii), props, plane_spring[i, p],
+                                            1.0 / (1.0 / mi + ri * ri * inv_ii), props, spring_old,
                                             rolling_old, ri, inv_ii * share_i, rolling_inertia, dt)
                     force = force + c.normal_force + c.tangential_force
                     torque = torque + c.torque
@@ -448,9 +475,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         report_tangential_force[i, slot] = c.tangential_force
                         report_elastic_energy[i, slot] = c.elastic_energy
                     else:
-                        plane_spring[i, p] = c.spring
-                        if wp.static(epsd):
-                            plane_rolling[i, p] = c.rolling_spring
+                        if plane_contacts < wp.static(plane_columns):
+                            plane_other[i, plane_contacts] = p
+                            plane_spring[i, plane_contacts] = c.spring
+                            if wp.static(epsd):
+                                plane_rolling[i, plane_contacts] = c.rolling_spring
+                        plane_contacts += 1
                         if wp.static(track_energy):
                             terms = add_loss_terms(terms, c, lever_i, 1.0)
                         deepest = wp.max(deepest, overlap / ri)
@@ -459,18 +489,17 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         report_overlap[i, slot] = 0.0
                     else:
                         if wp.static(books):
-                            # an ending contact: its springs' energy is booked as lost
-                            rolling_old = wp.vec3(0.0)
-                            if wp.static(epsd):
-                                rolling_old = plane_rolling[i, p]
-                            lost = wp.static(stored_energy)(ri - (gap - dt * wp.dot(vi, pn)), ri, mi,
-                                                            pair_properties[mat_i, plane_material[p]],
-                                                            plane_spring[i, p], rolling_old, ri)
-                            terms.stored_tangential = terms.stored_tangential - lost[0]
-                            terms.stored_rolling = terms.stored_rolling - lost[1]
-                        plane_spring[i, p] = wp.vec3(0.0)
-                        if wp.static(epsd):
-                            plane_rolling[i, p] = wp.vec3(0.0)
+                            if old >= 0:
+                                # an ending contact: its springs' energy is booked as lost
+                                lost = wp.static(stored_energy)(ri - (gap - dt * wp.dot(vi, pn)), ri, mi,
+                                                                pair_properties[mat_i, plane_material[p]],
+                                                                spring_old, rolling_old, ri)
+                                terms.stored_tangential = terms.stored_tangential - lost[0]
+                                terms.stored_rolling = terms.stored_rolling - lost[1]
+            if wp.static(not report):
+                if plane_contacts > wp.static(plane_columns):
+                    wp.atomic_max(alarms, ALARM_PLANE_OVERFLOW, plane_contacts)
+                plane_count[i] = wp.min(plane_contacts, wp.static(plane_columns))
 
         if wp.static(not report):
             forces[i] = force

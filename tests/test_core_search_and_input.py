@@ -109,6 +109,28 @@ def test_neighbor_row_overflow_names_its_own_setting():
             wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6)
 
 
+def test_plane_rows_hold_the_planes_touched():
+    """A sphere pressed into a box corner touches three planes: the plane rows (3 columns by
+    default) keep them in ascending order; rows of 2 ask for max_plane_contacts_per_particle."""
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    scene.add_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.1), rock())
+    scene.add_sphere((0.0049, 0.0049, 0.0049), 0.005, rock())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, device="cpu")
+        sim.step(2)
+    h = sim.contacts_history
+    assert h.plane_spring.shape == (1, 3)
+    assert h.plane_count.numpy()[0] == 3
+    assert sorted(h.plane_other.numpy()[0]) == list(h.plane_other.numpy()[0])
+    assert len(sim.contacts().second) == 3
+    with pytest.raises(wd.CapacityError, match="touched 3 planes at once but plane rows hold 2: pass "
+                                               "max_plane_contacts_per_particle >= 3"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            wd.Simulation(scene, device="cpu", max_plane_contacts_per_particle=2)
+
+
 def test_default_rows_of_equal_spheres():
     """Equal spheres: contact rows of 12 (their kissing number); neighbour rows as many without a
     skin (the neighbours are then the contacts), 16 + 8 with one."""

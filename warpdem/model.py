@@ -131,11 +131,16 @@ class ContactHistory:
     count: wp.array
     """int32 (particle_count,): contacts in each row."""
     plane_spring: wp.array
-    """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
+    """vec3 (particle_count, plane columns): tangential displacement against each plane touched [m]."""
     rolling: wp.array | None = None
     """vec3 (particle_count, capacity or 0): rolling-spring torque of each contact [N m]."""
     plane_rolling: wp.array | None = None
-    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane [N m]."""
+    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane touched [N m]."""
+    plane_other: wp.array | None = None
+    """int32 (particle_count, plane columns): the planes each particle touches, ascending (plane
+    columns: min(plane_count, plane_slots); 0 without planes)."""
+    plane_count: wp.array | None = None
+    """int32 (particle_count,): planes touched (0 entries without planes)."""
     current: int = 0
     """Index of the mesh-row buffer holding the latest mesh history."""
     mesh_wall: list | None = None
@@ -153,7 +158,9 @@ class ContactHistory:
 
     @classmethod
     def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
-                 mesh_slots: int = 0, rolling_history: bool = False) -> "ContactHistory":
+                 mesh_slots: int = 0, rolling_history: bool = False, plane_slots: int = 3) -> "ContactHistory":
+        plane_columns = min(plane_count, plane_slots)
+
         def rows(dtype, columns=capacity):
             return wp.zeros((particle_count, columns), dtype=dtype, device=device)
 
@@ -168,9 +175,11 @@ class ContactHistory:
             other=rows(wp.int32),
             spring=rows(wp.vec3),
             count=wp.zeros(particle_count, dtype=wp.int32, device=device),
-            plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
+            plane_spring=rows(wp.vec3, plane_columns),
+            plane_other=rows(wp.int32, plane_columns),
+            plane_count=wp.zeros(particle_count if plane_count else 0, dtype=wp.int32, device=device),
             rolling=rolling_rows(capacity),
-            plane_rolling=rolling_rows(max(plane_count, 1)),
+            plane_rolling=rolling_rows(plane_columns),
             mesh_rolling=[rolling_rows(mesh_slots), rolling_rows(mesh_slots)] if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
             mesh_normal=mesh_rows(wp.vec3),

@@ -148,7 +148,7 @@ class Solver:
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
-                 neighbor_capacity: int | None = None):
+                 neighbor_capacity: int | None = None, plane_slots: int = 3):
         self.model = model
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
@@ -162,10 +162,10 @@ class Solver:
         rolling_model = getattr(model.contact_model, "rolling_model", "constant")
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model, capacity=capacity)
+            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity)
+            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -381,8 +381,8 @@ class Solver:
             m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
-            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
-            contacts.plane_rolling,
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_other,
+            contacts.plane_spring, contacts.plane_rolling, contacts.plane_count,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, self.alarms,
             overlap, fn, ft, energy])
 
@@ -453,7 +453,7 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0], dtype=np.int32))
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0, 0], dtype=np.int32))
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()
