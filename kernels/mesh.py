@@ -27,7 +27,7 @@ centre's distance to the plane). Particles then bounce back even when an impact 
 to carry the centre through the wall.
 
 Tangential (and EPSD rolling) history is kept per (particle, contact) in rows of ``MESH_SLOTS``
-entries, matched from step to step by the contact normal (not by triangle index), so a sphere
+entries (rebuilt in place: the thread copies its old row into thread-local storage first), matched from step to step by the contact normal (not by triangle index), so a sphere
 rolling or sliding across many triangles keeps one continuous tangential spring. The force
 response is the one shared with particle pairs and planes (:func:`.contacts.make_contact_response`,
 dashpot cap included).
@@ -53,6 +53,12 @@ from .contacts import add_loss_terms, make_contact_response, make_stored_energy
 from .types import LossTerms, PairProperties
 
 MESH_SLOTS = 8
+MeshRowInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
+"""Thread-local copy of a mesh row's walls (the row is rebuilt in place)."""
+MeshRowFloats = wp.types.vector(length=MESH_SLOTS, dtype=wp.float32)
+"""Thread-local copy of a mesh row's overlaps."""
+MeshRowVectors = wp.types.matrix(shape=(MESH_SLOTS, 3), dtype=wp.float32)
+"""Thread-local copy of a mesh row's normals or springs (one row of the matrix per contact)."""
 """Distinct mesh contacts (normals more than MERGE_ANGLE apart) one particle can hold."""
 MERGE_ANGLE_DEG = 15.0
 MERGE_COS = wp.constant(math.cos(math.radians(MERGE_ANGLE_DEG)))
@@ -165,10 +171,9 @@ def mesh_candidate(
     b: wp.vec3,
     c: wp.vec3,
     rotation: wp.quat,
-    old_normal: wp.array2d(dtype=wp.vec3),
-    old_overlap: wp.array2d(dtype=float),
+    old_normal: MeshRowVectors,
+    old_overlap: MeshRowFloats,
     old_count: int,
-    i: int,
 ) -> MeshCandidate:
     """The contact of sphere (centre x + x_low [m], x_low the position residual, radius r [m];
     centre x_prev one step ago) with triangle abc, all in the wall's frame; ``rotation`` takes the
@@ -190,9 +195,9 @@ def mesh_candidate(
     ref_side = side
     remembered = bool(False)
     for k in range(old_count):
-        n_old = wp.quat_rotate_inv(rotation, old_normal[i, k])
+        n_old = wp.quat_rotate_inv(rotation, wp.vec3(old_normal[k]))
         along = wp.dot(n_old, face_n)
-        point_old = x_prev + n_old * (r - old_overlap[i, k])  # where it was, one step ago
+        point_old = x_prev + n_old * (r - old_overlap[k])  # where it was, one step ago
         if wp.abs(along) > 0.9 and wp.abs(wp.dot(point_old - a, face_n)) < 0.25 * r:
             # n_old points from the centre to the wall: a particle on the + side has along < 0
             remembered = True
@@ -344,7 +349,21 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         ri = radius[i]
         # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
         x_prev = xi - vi * dt
-        old_count = count_in[i]
+        # the old row, copied before the new one is written over it (in place)
+        old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
+        old_wall = MeshRowInts()
+        old_normal = MeshRowVectors()
+        old_spring = MeshRowVectors()
+        old_overlap = MeshRowFloats()
+        for m in range(old_count):
+            old_wall[m] = wall_in[i, m]
+            old_normal[m] = normal_in[i, m]
+            old_spring[m] = spring_in[i, m]
+            old_overlap[m] = overlap_in[i, m]
+        if wp.static(epsd):
+            old_rolling = MeshRowVectors()
+            for m in range(old_count):
+                old_rolling[m] = rolling_in[i, m]
         t = float(0.0)
         if wp.static(moving):
             t = float(time[0])
@@ -394,7 +413,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 g = base + f
                 cand = mesh_candidate(xb, xb_low, xb_prev, ri, triangle_vertex(points, indices, g, 0),
                                       triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
-                                      rot, normal_in, overlap_in, old_count, i)
+                                      rot, old_normal, old_overlap, old_count)
                 if cand.hit == 0:
                     continue
                 # rule 1: dropped if a closer triangle contains this contact point
@@ -410,8 +429,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                         c2 = triangle_vertex(points, indices, g2, 2)
                         on = wp.length(closest_point_on_triangle(cand.point, a2, b2, c2).point - cand.point)
                         if on < tolerance:
-                            other = mesh_candidate(xb, xb_low, xb_prev, ri, a2, b2, c2, rot, normal_in, overlap_in,
-                                                   old_count, i)
+                            other = mesh_candidate(xb, xb_low, xb_prev, ri, a2, b2, c2, rot, old_normal, old_overlap,
+                                                   old_count)
                             # gaps equal to rounding: a face contact beats an edge one, an edge a vertex
                             if other.hit != 0 and (other.gap < cand.gap - tie or (
                                     other.gap <= cand.gap + tie and (other.feature > cand.feature or (
@@ -475,13 +494,13 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             best = float(MATCH_COS)
             best_m = int(-1)
             for m in range(old_count):
-                alignment = wp.dot(normal_in[i, m], n)
+                alignment = wp.dot(wp.vec3(old_normal[m]), n)
                 if alignment > best:
                     best = alignment
                     best_m = m
-                    spring_old = spring_in[i, m]
+                    spring_old = wp.vec3(old_spring[m])
                     if wp.static(epsd):
-                        rolling_old = rolling_in[i, m]
+                        rolling_old = wp.vec3(old_rolling[m])
             if best_m >= 0:
                 matched = matched | (1 << best_m)
             props = pair_properties[mat_i, mesh_material[w]]
@@ -519,10 +538,10 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 if (matched & (1 << m)) == 0:
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
-                        rolling_old = rolling_in[i, m]
-                    lost = wp.static(stored_energy)(overlap_in[i, m], ri, mi,
-                                                    pair_properties[mat_i, mesh_material[wall_in[i, m]]],
-                                                    spring_in[i, m], rolling_old, ri)
+                        rolling_old = wp.vec3(old_rolling[m])
+                    lost = wp.static(stored_energy)(old_overlap[m], ri, mi,
+                                                    pair_properties[mat_i, mesh_material[old_wall[m]]],
+                                                    wp.vec3(old_spring[m]), rolling_old, ri)
                     terms.stored_tangential = terms.stored_tangential - lost[0]
                     terms.stored_rolling = terms.stored_rolling - lost[1]
 

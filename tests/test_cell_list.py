@@ -157,7 +157,7 @@ def test_graph_steps_equal_eager_steps(device, skin):
         graphed.step(397)  # 24 replays of the long graph, 6 of the two-step graph, 1 eager step
         for _ in range(397):
             eager.solver.step(eager.state, eager.contacts_history, eager.dt)
-    assert {steps for _, steps in graphed._graphs} == {2, 16}  # both graphs ran
+    assert set(graphed._graphs) == {2, 16}  # both graphs ran
     assert np.array_equal(graphed.state.positions.numpy(), eager.state.positions.numpy())
     assert np.array_equal(graphed.state.velocities.numpy(), eager.state.velocities.numpy())
     rebuilds = graphed.solver.search.rebuild_count

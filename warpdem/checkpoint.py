@@ -11,8 +11,7 @@ check positions and contact history), within rounding on CUDA (atomics order dif
 What is saved, found by walking the dataclasses (so fields added later are saved too):
 
 * every ``wp.array`` field of :class:`warpdem.model.State`;
-* every ``wp.array`` field of :class:`warpdem.model.ContactHistory`, and each array of its
-  double-buffered list fields, with its ``current`` buffer index;
+* every ``wp.array`` field of :class:`warpdem.model.ContactHistory` (the contact rows);
 * the ``wp.array`` fields of :class:`warpdem.model.Model` named ``particle_*`` whose first
   dimension is the particle count (radius, mass, material, active, ...: factories change them),
   every array of the Model's dataclass parts (clump bodies, removal counters, mesh walls), and the
@@ -41,7 +40,7 @@ import numpy as np
 import warp as wp
 
 FORMAT = "warpdem-checkpoint"
-FORMAT_VERSION = 2  # 2: the particle contact rows are held once (other, spring, ...)
+FORMAT_VERSION = 2  # 2: the contact rows are held once (other, spring, ..., mesh_wall, ...), no "current"
 
 
 @runtime_checkable
@@ -184,7 +183,6 @@ def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | No
         for name, array in _arrays_of(sim.state):
             state[name] = array.numpy()
         history = f.create_group("contacts")
-        history.attrs["current"] = int(sim.contacts_history.current)
         for name, array in _arrays_of(sim.contacts_history):
             history[name] = array.numpy()
         group = f.create_group("model")
@@ -257,7 +255,6 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
         for name, array in _host_arrays(model):
             if name in f["model_host"]:
                 array[...] = f["model_host"][name][()]
-        sim.contacts_history.current = int(f["contacts"].attrs["current"])
         sim.step_count = int(f.attrs["step_count"])
         sim.time = float(f.attrs["time"])
         sim._graphs.clear()

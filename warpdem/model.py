@@ -116,8 +116,8 @@ class State:
 
 @dataclass
 class ContactHistory:
-    """Per-particle contact rows (tangential and rolling springs), held once and rebuilt in place
-    each step, plane springs, and the mesh-contact rows (double-buffered).
+    """Per-particle contact rows (tangential and rolling springs) against particles, planes and
+    mesh walls, each held once and rebuilt in place each step.
 
     The rolling rows (``rolling``, ``plane_rolling``, ``mesh_rolling``) hold the EPSD rolling
     spring's torque [N m] on the particle; they have no columns (shape (particle_count, 0))
@@ -141,20 +141,18 @@ class ContactHistory:
     columns: min(plane_count, plane_slots); 0 without planes)."""
     plane_count: wp.array | None = None
     """int32 (particle_count,): planes touched (0 entries without planes)."""
-    current: int = 0
-    """Index of the mesh-row buffer holding the latest mesh history."""
-    mesh_wall: list | None = None
-    """Two int32 (particle_count, MESH_SLOTS) arrays: wall of each mesh contact (None without meshes)."""
-    mesh_normal: list | None = None
-    """Two vec3 arrays: unit normal of each mesh contact, centre towards wall (matches history)."""
-    mesh_spring: list | None = None
-    """Two vec3 arrays: tangential displacement of each mesh contact [m]."""
-    mesh_overlap: list | None = None
-    """Two float arrays: overlap of each mesh contact [m]."""
-    mesh_count: list | None = None
-    """Two int32 (particle_count,) arrays."""
-    mesh_rolling: list | None = None
-    """Two vec3 arrays: rolling-spring torque of each mesh contact [N m] (no columns without EPSD)."""
+    mesh_wall: wp.array | None = None
+    """int32 (particle_count, MESH_SLOTS): wall of each mesh contact (None without meshes)."""
+    mesh_normal: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS): unit normal of each mesh contact, centre towards wall (matches history)."""
+    mesh_spring: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS): tangential displacement of each mesh contact [m]."""
+    mesh_overlap: wp.array | None = None
+    """float (particle_count, MESH_SLOTS): overlap of each mesh contact [m]."""
+    mesh_count: wp.array | None = None
+    """int32 (particle_count,): mesh contacts in each row."""
+    mesh_rolling: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS or 0): rolling-spring torque of each mesh contact [N m]."""
 
     @classmethod
     def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
@@ -169,7 +167,7 @@ class ContactHistory:
 
         def mesh_rows(dtype, shape=None):
             shape = (particle_count, mesh_slots) if shape is None else shape
-            return [wp.zeros(shape, dtype=dtype, device=device) for _ in range(2)] if mesh_slots else None
+            return wp.zeros(shape, dtype=dtype, device=device) if mesh_slots else None
 
         return cls(
             other=rows(wp.int32),
@@ -180,7 +178,7 @@ class ContactHistory:
             plane_count=wp.zeros(particle_count if plane_count else 0, dtype=wp.int32, device=device),
             rolling=rolling_rows(capacity),
             plane_rolling=rolling_rows(plane_columns),
-            mesh_rolling=[rolling_rows(mesh_slots), rolling_rows(mesh_slots)] if mesh_slots else None,
+            mesh_rolling=rolling_rows(mesh_slots) if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
             mesh_normal=mesh_rows(wp.vec3),
             mesh_spring=mesh_rows(wp.vec3),

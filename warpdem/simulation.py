@@ -144,7 +144,7 @@ class Simulation:
                              plane_slots=plane_slots)
         self.time = 0.0
         self.step_count = 0
-        self._graphs: dict[tuple[int, int], object] = {}
+        self._graphs: dict[int, object] = {}
         from .factory import FactoryRunner
 
         self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
@@ -313,12 +313,11 @@ class Simulation:
             self.step(steps)
 
     def _graph(self, steps: int = 2):
-        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the mesh-contact
-        rows swap each step, so it replays from the parity it was captured at; the particle rows
-        are rebuilt in place)."""
-        if steps < 2 or steps % 2:
-            raise ValueError(f"a step graph holds an even number of steps >= 2, got {steps}")
-        key = (self.contacts_history.current, steps)
+        """A graph (CUDA, or Warp's CPU graph) of ``steps`` steps (the contact rows are rebuilt in
+        place, so any graph replays from any step)."""
+        if steps < 1:
+            raise ValueError(f"a step graph holds at least one step, got {steps}")
+        key = steps
         if key not in self._graphs:
             with wp.ScopedCapture(device=self.model.device) as capture:
                 for _ in range(steps):

@@ -324,7 +324,7 @@ class Solver:
         wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, inputs=[
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
-    def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
+    def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
                          dt: float, report_rows):
         """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
         m = self.model
@@ -336,8 +336,8 @@ class Solver:
             w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.linear_velocity,
             w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
             w.belt_pulley_radius, state.time,
-            contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src], contacts.mesh_rolling[src],
-            contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
+            contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
+            contacts.mesh_overlap, contacts.mesh_count, *out_rows,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
             *report_rows])
 
@@ -353,21 +353,18 @@ class Solver:
         """Contact forces and torques at the current positions; advances the contact history by dt.
 
         With dt = 0 (the first evaluation) the dashpots see the state's own velocities. The
-        particle rows are rebuilt in place; the mesh rows swap buffers (``contacts.current``).
+        rows are rebuilt in place.
         """
-        src = contacts.current
-        dst = 1 - src
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
         self._launch_contacts(self._contact_kernel, state, estimates, contacts,
                               (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
         if self.model.features.meshes:
-            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts, src,
-                                  (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
-                                   contacts.mesh_rolling[dst], contacts.mesh_overlap[dst], contacts.mesh_count[dst]), dt,
+            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
+                                  (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
+                                   contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
                                   (self._empty_vec2, self._empty_vec2, self._empty_float2))
-        contacts.current = dst
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
@@ -438,7 +435,7 @@ class Solver:
         count = wp.zeros(n, dtype=wp.int32, device=device)
         fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
         self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, contacts.current, (wall, normal, spring, rolling, overlap, count), 0.0,
+                              contacts, (wall, normal, spring, rolling, overlap, count), 0.0,
                               (fn, ft, energy))
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(

@@ -3,7 +3,7 @@ release of particles that a scene creates overlapping.
 
 ``Simulation.step`` runs in chunks of at most ``watchdog_interval`` steps. Before each chunk
 :class:`LastGoodState` copies the state (device to host memory, pinned on CUDA, so the copy
-costs no device memory; of the double-buffered contact rows only the current buffer); after it
+costs no device memory; the contact rows included); after it
 the device alarms
 (``kernels/alarms.py``) are read once. When an alarm is up, :func:`diagnose` names the
 particle, its position, the time and the likely cause; the simulation is put back to the last
@@ -25,23 +25,18 @@ INITIAL_OVERLAP_TOLERANCE = 1.0e-3
 """Initial overlaps deeper than this fraction of the smaller radius are warned about and relaxed."""
 
 
-def _state_arrays(obj, prefix="", buffer: int | None = None):
-    """(name, wp.array) of a dataclass and the dataclasses it holds (clump state, ...).
-
-    Lists of arrays are double buffers: with ``buffer`` given, only that one of each is listed.
-    """
+def _state_arrays(obj, prefix=""):
+    """(name, wp.array) of a dataclass and the dataclasses it holds (clump state, ...); a list of
+    arrays gives name_0, name_1, ..."""
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
         if isinstance(value, wp.array):
             yield prefix + f.name, value
         elif isinstance(value, (list, tuple)) and value and all(isinstance(v, wp.array) for v in value):
-            if buffer is not None:
-                yield prefix + f.name, value[buffer]
-                continue
             for k, v in enumerate(value):
                 yield f"{prefix}{f.name}_{k}", v
         elif dataclasses.is_dataclass(value) and not isinstance(value, type):
-            yield from _state_arrays(value, prefix + f.name + ".", buffer)
+            yield from _state_arrays(value, prefix + f.name + ".")
 
 
 class LastGoodState:
@@ -51,13 +46,11 @@ class LastGoodState:
         self._copies: dict[str, wp.array] = {}
         self.time: float | None = None
         self.step_count: int | None = None
-        self._current = 0
         self._device = None
 
-    def _arrays(self, sim, buffer: int):
+    def _arrays(self, sim):
         yield from _state_arrays(sim.state, "state.")
-        # the other buffer of the contact rows is scratch that the next step overwrites
-        yield from _state_arrays(sim.contacts_history, "contacts.", buffer)
+        yield from _state_arrays(sim.contacts_history, "contacts.")
         m = sim.model
         for f in dataclasses.fields(m):  # per-particle model arrays that factories change
             value = getattr(m, f.name)
@@ -73,23 +66,20 @@ class LastGoodState:
         """Copy the state (asynchronously on CUDA: into pinned host memory, in stream order)."""
         device = sim.model.device
         self._device = device
-        current = sim.contacts_history.current
-        for name, array in self._arrays(sim, current):
+        for name, array in self._arrays(sim):
             copy = self._copies.get(name)
             if copy is None or copy.shape != array.shape or copy.dtype != array.dtype:
                 copy = wp.empty(array.shape, dtype=array.dtype, device="cpu", pinned=device.is_cuda)
                 self._copies[name] = copy
             wp.copy(copy, array)
-        self._current = current
         self.time, self.step_count = sim.time, sim.step_count
 
     def restore(self, sim):
         """Put ``sim`` back to the captured state (arrays copied in place, clock reset)."""
         if self.time is None:
             raise ValueError("no state has been captured yet")
-        for name, array in self._arrays(sim, self._current):
+        for name, array in self._arrays(sim):
             wp.copy(array, self._copies[name])
-        sim.contacts_history.current = self._current
         sim.time, sim.step_count = self.time, self.step_count
 
     def positions(self) -> np.ndarray:
