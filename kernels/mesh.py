@@ -28,7 +28,7 @@ centre's distance to the plane). Particles then bounce back even when an impact 
 to carry the centre through the wall.
 
 Tangential (and EPSD rolling) history is kept per (particle, contact) in rows of ``MESH_SLOTS``
-entries, matched from step to step by the contact normal (not by triangle index), so a sphere
+entries (rebuilt in place: the thread copies its old row into thread-local storage first), matched from step to step by the contact normal (not by triangle index), so a sphere
 rolling or sliding across many triangles keeps one continuous tangential spring. The force
 response is the one shared with particle pairs and planes (:func:`.contacts.make_contact_response`,
 dashpot cap included).
@@ -54,6 +54,8 @@ from .contacts import add_loss_terms, make_contact_response, make_stored_energy
 from .types import LossTerms, PairProperties
 
 MESH_SLOTS = 8
+MeshRowInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
+"""Thread-local copy of a mesh row's walls (the row is rebuilt in place)."""
 """Distinct mesh contacts (normals more than MERGE_ANGLE apart) one particle can hold."""
 MERGE_ANGLE_DEG = 15.0
 MERGE_COS = wp.constant(math.cos(math.radians(MERGE_ANGLE_DEG)))
@@ -490,7 +492,17 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         ri = radius[i]
         # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
         x_prev = xi - vi * dt
-        old_count = count_in[i]
+        # the old row, copied before the new one is written over it (in place)
+        old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
+        old_wall = MeshRowInts()
+        old_spring = SlotVectors()
+        for m in range(old_count):
+            old_wall[m] = wall_in[i, m]
+            old_spring[m] = spring_in[i, m]
+        if wp.static(epsd):
+            old_rolling = SlotVectors()
+            for m in range(old_count):
+                old_rolling[m] = rolling_in[i, m]
         t = float(0.0)
         if wp.static(moving):
             t = float(time[0])
@@ -584,9 +596,9 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     best_m = m
             if best_m >= 0:
                 matched = matched | (1 << best_m)
-                spring_old = spring_in[i, best_m]
+                spring_old = wp.vec3(old_spring[best_m])  # the thread's copy: the row is rewritten in place
                 if wp.static(epsd):
-                    rolling_old = rolling_in[i, best_m]
+                    rolling_old = wp.vec3(old_rolling[best_m])
             props = pair_properties[mat_i, mesh_material[w]]
             v_mid = vi + wp.cross(wi, lever) - wall_v
             v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
@@ -622,10 +634,10 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 if (matched & (1 << m)) == 0:
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
-                        rolling_old = rolling_in[i, m]
+                        rolling_old = wp.vec3(old_rolling[m])
                     lost = wp.static(stored_energy)(old_o[m], ri, mi,
-                                                    pair_properties[mat_i, mesh_material[wall_in[i, m]]],
-                                                    spring_in[i, m], rolling_old, ri)
+                                                    pair_properties[mat_i, mesh_material[old_wall[m]]],
+                                                    wp.vec3(old_spring[m]), rolling_old, ri)
                     terms.stored_tangential = terms.stored_tangential - lost[0]
                     terms.stored_rolling = terms.stored_rolling - lost[1]
 

@@ -116,43 +116,49 @@ class State:
 
 @dataclass
 class ContactHistory:
-    """Per-particle contact rows (tangential and rolling springs), double-buffered, and plane springs.
+    """Per-particle contact rows (tangential and rolling springs) against particles, planes and
+    mesh walls, each held once and rebuilt in place each step.
 
     The rolling rows (``rolling``, ``plane_rolling``, ``mesh_rolling``) hold the EPSD rolling
     spring's torque [N m] on the particle; they have no columns (shape (particle_count, 0))
     unless the scene uses the EPSD rolling law (``ContactModel(rolling_model="epsd")`` and some
     mu_r > 0)."""
 
-    other: list
-    """Two int32 (particle_count, capacity) arrays: partner of each contact."""
-    spring: list
-    """Two vec3 (particle_count, capacity) arrays: tangential displacement [m]."""
-    count: list
-    """Two int32 (particle_count,) arrays."""
+    other: wp.array
+    """int32 (particle_count, capacity): partner of each contact, ascending."""
+    spring: wp.array
+    """vec3 (particle_count, capacity): tangential displacement [m]."""
+    count: wp.array
+    """int32 (particle_count,): contacts in each row."""
     plane_spring: wp.array
-    """vec3 (particle_count, max(plane_count, 1)): tangential displacement against each plane [m]."""
-    rolling: list | None = None
-    """Two vec3 (particle_count, capacity or 0) arrays: rolling-spring torque of each contact [N m]."""
+    """vec3 (particle_count, plane columns): tangential displacement against each plane touched [m]."""
+    rolling: wp.array | None = None
+    """vec3 (particle_count, capacity or 0): rolling-spring torque of each contact [N m]."""
     plane_rolling: wp.array | None = None
-    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane [N m]."""
-    current: int = 0
-    """Index of the buffer holding the latest history."""
-    mesh_wall: list | None = None
-    """Two int32 (particle_count, MESH_SLOTS) arrays: wall of each mesh contact (None without meshes)."""
-    mesh_normal: list | None = None
-    """Two vec3 arrays: unit normal of each mesh contact, centre towards wall (matches history)."""
-    mesh_spring: list | None = None
-    """Two vec3 arrays: tangential displacement of each mesh contact [m]."""
-    mesh_overlap: list | None = None
-    """Two float arrays: overlap of each mesh contact [m]."""
-    mesh_count: list | None = None
-    """Two int32 (particle_count,) arrays."""
-    mesh_rolling: list | None = None
-    """Two vec3 arrays: rolling-spring torque of each mesh contact [N m] (no columns without EPSD)."""
+    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane touched [N m]."""
+    plane_other: wp.array | None = None
+    """int32 (particle_count, plane columns): the planes each particle touches, ascending (plane
+    columns: min(plane_count, plane_slots); 0 without planes)."""
+    plane_count: wp.array | None = None
+    """int32 (particle_count,): planes touched (0 entries without planes)."""
+    mesh_wall: wp.array | None = None
+    """int32 (particle_count, MESH_SLOTS): wall of each mesh contact (None without meshes)."""
+    mesh_normal: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS): unit normal of each mesh contact, centre towards wall (matches history)."""
+    mesh_spring: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS): tangential displacement of each mesh contact [m]."""
+    mesh_overlap: wp.array | None = None
+    """float (particle_count, MESH_SLOTS): overlap of each mesh contact [m]."""
+    mesh_count: wp.array | None = None
+    """int32 (particle_count,): mesh contacts in each row."""
+    mesh_rolling: wp.array | None = None
+    """vec3 (particle_count, MESH_SLOTS or 0): rolling-spring torque of each mesh contact [N m]."""
 
     @classmethod
     def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
-                 mesh_slots: int = 0, rolling_history: bool = False) -> "ContactHistory":
+                 mesh_slots: int = 0, rolling_history: bool = False, plane_slots: int = 3) -> "ContactHistory":
+        plane_columns = min(plane_count, plane_slots)
+
         def rows(dtype, columns=capacity):
             return wp.zeros((particle_count, columns), dtype=dtype, device=device)
 
@@ -161,16 +167,18 @@ class ContactHistory:
 
         def mesh_rows(dtype, shape=None):
             shape = (particle_count, mesh_slots) if shape is None else shape
-            return [wp.zeros(shape, dtype=dtype, device=device) for _ in range(2)] if mesh_slots else None
+            return wp.zeros(shape, dtype=dtype, device=device) if mesh_slots else None
 
         return cls(
-            other=[rows(wp.int32), rows(wp.int32)],
-            spring=[rows(wp.vec3), rows(wp.vec3)],
-            count=[wp.zeros(particle_count, dtype=wp.int32, device=device) for _ in range(2)],
-            plane_spring=wp.zeros((particle_count, max(plane_count, 1)), dtype=wp.vec3, device=device),
-            rolling=[rolling_rows(capacity), rolling_rows(capacity)],
-            plane_rolling=rolling_rows(max(plane_count, 1)),
-            mesh_rolling=[rolling_rows(mesh_slots), rolling_rows(mesh_slots)] if mesh_slots else None,
+            other=rows(wp.int32),
+            spring=rows(wp.vec3),
+            count=wp.zeros(particle_count, dtype=wp.int32, device=device),
+            plane_spring=rows(wp.vec3, plane_columns),
+            plane_other=rows(wp.int32, plane_columns),
+            plane_count=wp.zeros(particle_count if plane_count else 0, dtype=wp.int32, device=device),
+            rolling=rolling_rows(capacity),
+            plane_rolling=rolling_rows(plane_columns),
+            mesh_rolling=rolling_rows(mesh_slots) if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
             mesh_normal=mesh_rows(wp.vec3),
             mesh_spring=mesh_rows(wp.vec3),
@@ -180,7 +188,7 @@ class ContactHistory:
 
     @property
     def capacity(self) -> int:
-        return self.other[0].shape[1]
+        return self.other.shape[1]
 
 
 def as_numpy(array: wp.array) -> np.ndarray:

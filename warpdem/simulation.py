@@ -41,11 +41,18 @@ class Simulation:
             largest particle's diameter. Any size is exact; a query visits the cells within
             r_i + r_max + skin, so cells much larger than that make each query scan more particles.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
-        max_contacts_per_particle: size of each particle's neighbour and contact rows; default
-            from the size ratio (16 for equal spheres).
+        max_contacts_per_particle: size of each particle's contact rows (the contact history,
+            28 bytes a column with EPSD rolling, 16 without); default from the size ratio (12 for
+            equal spheres, their kissing number).
+        max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
+            >= max_contacts_per_particle; default: max_contacts_per_particle without a skin (the
+            neighbours are then the pairs within r_i + r_j, the contacts), else from the size
+            ratio (16 for equal spheres).
+        max_plane_contacts_per_particle: planes one particle may touch at once (the plane
+            history holds that many columns, or plane_count if fewer); 3 covers a box's corners.
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
-            of it (faster on GPUs; rows then hold max_contacts_per_particle + max(8, half) entries).
+            of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
         expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
@@ -60,7 +67,8 @@ class Simulation:
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
-                 max_contacts_per_particle: int | None = None, neighbor_skin: float = 0.0,
+                 max_contacts_per_particle: int | None = None, max_neighbors_per_particle: int | None = None,
+                 max_plane_contacts_per_particle: int = 3, neighbor_skin: float = 0.0,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
@@ -93,10 +101,24 @@ class Simulation:
             warnings.warn(f"grid_cell = {self.grid_cell:g} R_min is small for particles up to "
                           f"{r_max / r_min:.3g} R_min: each neighbour query visits "
                           f"{grid_query_cells(self.grid_cell * r_min, r_max)} cells (slow but correct)")
+        size_factor = ((1.0 + r_max / r_min) / 2.0) ** 2  # more and smaller neighbours around a large sphere
         if max_contacts_per_particle is None:
-            ratio = r_max / r_min
-            max_contacts_per_particle = int(min(512, math.ceil(16 * ((1.0 + ratio) / 2.0) ** 2)))
+            max_contacts_per_particle = int(min(512, math.ceil(12 * size_factor)))
         capacity = check.positive_int("max_contacts_per_particle", max_contacts_per_particle)
+        plane_slots = check.positive_int("max_plane_contacts_per_particle", max_plane_contacts_per_particle)
+        skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
+        self._neighbor_setting = "max_neighbors_per_particle"
+        """The setting that sizes the neighbour rows (named when they overflow)."""
+        if max_neighbors_per_particle is None:
+            if skin == 0.0:
+                max_neighbors_per_particle = capacity
+                self._neighbor_setting = "max_contacts_per_particle"
+            else:
+                max_neighbors_per_particle = max(capacity, int(min(512, math.ceil(16 * size_factor))))
+        neighbor_capacity = check.positive_int("max_neighbors_per_particle", max_neighbors_per_particle)
+        if neighbor_capacity < capacity:
+            raise ValueError(f"max_neighbors_per_particle ({neighbor_capacity}) must be >= max_contacts_per_particle "
+                             f"({capacity}): contacts are found among the neighbours")
 
         self.rayleigh_time = min(
             rayleigh_time_step(float(r), mat.density, mat.shear_modulus, mat.poisson_ratio)
@@ -113,14 +135,16 @@ class Simulation:
 
         self.contacts_history = ContactHistory.allocate(
             m.particle_count, capacity, m.plane_count, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
-            rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd")
-        skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
+            rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd",
+            plane_slots=plane_slots)
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
-                             neighbor_capacity=capacity if skin == 0.0 else capacity + max(8, capacity // 2),
-                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
+                             neighbor_capacity=neighbor_capacity if skin == 0.0
+                             else neighbor_capacity + max(8, neighbor_capacity // 2),
+                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
+                             plane_slots=plane_slots)
         self.time = 0.0
         self.step_count = 0
-        self._graphs: dict[tuple[int, int], object] = {}
+        self._graphs: dict[int, object] = {}
         from .factory import FactoryRunner
 
         self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
@@ -289,11 +313,11 @@ class Simulation:
             self.step(steps)
 
     def _graph(self, steps: int = 2):
-        """A graph (CUDA, or Warp's CPU graph) of an even number of ``steps`` (the contact rows
-        swap each step, so it replays from the parity it was captured at)."""
-        if steps < 2 or steps % 2:
-            raise ValueError(f"a step graph holds an even number of steps >= 2, got {steps}")
-        key = (self.contacts_history.current, steps)
+        """A graph (CUDA, or Warp's CPU graph) of ``steps`` steps (the contact rows are rebuilt in
+        place, so any graph replays from any step)."""
+        if steps < 1:
+            raise ValueError(f"a step graph holds at least one step, got {steps}")
+        key = steps
         if key not in self._graphs:
             with wp.ScopedCapture(device=self.model.device) as capture:
                 for _ in range(steps):
@@ -303,7 +327,7 @@ class Simulation:
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
-        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow = (int(a) for a in alarms)
+        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow, plane_overflow = (int(a) for a in alarms)
         capacity = self.contacts_history.capacity
         if face_overflow:
             from .kernels.mesh import MAX_NEAR_FACES
@@ -311,10 +335,20 @@ class Simulation:
             raise CapacityError(f"a particle touched more than {MAX_NEAR_FACES} triangles of one mesh wall: "
                                 f"the mesh is much finer than the particles; decimate it (for example with "
                                 f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
-        if neighbor_overflow or contact_overflow:
-            needed = max(neighbor_overflow, contact_overflow)
-            raise CapacityError(f"a particle had {needed} neighbours but rows hold {capacity}: pass "
-                                f"max_contacts_per_particle >= {needed} to Simulation")
+        if plane_overflow:
+            raise CapacityError(f"a particle touched {plane_overflow} planes at once but plane rows hold "
+                                f"{self.contacts_history.plane_spring.shape[1]}: pass max_plane_contacts_per_particle "
+                                f">= {plane_overflow} to Simulation")
+        # a full neighbour row also hides contacts: its count is the one to fix first
+        if neighbor_overflow:
+            rows = self.solver.search.neighbors.shape[1]
+            skin = " (with the skin, rows hold max_neighbors_per_particle plus max(8, half of it))" \
+                if self.solver.search.skin > 0.0 else ""
+            raise CapacityError(f"a particle had {neighbor_overflow} neighbours but neighbour rows hold {rows}: pass "
+                                f"{self._neighbor_setting} >= {neighbor_overflow} to Simulation{skin}")
+        if contact_overflow:
+            raise CapacityError(f"a particle had {contact_overflow} contacts but contact rows hold {capacity}: pass "
+                                f"max_contacts_per_particle >= {contact_overflow} to Simulation")
         if unstable != NO_PARTICLE or overlap != NO_PARTICLE:
             k = unstable if unstable != NO_PARTICLE else overlap
             what, cause = diagnose(self, k, "unstable" if unstable != NO_PARTICLE else "overlap")

@@ -153,7 +153,7 @@ class Solver:
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
-                 neighbor_capacity: int | None = None):
+                 neighbor_capacity: int | None = None, plane_slots: int = 3):
         self.model = model
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
@@ -167,10 +167,10 @@ class Solver:
         rolling_model = getattr(model.contact_model, "rolling_model", "constant")
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model)
+            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model)
+            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -329,7 +329,7 @@ class Solver:
         wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, inputs=[
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
-    def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, src: int, out_rows,
+    def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
                          dt: float, report_rows):
         """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
         m = self.model
@@ -341,8 +341,8 @@ class Solver:
             w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.linear_velocity,
             w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
             w.belt_pulley_radius, state.time,
-            contacts.mesh_wall[src], contacts.mesh_normal[src], contacts.mesh_spring[src], contacts.mesh_rolling[src],
-            contacts.mesh_overlap[src], contacts.mesh_count[src], *out_rows,
+            contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
+            contacts.mesh_overlap, contacts.mesh_count, *out_rows,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
             *report_rows])
 
@@ -357,36 +357,34 @@ class Solver:
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
         """Contact forces and torques at the current positions; advances the contact history by dt.
 
-        With dt = 0 (the first evaluation) the dashpots see the state's own velocities.
+        With dt = 0 (the first evaluation) the dashpots see the state's own velocities. The
+        rows are rebuilt in place.
         """
-        src = contacts.current
-        dst = 1 - src
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
-        self._launch_contacts(self._contact_kernel, state, estimates, contacts, src,
-                              (contacts.other[dst], contacts.spring[dst], contacts.rolling[dst], contacts.count[dst]), dt,
+        self._launch_contacts(self._contact_kernel, state, estimates, contacts,
+                              (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
         if self.model.features.meshes:
-            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts, src,
-                                  (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
-                                   contacts.mesh_rolling[dst], contacts.mesh_overlap[dst], contacts.mesh_count[dst]), dt,
+            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
+                                  (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
+                                   contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
                                   (self._empty_vec2, self._empty_vec2, self._empty_float2))
-        contacts.current = dst
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
         self.search.invalidate()
         self.search.update(state, self.alarms)
 
-    def _launch_contacts(self, kernel, state, estimates, contacts, src, out_rows, dt, overlap, fn, ft, energy):
+    def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy):
         m = self.model
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             m.pair_properties, self.search.neighbors, self.search.neighbor_count,
-            contacts.other[src], contacts.spring[src], contacts.rolling[src], contacts.count[src], *out_rows,
-            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_spring,
-            contacts.plane_rolling,
+            contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_other,
+            contacts.plane_spring, contacts.plane_rolling, contacts.plane_count,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, self.alarms,
             overlap, fn, ft, energy])
 
@@ -406,8 +404,7 @@ class Solver:
         spring_scratch = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
         rolling_scratch = wp.zeros((n, 0), dtype=wp.vec3, device=device)
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, contacts.current,
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
                               (other, spring_scratch, rolling_scratch, count), 0.0, overlap, fn, ft, energy)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
@@ -443,7 +440,7 @@ class Solver:
         count = wp.zeros(n, dtype=wp.int32, device=device)
         fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
         self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, contacts.current, (wall, normal, spring, rolling, overlap, count), 0.0,
+                              contacts, (wall, normal, spring, rolling, overlap, count), 0.0,
                               (fn, ft, energy))
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(
@@ -458,7 +455,7 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0], dtype=np.int32))
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0, 0], dtype=np.int32))
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()
