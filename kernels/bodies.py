@@ -10,6 +10,7 @@ quaternion unit, and the kinetic energy of a torque-free asymmetric body without
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
+from .integrate import acceleration, compensated_drift
 
 
 @wp.struct
@@ -84,16 +85,11 @@ def integrate_bodies_kick_drift(
     b = wp.tid()
     if active[b] == 0:
         return
-    a = forces[b] * inv_mass[b] + gravity
+    a = acceleration(forces[b], inv_mass[b], gravity)
     v = velocities[b] + (0.5 * dt) * a
     velocities[b] = v
     velocity_estimates[b] = v + (0.5 * dt) * a
-    # compensated drift (Fast2Sum), as for spheres: the float32 round-off stays in the residual
-    x = positions[b]
-    y = position_residuals[b] + dt * v
-    t = x + y
-    position_residuals[b] = y - (t - x)
-    positions[b] = t
+    compensated_drift(positions, position_residuals, b, dt * v)  # as for spheres
 
     inertia_b = inertia[b]
     q = orientations[b]
@@ -130,7 +126,7 @@ def integrate_bodies_kick(
     b = wp.tid()
     if active[b] == 0:
         return
-    v = velocities[b] + (0.5 * dt) * (forces[b] * inv_mass[b] + gravity)
+    v = velocities[b] + (0.5 * dt) * acceleration(forces[b], inv_mass[b], gravity)
     velocities[b] = v
     q = orientations[b]
     inertia_b = inertia[b]

@@ -12,6 +12,29 @@ from .insertion import remove_particle, removal_bin
 from .neighbors import clear_cells_strided, insert_into_cell
 
 
+@wp.func
+def acceleration(force: wp.vec3, inv_mass: float, gravity: wp.vec3) -> wp.vec3:
+    """f / m + g [m/s^2]; a fixed particle (inverse mass 0) feels no gravity either."""
+    g = gravity
+    if inv_mass == 0.0:
+        g = wp.vec3(0.0)
+    return force * inv_mass + g
+
+
+@wp.func
+def compensated_drift(positions: wp.array(dtype=wp.vec3), position_residuals: wp.array(dtype=wp.vec3), i: int,
+                      displacement: wp.vec3) -> wp.vec3:
+    """positions[i] += displacement [m] with Fast2Sum: the float32 round-off is kept in
+    position_residuals[i], so steps far smaller than the spacing of float32 numbers at x (stiff
+    steel at rest; scenes 1 km from the origin) are not lost or biased. Returns the new position."""
+    x = positions[i]
+    y = position_residuals[i] + displacement
+    t = x + y
+    position_residuals[i] = y - (t - x)
+    positions[i] = t
+    return t
+
+
 @functools.cache
 def make_kick_drift_kernel(removal: bool):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
@@ -72,24 +95,15 @@ def make_kick_drift_kernel(removal: bool):
             time[0] = time[0] + wp.float64(dt)
         if active[i] == 0:
             return
-        im = inv_mass[i]
-        g = gravity
-        if im == 0.0:
-            g = wp.vec3(0.0)
-        v = velocities[i] + (0.5 * dt) * (forces[i] * im + g)
-        w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
+        a = acceleration(forces[i], inv_mass[i], gravity)
+        alpha = torques[i] * inv_inertia[i]
+        v = velocities[i] + (0.5 * dt) * a
+        w = angular_velocities[i] + (0.5 * dt) * alpha
         velocities[i] = v
         angular_velocities[i] = w
-        velocity_estimates[i] = v + (0.5 * dt) * (forces[i] * im + g)
-        angular_velocity_estimates[i] = w + (0.5 * dt) * (torques[i] * inv_inertia[i])
-        # Compensated drift (Fast2Sum): the float32 round-off of x + dt v is kept in
-        # position_residuals, so steps far smaller than the spacing of float32 numbers at x
-        # (stiff steel at rest; scenes 1 km from the origin) are not lost or biased.
-        x = positions[i]
-        y = position_residuals[i] + dt * v
-        t = x + y
-        position_residuals[i] = y - (t - x)
-        positions[i] = t
+        velocity_estimates[i] = v + (0.5 * dt) * a
+        angular_velocity_estimates[i] = w + (0.5 * dt) * alpha
+        t = compensated_drift(positions, position_residuals, i, dt * v)
         q = orientations[i]
         dq = wp.quat(w[0], w[1], w[2], 0.0) * q
         orientations[i] = wp.normalize(q + dq * (0.5 * dt))
@@ -139,11 +153,7 @@ def integrate_kick(
         clear_cells_strided(i, active.shape[0], cell_head)
     if active[i] == 0:
         return
-    im = inv_mass[i]
-    g = gravity
-    if im == 0.0:
-        g = wp.vec3(0.0)
-    v = velocities[i] + (0.5 * dt) * (forces[i] * im + g)
+    v = velocities[i] + (0.5 * dt) * acceleration(forces[i], inv_mass[i], gravity)
     w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
     velocities[i] = v
     angular_velocities[i] = w
