@@ -38,6 +38,18 @@ def removal_bin(x: wp.vec3, domain_lower: wp.vec3, domain_upper: wp.vec3, sink_l
 
 
 @wp.func
+def park_slot(i: int, spacing: float, positions: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3),
+              angular_velocities: wp.array(dtype=wp.vec3), forces: wp.array(dtype=wp.vec3),
+              torques: wp.array(dtype=wp.vec3)):
+    """Move slot i to its parking place at rest, with no load (the caller deactivates it)."""
+    positions[i] = park_position(i, spacing)
+    velocities[i] = wp.vec3(0.0)
+    angular_velocities[i] = wp.vec3(0.0)
+    forces[i] = wp.vec3(0.0)
+    torques[i] = wp.vec3(0.0)
+
+
+@wp.func
 def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3),
                     angular_velocities: wp.array(dtype=wp.vec3), forces: wp.array(dtype=wp.vec3),
                     torques: wp.array(dtype=wp.vec3), mass: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
@@ -47,11 +59,7 @@ def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velo
     active[i] = 0
     wp.atomic_add(removed_count, where, 1)
     wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
-    positions[i] = park_position(i, park_spacing)
-    velocities[i] = wp.vec3(0.0)
-    angular_velocities[i] = wp.vec3(0.0)
-    forces[i] = wp.vec3(0.0)
-    torques[i] = wp.vec3(0.0)
+    park_slot(i, park_spacing, positions, velocities, angular_velocities, forces, torques)
 
 
 @wp.kernel(enable_backward=False)
@@ -103,12 +111,8 @@ def remove_bodies(
     body_torques[b] = wp.vec3(0.0)
     for s in range(first, first + sphere_count[b]):
         active[s] = 0
-        positions[s] = park_position(s, park_spacing)
+        park_slot(s, park_spacing, positions, velocities, angular_velocities, forces, torques)
         position_residuals[s] = wp.vec3(0.0)
-        velocities[s] = wp.vec3(0.0)
-        angular_velocities[s] = wp.vec3(0.0)
-        forces[s] = wp.vec3(0.0)
-        torques[s] = wp.vec3(0.0)
 
 
 @wp.kernel(enable_backward=False)
