@@ -12,7 +12,6 @@ step and particle-steps per second.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import statistics
@@ -24,11 +23,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def load_scene():
-    path = os.path.join(HERE, "..", "scenes", "trial_transfer.py")
-    spec = importlib.util.spec_from_file_location("trial_transfer", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """scenes/trial_transfer.py as a module (the command line's scene loader)."""
+    from warpdem.cli import load_scene as load_scene_file
+
+    return load_scene_file(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
 
 
 def main(argv=None):

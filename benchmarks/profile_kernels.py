@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib.util
 import os
 import sys
 import time
@@ -43,11 +42,10 @@ from warpdem.kernels.neighbors import cell_bucket, cell_coordinate, insert_cells
 
 
 def load_trial_scene():
-    path = os.path.join(HERE, "..", "scenes", "trial_transfer.py")
-    spec = importlib.util.spec_from_file_location("trial_transfer", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """scenes/trial_transfer.py as a module (the command line's scene loader)."""
+    from warpdem.cli import load_scene
+
+    return load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
 
 
 def build_trial(args) -> wd.Simulation:
