@@ -15,7 +15,6 @@ import argparse
 import statistics
 import sys
 import os
-import time
 
 import numpy as np
 import warp as wp
@@ -24,7 +23,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import warpdem as wd  # noqa: E402
-from bench_mesh_kernel import launch, outputs  # noqa: E402
+from bench_mesh_kernel import launch, outputs, time_launches  # noqa: E402
 
 
 def floor(cells, half, jitter=0.3, seed=0):
@@ -84,14 +83,7 @@ def main(argv=None):
     wp.synchronize_device(device)
     out = outputs(sim)
     out["forces"] = sim.state.forces.numpy().copy()
-    cpu = []
-    for _ in range(args.repeats):
-        wp.synchronize_device(device)
-        c0 = time.thread_time()
-        for _ in range(args.launches):
-            launch(sim, kernel)
-        wp.synchronize_device(device)
-        cpu.append((time.thread_time() - c0) / args.launches)
+    cpu = time_launches(sim, kernel, args.launches, args.repeats)[1]
     print(f"device {device}, {args.count} spheres on {2 * args.cells ** 2} triangles, "
           f"{int(out['mesh_count'].sum())} mesh contacts: mesh kernel {statistics.median(cpu) * 1e6:.1f} us/launch "
           f"thread CPU time (median of {args.repeats}, min {min(cpu) * 1e6:.1f})")

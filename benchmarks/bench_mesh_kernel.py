@@ -46,19 +46,33 @@ def build(args):
 
 
 def launch(sim, kernel):
-    solver, state, contacts = sim.solver, sim.state, sim.contacts_history
-    src = contacts.current
-    dst = 1 - src
-    solver.eval_mesh_forces(kernel, state, (solver.velocity_estimates, solver.angular_velocity_estimates), contacts,
-                            src, (contacts.mesh_wall[dst], contacts.mesh_normal[dst], contacts.mesh_spring[dst],
-                                  contacts.mesh_rolling[dst], contacts.mesh_overlap[dst], contacts.mesh_count[dst]),
-                            sim.dt, (solver._empty_vec2, solver._empty_vec2, solver._empty_float2))
+    """One launch of the step's mesh kernel (``kernel`` is the solver's own, so the argument is
+    kept for the callers' symmetry); the mesh rows are rebuilt in place."""
+    solver = sim.solver
+    assert kernel is solver._mesh_kernel
+    solver.eval_mesh_contacts(sim.state, sim.contacts_history,
+                              (solver.velocity_estimates, solver.angular_velocity_estimates), sim.dt)
+
+
+def time_launches(sim, kernel, launches: int, repeats: int) -> tuple[list[float], list[float]]:
+    """Seconds per launch of ``kernel``, wall and this thread's CPU time, for each of ``repeats``
+    runs of ``launches`` launches (synchronised around each run)."""
+    device = sim.model.device
+    wall, cpu = [], []
+    for _ in range(repeats):
+        wp.synchronize_device(device)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for _ in range(launches):
+            launch(sim, kernel)
+        wp.synchronize_device(device)
+        wall.append((time.perf_counter() - t0) / launches)
+        cpu.append((time.thread_time() - c0) / launches)
+    return wall, cpu
 
 
 def outputs(sim):
     contacts = sim.contacts_history
-    dst = 1 - contacts.current
-    out = {name: getattr(contacts, name)[dst].numpy().copy() for name in
+    out = {name: getattr(contacts, name).numpy().copy() for name in
            ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap", "mesh_count")}
     count = out["mesh_count"]
     slots = np.arange(out["mesh_wall"].shape[1])[None, :] < count[:, None]
@@ -93,26 +107,11 @@ def main(argv=None):
     out = outputs(sim)
     out["forces"] = sim.state.forces.numpy().copy()  # on the CPU numpy() is a view
     out["torques"] = sim.state.torques.numpy().copy()
-    times, cpu_times = [], []
-    for _ in range(args.repeats):
-        wp.synchronize_device(device)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for _ in range(args.launches):
-            launch(sim, kernel)
-        wp.synchronize_device(device)
-        times.append((time.perf_counter() - t0) / args.launches)
-        cpu_times.append((time.thread_time() - c0) / args.launches)
+    times, cpu_times = time_launches(sim, kernel, args.launches, args.repeats)
     # the launch's own cost (Python argument packing, the thread loop): every particle inactive
     saved = sim.model.particle_active.numpy().copy()
     sim.model.particle_active.zero_()
-    base = []
-    for _ in range(args.repeats):
-        wp.synchronize_device(device)
-        c0 = time.thread_time()
-        for _ in range(args.launches):
-            launch(sim, kernel)
-        wp.synchronize_device(device)
-        base.append((time.thread_time() - c0) / args.launches)
+    base = time_launches(sim, kernel, args.launches, args.repeats)[1]
     sim.model.particle_active.assign(saved)
     active = int(sim.active().sum())
     contacts = int(out["mesh_count"].sum())

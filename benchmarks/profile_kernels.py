@@ -28,7 +28,6 @@ import sys
 import time
 import warnings
 
-import numpy as np
 import warp as wp
 
 HERE = os.path.dirname(os.path.abspath(__file__))

@@ -366,10 +366,14 @@ class Solver:
                               (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
         if self.model.features.meshes:
-            self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
-                                  (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
-                                   contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
-                                  (self._empty_vec2, self._empty_vec2, self._empty_float2))
+            self.eval_mesh_contacts(state, contacts, estimates, dt)
+
+    def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
+        """The step's mesh-wall contacts: forces added, the mesh rows rebuilt in place."""
+        self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
+                              (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
+                               contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
+                              (self._empty_vec2, self._empty_vec2, self._empty_float2))
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
