@@ -187,17 +187,19 @@ def run_case(case: Case | dict, device: str | None = None) -> dict:
         total = int(round(case.duration / sim.dt))
         start, end = case.window
         opened = False
+        count = int(sim.active().sum())
         try:
             while steps < total:
                 chunk = min(per_sample, total - steps)
-                count = int(sim.active().sum())
                 wp.synchronize_device(device_obj)
                 t0 = time.perf_counter()
                 sim.step(chunk)
                 wp.synchronize_device(device_obj)
                 step_wall += time.perf_counter() - t0
                 steps += chunk
-                particle_steps += 0.5 * (count + int(sim.active().sum())) * chunk
+                count_after = int(sim.active().sum())
+                particle_steps += 0.5 * (count + count_after) * chunk
+                count = count_after
                 measurement.follow()
                 if not opened and sim.time >= start - 0.5 * sim.dt:
                     measurement.open_window()
