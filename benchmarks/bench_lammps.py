@@ -37,6 +37,10 @@ LAMMPS_SCRIPT = textwrap.dedent('''
     lmp = lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
     E, e, nu, mu = cfg["youngs"], cfg["restitution"], cfg["poisson"], cfg["friction"]
     law = f"hertz/material {E} {e} {nu} tangential mindlin NULL 1.0 {mu} damping tsuji"
+    if cfg["rolling_friction"] > 0.0:
+        # spring-dashpot-slider rolling resistance, the counterpart of warpdem's EPSD law (same
+        # coefficient; stiffness and damping of the same order, so the cost compares like for like)
+        law += f" rolling sds {cfg['rolling_stiffness']} {cfg['rolling_damping']} {cfg['rolling_friction']}"
     W, H = cfg["width"], cfg["height"]
     for line in [
         "units si", "atom_style sphere", "atom_modify map array", "boundary f f f", "newton off",
@@ -59,6 +63,12 @@ LAMMPS_SCRIPT = textwrap.dedent('''
 ''')
 
 
+ROLLING_STIFFNESS = 250.0
+"""LAMMPS ``rolling sds`` spring [N/m] (about 2.25 k_n mu_r^2 at this block's overlap and mu_r = 0.05, as warpdem's k_r / R^2)."""
+ROLLING_DAMPING = 0.1
+"""LAMMPS ``rolling sds`` damping [N s/m]."""
+
+
 def write_data(path, x, radius, density, width, height):
     with open(path, "w") as f:
         f.write(f"warpdem block\n\n{len(x)} atoms\n1 atom types\n\n0 {width} xlo xhi\n0 {width} ylo yhi\n"
@@ -74,6 +84,11 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--settle-steps", type=int, default=50)
     parser.add_argument("--skin", type=float, default=0.4, help="neighbour skin [R_min], both codes")
+    parser.add_argument("--rolling-friction", type=float, default=0.0,
+                        help="mu_r of both codes (0: no rolling resistance in either; > 0: warpdem's EPSD law "
+                             "against LAMMPS's rolling sds)")
+    parser.add_argument("--track-energy", action="store_true",
+                        help="keep warpdem's loss ledger on (LAMMPS books no dissipated energy)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -81,7 +96,8 @@ def main(argv=None):
     for count in args.sizes:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sim = build(count, "cpu", args.skin)
+            sim = build(count, "cpu", args.skin, rolling_friction=args.rolling_friction,
+                        track_energy=args.track_energy)
         mat = sim.model.materials[0]
         props = sim.model.pair_properties_host[0][0]
         x0 = sim.positions()
@@ -99,13 +115,16 @@ def main(argv=None):
             write_data(data, x0, sim.model.host["radius"], mat.density, width, height)
             cfg = {"youngs": mat.youngs_modulus, "poisson": mat.poisson_ratio, "restitution": mat.restitution,
                    "friction": props["static_friction"], "width": width, "height": height, "data": data,
-                   "dt": sim.dt, "skin": args.skin * RADIUS, "steps": args.steps, "settle_steps": args.settle_steps}
+                   "dt": sim.dt, "skin": args.skin * RADIUS,
+                   "rolling_friction": args.rolling_friction, "rolling_stiffness": ROLLING_STIFFNESS,
+                   "rolling_damping": ROLLING_DAMPING, "steps": args.steps, "settle_steps": args.settle_steps}
             out = subprocess.run([args.lammps_python, "-c", LAMMPS_SCRIPT, json.dumps(cfg)], capture_output=True,
                                  text=True, env=env)
             if out.returncode != 0:
                 raise SystemExit(f"LAMMPS failed: {out.stderr.strip().splitlines()[-1] if out.stderr else out.returncode}")
             lmp = json.loads(out.stdout.strip().splitlines()[-1])
-        rows.append({"N": count, "steps": args.steps, "dt": sim.dt,
+        rows.append({"N": count, "rolling_friction": args.rolling_friction, "track_energy": args.track_energy,
+                     "steps": args.steps, "dt": sim.dt,
                      "warpdem_particle_steps_per_s": count * args.steps / warp_seconds,
                      "lammps_particle_steps_per_s": count * args.steps / lmp["seconds"],
                      "warpdem_z_mean": warp_z, "lammps_z_mean": lmp["z_mean"]})

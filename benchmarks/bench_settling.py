@@ -44,10 +44,12 @@ RADIUS = 0.005  # [m]
 SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per contact
 
 
-def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
-    """A block of ``count`` spheres on a jittered lattice above the floor of a box."""
+def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
+          track_energy: bool = True) -> wd.Simulation:
+    """A block of ``count`` spheres on a jittered lattice above the floor of a box (rolling
+    friction 0 compiles the rolling path out; ``track_energy`` False drops the loss ledger)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
-                       static_friction=0.5, rolling_friction=0.05)
+                       static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
     layers = math.ceil(count / side**2)
     rng = np.random.default_rng(1)
@@ -61,7 +63,7 @@ def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device,
-                             neighbor_skin=skin)
+                             neighbor_skin=skin, track_energy=track_energy)
 
 
 def _arrays_in(value, name, seen, depth=0):
