@@ -6,12 +6,15 @@ set -u
 out="${OUT:-/tmp/out}"
 mkdir -p "$out"
 python3 -c "import warp as wp; wp.init(); print(wp.get_device('cuda:0').name)" 2>&1 | tail -1
-timeout "${T_TESTS:-200}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -15 > "$out/pytest_cuda.log"
-tail -6 "$out/pytest_cuda.log"
+# -rxX lists the expected failures and the unexpected passes (an xpass of a CUDA known failure means it is fixed)
+timeout "${T_TESTS:-200}" python3 -m pytest -q -rxX -p no:cacheprovider -k cuda tests/ 2>&1 | tail -25 > "$out/pytest_cuda.log"
+tail -12 "$out/pytest_cuda.log"
 timeout "${T_PROFILE:-70}" python3 benchmarks/profile_kernels.py --device cuda:0 --scene trial --fill 1.0 --steps 50 2>&1 \
     | grep -v "^Module" > "$out/profile_trial_cuda.log"; tail -14 "$out/profile_trial_cuda.log"
 timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 --steps 2000 \
     --repeats 3 --json "$out/bench_trial_cuda.json" 2>&1 | grep -v "^Module" | tail -4 | tee "$out/bench_trial_cuda.log"
+timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 --cache /tmp/mesh_cache \
+    2>&1 | grep -v "^Module" | tail -3 | tee "$out/bench_mesh_cuda.log"
 timeout "${T_SETTLE:-160}" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SIZES:-10000 1000000} --skins 0 0.4 \
     --settle-steps 100 --steps 200 --repeats 3 --stage-steps 10 --baseline-frames 10 \
     --json "$out/bench_settling_cuda.json" 2>&1 | grep -v "^Module\|^step took" | tee "$out/bench_settling_cuda.log" | tail -12
