@@ -45,9 +45,10 @@ SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per conta
 
 
 def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
-          track_energy: bool = True) -> wd.Simulation:
+          rolling_model: str = "epsd", track_energy: bool = True) -> wd.Simulation:
     """A block of ``count`` spheres on a jittered lattice above the floor of a box (rolling
-    friction 0 compiles the rolling path out; ``track_energy`` False drops the loss ledger)."""
+    friction 0 compiles the rolling path out; ``rolling_model`` "epsd" or "constant";
+    ``track_energy`` False drops the loss ledger)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
@@ -62,7 +63,8 @@ def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float
     scene.add_spheres(centers, RADIUS, rock)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device,
+        return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model),
+                             rayleigh_fraction=0.2, device=device,
                              neighbor_skin=skin, track_energy=track_energy)
 
 

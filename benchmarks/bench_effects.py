@@ -1,0 +1,101 @@
+"""Benchmark: what each optional effect costs, by switching it on and off (issue 8).
+
+The dense settling block of bench_settling.py (Hertz-Mindlin with tangential history, planes of a
+box, gravity) runs in several configurations that differ by one effect each:
+
+==================  ==========================================================================
+bare                no rolling resistance (mu_r = 0: the rolling path is compiled out), no ledger
++ ledger            the energy ledger on (loss terms per contact, one booking launch a step)
++ rolling, const    mu_r = 0.05, the constant torque (EDEM type A): no rolling history
++ rolling, EPSD     mu_r = 0.05, the EPSD spring-dashpot (Ai et al. 2011): rolling history rows
+default             EPSD rolling and the ledger, as ``warpdem.Simulation`` runs by default
+==================  ==========================================================================
+
+Each configuration is built once (kernels compiled, block settled for ``--settle-steps``), then
+the configurations are timed in turn, ``--repeats`` rounds of ``--steps`` steps each, so that a
+machine whose speed drifts (other work, clocks) disturbs every configuration alike; the table
+gives the median particle-steps per second, the cost relative to ``bare`` and the device bytes
+per sphere each configuration holds. Kernels are specialised with ``wp.static`` on these
+features, so ``bare`` runs code with no rolling or ledger instructions at all.
+
+    python benchmarks/bench_effects.py --device cpu --count 10000
+    python benchmarks/bench_effects.py --device cuda:0 --count 1000000 --skin 0.4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+import warnings
+
+import warp as wp
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_settling import array_bytes, build, device_name  # noqa: E402
+
+CONFIGURATIONS = {
+    "bare": dict(rolling_friction=0.0, track_energy=False),
+    "+ ledger": dict(rolling_friction=0.0, track_energy=True),
+    "+ rolling, const": dict(rolling_friction=0.05, rolling_model="constant", track_energy=False),
+    "+ rolling, EPSD": dict(rolling_friction=0.05, rolling_model="epsd", track_energy=False),
+    "default": dict(rolling_friction=0.05, rolling_model="epsd", track_energy=True),
+}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--count", type=int, default=10000, help="spheres in the block")
+    parser.add_argument("--skin", type=float, default=0.0, help="neighbour skin [R_min]")
+    parser.add_argument("--settle-steps", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=200, help="steps per timed round")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds per configuration")
+    parser.add_argument("--only", nargs="+", choices=list(CONFIGURATIONS), help="a subset of the configurations")
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    wp.init()
+    device = str(wp.get_device(args.device))
+    names = args.only or list(CONFIGURATIONS)
+    sims = {}
+    for name in names:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
+        sim.step(args.settle_steps)
+        sims[name] = sim
+    samples = {name: [] for name in names}
+    for _ in range(args.repeats):
+        for name in names:
+            sim = sims[name]
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            sim.step(args.steps)
+            wp.synchronize_device(device)
+            samples[name].append((time.perf_counter() - t0) / args.steps)
+    rows = []
+    for name in names:
+        per_step = statistics.median(samples[name])
+        held = sum(b for _, b, _ in array_bytes(sims[name]))
+        rows.append({"configuration": name, **CONFIGURATIONS[name], "seconds_per_step": per_step,
+                     "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
+                     "spread": (max(samples[name]) - min(samples[name])) / per_step})
+    bare = rows[0]["seconds_per_step"] if names[0] == "bare" else None
+    print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
+          f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
+    print(f"{'configuration':<18} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    for r in rows:
+        ratio = f"{r['seconds_per_step'] / bare:>8.2f}" if bare else f"{'-':>8}"
+        print(f"{r['configuration']:<18} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+              f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device_name(device), "count": args.count, "skin": args.skin, "rows": rows}, f,
+                      indent=2)
+
+
+if __name__ == "__main__":
+    main()
