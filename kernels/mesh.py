@@ -34,8 +34,10 @@ response is the one shared with particle pairs and planes (:func:`.contacts.make
 dashpot cap included).
 
 Positions: the sphere's position residual (``State.position_residuals``, the round-off of the
-compensated float32 position) enters each contact's gap along its normal, as for pairs and
-planes. The wall's vertices and its transform stay plain float32 in the wall's frame.
+compensated float32 position) minus the wall frame's residual (``MeshWalls.origin_residuals``)
+enters each contact's gap along its normal, as for pairs and planes. Vertices are float32
+relative to their wall's frame (near them), so a wall far from the world's origin is as
+precise as one at it.
 
 Wall motion: a wall either moves rigidly (position ``origin + v t``, rotation by ``omega t``
 about ``origin``; vertices are stored in the wall's own frame, so the BVH is never refitted), or
@@ -451,6 +453,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         upper: wp.array(dtype=wp.vec3),
         mesh_material: wp.array(dtype=wp.int32),
         origin: wp.array(dtype=wp.vec3),
+        origin_residuals: wp.array(dtype=wp.vec3),
         linear_velocity: wp.array(dtype=wp.vec3),
         angular_velocity: wp.array(dtype=wp.vec3),
         belt_speed: wp.array(dtype=float),
@@ -518,9 +521,11 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         # -- collect the genuine contacts of every wall ---------------------------------------
         for w in range(mesh_ids.shape[0]):
             rot = wp.quat_identity()
-            shift = origin[w]
             rot_prev = rot
-            shift_prev = shift
+            # the centre relative to the frame's origin first: both are large far from the world's
+            # origin, their difference is exact (Sterbenz), and the small terms follow
+            rel = xi - origin[w]
+            rel_prev = x_prev - origin[w]
             if wp.static(moving):
                 # the wall where it is now, and where it was one step ago (for the swept test)
                 omega = angular_velocity[w]
@@ -528,11 +533,11 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 if speed > 0.0:
                     rot = wp.quat_from_axis_angle(omega / speed, speed * t)
                     rot_prev = wp.quat_from_axis_angle(omega / speed, speed * (t - dt))
-                shift = shift + linear_velocity[w] * t
-                shift_prev = origin[w] + linear_velocity[w] * (t - dt)
-            xb = wp.quat_rotate_inv(rot, xi - shift)
-            xb_low = wp.quat_rotate_inv(rot, xi_low)
-            xb_prev = wp.quat_rotate_inv(rot_prev, x_prev - shift_prev)
+                rel = rel - linear_velocity[w] * t
+                rel_prev = rel_prev - linear_velocity[w] * (t - dt)
+            xb = wp.quat_rotate_inv(rot, rel)
+            xb_low = wp.quat_rotate_inv(rot, xi_low - origin_residuals[w])
+            xb_prev = wp.quat_rotate_inv(rot_prev, rel_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
             wl = lower[w]
@@ -580,7 +585,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             wall_w = wp.vec3(0.0)
             if wp.static(moving):
                 wall_w = angular_velocity[w]
-                wall_v = linear_velocity[w] + wp.cross(wall_w, contact - (origin[w] + linear_velocity[w] * t))
+                wall_v = linear_velocity[w] + wp.cross(wall_w, (contact - origin[w]) - linear_velocity[w] * t)
             if wp.static(belts):
                 wall_v = wall_v + belt_velocity(contact, belt_speed[w], belt_direction[w], belt_pulley_center[w],
                                                 belt_pulley_axis[w], belt_pulley_radius[w])

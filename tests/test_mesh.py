@@ -406,3 +406,39 @@ def test_corner_of_one_mesh_gives_one_contact_per_face_and_large_meshes_work(dev
     np.testing.assert_allclose(sim.state.forces.numpy()[:, 2], hertz_wall_force(mat, overlap, small), rtol=1e-3)
     sim.run(0.01)
     assert np.abs(sim.velocities()).max() < 1e-3
+
+
+@pytest.mark.parametrize("moving", [False, True], ids=["fixed", "translating"])
+def test_mesh_wall_far_from_origin_matches_the_wall_at_origin(device, moving):
+    """A sphere thrown onto a jittered, inclined mesh plate (it bounces, slides and rolls across
+    its triangles) at the world's origin and 1 km away on every axis (offsets not representable in
+    float32), with the plate fixed or translating at 0.3 m/s. Over 2500 steps the trajectories
+    agree within 5e-4 R (measured 0.8e-4 R on the CPU: round-off of the relative coordinates,
+    which differs in the last bit between the two, grows slowly as the sphere rolls across the
+    jittered triangles: a plate moved by 1e-9 m at the origin strays 2e-5 R). Before walls got their own frame
+    with a float32 residual, the vertices at 1 km were rounded to the float32 spacing there
+    (6e-5 m = 6e-3 R): the sphere then strayed 2e-3 to 0.1 R."""
+    offset = np.array([1000.3, -999.7, 1000.1])
+    tilt = math.radians(25.0)
+    turn = np.array([[math.cos(tilt), 0.0, math.sin(tilt)], [0.0, 1.0, 0.0], [-math.sin(tilt), 0.0, math.cos(tilt)]])
+    vertices, faces = tessellated_square(12, half=0.3, jitter=0.3, seed=3)
+    vertices = vertices @ turn.T
+    velocity = (0.3, 0.1, 0.0) if moving else (0.0, 0.0, 0.0)
+
+    def build(shift):
+        material = rock()
+        scene = wd.Scene()
+        scene.add_mesh((vertices + shift, faces), material, linear_velocity=velocity)
+        scene.add_sphere(shift + (-0.05, 0.01, 0.05), RADIUS, material, velocity=(0.5, 0.2, -0.5))
+        return wd.Simulation(scene, device=device, rayleigh_fraction=0.2)
+
+    near, far = build(np.zeros(3)), build(offset)
+    start = near.positions()
+    diff = 0.0
+    for _ in range(5):
+        near.step(500)
+        far.step(500)
+        diff = max(diff, float(np.abs((far.positions() - offset) - near.positions()).max()))
+    assert float(np.abs(near.positions() - start).max()) > 0.02  # it moved along the plate
+    assert near.energy().dissipated > 0.0  # contacts happened
+    assert diff < 5e-4 * RADIUS, f"far from the origin the sphere strays {diff / RADIUS:.2g} R"

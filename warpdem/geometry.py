@@ -127,9 +127,17 @@ def rigid_motion(field_name: str, origin, linear_velocity, angular_velocity):
 class MeshWalls:
     """Mesh walls on the device (part of :class:`warpdem.model.Model`).
 
-    Every wall has its own ``wp.Mesh`` (vertices in the wall's frame: world minus ``origin``);
-    ``points`` and ``indices`` repeat all walls' triangles (global vertex numbers) so that the
-    contact kernel can read any triangle's corners from one array.
+    Every wall has its own ``wp.Mesh`` (vertices in the wall's frame: world minus the frame's
+    origin); ``points`` and ``indices`` repeat all walls' triangles (global vertex numbers) so that
+    the contact kernel can read any triangle's corners from one array.
+
+    The frame's origin is the point a rotating wall turns about, and the centre of the bounding
+    box of a wall that does not rotate (for which any origin gives the same motion). It is held
+    as ``origin + origin_residuals`` (float32 and its round-off), and vertices are stored relative
+    to it, so a wall 1 km from the world origin keeps the precision of a wall at it: its
+    vertices are not rounded to the float32 spacing at 1 km (6e-5 m), and the contact kernel
+    measures a particle's position relative to the frame with the same compensated sum as the
+    particle's own position. ``host["origin"]`` is the exact origin (float64).
     """
 
     count: int
@@ -144,6 +152,9 @@ class MeshWalls:
     upper: wp.array
     material: wp.array
     origin: wp.array
+    """Origin of each wall's frame at t = 0 [m] (float32 part)."""
+    origin_residuals: wp.array
+    """Round-off of ``origin`` [m]: the frame's origin is origin + origin_residuals."""
     linear_velocity: wp.array
     angular_velocity: wp.array
     belt_speed: wp.array
@@ -161,9 +172,13 @@ class MeshWalls:
     @classmethod
     def build(cls, specs: list[MeshWallSpec], device) -> "MeshWalls":
         meshes, all_points, all_indices, offsets, lowers, uppers = [], [], [], [], [], []
+        origins = np.array([frame_origin(s) for s in specs], dtype=np.float64).reshape(-1, 3)
+        origin_hi = origins.astype(np.float32)
+        origin_lo = (origins - origin_hi.astype(np.float64)).astype(np.float32)
+        origins = origin_hi.astype(np.float64) + origin_lo.astype(np.float64)  # exactly what the device holds
         vertex_base = face_base = 0
-        for spec in specs:
-            local = (spec.vertices - spec.origin).astype(np.float32)
+        for spec, frame in zip(specs, origins):
+            local = (spec.vertices - frame).astype(np.float32)
             points = wp.array(local, dtype=wp.vec3, device=device)
             idx = spec.faces.reshape(-1).astype(np.int32)
             # SAH on every device: the best tree for AABB queries (CUDA's default, LBVH, builds
@@ -198,7 +213,8 @@ class MeshWalls:
             lower=v3(lowers),
             upper=v3(uppers),
             material=wp.array(np.array([s.material for s in specs], dtype=np.int32), dtype=wp.int32, device=device),
-            origin=v3([s.origin for s in specs]),
+            origin=v3(origin_hi),
+            origin_residuals=v3(origin_lo),
             linear_velocity=v3([s.linear_velocity for s in specs]),
             angular_velocity=v3([s.angular_velocity for s in specs]),
             belt_speed=f32([b.speed if b else 0.0 for b in belts]),
@@ -209,10 +225,17 @@ class MeshWalls:
             moving=bool(moving),
             belts=any(b is not None and b.speed != 0.0 for b in belts),
             names=[s.name for s in specs],
-            host={"material": np.array([s.material for s in specs], dtype=np.int32),
+            host={"material": np.array([s.material for s in specs], dtype=np.int32), "origin": origins,
                   "lower": np.array([s.vertices.min(axis=0) for s in specs]),
                   "upper": np.array([s.vertices.max(axis=0) for s in specs])},
         )
+
+
+def frame_origin(spec: MeshWallSpec) -> np.ndarray:
+    """Origin of a wall's frame [m]: the pivot of a rotating wall, else its bounding box's centre."""
+    if np.any(spec.angular_velocity != 0.0):
+        return np.asarray(spec.origin, dtype=np.float64)
+    return 0.5 * (spec.vertices.min(axis=0) + spec.vertices.max(axis=0))
 
 
 def rotation_matrix(field_name: str, quaternion) -> np.ndarray:

@@ -300,7 +300,7 @@ def wall_power(sim, report=None) -> float:
     if getattr(walls, "moving", False):
         lin = walls.linear_velocity.numpy().astype(np.float64)[w]
         spin = walls.angular_velocity.numpy().astype(np.float64)[w]
-        origin = walls.origin.numpy().astype(np.float64)[w]
+        origin = walls.host["origin"][w]
         velocity += lin + np.cross(spin, contact - (origin + lin * t))
     if getattr(walls, "belts", False):
         speed = walls.belt_speed.numpy().astype(np.float64)[w]

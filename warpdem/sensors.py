@@ -450,7 +450,7 @@ def _contact_triangles(sim, first, wall, normal_force, overlap) -> np.ndarray:
     point = x + n * (r - overlap)[:, None]
     # into each wall's own frame: world = origin + v t + R(omega t) local
     t = float(sim.time)
-    origin = walls.origin.numpy().astype(np.float64)[wall]
+    origin = walls.host["origin"][wall]
     velocity = walls.linear_velocity.numpy().astype(np.float64)[wall]
     spin = walls.angular_velocity.numpy().astype(np.float64)[wall]
     rel = point - origin - velocity * t

@@ -321,12 +321,12 @@ def mesh_geometry(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Triangle meshes of the model's walls at t = 0 as {name: (vertices (V, 3) [m], faces (T, 3))}.
 
     Reads ``model.meshes`` (:class:`warpdem.geometry.MeshWalls`: one ``wp.Mesh`` per wall, vertices
-    in the wall's own frame, world = frame + ``origin`` at t = 0); {} without mesh walls.
+    in the wall's own frame, world = frame + its exact origin ``host['origin']`` at t = 0); {} without mesh walls.
     """
     walls = getattr(model, "meshes", None)
     if walls is None or not getattr(walls, "meshes", None):
         return {}
-    origins = walls.origin.numpy().astype(np.float64).reshape(-1, 3)
+    origins = walls.host["origin"]
     out = {}
     for k, mesh in enumerate(walls.meshes):
         name = str(walls.names[k]) if k < len(walls.names) else f"mesh{k}"
@@ -341,7 +341,7 @@ def mesh_motion(model) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     walls = getattr(model, "meshes", None)
     if walls is None or not getattr(walls, "meshes", None):
         return {}
-    o = walls.origin.numpy().astype(np.float64).reshape(-1, 3)
+    o = walls.host["origin"]
     v = walls.linear_velocity.numpy().astype(np.float64).reshape(-1, 3)
     w = walls.angular_velocity.numpy().astype(np.float64).reshape(-1, 3)
     return {str(walls.names[k]): (o[k], v[k], w[k]) for k in range(len(walls.meshes))}
