@@ -410,13 +410,77 @@ def test_scene_far_from_origin_matches_the_scene_at_origin(offset):
 
 
 # -- long elastic run ------------------------------------------------------------------------
+def elastic_lanes(fraction, lanes=128, duration=1.0, seed=0):
+    """``lanes`` pairs of e = 1, mu = 0 rock spheres (R = 10 mm) moving head-on along x between
+    two walls 0.1 m apart, no gravity, lanes 3 R apart (they never touch): each lane's spheres
+    hit each other and the walls at random phases within a step. Returns each lane's energy
+    change over ``duration`` [s] relative to its energy (lanes still in contact at the end are
+    left out). Free flight is exact here (no force, so v is not rounded), so the change is the
+    sum of the lane's impacts' errors."""
+    rock = wd.Material(**ROCK, restitution=1.0, static_friction=0.0)
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    r, length = 0.01, 0.1
+    scene.add_plane((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), rock)
+    scene.add_plane((length, 0.0, 0.0), (-1.0, 0.0, 0.0), rock)
+    rng = np.random.default_rng(seed)
+    x, v = [], []
+    for k in range(lanes):
+        x += [(rng.uniform(1.01 * r, length / 2 - 1.01 * r), 3 * r * k, 0.0),
+              (rng.uniform(length / 2 + 1.01 * r, length - 1.01 * r), 3 * r * k, 0.0)]
+        v += [(rng.uniform(0.3, 0.7), 0.0, 0.0), (-rng.uniform(0.3, 0.7), 0.0, 0.0)]
+    scene.add_spheres(x, r, rock, velocities=v)
+    sim = wd.Simulation(scene, device="cpu", rayleigh_fraction=fraction)
+    m = float(sim.model.host["mass"][0])
+
+    def lane_energy():
+        u = sim.velocities().astype(np.float64)
+        return 0.5 * m * (u * u).sum(axis=1).reshape(-1, 2).sum(axis=1)
+
+    e0 = lane_energy()
+    sim.step(int(round(duration / sim.dt)))
+    busy = np.zeros(lanes, dtype=bool)
+    busy[np.asarray(sim.contacts().first) // 2] = True
+    assert busy.sum() < lanes // 4
+    return ((lane_energy() - e0) / e0)[~busy]
+
+
+@pytest.mark.slow
+def test_elastic_impacts_have_no_energy_bias():
+    """Undamped Hertz impacts under velocity Verlet: each impact's energy error depends on where
+    in a step the contact starts and ends (F ~ delta^(3/2) has an unbounded second derivative at
+    delta = 0), so a long e = 1 run random-walks. Asserted: over 128 lanes (about 12 impacts of a
+    sphere each, half of them sphere-sphere) the mean energy change is zero within 3 standard
+    errors at 20 % and 10 % of Rayleigh; the standard error at 20 % is small enough (< 3e-4 of a
+    lane's energy) that a bias of 1e-3 per lane-second, about what the gain once suspected in the
+    long box run (+1e-2 of its energy per 1e6 steps) would be here, fails the first bound; and the
+    rms error falls faster than dt^2 when dt halves (> 4x). Measured: 20 %, mean -1.4e-4 +- 2.6e-4,
+    rms 2.9e-3; 10 %, mean +8e-6 +- 4.9e-5, rms 5.6e-4; ratio 5.3 (about dt^2.4)."""
+    spread = {}
+    for fraction in (0.2, 0.1):
+        d = elastic_lanes(fraction)
+        mean, rms, se = float(d.mean()), float(d.std()), float(d.std() / math.sqrt(len(d)))
+        report(f"elastic_lanes_{int(fraction * 100)}pct", "mean_energy_change", mean)
+        report(f"elastic_lanes_{int(fraction * 100)}pct", "standard_error", se)
+        report(f"elastic_lanes_{int(fraction * 100)}pct", "rms_energy_change", rms)
+        assert abs(mean) < 3.0 * se
+        spread[fraction] = rms
+        if fraction == 0.2:
+            assert se < 3e-4
+    report("elastic_lanes", "rms_ratio_20_over_10pct", spread[0.2] / spread[0.1])
+    assert spread[0.2] / spread[0.1] > 4.0
+
+
 @pytest.mark.slow
 def test_long_elastic_run_keeps_its_energy():
     """Four e = 1, mu = 0 spheres bouncing in a box under gravity for 1,000,000 steps at 20 %
-    of Rayleigh (~1 min on one CPU core with graph replay). Measured: the total energy rises
-    steadily, by 1.0e-2 of the energy in motion over the run (8.8e-4 after 1e5 steps), a
-    systematic gain of the undamped Hertz impacts under velocity Verlet, reported to the
-    lead (docs/stability.md). The bounds (2e-2) catch a doubling of that drift."""
+    of Rayleigh (~1 min on one CPU core with graph replay). The total energy random-walks: each
+    impact's Verlet error has zero mean (test_elastic_impacts_have_no_energy_bias) and an rms
+    that scales as dt^2.5. Over 256 seeds of this box (a standalone kernel that reproduces this
+    run's energies to 1e-8 J, benchmarks/elastic_box_reference.py) the error after 1e6 steps has
+    mean +6e-4 +- 4e-4 and rms 7.0e-3 of the energy in motion, and 99 % of seeds stay within
+    2.1e-2. This seed (1) ends at +1.03e-2 (straight-line trend 9.2e-3), rank 62 of the 256:
+    an upward walk, not a systematic gain (docs/stability.md). The bounds (2e-2) are that 99 %
+    spread; a bias would be caught by the lanes test, not here."""
     rock = wd.Material(**ROCK, restitution=1.0, static_friction=0.0)
     scene = wd.Scene()
     scene.add_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.2), rock)
