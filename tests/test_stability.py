@@ -136,9 +136,10 @@ def test_deep_pile_comes_to_rest_and_holds():
     assert hold_e_max <= mechanical(e_rest) + 1e-4 * released
     assert abs(e_end.total - e0.total) < 0.05 * released
     if creep >= 1e-3:
-        pytest.xfail(f"known core issue, reported to the lead: a sphere of the resting column keeps jittering "
-                     f"(kinetic energy ~3e-5 of the released energy, slowly rising) and moves {creep:.2g} R "
-                     f"during the hold; docs/stability.md")
+        pytest.xfail(f"known core issue: spheres of the resting column keep spinning about near-vertical axes "
+                     f"(their kinetic energy is 86-100 % rotational: twist about the contact normals, which no "
+                     f"law resists, and rotation about the line through two sticking contacts, fed by gravity), "
+                     f"and one moves {creep:.2g} R during the hold; docs/stability.md")
 
 
 # -- wide size ratio -----------------------------------------------------------------------
