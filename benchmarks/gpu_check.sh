@@ -18,4 +18,9 @@ timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 
 timeout "${T_SETTLE:-160}" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SIZES:-10000 1000000} --skins 0 0.4 \
     --settle-steps 100 --steps 200 --repeats 3 --stage-steps 10 --baseline-frames 10 \
     --json "$out/bench_settling_cuda.json" 2>&1 | grep -v "^Module\|^step took" | tee "$out/bench_settling_cuda.log" | tail -12
+if [ "${T_EFFECTS:-0}" -gt 0 ]; then
+    timeout "$T_EFFECTS" python3 benchmarks/bench_effects.py --device cuda:0 --count ${EFFECTS_N:-1000000} --skin 0.4 \
+        --settle-steps 50 --steps 100 --repeats 5 --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" \
+        | tail -7 | tee "$out/bench_effects_cuda.log"
+fi
 tar czf "$out/logs.tgz" -C "$out" --exclude logs.tgz . 2>/dev/null
