@@ -10,13 +10,11 @@ ALARM_UNSTABLE = wp.constant(0)
 ALARM_OVERLAP = wp.constant(1)
 """atomic_min: first particle whose deepest overlap exceeds the limit (fraction of radius)."""
 ALARM_CONTACT_OVERFLOW = wp.constant(2)
-"""atomic_max: contact count of a particle whose contacts did not fit its contact row."""
+"""atomic_max: contact count (particles and planes) of a particle whose contacts did not fit its contact row."""
 ALARM_NEIGHBOR_OVERFLOW = wp.constant(3)
 """atomic_max: neighbour count that did not fit a neighbour row."""
 ALARM_MESH_FACE_OVERFLOW = wp.constant(4)
 """atomic_max: triangles of one wall near one sphere beyond what a step considers (kernels/mesh.py)."""
-ALARM_PLANE_OVERFLOW = wp.constant(5)
-"""atomic_max: planes one particle touched beyond its plane row."""
-ALARM_COUNT = 6
+ALARM_COUNT = 5
 NO_PARTICLE = 2147483647
 """Initial value of the atomic_min slots."""

@@ -12,13 +12,13 @@ history; the force response is the one ``@wp.func`` that :func:`make_contact_res
 
 Contact rows: ``contact_other[i, k]`` is the partner of the k-th contact of particle i,
 ``contact_spring[i, k]`` its tangential displacement [m] and ``contact_rolling[i, k]`` its
-rolling-spring torque [N m] (EPSD rolling only). A step rebuilds each row from the neighbour
-list in place: the thread copies its particle's old row (at most ``capacity`` entries, a
-compile-time size) into thread-local storage first, then writes the new row over it, so the
+rolling-spring torque [N m] (EPSD rolling only). Particle partners come first, ascending, then
+the planes touched, ascending, listed as partner ``particle_count + p`` (one row holds both: a
+sphere pressed into walls has fewer particle neighbours). A step rebuilds each row from the
+neighbour list in place: the thread copies its particle's old row (at most ``capacity`` entries,
+a compile-time size) into thread-local storage first, then writes the new row over it, so the
 history is held once (the stepping kernel is passed the same arrays as ``*_in`` and ``*_out``;
-the report passes scratch rows as ``*_out``). Plane contacts are held the same way, in a few
-columns per particle: ``plane_other[i, k]`` is the k-th plane particle i touches (ascending),
-``plane_spring[i, k]`` and ``plane_rolling[i, k]`` its history, ``plane_count[i]`` how many.
+the report passes scratch rows as ``*_out``).
 """
 
 import functools
@@ -30,7 +30,8 @@ from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rollin
 from .tangential import tangential_spring_force
 from .types import ContactResponse, LossTerms, PairProperties
 
-from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP, ALARM_PLANE_OVERFLOW
+from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
+from .integrate import acceleration
 
 
 ROLLING_MODELS = ("constant", "epsd")
@@ -75,6 +76,18 @@ def make_stored_energy(normal_law, epsd: bool):
     return stored_energy
 
 
+@wp.func
+def step_losses(t: LossTerms, v: wp.vec3, w: wp.vec3, dt: float) -> wp.vec3d:
+    """(normal damping, sliding, rolling) losses of one step [J] from a particle's loss terms
+    and the velocity v [m/s] and spin w [rad/s] it ends the step with (see :class:`LossTerms`):
+    minus the work of each channel's forces, plus the walls' work, minus what the springs stored."""
+    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
+    sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
+        - t.stored_tangential
+    rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling
+    return wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
+
+
 @wp.kernel(enable_backward=False)
 def book_contact_losses(
     losses: wp.array(dtype=LossTerms),
@@ -91,14 +104,7 @@ def book_contact_losses(
     i = wp.tid()
     if active[i] == 0:
         return
-    t = losses[i]
-    v = velocities[i]
-    w = angular_velocities[i]
-    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
-    sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
-        - t.stored_tangential
-    rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling
-    dissipated[i] = dissipated[i] + wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
+    dissipated[i] = dissipated[i] + step_losses(losses[i], velocities[i], angular_velocities[i], dt)
 
 
 @functools.cache
@@ -213,7 +219,7 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
 
 
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
-                        rolling_model: str = "constant", capacity: int = 12, plane_slots: int = 3):
+                        rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -223,26 +229,30 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         track_energy: accumulate the energy dissipated by damping, sliding and rolling.
         report: instead of stepping, evaluate the current contacts without advancing their
             history and write one record per contact (overlap, forces, stored energy); the
-            partners go to ``contact_other_out``, which the caller points at scratch rows.
+            particle partners go to ``contact_other_out``, which the caller points at scratch rows.
         rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
             writes the rolling history rows.
-        capacity: columns of the contact rows (the size of the thread-local copy of a row).
-        plane_slots: columns of the plane rows (planes a particle touches at once).
+        capacity: columns of the contact rows (the size of the thread-local copy of a row),
+            particle and plane contacts together.
+        book_losses: with ``track_energy``, book the step's losses into ``dissipated`` here,
+            with the velocities the second half kick will give the particle (computed as the kick
+            computes them), instead of leaving the loss terms in ``losses`` for
+            :func:`book_contact_losses`. Only where this kernel sees every force on a particle
+            and the kick moves it alone (no mesh walls, no clumps): it saves the loss-term array.
     """
-    return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=bool(track_energy),
-                   report=bool(report), rolling_model=rolling_model if rolling else None, capacity=int(capacity),
-                   plane_slots=int(plane_slots) if planes else 0)
+    track_energy = bool(track_energy)
+    report = bool(report)
+    return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=track_energy,
+                                 report=report, rolling_model=rolling_model if rolling else None,
+                                 capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report)
 
 
 @functools.cache
-def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, plane_slots):
+def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
     row_vectors = wp.types.matrix(shape=(row_columns, 3), dtype=wp.float32)
-    plane_columns = max(int(plane_slots), 1)
-    plane_ids = wp.types.vector(length=plane_columns, dtype=wp.int32)  # thread-local copy of a plane row
-    plane_vectors = wp.types.matrix(shape=(plane_columns, 3), dtype=wp.float32)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -258,6 +268,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         angular_velocity_estimates: wp.array(dtype=wp.vec3),
         radius: wp.array(dtype=float),
         mass: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
         inv_inertia: wp.array(dtype=float),
         material: wp.array(dtype=wp.int32),
         active: wp.array(dtype=wp.int32),
@@ -276,15 +287,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         plane_point_residuals: wp.array(dtype=wp.vec3),
         plane_normal: wp.array(dtype=wp.vec3),
         plane_material: wp.array(dtype=wp.int32),
-        plane_other: wp.array2d(dtype=wp.int32),
-        plane_spring: wp.array2d(dtype=wp.vec3),
-        plane_rolling: wp.array2d(dtype=wp.vec3),
-        plane_count: wp.array(dtype=wp.int32),
+        gravity: wp.vec3,
         dt: float,
         overlap_limit: float,
         forces: wp.array(dtype=wp.vec3),
         torques: wp.array(dtype=wp.vec3),
         losses: wp.array(dtype=LossTerms),
+        dissipated: wp.array(dtype=wp.vec3d),
         alarms: wp.array(dtype=wp.int32),
         report_overlap: wp.array2d(dtype=float),
         report_normal_force: wp.array2d(dtype=wp.vec3),
@@ -293,9 +302,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     ):
         i = wp.tid()
         if active[i] == 0:
-            contact_count_out[i] = 0
-            if wp.static(planes and not report):
-                plane_count[i] = 0  # a slot a factory refills starts without history against the planes
+            contact_count_out[i] = 0  # a slot a factory refills starts without history
             return
         xi = positions[i]
         xi_low = position_residuals[i]
@@ -312,11 +319,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         terms = LossTerms()
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
+        plane_id = positions.shape[0]  # plane p's contacts are listed as partner plane_id + p
         plane_total = int(0)
         if wp.static(planes):
             plane_total = plane_point.shape[0]
         share_i = float(neighbor_count[i] + plane_total)
-        # the old row, copied before the new one is written over it (in place)
+        # the old row (particles ascending, then planes ascending), copied before the new one is
+        # written over it (in place)
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
         old_ids = row_ids()
         old_springs = row_vectors()
@@ -398,15 +407,14 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 count += 1
             elif overlap > 0.0 and count >= capacity:
                 overflow += 1
-        if overflow > 0:
-            wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
-        contact_count_out[i] = count
+        if wp.static(report):
+            contact_count_out[i] = count  # the report's rows list particle partners only
         if wp.static(books):
             # contacts of the last step that ended in this one: their springs' energy leaves the
             # books' elastic energy, so it is booked as lost (half per side of the pair)
             for k in range(old_count):
                 j = old_ids[k]
-                kept = bool(False)
+                kept = bool(j >= plane_id)  # planes: booked in the plane loop
                 for m in range(count):
                     if contact_other_out[i, m] == j:
                         kept = True
@@ -424,34 +432,22 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
 
         if wp.static(planes):
-            # the old plane row (planes touched, ascending, and their springs), copied before the
-            # new one is written over it
-            old_plane_count = wp.min(plane_count[i], wp.static(plane_columns))
-            old_planes = plane_ids()
-            old_plane_springs = plane_vectors()
-            for k in range(old_plane_count):
-                old_planes[k] = plane_other[i, k]
-                old_plane_springs[k] = plane_spring[i, k]
-            if wp.static(epsd):
-                old_plane_rolling = plane_vectors()
-                for k in range(old_plane_count):
-                    old_plane_rolling[k] = plane_rolling[i, k]
-            plane_contacts = int(0)
+            # plane contacts follow the particle contacts in the same row
             for p in range(plane_point.shape[0]):
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
                 slot = capacity + p
                 old = int(-1)  # this plane's column in the old row, -1 if it was not touched
-                for k in range(old_plane_count):
-                    if old < 0 and old_planes[k] == p:
+                for k in range(old_count):
+                    if old < 0 and old_ids[k] == plane_id + p:
                         old = k
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
-                    spring_old = wp.vec3(old_plane_springs[old])
+                    spring_old = wp.vec3(old_springs[old])
                     if wp.static(epsd):
-                        rolling_old = wp.vec3(old_plane_rolling[old])
+                        rolling_old = wp.vec3(old_rolling[old])
                 if overlap > 0.0:
                     n = -pn
                     props = pair_properties[mat_i, plane_material[p]]
@@ -475,12 +471,14 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         report_tangential_force[i, slot] = c.tangential_force
                         report_elastic_energy[i, slot] = c.elastic_energy
                     else:
-                        if plane_contacts < wp.static(plane_columns):
-                            plane_other[i, plane_contacts] = p
-                            plane_spring[i, plane_contacts] = c.spring
+                        if count < capacity:
+                            contact_other_out[i, count] = plane_id + p
+                            contact_spring_out[i, count] = c.spring
                             if wp.static(epsd):
-                                plane_rolling[i, plane_contacts] = c.rolling_spring
-                        plane_contacts += 1
+                                contact_rolling_out[i, count] = c.rolling_spring
+                            count += 1
+                        else:
+                            overflow += 1
                         if wp.static(track_energy):
                             terms = add_loss_terms(terms, c, lever_i, 1.0)
                         deepest = wp.max(deepest, overlap / ri)
@@ -496,15 +494,20 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                                                 spring_old, rolling_old, ri)
                                 terms.stored_tangential = terms.stored_tangential - lost[0]
                                 terms.stored_rolling = terms.stored_rolling - lost[1]
-            if wp.static(not report):
-                if plane_contacts > wp.static(plane_columns):
-                    wp.atomic_max(alarms, ALARM_PLANE_OVERFLOW, plane_contacts)
-                plane_count[i] = wp.min(plane_contacts, wp.static(plane_columns))
 
         if wp.static(not report):
+            if overflow > 0:
+                wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
+            contact_count_out[i] = count
             forces[i] = force
             torques[i] = torque
-            if wp.static(track_energy):
+            if wp.static(book_losses):
+                if dt > 0.0:
+                    # the velocities the second half kick gives this particle (integrate_kick)
+                    v_end = vi + (0.5 * dt) * acceleration(force, inv_mass[i], gravity)
+                    w_end = wi + (0.5 * dt) * (torque * inv_ii)
+                    dissipated[i] = dissipated[i] + step_losses(terms, v_end, w_end, dt)
+            elif wp.static(track_energy):
                 losses[i] = terms  # booked after the second half kick (book_contact_losses)
             if deepest > overlap_limit:
                 wp.atomic_min(alarms, ALARM_OVERLAP, i)

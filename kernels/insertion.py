@@ -138,7 +138,7 @@ def insert_particles(
     inv_inertia: wp.array(dtype=float),
     material: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
-    plane_count: wp.array(dtype=wp.int32),
+    contact_count: wp.array(dtype=wp.int32),
 ):
     """Fill slot ``slots[k]`` with a new solid sphere: m = 4/3 pi r^3 rho, I = 2/5 m r^2."""
     k = wp.tid()
@@ -159,8 +159,7 @@ def insert_particles(
     inv_inertia[i] = 1.0 / (0.4 * m * r * r)
     material[i] = mat
     active[i] = 1
-    if plane_count.shape[0] > 0:
-        plane_count[i] = 0  # no history against the planes
+    contact_count[i] = 0  # no contact history (the row of an inactive slot is empty already)
 
 
 @wp.kernel(enable_backward=False)
@@ -231,7 +230,7 @@ def insert_clump_spheres(
     inv_inertia: wp.array(dtype=float),
     material: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
-    plane_count: wp.array(dtype=wp.int32),
+    contact_count: wp.array(dtype=wp.int32),
 ):
     """Fill sphere slot ``slots[k]`` with a component of a new clump: its mass entry is the clump's
     mass (for m* in the contact laws), its inverse mass 0 (the clump integrator moves it)."""
@@ -251,8 +250,7 @@ def insert_clump_spheres(
     inv_inertia[i] = new_inv_inertia[k]
     material[i] = new_material[k]
     active[i] = 1
-    if plane_count.shape[0] > 0:
-        plane_count[i] = 0  # no history against the planes
+    contact_count[i] = 0  # no contact history (the row of an inactive slot is empty already)
 
 
 # -- factory queries: what an insertion needs from the device, without reading every slot ----------

@@ -17,7 +17,7 @@ def history_arrays(sim):
     other = h.other.numpy()
     spring = h.spring.numpy()
     mask = np.arange(other.shape[1])[None, :] < count[:, None]
-    return count, np.where(mask, other, -1), np.where(mask[..., None], spring, 0.0), h.plane_spring.numpy()
+    return count, np.where(mask, other, -1), np.where(mask[..., None], spring, 0.0)
 
 
 def snapshot(sim):
@@ -80,8 +80,7 @@ def test_restart_without_checkpoint_diverges(tmp_path):
     reference.step(800)
     partial = pile_simulation((4, 4, 3))
     load_checkpoint(partial, path)
-    partial.contacts_history.plane_spring.zero_()
-    partial.contacts_history.spring.zero_()
+    partial.contacts_history.spring.zero_()  # particle and plane springs
     partial.step(800)
     assert not np.array_equal(partial.state.positions.numpy(), reference.state.positions.numpy())
 
@@ -138,6 +137,18 @@ def test_checkpoint_refuses_a_different_simulation(tmp_path):
         load_checkpoint(sim, tmp_path / "other.h5")
     with pytest.raises(ValueError, match="does not exist"):
         save_checkpoint(sim, tmp_path / "no" / "ckpt.h5")
+
+
+def test_checkpoint_of_an_older_layout_is_refused_by_name(tmp_path):
+    """A checkpoint written before plane contacts moved into the contact rows (format_version 2)
+    is refused with its version and what to do, not with a missing-array message."""
+    sim = pile_simulation((3, 3, 2))
+    path = save_checkpoint(sim, tmp_path / "ckpt.h5")
+    load_checkpoint(sim, path)  # the current version loads
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = 2
+    with pytest.raises(ValueError, match=r"format_version 2, this warpdem reads 3 \(the contact rows changed layout\)"):
+        load_checkpoint(sim, path)
 
 
 def test_checkpoint_is_written_atomically(tmp_path):

@@ -103,32 +103,37 @@ def test_neighbor_row_overflow_names_its_own_setting():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5)
-    with pytest.raises(wd.CapacityError, match=r"6 contacts but contact rows hold 4: pass max_contacts_per_particle >= 6"):
+    with pytest.raises(wd.CapacityError, match=r"6 contacts \(particles and planes\) but contact rows hold 4: pass max_contacts_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6)
 
 
-def test_plane_rows_hold_the_planes_touched():
-    """A sphere pressed into a box corner touches three planes: the plane rows (3 columns by
-    default) keep them in ascending order; rows of 2 ask for max_plane_contacts_per_particle."""
+def test_plane_contacts_share_the_contact_rows():
+    """Plane contacts follow the particle contacts in the same row, plane p listed as partner
+    particle_count + p, ascending: a sphere in a box corner touching another sphere holds one
+    particle and three plane entries; rows of 3 ask for max_contacts_per_particle >= 4."""
     scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
-    scene.add_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.1), rock())
-    scene.add_sphere((0.0049, 0.0049, 0.0049), 0.005, rock())
+    planes = scene.add_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.1), rock())
+    scene.add_spheres([(0.0049, 0.0049, 0.0049), (0.0148, 0.0049, 0.0049)], 0.005, rock())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sim = wd.Simulation(scene, device="cpu")
         sim.step(2)
     h = sim.contacts_history
-    assert h.plane_spring.shape == (1, 3)
-    assert h.plane_count.numpy()[0] == 3
-    assert sorted(h.plane_other.numpy()[0]) == list(h.plane_other.numpy()[0])
-    assert len(sim.contacts().second) == 3
-    with pytest.raises(wd.CapacityError, match="touched 3 planes at once but plane rows hold 2: pass "
-                                               "max_plane_contacts_per_particle >= 3"):
+    assert h.other.shape == (2, 12) and not hasattr(h, "plane_spring")
+    assert h.count.numpy()[0] == 4
+    row = h.other.numpy()[0, :4]
+    assert list(row) == [1] + [2 + p for p in (planes[0], planes[2], planes[4])]  # the lower x, y, z planes
+    assert np.all(np.linalg.norm(h.spring.numpy()[0, :4], axis=1) > 0.0)  # each entry carries its history
+    report = sim.contacts()
+    assert sorted(report.kind[report.first == 0]) == ["particle", "plane", "plane", "plane"]
+    assert sorted(report.second[(report.first == 0) & (report.kind == "plane")]) == sorted(row[1:] - 2)
+    with pytest.raises(wd.CapacityError, match=r"4 contacts \(particles and planes\) but contact rows hold 3: "
+                                               r"pass max_contacts_per_particle >= 4"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_plane_contacts_per_particle=2)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=3).step(2)
 
 
 def test_default_rows_of_equal_spheres():
@@ -215,7 +220,8 @@ def test_empty_scene_is_refused():
 
 
 def test_only_the_effects_a_scene_uses_are_compiled():
-    """No rolling friction, no planes: the kernel specialisation leaves both out."""
+    """No rolling friction, no planes: the kernel specialisation leaves both out. No mesh walls
+    or clumps either: the contact kernel books the losses itself, so no loss-term array is held."""
     scene = wd.Scene(gravity=(0, 0, 0))
     scene.add_sphere((0, 0, 0), 0.01, rock(rolling_friction=0.0))
     sim = wd.Simulation(scene, device="cpu")
@@ -225,7 +231,8 @@ def test_only_the_effects_a_scene_uses_are_compiled():
 
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
-        capacity=sim.contacts_history.capacity)
+        capacity=sim.contacts_history.capacity, book_losses=True)
+    assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == (0,)
     rolling = wd.Scene()
     rolling.add_plane((0, 0, 0), (0, 0, 1), rock(rolling_friction=0.1))
     rolling.add_sphere((0, 0, 0.02), 0.01, rock(rolling_friction=0.1))

@@ -40,7 +40,9 @@ import numpy as np
 import warp as wp
 
 FORMAT = "warpdem-checkpoint"
-FORMAT_VERSION = 2  # 2: the contact rows are held once (other, spring, ..., mesh_wall, ...), no "current"
+FORMAT_VERSION = 3
+"""2: the contact rows are held once (other, spring, ..., mesh_wall, ...), no "current";
+3: plane contacts live in the particle contact rows (no plane_other, plane_spring, plane_count)."""
 
 
 @runtime_checkable
@@ -233,6 +235,11 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
     with f:
         if f.attrs.get("format") != FORMAT:
             raise ValueError(f"{path} is not a warpdem checkpoint (format attribute missing)")
+        version = int(f.attrs.get("format_version", 0))
+        if version != FORMAT_VERSION:
+            raise ValueError(f"checkpoint {path} has format_version {version}, this warpdem reads {FORMAT_VERSION} "
+                             f"(the contact rows changed layout); restart it with the warpdem that wrote it, or "
+                             f"run the scene again from its start")
         model = sim.model
         _check_attr(f, "particle_count", int(model.particle_count), path)
         _check_attr(f, "plane_count", int(model.plane_count), path)

@@ -633,7 +633,7 @@ class FactoryRunner:
             wp.array(mats, dtype=wp.int32, device=device), self.density,
             sim.state.positions, sim.state.position_residuals, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
             sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
-            m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.plane_count])
+            m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.count])
         # host copies (energy reports read them)
         dens = np.array([mat.density for mat in m.materials])[mats]
         r32 = r_arr.astype(np.float32).astype(np.float64)
@@ -712,7 +712,7 @@ class FactoryRunner:
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, bodies.sphere_offset, m.particle_radius, m.particle_mass,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
-            sim.contacts_history.plane_count])
+            sim.contacts_history.count])
         # host copies (energy reports read them)
         slots = np.array(s_slot)
         r32 = np.asarray(s_r, dtype=np.float32).astype(np.float64)

@@ -116,31 +116,22 @@ class State:
 
 @dataclass
 class ContactHistory:
-    """Per-particle contact rows (tangential and rolling springs) against particles, planes and
-    mesh walls, each held once and rebuilt in place each step.
+    """Per-particle contact rows (tangential and rolling springs) against particles and planes,
+    and against mesh walls, each held once and rebuilt in place each step.
 
-    The rolling rows (``rolling``, ``plane_rolling``, ``mesh_rolling``) hold the EPSD rolling
-    spring's torque [N m] on the particle; they have no columns (shape (particle_count, 0))
-    unless the scene uses the EPSD rolling law (``ContactModel(rolling_model="epsd")`` and some
-    mu_r > 0)."""
+    The rolling rows (``rolling``, ``mesh_rolling``) hold the EPSD rolling spring's torque [N m]
+    on the particle; they have no columns (shape (particle_count, 0)) unless the scene uses the
+    EPSD rolling law (``ContactModel(rolling_model="epsd")`` and some mu_r > 0)."""
 
     other: wp.array
-    """int32 (particle_count, capacity): partner of each contact, ascending."""
+    """int32 (particle_count, capacity): partner of each contact: particles ascending, then the
+    planes touched, ascending, plane p listed as particle_count + p."""
     spring: wp.array
     """vec3 (particle_count, capacity): tangential displacement [m]."""
     count: wp.array
-    """int32 (particle_count,): contacts in each row."""
-    plane_spring: wp.array
-    """vec3 (particle_count, plane columns): tangential displacement against each plane touched [m]."""
+    """int32 (particle_count,): contacts (particles and planes) in each row."""
     rolling: wp.array | None = None
     """vec3 (particle_count, capacity or 0): rolling-spring torque of each contact [N m]."""
-    plane_rolling: wp.array | None = None
-    """vec3 (particle_count, plane columns or 0): rolling-spring torque against each plane touched [N m]."""
-    plane_other: wp.array | None = None
-    """int32 (particle_count, plane columns): the planes each particle touches, ascending (plane
-    columns: min(plane_count, plane_slots); 0 without planes)."""
-    plane_count: wp.array | None = None
-    """int32 (particle_count,): planes touched (0 entries without planes)."""
     mesh_wall: wp.array | None = None
     """int32 (particle_count, MESH_SLOTS): wall of each mesh contact (None without meshes)."""
     mesh_normal: wp.array | None = None
@@ -155,10 +146,8 @@ class ContactHistory:
     """vec3 (particle_count, MESH_SLOTS or 0): rolling-spring torque of each mesh contact [N m]."""
 
     @classmethod
-    def allocate(cls, particle_count: int, capacity: int, plane_count: int, device,
-                 mesh_slots: int = 0, rolling_history: bool = False, plane_slots: int = 3) -> "ContactHistory":
-        plane_columns = min(plane_count, plane_slots)
-
+    def allocate(cls, particle_count: int, capacity: int, device, *, mesh_slots: int = 0,
+                 rolling_history: bool = False) -> "ContactHistory":
         def rows(dtype, columns=capacity):
             return wp.zeros((particle_count, columns), dtype=dtype, device=device)
 
@@ -173,11 +162,7 @@ class ContactHistory:
             other=rows(wp.int32),
             spring=rows(wp.vec3),
             count=wp.zeros(particle_count, dtype=wp.int32, device=device),
-            plane_spring=rows(wp.vec3, plane_columns),
-            plane_other=rows(wp.int32, plane_columns),
-            plane_count=wp.zeros(particle_count if plane_count else 0, dtype=wp.int32, device=device),
             rolling=rolling_rows(capacity),
-            plane_rolling=rolling_rows(plane_columns),
             mesh_rolling=rolling_rows(mesh_slots) if mesh_slots else None,
             mesh_wall=mesh_rows(wp.int32),
             mesh_normal=mesh_rows(wp.vec3),

@@ -41,15 +41,16 @@ class Simulation:
             largest particle's diameter. Any size is exact; a query visits the cells within
             r_i + r_max + skin, so cells much larger than that make each query scan more particles.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
-        max_contacts_per_particle: size of each particle's contact rows (the contact history,
-            28 bytes a column with EPSD rolling, 16 without); default from the size ratio (12 for
-            equal spheres, their kissing number).
+        max_contacts_per_particle: size of each particle's contact rows (the contact history
+            against particles and planes together, 28 bytes a column with EPSD rolling, 16
+            without); default from the size ratio (12 for equal spheres, their kissing number).
+            Contacts beyond it stop the run with a CapacityError that asks for more; a scene
+            whose spheres touch fewer (a dense block of equal spheres: at most 6 to 8) can set
+            fewer columns to save memory.
         max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
             >= max_contacts_per_particle; default: max_contacts_per_particle without a skin (the
             neighbours are then the pairs within r_i + r_j, the contacts), else from the size
             ratio (16 for equal spheres).
-        max_plane_contacts_per_particle: planes one particle may touch at once (the plane
-            history holds that many columns, or plane_count if fewer); 3 covers a box's corners.
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
             of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
@@ -68,7 +69,7 @@ class Simulation:
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
                  max_contacts_per_particle: int | None = None, max_neighbors_per_particle: int | None = None,
-                 max_plane_contacts_per_particle: int = 3, neighbor_skin: float = 0.0,
+                 neighbor_skin: float = 0.0,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
@@ -105,7 +106,6 @@ class Simulation:
         if max_contacts_per_particle is None:
             max_contacts_per_particle = int(min(512, math.ceil(12 * size_factor)))
         capacity = check.positive_int("max_contacts_per_particle", max_contacts_per_particle)
-        plane_slots = check.positive_int("max_plane_contacts_per_particle", max_plane_contacts_per_particle)
         skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
         self._neighbor_setting = "max_neighbors_per_particle"
         """The setting that sizes the neighbour rows (named when they overflow)."""
@@ -134,14 +134,12 @@ class Simulation:
         self.speed_limit = check.positive("speed_limit", speed_limit, "m/s")
 
         self.contacts_history = ContactHistory.allocate(
-            m.particle_count, capacity, m.plane_count, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
-            rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd",
-            plane_slots=plane_slots)
+            m.particle_count, capacity, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
+            rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd")
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
                              neighbor_capacity=neighbor_capacity if skin == 0.0
                              else neighbor_capacity + max(8, neighbor_capacity // 2),
-                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
-                             plane_slots=plane_slots)
+                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
         self._graphs: dict[int, object] = {}
@@ -327,7 +325,7 @@ class Simulation:
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
-        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow, plane_overflow = (int(a) for a in alarms)
+        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow = (int(a) for a in alarms)
         capacity = self.contacts_history.capacity
         if face_overflow:
             from .kernels.mesh import MAX_NEAR_FACES
@@ -335,10 +333,6 @@ class Simulation:
             raise CapacityError(f"a particle touched more than {MAX_NEAR_FACES} triangles of one mesh wall: "
                                 f"the mesh is much finer than the particles; decimate it (for example with "
                                 f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
-        if plane_overflow:
-            raise CapacityError(f"a particle touched {plane_overflow} planes at once but plane rows hold "
-                                f"{self.contacts_history.plane_spring.shape[1]}: pass max_plane_contacts_per_particle "
-                                f">= {plane_overflow} to Simulation")
         # a full neighbour row also hides contacts: its count is the one to fix first
         if neighbor_overflow:
             rows = self.solver.search.neighbors.shape[1]
@@ -347,8 +341,8 @@ class Simulation:
             raise CapacityError(f"a particle had {neighbor_overflow} neighbours but neighbour rows hold {rows}: pass "
                                 f"{self._neighbor_setting} >= {neighbor_overflow} to Simulation{skin}")
         if contact_overflow:
-            raise CapacityError(f"a particle had {contact_overflow} contacts but contact rows hold {capacity}: pass "
-                                f"max_contacts_per_particle >= {contact_overflow} to Simulation")
+            raise CapacityError(f"a particle had {contact_overflow} contacts (particles and planes) but contact rows "
+                                f"hold {capacity}: pass max_contacts_per_particle >= {contact_overflow} to Simulation")
         if unstable != NO_PARTICLE or overlap != NO_PARTICLE:
             k = unstable if unstable != NO_PARTICLE else overlap
             what, cause = diagnose(self, k, "unstable" if unstable != NO_PARTICLE else "overlap")

@@ -153,7 +153,7 @@ class Solver:
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
-                 neighbor_capacity: int | None = None, plane_slots: int = 3):
+                 neighbor_capacity: int | None = None):
         self.model = model
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
@@ -165,12 +165,16 @@ class Solver:
         f = model.features
         law = model.contact_model.normal_law
         rolling_model = getattr(model.contact_model, "rolling_model", "constant")
+        self.books_in_contact_kernel = track_energy and not f.meshes and model.bodies is None
+        """The particle contact kernel sees every force and the kick alone moves the spheres (no mesh
+        walls, no clumps): it books the step's losses itself, with the velocities the kick will give
+        (no loss-term array, no booking launch)."""
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
+            rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity, plane_slots=plane_slots)
+            rolling_model=rolling_model, capacity=capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -179,7 +183,8 @@ class Solver:
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         # what each particle's contacts did this step, booked as losses after the second kick
-        self._losses = wp.zeros(n if track_energy else 0, dtype=LossTerms, device=model.device)
+        self._losses = wp.zeros(n if track_energy and not self.books_in_contact_kernel else 0, dtype=LossTerms,
+                                device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
@@ -323,7 +328,7 @@ class Solver:
     def book_contact_losses(self, state: State, dt: float):
         """Book this step's contact losses with the velocities the particles end it with (the
         exact kinetic-energy change of velocity Verlet between mid-steps; see kernels.types.LossTerms)."""
-        if not self.track_energy:
+        if not self.track_energy or self.books_in_contact_kernel:
             return
         m = self.model
         wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, inputs=[
@@ -384,13 +389,12 @@ class Solver:
         m = self.model
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
-            m.particle_radius, m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
-            m.pair_properties, self.search.neighbors, self.search.neighbor_count,
+            m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
+            m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
-            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, contacts.plane_other,
-            contacts.plane_spring, contacts.plane_rolling, contacts.plane_count,
-            dt, self.overlap_limit, state.forces, state.torques, self._losses, self.alarms,
-            overlap, fn, ft, energy])
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
+            self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
+            self.alarms, overlap, fn, ft, energy])
 
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
@@ -459,7 +463,7 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0, 0], dtype=np.int32))
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0], dtype=np.int32))
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()
