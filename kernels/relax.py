@@ -5,7 +5,6 @@ import warp as wp
 
 @wp.kernel(enable_backward=False)
 def cap_relaxing_speed(
-    relaxing: wp.array(dtype=wp.int32),
     velocities: wp.array(dtype=wp.vec3),
     angular_velocities: wp.array(dtype=wp.vec3),
     mass: wp.array(dtype=float),
@@ -14,15 +13,16 @@ def cap_relaxing_speed(
     speed_caps: wp.array(dtype=float),
     dissipated: wp.array(dtype=wp.vec3d),
 ):
-    """For flagged particles: |v| <= speed_caps[i] and |omega| r <= speed_caps[i] [m/s].
+    """For held particles (``speed_caps[i]`` > 0, 0 for the others): |v| <= speed_caps[i] and
+    |omega| r <= speed_caps[i] [m/s].
 
     The kinetic energy removed is booked as normal-damping loss (slot 0 of ``dissipated``), so
     the energy balance still closes while an initial overlap's stored energy is let out slowly.
     """
     i = wp.tid()
-    if relaxing[i] == 0:
-        return
     speed_cap = speed_caps[i]
+    if speed_cap <= 0.0:
+        return
     v = velocities[i]
     w = angular_velocities[i]
     removed = float(0.0)

@@ -161,8 +161,11 @@ class InitialOverlapRelaxation:
         flagged &= stored > 0.5 * host["mass"] * self.caps**2
         if not flagged.any():
             return
-        self.flags = wp.array(flagged.astype(np.int32), dtype=wp.int32, device=sim.model.device)
-        self.speed_caps = wp.array(self.caps.astype(np.float32), dtype=float, device=sim.model.device)
+        self.held = flagged
+        """Which particles are held (host, bool (particle_count,))."""
+        self.speed_caps = wp.array(np.where(flagged, self.caps, 0.0).astype(np.float32), dtype=float,
+                                   device=sim.model.device)
+        """Speed cap of each held particle [m/s], 0 for the others (device; dropped once all are let go)."""
         self.duration = 4.0 * float(np.max(report.overlap[deep])) / self.speed
         self.active = True
         warnings.warn(
@@ -175,7 +178,7 @@ class InitialOverlapRelaxation:
         """Cap the flagged particles' speeds (after a step)."""
         m, s = self.sim.model, self.sim.state
         wp.launch(cap_relaxing_speed, dim=m.particle_count, device=m.device, inputs=[
-            self.flags, s.velocities, s.angular_velocities, m.particle_mass, m.particle_inv_inertia,
+            s.velocities, s.angular_velocities, m.particle_mass, m.particle_inv_inertia,
             m.particle_radius, self.speed_caps, s.dissipated])
 
     def update(self):
@@ -184,14 +187,20 @@ class InitialOverlapRelaxation:
         if not self.active:
             return
         if self.sim.time >= self.duration:
-            self.active = False
-            self.flags.zero_()
+            self._release()
             return
         stored = _stored_energy(self.sim.contacts(), self.sim.model.particle_count)
-        flags = self.flags.numpy()
-        flags[(flags != 0) & (stored <= 0.5 * self.sim.model.host["mass"] * self.caps**2)] = 0
-        self.flags.assign(flags)
-        self.active = bool(flags.any())
+        self.held &= stored > 0.5 * self.sim.model.host["mass"] * self.caps**2
+        if not self.held.any():
+            self._release()
+            return
+        self.speed_caps.assign(np.where(self.held, self.caps, 0.0).astype(np.float32))
+
+    def _release(self):
+        """Let every particle go and give the caps' device memory back."""
+        self.active = False
+        self.held[:] = False
+        self.speed_caps = None
 
 
 def _stored_energy(report, n: int) -> np.ndarray:
