@@ -42,12 +42,20 @@ import warpdem as wd
 
 RADIUS = 0.005  # [m]
 SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per contact
+MAX_CONTACTS = 8
+"""Contact row columns (particles and planes). The block is a simple-cubic lattice: measured at
+most 6 contacts per sphere, planes included (8,000 spheres over 3,000 steps); 2 spare columns,
+and the overflow alarm stops a run that needs more (CapacityError naming
+max_contacts_per_particle). Without a skin the neighbour rows take as many columns."""
 
 
-def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
-    """A block of ``count`` spheres on a jittered lattice above the floor of a box."""
+def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
+          max_contacts: int | None = MAX_CONTACTS) -> wd.Simulation:
+    """A block of ``count`` spheres on a jittered lattice above the floor of a box; ``rolling_friction``
+    mu_r [-] (EPSD law; 0: no rolling friction compiled in), ``max_contacts`` columns of the contact
+    rows (None: the library's default, 12 for equal spheres)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
-                       static_friction=0.5, rolling_friction=0.05)
+                       static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
     layers = math.ceil(count / side**2)
     rng = np.random.default_rng(1)
@@ -61,7 +69,7 @@ def build(count: int, device: str, skin: float = 0.0) -> wd.Simulation:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return wd.Simulation(scene, contact_model="hertz_mindlin", rayleigh_fraction=0.2, device=device,
-                             neighbor_skin=skin)
+                             neighbor_skin=skin, max_contacts_per_particle=max_contacts)
 
 
 def _arrays_in(value, name, seen, depth=0):

@@ -228,8 +228,9 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         planes: compile sphere-plane contacts in.
         track_energy: accumulate the energy dissipated by damping, sliding and rolling.
         report: instead of stepping, evaluate the current contacts without advancing their
-            history and write one record per contact (overlap, forces, stored energy); the
-            particle partners go to ``contact_other_out``, which the caller points at scratch rows.
+            history and write one record per contact (overlap, forces, stored energy) in the
+            column of the row it would take; the partners go to ``contact_other_out`` and their
+            count to ``contact_count_out``, which the caller points at scratch rows.
         rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
             writes the rolling history rows.
         capacity: columns of the contact rows (the size of the thread-local copy of a row),
@@ -407,8 +408,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 count += 1
             elif overlap > 0.0 and count >= capacity:
                 overflow += 1
-        if wp.static(report):
-            contact_count_out[i] = count  # the report's rows list particle partners only
         if wp.static(books):
             # contacts of the last step that ended in this one: their springs' energy leaves the
             # books' elastic energy, so it is booked as lost (half per side of the pair)
@@ -437,7 +436,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
-                slot = capacity + p
                 old = int(-1)  # this plane's column in the old row, -1 if it was not touched
                 for k in range(old_count):
                     if old < 0 and old_ids[k] == plane_id + p:
@@ -465,27 +463,26 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                             rolling_old, ri, inv_ii * share_i, rolling_inertia, dt)
                     force = force + c.normal_force + c.tangential_force
                     torque = torque + c.torque
-                    if wp.static(report):
-                        report_overlap[i, slot] = overlap
-                        report_normal_force[i, slot] = c.normal_force
-                        report_tangential_force[i, slot] = c.tangential_force
-                        report_elastic_energy[i, slot] = c.elastic_energy
-                    else:
-                        if count < capacity:
-                            contact_other_out[i, count] = plane_id + p
+                    if count < capacity:
+                        contact_other_out[i, count] = plane_id + p
+                        if wp.static(report):
+                            report_overlap[i, count] = overlap
+                            report_normal_force[i, count] = c.normal_force
+                            report_tangential_force[i, count] = c.tangential_force
+                            report_elastic_energy[i, count] = c.elastic_energy
+                        else:
                             contact_spring_out[i, count] = c.spring
                             if wp.static(epsd):
                                 contact_rolling_out[i, count] = c.rolling_spring
-                            count += 1
-                        else:
-                            overflow += 1
+                        count += 1
+                    else:
+                        overflow += 1
+                    if wp.static(not report):
                         if wp.static(track_energy):
                             terms = add_loss_terms(terms, c, lever_i, 1.0)
                         deepest = wp.max(deepest, overlap / ri)
                 else:
-                    if wp.static(report):
-                        report_overlap[i, slot] = 0.0
-                    else:
+                    if wp.static(not report):
                         if wp.static(books):
                             if old >= 0:
                                 # an ending contact: its springs' energy is booked as lost
@@ -495,10 +492,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                 terms.stored_tangential = terms.stored_tangential - lost[0]
                                 terms.stored_rolling = terms.stored_rolling - lost[1]
 
+        if overflow > 0:  # also from a report: the next watchdog check stops the run
+            wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
+        contact_count_out[i] = count
         if wp.static(not report):
-            if overflow > 0:
-                wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
-            contact_count_out[i] = count
             forces[i] = force
             torques[i] = torque
             if wp.static(book_losses):

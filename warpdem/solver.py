@@ -402,26 +402,25 @@ class Solver:
         m = self.model
         n = m.particle_count
         capacity = contacts.capacity
-        slots = capacity + max(m.plane_count, 1)
         device = m.device
-        overlap = wp.zeros((n, slots), dtype=float, device=device)
-        fn = wp.zeros((n, slots), dtype=wp.vec3, device=device)
-        ft = wp.zeros((n, slots), dtype=wp.vec3, device=device)
-        energy = wp.zeros((n, slots), dtype=float, device=device)
+        # scratch rows of the contact rows' width (a report holds what a step's rows hold)
+        overlap = wp.zeros((n, capacity), dtype=float, device=device)
+        fn = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
+        ft = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
+        energy = wp.zeros((n, capacity), dtype=float, device=device)
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
-        spring_scratch = wp.zeros((n, capacity), dtype=wp.vec3, device=device)
-        rolling_scratch = wp.zeros((n, 0), dtype=wp.vec3, device=device)
+        no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
         self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
-                              (other, spring_scratch, rolling_scratch, count), 0.0, overlap, fn, ft, energy)
+                              (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
         rows, cols = np.nonzero(np.arange(capacity)[None, :] < count_h[:, None])
         partners = other_h[rows, cols]
-        once = rows < partners
+        plane = partners >= n  # plane p is listed as n + p, after the particles
+        prow, pslot, pcol = rows[plane], cols[plane], partners[plane] - n
+        once = (rows < partners) & ~plane  # each particle pair once
         rows, cols, partners = rows[once], cols[once], partners[once]
-        prow, pcol = np.nonzero(overlap_h[:, capacity:capacity + m.plane_count] > 0.0)
-        pslot = capacity + pcol
         report = ContactReport(
             kind=np.array(["particle"] * len(rows) + ["plane"] * len(prow)),
             first=np.concatenate([rows, prow]).astype(np.int64),

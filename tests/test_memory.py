@@ -1,0 +1,61 @@
+"""Device memory per sphere (issue #8): the dense settling block of benchmarks/bench_settling.py
+(Hertz-Mindlin, tangential history, EPSD rolling friction, rows of bench_settling.MAX_CONTACTS)
+holds at most 500 bytes per sphere, every array the simulation holds counted, so that 100 million
+spheres fit on an 80 GB card.
+
+Counted on the CPU at small N, honestly per sphere: every array whose first dimension is the
+particle count scales with N and is divided by it; the cell list's bucket table (a power of two
+of at least 2 N buckets, at least MIN_BUCKETS) is charged at its worst large-N size, 4 buckets
+(16 bytes) per sphere; everything else must be a few kilobytes that do not grow with N.
+"""
+
+import os
+import sys
+import warnings
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+import bench_settling  # noqa: E402  (the benchmark's block and its inventory of the arrays held)
+
+BUDGET = 500
+"""Bytes per sphere."""
+BUCKET_BYTES = 16
+"""Worst case of the bucket table at large N: fewer than 4 N int32 buckets."""
+FIXED_LIMIT = 64 * 1024
+"""Bytes of the arrays that do not scale with N (alarms, planes, material pairs, counters)."""
+
+
+def inventory(count: int, skin: float, **options):
+    """(bytes per slot of the per-slot arrays, {name: bytes} of the others but the bucket table)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = bench_settling.build(count, "cpu", skin, **options)
+        sim.step(2)
+    n = sim.model.particle_count
+    per_slot, fixed = 0, {}
+    for name, nbytes, shape in bench_settling.array_bytes(sim):
+        if shape and shape[0] == n:
+            per_slot += nbytes
+        elif name != "solver.search.cell_head":
+            fixed[name] = nbytes
+    assert sim.solver.search.cell_head.shape[0] >= 2 * n  # the table the bucket charge stands for
+    return per_slot / n, fixed
+
+
+def test_dense_epsd_block_holds_at_most_500_bytes_per_sphere():
+    small, fixed = inventory(1000, 0.0)
+    large, _ = inventory(3000, 0.0)
+    assert small == large, "per-slot arrays must not depend on N"
+    assert sum(fixed.values()) < FIXED_LIMIT, f"arrays that do not scale with N grew: {fixed}"
+    assert small + BUCKET_BYTES <= BUDGET, f"{small:.0f} + {BUCKET_BYTES} bytes per sphere"
+
+
+@pytest.mark.parametrize("options, change", [(dict(max_contacts=None), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
+def test_bytes_per_sphere_follow_the_rows(options, change):
+    """The count above is not a constant: library default rows (12 columns) hold 4 x 32 bytes per
+    sphere more (28 of history and 4 of neighbour row a column, no skin); no rolling friction
+    holds 8 x 12 fewer (no rolling springs)."""
+    base, _ = inventory(1000, 0.0)
+    other, _ = inventory(1000, 0.0, **options)
+    assert other - base == change
