@@ -164,9 +164,13 @@ def warp_example_baseline(device: str, frames: int) -> dict:
 
 def mean_contacts(sim: wd.Simulation) -> float:
     """Particle-particle contacts per particle (each pair counted from both sides), from the
-    contact rows' counts (no report arrays: they would not fit beside 1e8 spheres)."""
+    contact rows (no report arrays: they would not fit beside 1e8 spheres); the rows list plane
+    contacts after the particles, as partners >= particle_count."""
     h = sim.contacts_history
-    return float(h.count.numpy().astype(np.float64).mean())
+    n = sim.model.particle_count
+    other, count = h.other.numpy(), h.count.numpy()
+    listed = np.arange(other.shape[1])[None, :] < count[:, None]
+    return float(np.count_nonzero(listed & (other < n)) / n)
 
 
 def device_name(device: str) -> str:
