@@ -188,17 +188,19 @@ def test_a_plain_step_is_four_launches():
     """Spheres and planes: without a skin kick-drift (filling the cell list), neighbour rows,
     contacts, kick (emptying it); with a skin and no rebuild due, kick-drift (with the
     displacement check), contacts, kick; a due rebuild adds insert, rows, clear. Energy
-    tracking (on by default) adds the booking of the contact losses after the kick."""
+    tracking (on by default) adds no launch: without mesh walls or clumps the contact kernel
+    books the losses itself."""
     sim = settling_box("cpu", 0.0)
-    assert count_step_launches(sim) == 4 + 1
+    assert sim.solver.track_energy
+    assert count_step_launches(sim) == 4
     assert np.all(sim.solver.search.cell_head.numpy() == -1)  # emptied again by the kick
     skinned = settling_box("cpu", 0.4)
     skinned.step(2)
     assert skinned.solver.search.rebuild_flag.numpy()[0] == 0
-    assert count_step_launches(skinned) == 3 + 1
+    assert count_step_launches(skinned) == 3
     skinned.solver.search.invalidate()
     launches = count_step_launches(skinned)
-    assert launches == 5 + 1  # 3 + insert + rows (+ loss booking); the clear is a memset on the CPU (a kernel on CUDA)
+    assert launches == 5  # 3 + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
     assert np.all(skinned.solver.search.cell_head.numpy() == -1)
 
 
