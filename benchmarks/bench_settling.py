@@ -1,6 +1,7 @@
 """Benchmark: a dense block of spheres settling in a box (Hertz-Mindlin, tangential history,
 rolling friction). The block starts as a slightly compressed simple-cubic packing, so every
-sphere has about 6 contacts from the first step (the dense case of issue 8).
+sphere has about 6 contacts from the first step (the dense case of issue 8); its contact rows
+hold MAX_CONTACTS = 8 columns (the overflow alarm guards).
 
 Prints one table row per particle count: device, N, steps, particle-steps per second, mean
 particle-particle contacts per particle, device bytes per sphere (the arrays the simulation

@@ -44,9 +44,9 @@ class Simulation:
         max_contacts_per_particle: size of each particle's contact rows (the contact history
             against particles and planes together, 28 bytes a column with EPSD rolling, 16
             without); default from the size ratio (12 for equal spheres, their kissing number).
-            Contacts beyond it stop the run with a CapacityError that asks for more; a scene
-            whose spheres touch fewer (a dense block of equal spheres: at most 6 to 8) can set
-            fewer columns to save memory.
+            Contacts beyond it stop the run with a CapacityError that asks for more, so a scene
+            whose spheres touch fewer (the simple-cubic block of benchmarks/bench_settling.py: at
+            most 6, planes included) can hold fewer columns.
         max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
             >= max_contacts_per_particle; default: max_contacts_per_particle without a skin (the
             neighbours are then the pairs within r_i + r_j, the contacts), else from the size
