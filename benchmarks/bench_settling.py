@@ -1,6 +1,7 @@
 """Benchmark: a dense block of spheres settling in a box (Hertz-Mindlin, tangential history,
 rolling friction). The block starts as a slightly compressed simple-cubic packing, so every
-sphere has about 6 contacts from the first step (the dense case of issue 8).
+sphere has about 6 contacts from the first step (the dense case of issue 8); its contact rows
+hold MAX_CONTACTS = 8 columns (the overflow alarm guards).
 
 Prints one table row per particle count: device, N, steps, particle-steps per second, mean
 particle-particle contacts per particle, device bytes per sphere (the arrays the simulation
@@ -42,13 +43,20 @@ import warpdem as wd
 
 RADIUS = 0.005  # [m]
 SPACING = 1.998 * RADIUS  # initial lattice spacing [m]: 0.1 % overlap per contact
+MAX_CONTACTS = 8
+"""Contact row columns (particles and planes). The block is a simple-cubic lattice: measured at
+most 6 contacts per sphere, planes included (8,000 spheres over 3,000 steps); 2 spare columns,
+and the overflow alarm stops a run that needs more (CapacityError naming
+max_contacts_per_particle). Without a skin the neighbour rows take as many columns."""
 
 
 def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
-          rolling_model: str = "epsd", track_energy: bool = True) -> wd.Simulation:
-    """A block of ``count`` spheres on a jittered lattice above the floor of a box (rolling
-    friction 0 compiles the rolling path out; ``rolling_model`` "epsd" or "constant";
-    ``track_energy`` False drops the loss ledger)."""
+          rolling_model: str = "epsd", track_energy: bool = True,
+          max_contacts: int | None = MAX_CONTACTS) -> wd.Simulation:
+    """A block of ``count`` spheres on a jittered lattice above the floor of a box; ``rolling_friction``
+    mu_r [-] (0: no rolling friction compiled in), ``rolling_model`` "epsd" or "constant",
+    ``track_energy`` False drops the loss ledger, ``max_contacts`` columns of the contact rows
+    (None: the library's default, 12 for equal spheres)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
@@ -64,8 +72,8 @@ def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model),
-                             rayleigh_fraction=0.2, device=device,
-                             neighbor_skin=skin, track_energy=track_energy)
+                             rayleigh_fraction=0.2, device=device, neighbor_skin=skin, track_energy=track_energy,
+                             max_contacts_per_particle=max_contacts)
 
 
 def _arrays_in(value, name, seen, depth=0):
@@ -160,9 +168,13 @@ def warp_example_baseline(device: str, frames: int) -> dict:
 
 def mean_contacts(sim: wd.Simulation) -> float:
     """Particle-particle contacts per particle (each pair counted from both sides), from the
-    contact rows' counts (no report arrays: they would not fit beside 1e8 spheres)."""
+    contact rows (no report arrays: they would not fit beside 1e8 spheres); the rows list plane
+    contacts after the particles, as partners >= particle_count."""
     h = sim.contacts_history
-    return float(h.count.numpy().astype(np.float64).mean())
+    n = sim.model.particle_count
+    other, count = h.other.numpy(), h.count.numpy()
+    listed = np.arange(other.shape[1])[None, :] < count[:, None]
+    return float(np.count_nonzero(listed & (other < n)) / n)
 
 
 def device_name(device: str) -> str:
