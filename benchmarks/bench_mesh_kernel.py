@@ -70,6 +70,23 @@ def time_launches(sim, kernel, launches: int, repeats: int) -> tuple[list[float]
     return wall, cpu
 
 
+def time_graph(sim, kernel, launches: int, repeats: int) -> list[float]:
+    """CUDA: seconds per launch of ``kernel`` replayed from a graph of ``launches`` launches (no
+    Python launch cost: close to the kernel's device time)."""
+    device = sim.model.device
+    with wp.ScopedCapture(device=device) as capture:
+        for _ in range(launches):
+            launch(sim, kernel)
+    per_launch = []
+    for _ in range(repeats):
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        wp.capture_launch(capture.graph)
+        wp.synchronize_device(device)
+        per_launch.append((time.perf_counter() - t0) / launches)
+    return per_launch
+
+
 def outputs(sim):
     contacts = sim.contacts_history
     out = {name: getattr(contacts, name).numpy().copy() for name in
@@ -92,6 +109,8 @@ def main(argv=None):
     parser.add_argument("--launches", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--cache", default=os.path.join(HERE, "..", ".bench_cache"))
+    parser.add_argument("--block-dims", type=int, nargs="*", default=[],
+                        help="CUDA: also time these threads per block (graph replay)")
     parser.add_argument("--dump")
     parser.add_argument("--compare")
     args = parser.parse_args(argv)
@@ -119,6 +138,27 @@ def main(argv=None):
           f"{statistics.median(times) * 1e6:.1f} us/launch wall (median of {args.repeats}, min {min(times) * 1e6:.1f}), "
           f"{statistics.median(cpu_times) * 1e6:.1f} us/launch thread CPU time (min {min(cpu_times) * 1e6:.1f}; "
           f"{statistics.median(base) * 1e6:.1f} of it with no particle active)")
+    if device.is_cuda:
+        import warpdem.solver as solver_module
+
+        default_block = solver_module.MESH_BLOCK_DIM
+        rows = []
+        for block in [default_block] + [b for b in args.block_dims if b != default_block]:
+            solver_module.MESH_BLOCK_DIM = block
+            rows.append((block, "all active", statistics.median(time_graph(sim, kernel, args.launches, args.repeats))))
+        solver_module.MESH_BLOCK_DIM = default_block
+        # one thread's chain: only the particle with the most mesh contacts active
+        one = int(np.argmax(out["mesh_count"]))
+        sim.model.particle_active.zero_()
+        wp.copy(sim.model.particle_active, wp.array(saved[one:one + 1], dtype=wp.int32, device=device), one, 0, 1)
+        rows.append((default_block, f"only particle {one} ({int(out['mesh_count'][one])} contacts)",
+                     statistics.median(time_graph(sim, kernel, args.launches, args.repeats))))
+        sim.model.particle_active.zero_()
+        rows.append((default_block, "none active", statistics.median(time_graph(sim, kernel, args.launches, args.repeats))))
+        sim.model.particle_active.assign(saved)
+        print(f"{'block':>6} {'particles':<32} {'us/launch (graph)':>18}")
+        for block, what, seconds in rows:
+            print(f"{block:>6} {what:<32} {seconds * 1e6:>18.1f}")
     if args.dump:
         np.savez(args.dump, **out)
     if args.compare:

@@ -13,8 +13,8 @@ timeout "${T_PROFILE:-70}" python3 benchmarks/profile_kernels.py --device cuda:0
     | grep -v "^Module" > "$out/profile_trial_cuda.log"; tail -14 "$out/profile_trial_cuda.log"
 timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 --steps 2000 \
     --repeats 3 --json "$out/bench_trial_cuda.json" 2>&1 | grep -v "^Module" | tail -4 | tee "$out/bench_trial_cuda.log"
-timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 --cache /tmp/mesh_cache \
-    2>&1 | grep -v "^Module" | tail -3 | tee "$out/bench_mesh_cuda.log"
+timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 --cache /tmp/mesh_cache --block-dims 32 128 256 \
+    2>&1 | grep -v "^Module" | tail -9 | tee "$out/bench_mesh_cuda.log"
 timeout "${T_SETTLE:-160}" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SIZES:-10000 1000000} --skins 0 0.4 \
     --settle-steps 100 --steps 200 --repeats 3 --stage-steps 10 --baseline-frames 10 \
     --json "$out/bench_settling_cuda.json" 2>&1 | grep -v "^Module\|^step took" | tee "$out/bench_settling_cuda.log" | tail -12
