@@ -6,6 +6,16 @@ own copy of the tangential (and rolling) history in its contact row. Features th
 not use (rolling friction, planes, energy bookkeeping) are removed at compile time with
 ``wp.static``.
 
+Half pairs (``half_pairs``, Warp's CPU device): there a launch runs its threads one after
+another, in ascending index, on one host thread, so thread i may evaluate only its partners
+j > i and add the reaction to particle j itself: j's thread runs later and starts from what the
+threads before it added (``forces``, ``torques`` and, for the books, ``losses`` are zeroed
+before the launch). Each pair is evaluated once and its history is held once, in the row of its
+lower index, which keeps only partners j > i (then the planes): the pair's owner does not depend
+on the neighbour rows, so a rebuild of those (with or without a skin) keeps the history.
+Checkpoints store the full layout (``warpdem.checkpoint`` converts), so either device restarts
+the other's.
+
 Every contact type (particle pairs and planes here, mesh walls in :mod:`.mesh`) computes only
 its geometry (normal, overlap, relative velocities at the contact, lever arm) and finds its
 history; the force response is the one ``@wp.func`` that :func:`make_contact_response` builds.
@@ -218,8 +228,24 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
     return contact_response
 
 
+@wp.func
+def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3, stored_share: float) -> LossTerms:
+    """:func:`add_loss_terms` for the second body of the contact whose response on the first body
+    is ``c`` (forces and torques reversed; ``lever`` [m] from the second body's centre to the
+    contact)."""
+    terms.normal_force = terms.normal_force - c.damping_force
+    terms.normal_torque = terms.normal_torque - wp.cross(lever, c.damping_force)
+    terms.tangential_force = terms.tangential_force - c.tangential_force
+    terms.tangential_torque = terms.tangential_torque - wp.cross(lever, c.tangential_force)
+    terms.rolling_torque = terms.rolling_torque - c.rolling_torque
+    terms.stored_tangential = terms.stored_tangential + stored_share * c.tangential_stored_change
+    terms.stored_rolling = terms.stored_rolling + stored_share * c.rolling_stored_change
+    return terms
+
+
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
-                        rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False):
+                        rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
+                        half_pairs: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -239,17 +265,25 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             with the velocities the second half kick will give the particle (computed as the kick
             computes them), instead of leaving the loss terms in ``losses`` for
             :func:`book_contact_losses`. Only where this kernel sees every force on a particle
-            and the kick moves it alone (no mesh walls, no clumps): it saves the loss-term array.
+            and the kick moves it alone (no mesh walls, no clumps): it saves the loss-term array
+            (except with ``half_pairs``, where ``losses`` carries the reactions' terms).
+        half_pairs: evaluate each particle pair once, from its lower index, and add the reaction
+            to the other particle (see the module's docstring): for Warp's CPU device only, whose
+            launches run their threads in order on one host thread. ``forces``, ``torques`` and,
+            with ``track_energy``, ``losses`` must be zero before a stepping launch; the rows hold
+            the half layout.
     """
     track_energy = bool(track_energy)
     report = bool(report)
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=track_energy,
                                  report=report, rolling_model=rolling_model if rolling else None,
-                                 capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report)
+                                 capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
+                                 half_pairs=bool(half_pairs))
 
 
 @functools.cache
-def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses):
+def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
+                          half_pairs):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -318,6 +352,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
+        if wp.static(half_pairs and not report):
+            # the reactions of the contacts with lower partners, added by their (earlier) threads
+            force = forces[i]
+            torque = torques[i]
+            if wp.static(track_energy):
+                terms = losses[i]
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
         plane_id = positions.shape[0]  # plane p's contacts are listed as partner plane_id + p
@@ -342,6 +382,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
 
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
+            if wp.static(half_pairs):
+                if j < i:
+                    continue  # evaluated by j's thread
             rj = radius[j]
             # the difference of two nearby float32 positions is exact; the residuals add the rest
             d = (positions[j] - xi) + (position_residuals[j] - xi_low)
@@ -399,6 +442,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         # each side books the work done on its own body, and half of what the
                         # pair's springs stored
                         terms = add_loss_terms(terms, c, lever_i, 0.5)
+                    if wp.static(half_pairs):
+                        # the reaction on j (> i: its thread has not run yet); the overlap alarm
+                        # keeps the lowest index, i, as when j also saw this contact
+                        forces[j] = forces[j] - (c.normal_force + c.tangential_force)
+                        torques[j] = torques[j] - (wp.cross(lever_j, c.tangential_force) + c.rolling_torque)
+                        if wp.static(track_energy):
+                            losses[j] = add_reaction_loss_terms(losses[j], c, lever_j, 0.5)
                     deepest = wp.max(deepest, overlap / wp.min(ri, rj))
                 contact_other_out[i, count] = j
                 if wp.static(not report):
@@ -429,6 +479,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                                     rolling_old, 2.0 * ri * rj / (ri + rj))
                     terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
+                    if wp.static(half_pairs):
+                        # j's share (its row does not hold the pair)
+                        terms_j = losses[j]
+                        terms_j.stored_tangential = terms_j.stored_tangential - 0.5 * lost[0]
+                        terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
+                        losses[j] = terms_j
 
         if wp.static(planes):
             # plane contacts follow the particle contacts in the same row

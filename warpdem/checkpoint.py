@@ -17,6 +17,11 @@ What is saved, found by walking the dataclasses (so fields added later are saved
   every array of the Model's dataclass parts (clump bodies, removal counters, mesh walls), and the
   per-particle numpy arrays in ``Model.host``; nested dataclasses of State (clump state) too;
 * ``Simulation.time`` and ``step_count``;
+* the layout of the particle contact rows (attribute ``contact_rows``): "full" where each pair is
+  held in the rows of both its particles (CUDA), "half" where only in its lower index's row (the
+  CPU: see :mod:`warpdem.kernels.contacts`); a restart converts a checkpoint of the other layout
+  (files without the attribute are "full"), so either device restarts the other's. Half rows
+  that do not fit the full layout's columns are refused (ValueError naming the columns needed);
 * components: ``Simulation.factories`` (when it implements the protocol),
   ``Simulation.components`` plus ``extra`` — anything with
   ``checkpoint_state() -> dict`` and ``restore_state(dict)`` (the :class:`Checkpointable`
@@ -177,6 +182,7 @@ def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | No
         f.attrs["particle_count"] = int(model.particle_count)
         f.attrs["plane_count"] = int(model.plane_count)
         f.attrs["contact_capacity"] = int(sim.contacts_history.capacity)
+        f.attrs["contact_rows"] = contact_rows_layout(sim)
         f.attrs["contact_model"] = model.contact_model.name
         f.attrs["device"] = str(model.device.alias)
         for key, value in (metadata or {}).items():
@@ -198,6 +204,69 @@ def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | No
             _write_values(components.create_group(name), component.checkpoint_state(), f"component {name!r}")
     os.replace(tmp, path)
     return path
+
+
+def contact_rows_layout(sim) -> str:
+    """"half" where ``sim`` holds each particle pair once, in its lower index's row, else "full"."""
+    return "half" if getattr(sim.solver, "half_pairs", False) else "full"
+
+
+def _filled(count: np.ndarray, capacity: int):
+    """(row, column) of the filled entries of contact rows holding ``count`` entries each."""
+    return np.nonzero(np.arange(capacity)[None, :] < count[:, None])
+
+
+def _packed_rows(rows: dict, row: np.ndarray, values: dict, particle_count: int, where: str) -> dict:
+    """Contact rows holding, in each row, the entries (``values[name][e]`` of row ``row[e]``) in
+    the order given (rows must come out ascending in partner)."""
+    other = rows["other"]
+    capacity = other.shape[1]
+    count = np.bincount(row, minlength=particle_count).astype(other.dtype)
+    if count.size and count.max() > capacity:
+        raise ValueError(f"{where}: a particle's contacts need {int(count.max())} columns in this layout, the "
+                         f"simulation's rows have {capacity}; restart it on the device that wrote it")
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    column = np.arange(row.size) - start[row]
+    out = dict(rows, count=count)
+    for name, v in values.items():
+        array = np.zeros_like(rows[name])
+        if array.shape[1] > 0:
+            array[row, column] = v
+        out[name] = array
+    return out
+
+
+def convert_contact_rows(rows: dict, particle_count: int, source: str, target: str, where: str) -> dict:
+    """The particle contact rows ``rows`` (numpy ``other``, ``spring``, ``rolling``, ``count``)
+    converted from layout ``source`` to ``target`` ("full" or "half", see the module's docstring).
+
+    full -> half keeps each pair's entry in its lower index's row (and every plane entry);
+    half -> full adds to the higher index's row the mirrored entry (springs reversed: each side's
+    copy is the spring seen from its own particle), kept ascending in partner before the planes.
+    """
+    if source == target:
+        return rows
+    other, count = rows["other"], rows["count"]
+    capacity = other.shape[1]
+    n = particle_count
+    row, column = _filled(count, capacity)
+    partner = other[row, column]
+    history = [name for name in ("spring", "rolling") if rows[name].shape[1] > 0]
+    if (source, target) == ("full", "half"):
+        keep = (partner >= n) | (partner > row)  # plane p is listed as n + p
+        values = {"other": partner[keep], **{name: rows[name][row[keep], column[keep]] for name in history}}
+        return _packed_rows(rows, row[keep], values, n, where)
+    if (source, target) != ("half", "full"):
+        raise ValueError(f"{where}: unknown contact row layouts {source!r} -> {target!r}")
+    pair = partner < n
+    all_rows = np.concatenate([row, partner[pair]])
+    all_partners = np.concatenate([partner, row[pair]])
+    order = np.lexsort((all_partners, all_rows))
+    values = {"other": all_partners[order].astype(other.dtype)}
+    for name in history:
+        own = rows[name][row, column]
+        values[name] = np.concatenate([own, -own[pair]])[order]
+    return _packed_rows(rows, all_rows[order], values, n, where)
 
 
 def _check_attr(f, key, expected, path):
@@ -257,8 +326,14 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
             if set(arrays) != saved:
                 raise ValueError(f"checkpoint {path}: {group_name} arrays {sorted(saved)} do not match this "
                                  f"simulation's {sorted(arrays)}")
+            values = {name: f[group_name][name][()] for name in arrays}
+            if group_name == "contacts":
+                source = str(f.attrs.get("contact_rows", "full"))
+                particle_rows = {name: values[name] for name in ("other", "spring", "rolling", "count")}
+                values.update(convert_contact_rows(particle_rows, int(model.particle_count), source,
+                                                   contact_rows_layout(sim), f"checkpoint {path}"))
             for name, array in arrays.items():
-                _assign(array, f[group_name][name][()], f"{group_name}/{name}")
+                _assign(array, values[name], f"{group_name}/{name}")
         for name, array in _host_arrays(model):
             if name in f["model_host"]:
                 array[...] = f["model_host"][name][()]

@@ -19,6 +19,11 @@ from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, flag_
 from .kernels.types import LossTerms
 from .model import ContactHistory, Model, State
 
+HALF_PAIRS_ON_CPU = True
+"""On Warp's CPU device, evaluate each particle pair once (``half_pairs`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`; the contact rows then hold the half
+layout). False runs the CPU on the full rows of CUDA (both paths are compared in the tests)."""
+
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
@@ -169,12 +174,17 @@ class Solver:
         """The particle contact kernel sees every force and the kick alone moves the spheres (no mesh
         walls, no clumps): it books the step's losses itself, with the velocities the kick will give
         (no loss-term array, no booking launch)."""
+        self.half_pairs = HALF_PAIRS_ON_CPU and not model.device.is_cuda
+        """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
+        launches run their threads in order): the contact rows hold only partners above the row's
+        particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel)
+            rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
+            half_pairs=self.half_pairs)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity)
+            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -182,9 +192,10 @@ class Solver:
         clumps = model.bodies.count if model.bodies is not None else 0
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
-        # what each particle's contacts did this step, booked as losses after the second kick
-        self._losses = wp.zeros(n if track_energy and not self.books_in_contact_kernel else 0, dtype=LossTerms,
-                                device=model.device)
+        # what each particle's contacts did this step, booked as losses after the second kick (with
+        # half pairs also where the contact kernel books: the reactions' terms wait there)
+        self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
+                                dtype=LossTerms, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
@@ -368,6 +379,10 @@ class Solver:
         """
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
+        if self.half_pairs:  # the kernel adds the reactions to particles whose threads run later
+            state.forces.zero_()
+            state.torques.zero_()
+            self._losses.zero_()
         self._launch_contacts(self._contact_kernel, state, estimates, contacts,
                               (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
