@@ -270,8 +270,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         half_pairs: evaluate each particle pair once, from its lower index, and add the reaction
             to the other particle (see the module's docstring): for Warp's CPU device only, whose
             launches run their threads in order on one host thread. ``forces``, ``torques`` and,
-            with ``track_energy``, ``losses`` must be zero before a stepping launch; the rows hold
-            the half layout.
+            with ``track_energy``, ``losses`` must be zero before a stepping launch, and
+            ``lower_contacts`` (its contacts with lower partners, counted by their threads, so that the
+            overflow alarm counts the columns the full layout would need) before every launch; the
+            rows hold the half layout.
     """
     track_energy = bool(track_energy)
     report = bool(report)
@@ -330,6 +332,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         losses: wp.array(dtype=LossTerms),
         dissipated: wp.array(dtype=wp.vec3d),
         alarms: wp.array(dtype=wp.int32),
+        lower_contacts: wp.array(dtype=wp.int32),
         report_overlap: wp.array2d(dtype=float),
         report_normal_force: wp.array2d(dtype=wp.vec3),
         report_tangential_force: wp.array2d(dtype=wp.vec3),
@@ -456,8 +459,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     if wp.static(epsd):
                         contact_rolling_out[i, count] = c.rolling_spring
                 count += 1
+                if wp.static(half_pairs):
+                    lower_contacts[j] = lower_contacts[j] + 1  # j's row would hold it in the full layout
             elif overlap > 0.0 and count >= capacity:
                 overflow += 1
+                if wp.static(half_pairs):
+                    lower_contacts[j] = lower_contacts[j] + 1
         if wp.static(books):
             # contacts of the last step that ended in this one: their springs' energy leaves the
             # books' elastic energy, so it is booked as lost (half per side of the pair)
@@ -548,8 +555,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                 terms.stored_tangential = terms.stored_tangential - lost[0]
                                 terms.stored_rolling = terms.stored_rolling - lost[1]
 
-        if overflow > 0:  # also from a report: the next watchdog check stops the run
-            wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, count + overflow)
+        needed = count + overflow  # the columns of this particle's full row
+        if wp.static(half_pairs):
+            needed = needed + lower_contacts[i]  # as the full layout holds it: the same limit on every device
+        if needed > capacity:  # also from a report: the next watchdog check stops the run
+            wp.atomic_max(alarms, ALARM_CONTACT_OVERFLOW, needed)
         contact_count_out[i] = count
         if wp.static(not report):
             forces[i] = force

@@ -39,7 +39,11 @@ def test_trial_transfer_with_rocks_two_seconds_reduced_size(device):
     s = trial.summary(sim)
     assert s["inserted"] == 200
     live = sim.clump_active()
-    assert live.sum() == 200 and sim.active().sum() == 600  # rocks, each with its three spheres
+    # the leading rocks reach the end of the receiving belt at about 2 s: whether one has been
+    # delivered by then depends on round-off (measured: none on the CPU's full rows, one with half pairs)
+    delivered = sim.removed()["delivered"][0]
+    assert delivered <= 2 and live.sum() + delivered == 200
+    assert sim.active().sum() == 3 * live.sum()  # rocks, each with its three spheres
     assert np.all(sim.model.bodies.host["sphere_body"] >= 0), "no free spheres in the rock feed"
     x, v = trial.particle_centres(sim)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(v))

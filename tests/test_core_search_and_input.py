@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 import warpdem as wd
+import warpdem.solver
 from warpdem.kernels.alarms import ALARM_COUNT
 from warpdem.solver import NeighborSearch
 
@@ -219,9 +220,10 @@ def test_empty_scene_is_refused():
         wd.Simulation(wd.Scene(), device="cpu")
 
 
-def test_only_the_effects_a_scene_uses_are_compiled():
+def test_only_the_effects_a_scene_uses_are_compiled(monkeypatch):
     """No rolling friction, no planes: the kernel specialisation leaves both out. No mesh walls
-    or clumps either: the contact kernel books the losses itself, so no loss-term array is held."""
+    or clumps either: the contact kernel books the losses itself, so no loss-term array is held
+    (on the full rows of CUDA; the CPU's half pairs keep the reactions' terms there)."""
     scene = wd.Scene(gravity=(0, 0, 0))
     scene.add_sphere((0, 0, 0), 0.01, rock(rolling_friction=0.0))
     sim = wd.Simulation(scene, device="cpu")
@@ -229,6 +231,13 @@ def test_only_the_effects_a_scene_uses_are_compiled():
     from warpdem.kernels.contacts import make_contact_kernel
     from warpdem.kernels.normal import hertz_mindlin_normal
 
+    assert sim.solver.half_pairs  # the CPU
+    assert sim.solver._contact_kernel is make_contact_kernel(
+        hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
+        capacity=sim.contacts_history.capacity, book_losses=True, half_pairs=True)
+    assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == (1,)
+    monkeypatch.setattr(warpdem.solver, "HALF_PAIRS_ON_CPU", False)
+    sim = wd.Simulation(scene, device="cpu")
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
         capacity=sim.contacts_history.capacity, book_losses=True)

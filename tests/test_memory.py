@@ -7,6 +7,10 @@ Counted on the CPU at small N, honestly per sphere: every array whose first dime
 particle count scales with N and is divided by it; the cell list's bucket table (a power of two
 of at least 2 N buckets, at least MIN_BUCKETS) is charged at its worst large-N size, 4 buckets
 (16 bytes) per sphere; everything else must be a few kilobytes that do not grow with N.
+
+The budget is for the card, so it is counted on the full contact rows that CUDA holds
+(``warpdem.solver.HALF_PAIRS_ON_CPU = False``); the CPU's half pairs hold the reactions' loss terms
+and a contact counter on top (host memory: checked apart).
 """
 
 import os
@@ -18,6 +22,8 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 import bench_settling  # noqa: E402  (the benchmark's block and its inventory of the arrays held)
 
+import warpdem.solver as solver_module  # noqa: E402
+
 BUDGET = 500
 """Bytes per sphere."""
 BUCKET_BYTES = 16
@@ -26,12 +32,18 @@ FIXED_LIMIT = 64 * 1024
 """Bytes of the arrays that do not scale with N (alarms, planes, material pairs, counters)."""
 
 
-def inventory(count: int, skin: float, **options):
-    """(bytes per slot of the per-slot arrays, {name: bytes} of the others but the bucket table)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        sim = bench_settling.build(count, "cpu", skin, **options)
-        sim.step(2)
+def inventory(count: int, skin: float, *, half_pairs: bool = False, **options):
+    """(bytes per slot of the per-slot arrays, {name: bytes} of the others but the bucket table),
+    on CUDA's full contact rows unless ``half_pairs``."""
+    previous = solver_module.HALF_PAIRS_ON_CPU
+    solver_module.HALF_PAIRS_ON_CPU = half_pairs
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = bench_settling.build(count, "cpu", skin, **options)
+            sim.step(2)
+    finally:
+        solver_module.HALF_PAIRS_ON_CPU = previous
     n = sim.model.particle_count
     per_slot, fixed = 0, {}
     for name, nbytes, shape in bench_settling.array_bytes(sim):
@@ -49,6 +61,14 @@ def test_dense_epsd_block_holds_at_most_500_bytes_per_sphere():
     assert small == large, "per-slot arrays must not depend on N"
     assert sum(fixed.values()) < FIXED_LIMIT, f"arrays that do not scale with N grew: {fixed}"
     assert small + BUCKET_BYTES <= BUDGET, f"{small:.0f} + {BUCKET_BYTES} bytes per sphere"
+
+
+def test_half_pairs_add_the_reaction_terms_and_a_counter():
+    """The CPU's half pairs: the loss terms of each particle (6 vec3 and 2 floats, 80 bytes) and its
+    count of contacts with lower partners (4 bytes), nothing else."""
+    full, _ = inventory(1000, 0.0)
+    half, _ = inventory(1000, 0.0, half_pairs=True)
+    assert half - full == 80 + 4
 
 
 @pytest.mark.parametrize("options, change", [(dict(max_contacts=None), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])

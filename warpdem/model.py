@@ -125,7 +125,9 @@ class ContactHistory:
 
     other: wp.array
     """int32 (particle_count, capacity): partner of each contact: particles ascending, then the
-    planes touched, ascending, plane p listed as particle_count + p."""
+    planes touched, ascending, plane p listed as particle_count + p. On the CPU (``Solver.half_pairs``)
+    a row lists only the particles above its own index: each pair is held once, in its lower
+    index's row (see :mod:`warpdem.kernels.contacts`)."""
     spring: wp.array
     """vec3 (particle_count, capacity): tangential displacement [m]."""
     count: wp.array

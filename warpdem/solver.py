@@ -196,6 +196,9 @@ class Solver:
         # half pairs also where the contact kernel books: the reactions' terms wait there)
         self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
                                 dtype=LossTerms, device=model.device)
+        self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
+        """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
+        (the overflow alarm checks the columns the full layout needs)."""
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
@@ -403,6 +406,8 @@ class Solver:
 
     def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy):
         m = self.model
+        if self.half_pairs:
+            self._lower_contacts.zero_()
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
@@ -410,7 +415,7 @@ class Solver:
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
-            self.alarms, overlap, fn, ft, energy])
+            self.alarms, self._lower_contacts, overlap, fn, ft, energy])
 
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
