@@ -66,7 +66,8 @@ PARAMETERS = {
     "rayleigh_fraction": (RAYLEIGH_FRACTION, "time step as a fraction of the Rayleigh time"),
     "grid_cell": (0.0, "hash-grid cell in R_min (0: the largest particle's diameter)"),
     "seed": (SEED, "factory seed (positions, sizes, orientations)"),
-    "feed_start": (0.1, "start of the feed zone along the feed belt (fraction of its length)"),
+    "feed_start": (0.1, "start of the feed zone along the feed belt, from its tail [m]"),
+    "feed_length": (0.8, "length of the feed zone along the feed belt [m]"),
 }
 
 
@@ -90,7 +91,7 @@ STUDY = {
         "seeds": [1, 2, 3],
         "duration": 2.4,
         "window": (0.8, 2.4),
-        "fixed": {"feed_start": 0.6},
+        "fixed": {"feed_start": 0.6, "feed_length": 1.3},
     },
 }
 
@@ -114,22 +115,26 @@ def contact_model_for(name: str, belt_speed: float = BELT_SPEED):
 
 def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
           shape=SHAPE, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, grid_cell=0.0, seed=SEED,
-          feed_start=0.1, duration_hint=10.0) -> wd.Simulation:
+          feed_start=0.1, feed_length=0.8, duration_hint=10.0) -> wd.Simulation:
     """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
 
     ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
     sizes spread as the spheres' are). ``contact_model`` is "hertz_mindlin" or "linear" (see
     :func:`contact_model_for`); ``rayleigh_fraction`` sets the step; ``grid_cell`` is the hash-grid
     cell in R_min (0 or None: the engine's default, the largest diameter); ``seed`` seeds the factory;
-    ``feed_start`` (fraction of the feed belt's length, 0.1 ... 0.7) is where the 0.7-long feed zone
-    begins (a later start brings the first particles to the chute sooner). ``duration_hint`` [s]
+    the feed zone runs along the feed belt from ``feed_start`` [m] (from the tail) for ``feed_length``
+    [m], within the belt's 2 m (a later start brings the first particles to the chute sooner).
+    ``duration_hint`` [s]
     sizes the particle slots (removed particles' slots are reused).
     """
     if shape not in ("sphere", "rock3"):
         raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
     model = contact_model_for(contact_model, belt_speed)
-    if not 0.0 < feed_start <= 0.7:
-        raise ValueError(f"trial_transfer.feed_start must be in (0, 0.7], got {feed_start!r}")
+    if not 0.0 <= feed_start < FEED_BELT_LENGTH:
+        raise ValueError(f"trial_transfer.feed_start must be in [0, {FEED_BELT_LENGTH:g}) m, got {feed_start!r}")
+    if not 0.0 < feed_length <= FEED_BELT_LENGTH - feed_start:
+        raise ValueError(f"trial_transfer.feed_length must be in (0, {FEED_BELT_LENGTH:g} - feed_start] = "
+                         f"(0, {FEED_BELT_LENGTH - feed_start:g}] m, got {feed_length!r}")
     rock = wd.Material(name="rock", **ROCK)
     steel = wd.Material(name="steel", **STEEL)
     rubber = wd.Material(name="rubber", **RUBBER)
@@ -152,7 +157,7 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     scene.set_interaction(rock, rubber, static_friction=0.6, rolling_friction=0.1)
     scene.set_interaction(rock, steel, static_friction=0.4, rolling_friction=0.05)
 
-    region = feed.feed_region(feed_start, feed_start + 0.7, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
+    region = feed.feed_region(feed_start, feed_length, height=6.0 * particle_radius, clearance=0.5 * particle_radius)
     template = rock_template(particle_radius) if shape == "rock3" else None
     size = particle_radius if template is None else template.min_radius  # radius of a sphere, or of a rock's spheres
     sizes = wd.Uniform((1.0 - RADIUS_SPREAD) * size, (1.0 + RADIUS_SPREAD) * size)

@@ -35,6 +35,22 @@ def test_trial_chute_is_a_cad_file_the_scene_loads():
     np.testing.assert_allclose(vertices.max(axis=0), [0.55, 0.35, 0.4], atol=1e-9)
 
 
+def test_trial_feed_zone_is_where_its_parameters_put_it():
+    """The factory's region runs along the feed belt from feed_start for feed_length [m] (both
+    checked against the 2 m belt, with errors that name the parameter)."""
+    trial = load("trial_transfer")
+    for start, length in [(0.1, 0.8), (0.7, 0.7), (0.6, 1.3)]:
+        sim = trial.build(device="cpu", feed_start=start, feed_length=length)
+        region = sim.factories.factories[0].region
+        tail = -trial.FEED_BELT_LENGTH  # the feed belt's tail sits at x = -2 m, heading +x
+        assert region.center[0] - region.half_extents[0] == pytest.approx(tail + start, abs=1e-9)
+        assert 2.0 * region.half_extents[0] == pytest.approx(length, abs=1e-9)
+    with pytest.raises(ValueError, match="trial_transfer.feed_length must be in"):
+        trial.build(device="cpu", feed_start=1.5, feed_length=0.8)
+    with pytest.raises(ValueError, match="trial_transfer.feed_start must be in"):
+        trial.build(device="cpu", feed_start=-0.1)
+
+
 @pytest.mark.slow
 def test_trial_transfer_two_seconds_reduced_size(device):
     """100 particles/s of 20 mm spheres for 2 s: fed on the first belt, through the chute onto the
