@@ -117,6 +117,25 @@ def book_contact_losses(
     dissipated[i] = dissipated[i] + step_losses(losses[i], velocities[i], angular_velocities[i], dt)
 
 
+@wp.func
+def write_report_row(
+    report_overlap: wp.array2d(dtype=float),
+    report_normal_force: wp.array2d(dtype=wp.vec3),
+    report_tangential_force: wp.array2d(dtype=wp.vec3),
+    report_elastic_energy: wp.array2d(dtype=float),
+    i: int,
+    k: int,
+    overlap: float,
+    c: ContactResponse,
+):
+    """Column k of particle i's report row: overlap [m], normal and tangential force [N] on i,
+    elastic energy [J] of the contact."""
+    report_overlap[i, k] = overlap
+    report_normal_force[i, k] = c.normal_force
+    report_tangential_force[i, k] = c.tangential_force
+    report_elastic_energy[i, k] = c.elastic_energy
+
+
 @functools.cache
 def make_contact_response(normal_law, rolling_model, track_energy: bool):
     """The force response of one contact, shared by pairs, planes and mesh walls.
@@ -436,10 +455,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 force = force + c.normal_force + c.tangential_force
                 torque = torque + c.torque
                 if wp.static(report):
-                    report_overlap[i, count] = overlap
-                    report_normal_force[i, count] = c.normal_force
-                    report_tangential_force[i, count] = c.tangential_force
-                    report_elastic_energy[i, count] = c.elastic_energy
+                    write_report_row(report_overlap, report_normal_force, report_tangential_force,
+                                     report_elastic_energy, i, count, overlap, c)
                 else:
                     if wp.static(track_energy):
                         # each side books the work done on its own body, and half of what the
@@ -529,10 +546,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     if count < capacity:
                         contact_other_out[i, count] = plane_id + p
                         if wp.static(report):
-                            report_overlap[i, count] = overlap
-                            report_normal_force[i, count] = c.normal_force
-                            report_tangential_force[i, count] = c.tangential_force
-                            report_elastic_energy[i, count] = c.elastic_energy
+                            write_report_row(report_overlap, report_normal_force, report_tangential_force,
+                                             report_elastic_energy, i, count, overlap, c)
                         else:
                             contact_spring_out[i, count] = c.spring
                             if wp.static(epsd):
