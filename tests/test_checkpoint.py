@@ -72,6 +72,51 @@ def test_restart_is_bit_identical_on_cpu(tmp_path):
     assert counter.draws == ref_counter.draws
 
 
+def overlapping_spheres(planes: bool, skin: float, rolling_friction: float):
+    """60 spheres (R = 10 mm) on a jittered lattice 1 mm apart, so that some are created
+    overlapping (the gentle release holds them), thrown in random directions; optionally in a box."""
+    import warnings
+
+    import warpdem as wd
+
+    rock = wd.Material(density=2500.0, shear_modulus=1e7, poisson_ratio=0.25, restitution=0.5,
+                       static_friction=0.5, rolling_friction=rolling_friction)
+    scene = wd.Scene()
+    rng = np.random.default_rng(1)
+    lattice = np.array([[i % 4, (i // 4) % 4, i // 16] for i in range(60)], dtype=float)
+    scene.add_spheres(lattice * 0.021 + 0.01 + rng.uniform(-1e-3, 1e-3, (60, 3)), 0.01, rock,
+                      velocities=rng.normal(0.0, 0.3, (60, 3)))
+    if planes:
+        scene.add_box((-0.05, -0.05, 0.0), (0.15, 0.15, 1.0), rock)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the warning about spheres created overlapping
+        return wd.Simulation(scene, device="cpu", neighbor_skin=skin)
+
+
+@pytest.mark.parametrize("planes, skin, rolling_friction", [(False, 0.0, 0.0), (True, 0.4, 0.1)],
+                         ids=["free", "box-skin-rolling"])
+@pytest.mark.parametrize("saved_at", [10, 700], ids=["while-held", "after-release"])
+def test_restart_around_the_release_and_between_skin_rebuilds_is_bit_identical(tmp_path, planes, skin,
+                                                                                rolling_friction, saved_at):
+    """Spheres created overlapping are held at the release speed for a while: a checkpoint taken
+    while some are held, or after all were let go, restarts bit for bit, and so does one taken
+    (with a neighbour skin) between two rebuilds of the neighbour rows. Before, a restart held
+    every overlapping sphere again (velocities off by 0.6 m/s one step later), and it rebuilt
+    the rows at once, which moved later rebuilds (the rows' candidates count in a contact's
+    share of the rolling cap: 5e-5 m apart after 900 steps)."""
+    reference = overlapping_spheres(planes, skin, rolling_friction)
+    assert reference.relaxation.active
+    reference.step(saved_at)
+    assert reference.relaxation.active == (saved_at == 10)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    reference.step(900)
+    restarted = overlapping_spheres(planes, skin, rolling_friction)
+    load_checkpoint(restarted, path)
+    restarted.step(900)
+    for got, want in zip(snapshot(restarted), snapshot(reference)):
+        np.testing.assert_array_equal(got, want)
+
+
 def test_restart_without_checkpoint_diverges(tmp_path):
     """The identity above is not trivial: restoring only positions and velocities is not enough."""
     reference = pile_simulation((4, 4, 3))

@@ -202,6 +202,30 @@ class InitialOverlapRelaxation:
         self.held[:] = False
         self.speed_caps = None
 
+    # -- checkpoints (warpdem.checkpoint's Checkpointable protocol) ----------------------------
+    def checkpoint_state(self) -> dict:
+        """Which particles are still held, their caps [m/s] and the release deadline [s]."""
+        if not self.active:
+            return {"active": False}
+        return {"active": True, "held": self.held.copy(), "caps": np.asarray(self.caps, dtype=np.float64),
+                "duration": float(self.duration)}
+
+    def restore_state(self, data: dict) -> None:
+        """Hold what the checkpointed run held (a restarted run must not re-hold particles the
+        uninterrupted run had let go, nor let go of those it still held)."""
+        if not bool(data.get("active", False)):
+            self.active = False
+            if getattr(self, "held", None) is not None:
+                self.held[:] = False
+            self.speed_caps = None
+            return
+        self.held = np.asarray(data["held"], dtype=bool).copy()
+        self.caps = np.asarray(data["caps"], dtype=np.float64).copy()
+        self.duration = float(data["duration"])
+        self.active = True
+        self.speed_caps = wp.array(np.where(self.held, self.caps, 0.0).astype(np.float32), dtype=float,
+                                   device=self.sim.model.device)
+
 
 def _stored_energy(report, n: int) -> np.ndarray:
     """Elastic energy [J] held by each particle's contacts (a pair's energy counts for both)."""
