@@ -71,7 +71,6 @@ MAX_NEAR_FACES = 48
 """Triangles of one wall touching one sphere that a step considers (more raises the face-overflow alarm)."""
 HitInts = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.int32)
 HitFloats = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.float32)
-HitVectors = wp.types.matrix(shape=(MAX_NEAR_FACES, 3), dtype=wp.float32)
 """Per-thread lists of the triangles touching the sphere (one row a triangle)."""
 SlotInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
 SlotFloats = wp.types.vector(length=MESH_SLOTS, dtype=wp.float32)
@@ -309,12 +308,10 @@ def collect_wall_contacts(
         old_nb[k] = n_old
         old_pb[k] = xb_prev + n_old * (r - old_o[k])
     # pass 1: the candidate of every triangle near the sphere, kept if it touches
-    hit_face = HitInts()
-    hit_feature = HitInts()
+    # only what rule 1 compares is kept (8 bytes a triangle, not 40: a thread's local memory is
+    # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
+    hit_code = HitInts()  # face * 4 + feature
     hit_gap = HitFloats()
-    hit_overlap = HitFloats()
-    hit_point = HitVectors()
-    hit_normal = HitVectors()
     hits = int(0)
     query = wp.mesh_query_aabb(mesh, lo, hi)
     f = int(0)
@@ -325,12 +322,8 @@ def collect_wall_contacts(
                               old_nb, old_pb, old_count)
         if cand.hit != 0:
             if hits < wp.static(MAX_NEAR_FACES):
-                hit_face[hits] = f
-                hit_feature[hits] = cand.feature
+                hit_code[hits] = f * 4 + cand.feature
                 hit_gap[hits] = cand.gap
-                hit_overlap[hits] = cand.overlap
-                hit_point[hits] = cand.point
-                hit_normal[hits] = cand.normal
                 hits += 1
             else:
                 wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
@@ -341,18 +334,22 @@ def collect_wall_contacts(
     kept_n = kept.normal
     kept_o = kept.overlap
     for h in range(hits):
-        f = hit_face[h]
+        f = hit_code[h] >> 2
+        feature = hit_code[h] & 3
         gap = hit_gap[h]
-        feature = hit_feature[h]
-        p = hit_point[h]
+        g = base + f
+        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
+                              triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                              old_nb, old_pb, old_count)
+        p = cand.point
         # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
         # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
         genuine = bool(True)
         for h2 in range(hits):
             if genuine and h2 != h:
-                f2 = hit_face[h2]
+                f2 = hit_code[h2] >> 2
+                feature2 = hit_code[h2] & 3
                 gap2 = hit_gap[h2]
-                feature2 = hit_feature[h2]
                 if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
                         feature2 == feature and f2 < f))):
                     g2 = base + f2
@@ -363,8 +360,8 @@ def collect_wall_contacts(
                         genuine = False
         if genuine:
             # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-            n_world = wp.quat_rotate(rot, hit_normal[h])
-            overlap_h = hit_overlap[h]
+            n_world = wp.quat_rotate(rot, cand.normal)
+            overlap_h = cand.overlap
             merged = bool(False)
             for k in range(count):
                 if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
