@@ -331,6 +331,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         pair_properties: wp.array2d(dtype=PairProperties),
         neighbors: wp.array2d(dtype=wp.int32),
         neighbor_count: wp.array(dtype=wp.int32),
+        share_count: wp.array(dtype=wp.int32),
         contact_other_in: wp.array2d(dtype=wp.int32),
         contact_spring_in: wp.array2d(dtype=wp.vec3),
         contact_rolling_in: wp.array2d(dtype=wp.vec3),
@@ -386,7 +387,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         plane_total = int(0)
         if wp.static(planes):
             plane_total = plane_point.shape[0]
-        share_i = float(neighbor_count[i] + plane_total)
+        share_i = float(share_count[i] + plane_total)  # contacts it may have (touching neighbours, planes)
         # the old row (particles ascending, then planes ascending), copied before the new one is
         # written over it (in place)
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
@@ -445,7 +446,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 rolling_inertia = float(0.0)
                 if wp.static(rolling):
                     # each body shares its (constant-law) cap among all the contacts it may have
-                    rolling_cap = inv_ii * share_i + inv_ij * float(neighbor_count[j] + plane_total)
+                    rolling_cap = inv_ii * share_i + inv_ij * float(share_count[j] + plane_total)
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
                         rolling_inertia = 1.0 / (1.0 / (1.0 / inv_ii + mi * ri * ri) + 1.0 / (1.0 / inv_ij + mj * rj * rj))

@@ -210,6 +210,32 @@ def make_neighbor_kernel(exclude_same_body: bool):
 
 
 @wp.kernel(enable_backward=False)
+def count_touching(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    neighbors: wp.array2d(dtype=wp.int32),
+    neighbor_count: wp.array(dtype=wp.int32),
+    touching_count: wp.array(dtype=wp.int32),
+):
+    """touching_count[i]: the entries of i's neighbour row (built with a skin) that rows built
+    without one would hold, |x_j - x_i| < r_i + r_j (the same float32 test as the row build with
+    skin 0), so that what depends on a particle's contact count does not depend on the skin."""
+    i = wp.tid()
+    count = int(0)
+    if active[i] != 0:
+        xi = positions[i]
+        ri = radius[i]
+        for s in range(neighbor_count[i]):
+            j = neighbors[i, s]
+            reach = ri + radius[j] + 0.0
+            d = positions[j] - xi
+            if wp.dot(d, d) < reach * reach:
+                count += 1
+    touching_count[i] = count
+
+
+@wp.kernel(enable_backward=False)
 def flag_moved_particles(
     positions: wp.array(dtype=wp.vec3),
     reference_positions: wp.array(dtype=wp.vec3),

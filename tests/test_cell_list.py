@@ -187,9 +187,10 @@ def count_step_launches(sim) -> int:
 def test_a_plain_step_is_four_launches():
     """Spheres and planes: without a skin kick-drift (filling the cell list), neighbour rows,
     contacts, kick (emptying it); with a skin and no rebuild due, kick-drift (with the
-    displacement check), contacts, kick; a due rebuild adds insert, rows, clear. Energy
-    tracking (on by default) adds no launch: without mesh walls or clumps the contact kernel
-    books the losses itself."""
+    displacement check), contacts, kick, and with rolling friction the count of each row's
+    touching entries (the rolling caps' shares, so that the skin changes no result); a due
+    rebuild adds insert, rows, clear. Energy tracking (on by default) adds no launch: without
+    mesh walls or clumps the contact kernel books the losses itself."""
     sim = settling_box("cpu", 0.0)
     assert sim.solver.track_energy
     assert count_step_launches(sim) == 4
@@ -197,10 +198,11 @@ def test_a_plain_step_is_four_launches():
     skinned = settling_box("cpu", 0.4)
     skinned.step(2)
     assert skinned.solver.search.rebuild_flag.numpy()[0] == 0
-    assert count_step_launches(skinned) == 3
+    shares = 1 if skinned.model.features.rolling_friction else 0
+    assert count_step_launches(skinned) == 3 + shares
     skinned.solver.search.invalidate()
     launches = count_step_launches(skinned)
-    assert launches == 5  # 3 + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
+    assert launches == 5 + shares  # + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
     assert np.all(skinned.solver.search.cell_head.numpy() == -1)
 
 
@@ -247,3 +249,34 @@ def test_the_kick_or_a_memset_empties_the_cells_with_the_same_result(kick_emptie
     assert np.all(sim.solver.search.cell_head.numpy() == -1)
     assert np.array_equal(sim.state.positions.numpy(), reference.state.positions.numpy())
     assert rows_of(sim.solver.search, 120) == rows_of(reference.solver.search, 120)
+
+
+@pytest.mark.parametrize("rolling_model", ["epsd", "constant"])
+def test_a_skin_changes_no_result(rolling_model):
+    """100 spheres thrown about a box, rolling friction 0.1: with a 0.4 R_min skin (rows rebuilt
+    about 50 times in 1500 steps) the positions and velocities equal those without a skin bit for
+    bit. A body's one-step rolling cap is shared among its contacts; counting the rows' entries
+    for it made the skin's extra candidates matter (1.8e-3 m apart with EPSD, 3.5e-3 m with the
+    constant torque, after 1500 steps); the rows' touching entries are counted instead."""
+
+    def build(skin):
+        mat = rock(restitution=0.5, static_friction=0.5, rolling_friction=0.1)
+        scene = wd.Scene()
+        rng = np.random.default_rng(2)
+        lattice = np.array([[i % 5, (i // 5) % 5, i // 25] for i in range(100)], dtype=float)
+        scene.add_spheres(lattice * 0.0205 + 0.012 + rng.uniform(-5e-4, 5e-4, (100, 3)), 0.01, mat,
+                          velocities=rng.normal(0.0, 0.2, (100, 3)))
+        scene.add_box((0.0, 0.0, 0.0), (0.13, 0.13, 1.0), mat)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return wd.Simulation(scene, device="cpu", neighbor_skin=skin,
+                                 contact_model=wd.HertzMindlin(rolling_model=rolling_model))
+
+    plain, skinned = build(0.0), build(0.4)
+    plain.step(1500)
+    skinned.step(1500)
+    assert skinned.solver.search.rebuild_count > 10  # the rows were kept across steps in between
+    assert plain.energy().dissipated > 0.0
+    np.testing.assert_array_equal(skinned.positions(), plain.positions())
+    np.testing.assert_array_equal(skinned.velocities(), plain.velocities())
+    np.testing.assert_array_equal(skinned.angular_velocities(), plain.angular_velocities())

@@ -14,8 +14,8 @@ from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, make_mesh_contact_kernel
-from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, flag_moved_particles, insert_cells,
-                                make_neighbor_kernel)
+from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, count_touching, flag_moved_particles,
+                                insert_cells, make_neighbor_kernel)
 from .kernels.types import LossTerms
 from .model import ContactHistory, Model, State
 
@@ -88,6 +88,8 @@ class NeighborSearch:
         self._kernel = make_neighbor_kernel(bodies is not None)
         self.reference_positions = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.vec3, device=device)
         """Positions at the last build [m] (empty without a skin)."""
+        self.touching_count = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.int32, device=device)
+        """With a skin: the entries of each row that touch now (see :meth:`share_counts`)."""
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=device)
         self._rebuilds = wp.zeros(1, dtype=wp.int32, device=device)
         self.drift_checks_displacement = self.skin > 0.0 and bodies is None
@@ -100,6 +102,19 @@ class NeighborSearch:
     def max_displacement_squared(self) -> float:
         """(skin / 2)^2 [m^2]: a rebuild is due when a particle moved farther since the last one."""
         return (0.5 * self.skin) ** 2
+
+    def share_counts(self, state: State) -> wp.array:
+        """Each particle's count of touching neighbours, as rows built without a skin hold them
+        (the contact kernel shares a body's one-step rolling cap among its contacts by it). Without
+        a skin that is the row count itself; with one, a pass over the rows counts them, so a skin
+        leaves the results as they are without it."""
+        if self.skin <= 0.0:
+            return self.neighbor_count
+        m = self.model
+        wp.launch(count_touching, dim=m.particle_count, device=m.device, inputs=[
+            state.positions, m.particle_radius, m.particle_active, self.neighbors, self.neighbor_count,
+            self.touching_count])
+        return self.touching_count
 
     def invalidate(self):
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
@@ -408,10 +423,12 @@ class Solver:
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
+        # the rolling caps' shares: only the rolling torque reads them
+        share_count = self.search.share_counts(state) if m.features.rolling_friction else self.search.neighbor_count
         wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
-            m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count,
+            m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
