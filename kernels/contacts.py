@@ -402,6 +402,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
         overflow = int(0)  # contacts that did not fit the row
+        if wp.static(books):
+            # which old entries a contact of this step continues (the others ended: booked below)
+            if wp.static(row_columns <= 32):
+                continued_mask = int(0)
+            else:
+                continued = row_ids()
 
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
@@ -438,6 +444,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     spring_old = wp.vec3(old_springs[old])
                     if wp.static(epsd):
                         rolling_old = wp.vec3(old_rolling[old])
+                    if wp.static(books):
+                        if wp.static(row_columns <= 32):
+                            continued_mask = continued_mask | (1 << old)
+                        else:
+                            continued[old] = 1
                 overlap_before = overlap
                 if wp.static(track_energy and not report):
                     # the overlap of the previous step (positions moved by dt * velocities)
@@ -489,8 +500,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             for k in range(old_count):
                 j = old_ids[k]
                 kept = bool(j >= plane_id)  # planes: booked in the plane loop
-                for m in range(count):
-                    if contact_other_out[i, m] == j:
+                if wp.static(row_columns <= 32):
+                    if (continued_mask & (1 << k)) != 0:
+                        kept = True
+                else:
+                    if continued[k] != 0:
                         kept = True
                 if not kept:
                     rj = radius[j]
