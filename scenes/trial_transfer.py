@@ -68,6 +68,7 @@ PARAMETERS = {
     "seed": (SEED, "factory seed (positions, sizes, orientations)"),
     "feed_start": (0.1, "start of the feed zone along the feed belt, from its tail [m]"),
     "feed_length": (0.8, "length of the feed zone along the feed belt [m]"),
+    "neighbor_skin": (0.0, "neighbour skin in R_min (a speed setting: results are the same)"),
 }
 
 
@@ -115,7 +116,7 @@ def contact_model_for(name: str, belt_speed: float = BELT_SPEED):
 
 def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
           shape=SHAPE, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, grid_cell=0.0, seed=SEED,
-          feed_start=0.1, feed_length=0.8, duration_hint=10.0) -> wd.Simulation:
+          feed_start=0.1, feed_length=0.8, neighbor_skin=0.0, duration_hint=10.0) -> wd.Simulation:
     """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
 
     ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
@@ -124,8 +125,8 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     cell in R_min (0 or None: the engine's default, the largest diameter); ``seed`` seeds the factory;
     the feed zone runs along the feed belt from ``feed_start`` [m] (from the tail) for ``feed_length``
     [m], within the belt's 2 m (a later start brings the first particles to the chute sooner).
-    ``duration_hint`` [s]
-    sizes the particle slots (removed particles' slots are reused).
+    ``neighbor_skin`` [R_min] keeps neighbour rows across steps (see ``warpdem.Simulation``).
+    ``duration_hint`` [s] sizes the particle slots (removed particles' slots are reused).
     """
     if shape not in ("sphere", "rock3"):
         raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
@@ -169,7 +170,8 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
                    name="delivered")
     scene.set_domain((-FEED_BELT_LENGTH - 0.5, -1.5, top - DROP - 0.6), (1.5, RECEIVING_BELT_LENGTH + 1.0, top + 1.0))
     sim = wd.Simulation(scene, contact_model=model, rayleigh_fraction=rayleigh_fraction, device=device,
-                        grid_cell=grid_cell or None, expected_impact_speed=impact_speed(belt_speed))
+                        grid_cell=grid_cell or None, expected_impact_speed=impact_speed(belt_speed),
+                        neighbor_skin=neighbor_skin)
     sim.surfaces = {**feed.surfaces, chute.name: chute, **receiving.surfaces}
     sim.belts = {"feed_belt": feed, "receiving_belt": receiving}
     return sim

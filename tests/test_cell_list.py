@@ -280,3 +280,30 @@ def test_a_skin_changes_no_result(rolling_model):
     np.testing.assert_array_equal(skinned.positions(), plain.positions())
     np.testing.assert_array_equal(skinned.velocities(), plain.velocities())
     np.testing.assert_array_equal(skinned.angular_velocities(), plain.angular_velocities())
+
+
+@pytest.mark.slow
+def test_a_skin_changes_no_result_in_the_trial_transfer_with_rocks():
+    """The trial transfer with 3-sphere rocks (clumps, mesh chute, belts, a factory inserting and
+    slots reused) for 0.4 s, with and without a 0.4 R_min skin: the same positions bit for bit
+    (measured over 0.6 s: identical, rows rebuilt 8858 times without a skin and 829 with it)."""
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "trial_transfer.py")
+    spec = importlib.util.spec_from_file_location("trial_transfer_for_skin", path)
+    trial = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(trial)
+    runs = []
+    for skin in (0.0, 0.4):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = trial.build(device="cpu", feed_rate=200.0, shape="rock3", neighbor_skin=skin, duration_hint=0.5)
+        sim.run(0.4)
+        runs.append(sim)
+    plain, skinned = runs
+    assert skinned.solver.search.skin > 0.0 and plain.solver.search.skin == 0.0
+    assert plain.clump_active().sum() > 20
+    assert skinned.solver.search.rebuild_count < plain.solver.search.rebuild_count / 4
+    np.testing.assert_array_equal(skinned.positions(), plain.positions())
+    np.testing.assert_array_equal(skinned.velocities(), plain.velocities())
