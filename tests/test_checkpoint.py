@@ -101,9 +101,10 @@ def test_restart_around_the_release_and_between_skin_rebuilds_is_bit_identical(t
     """Spheres created overlapping are held at the release speed for a while: a checkpoint taken
     while some are held, or after all were let go, restarts bit for bit, and so does one taken
     (with a neighbour skin) between two rebuilds of the neighbour rows. Before, a restart held
-    every overlapping sphere again (velocities off by 0.6 m/s one step later), and it rebuilt
-    the rows at once, which moved later rebuilds (the rows' candidates count in a contact's
-    share of the rolling cap: 5e-5 m apart after 900 steps)."""
+    every overlapping sphere again (velocities off by 0.6 m/s one step later); and its rebuild
+    of the rows at once moved later rebuilds, which changed results while a contact's share of
+    the rolling cap counted the rows' candidates (5e-5 m apart after 900 steps; it now counts
+    the touching entries, test_cell_list.py)."""
     reference = overlapping_spheres(planes, skin, rolling_friction)
     assert reference.relaxation.active
     reference.step(saved_at)

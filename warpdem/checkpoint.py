@@ -17,8 +17,6 @@ What is saved, found by walking the dataclasses (so fields added later are saved
   every array of the Model's dataclass parts (clump bodies, removal counters, mesh walls), and the
   per-particle numpy arrays in ``Model.host``; nested dataclasses of State (clump state) too;
 * ``Simulation.time`` and ``step_count``;
-* with a neighbour skin, the neighbour rows and the positions of their last build (group
-  ``neighbors``), so that a restart rebuilds them when the uninterrupted run would;
 * the layout of the particle contact rows (attribute ``contact_rows``): "full" where each pair is
   held in the rows of both its particles (CUDA), "half" where only in its lower index's row (the
   CPU: see :mod:`warpdem.kernels.contacts`); a restart converts a checkpoint of the other layout
@@ -205,34 +203,11 @@ def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | No
         host = f.create_group("model_host")
         for name, array in _host_arrays(model):
             host[name] = array
-        search = sim.solver.search
-        if search.skin > 0.0:
-            # the rows of the last build and where it was made: the next rebuild then comes when
-            # it would have, and the rows' candidates (a contact's share of a body's rolling cap
-            # counts them) are the ones the uninterrupted run has
-            rows = f.create_group("neighbors")
-            rows.attrs["skin"] = float(search.skin)
-            for name in ("neighbors", "neighbor_count", "reference_positions", "rebuild_flag"):
-                rows[name] = getattr(search, name).numpy()
         components = f.create_group("components")
         for name, component in _components(sim, extra).items():
             _write_values(components.create_group(name), component.checkpoint_state(), f"component {name!r}")
     os.replace(tmp, path)
     return path
-
-
-def _restore_neighbor_rows(sim, f) -> bool:
-    """Restore the neighbour rows of a run with a skin as they were saved (same skin and row
-    width); False where there are none to restore (they are then rebuilt)."""
-    search = sim.solver.search
-    if "neighbors" not in f or search.skin <= 0.0 or float(f["neighbors"].attrs.get("skin", -1.0)) != search.skin:
-        return False
-    saved = f["neighbors"]
-    if saved["neighbors"].shape != tuple(search.neighbors.shape):
-        return False
-    for name in ("neighbors", "neighbor_count", "reference_positions", "rebuild_flag"):
-        _assign(getattr(search, name), saved[name][()], f"neighbors/{name}")
-    return True
 
 
 def contact_rows_layout(sim) -> str:
@@ -370,10 +345,9 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
         sim.time = float(f.attrs["time"])
         sim._graphs.clear()
         sim.solver.reset_alarms()
-        if not _restore_neighbor_rows(sim, f):
-            # neighbour rows of the restored positions, for reports before the next step (the step
-            # rebuilds them itself)
-            sim.solver.update_neighbors(sim.state)
+        # neighbour rows of the restored positions, for reports before the next step (the step
+        # rebuilds them itself; with a skin the rebuild schedule changes no result)
+        sim.solver.update_neighbors(sim.state)
         for name, component in components.items():
             component.restore_state(_read_values(f["components"][name]))
         return dict(f.attrs)
