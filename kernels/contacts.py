@@ -314,6 +314,15 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     stored_energy = make_stored_energy(normal_law, epsd)
     books = track_energy and not report
 
+    @wp.func
+    def column_of(ids: row_ids, count: int, partner: int) -> int:
+        """The column of ``partner`` among the first ``count`` entries of a row copy, -1 if absent."""
+        column = int(-1)
+        for k in range(count):
+            if column < 0 and ids[k] == partner:
+                column = k
+        return column
+
     @wp.kernel(enable_backward=False, module="unique")
     def contact_kernel(
         positions: wp.array(dtype=wp.vec3),
@@ -434,10 +443,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
                 m_t = 1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_ij)
-                old = int(-1)  # this contact's column in the old row, -1 if new
-                for k in range(old_count):
-                    if old < 0 and old_ids[k] == j:
-                        old = k
+                old = column_of(old_ids, old_count, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
@@ -531,10 +537,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
-                old = int(-1)  # this plane's column in the old row, -1 if it was not touched
-                for k in range(old_count):
-                    if old < 0 and old_ids[k] == plane_id + p:
-                        old = k
+                old = column_of(old_ids, old_count, plane_id + p)  # -1 if the plane was not touched
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
