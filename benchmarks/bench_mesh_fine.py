@@ -23,7 +23,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import warpdem as wd  # noqa: E402
-from bench_mesh_kernel import launch, outputs, time_launches  # noqa: E402
+from bench_mesh_kernel import first_launch_outputs, time_launches  # noqa: E402
 
 
 def floor(cells, half, jitter=0.3, seed=0):
@@ -77,12 +77,7 @@ def main(argv=None):
         sim.solver.step(sim.state, sim.contacts_history, sim.dt)
     kernel = sim.solver._mesh_kernel
     device = sim.model.device
-    sim.state.forces.zero_()
-    sim.state.torques.zero_()
-    launch(sim, kernel)
-    wp.synchronize_device(device)
-    out = outputs(sim)
-    out["forces"] = sim.state.forces.numpy().copy()
+    out = first_launch_outputs(sim)
     cpu = time_launches(sim, kernel, args.launches, args.repeats)[1]
     print(f"device {device}, {args.count} spheres on {2 * args.cells ** 2} triangles, "
           f"{int(out['mesh_count'].sum())} mesh contacts: mesh kernel {statistics.median(cpu) * 1e6:.1f} us/launch "

@@ -87,6 +87,18 @@ def time_graph(sim, kernel, launches: int, repeats: int) -> list[float]:
     return per_launch
 
 
+def first_launch_outputs(sim) -> dict:
+    """The outputs of one launch of the step's mesh kernel from zero forces and torques."""
+    sim.state.forces.zero_()
+    sim.state.torques.zero_()
+    launch(sim, sim.solver._mesh_kernel)
+    wp.synchronize_device(sim.model.device)
+    out = outputs(sim)
+    out["forces"] = sim.state.forces.numpy().copy()  # on the CPU numpy() is a view
+    out["torques"] = sim.state.torques.numpy().copy()
+    return out
+
+
 def outputs(sim):
     contacts = sim.contacts_history
     out = {name: getattr(contacts, name).numpy().copy() for name in
@@ -118,14 +130,7 @@ def main(argv=None):
     sim = build(args)
     kernel = sim.solver._mesh_kernel
     device = sim.model.device
-    # outputs of one launch, forces from zero
-    sim.state.forces.zero_()
-    sim.state.torques.zero_()
-    launch(sim, kernel)
-    wp.synchronize_device(device)
-    out = outputs(sim)
-    out["forces"] = sim.state.forces.numpy().copy()  # on the CPU numpy() is a view
-    out["torques"] = sim.state.torques.numpy().copy()
+    out = first_launch_outputs(sim)
     times, cpu_times = time_launches(sim, kernel, args.launches, args.repeats)
     # the launch's own cost (Python argument packing, the thread loop): every particle inactive
     saved = sim.model.particle_active.numpy().copy()
