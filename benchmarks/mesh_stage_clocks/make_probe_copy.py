@@ -1,0 +1,137 @@
+"""Make an instrumented copy of the tree: the mesh-wall kernel reads the SM's cycle counter
+(``clock64``) at its stage boundaries, so a GPU run shows where ONE thread's time goes.
+
+The library's kernel is not changed: this copies the tree's kernels/, warpdem/, scenes/ and
+benchmarks/ into ``DEST`` and
+edits the copy's kernels/mesh.py, kernels/contacts.py and warpdem/solver.py by exact text
+replacement. Every replacement must match once; if the kernel's code moved, this stops with
+the text it could not find (then update the anchors below).
+
+In the copy, environment variables select what is compiled in:
+    WARPDEM_PROBE=1     write the stage clocks into warpdem.solver.PROBE_CLOCKS (particle, 10)
+    WARPDEM_NOINLINE=1  compile the candidate, closest-point, collect and response funcs out of line
+
+Usage (on the GPU machine, warp on PYTHONPATH):
+    python3 benchmarks/mesh_stage_clocks/make_probe_copy.py /tmp/probe
+    cd /tmp/probe && WARPDEM_PROBE=1 PYTHONPATH=$PWD:$PYTHONPATH \
+        python3 benchmarks/mesh_stage_clocks/probe_mesh.py
+
+Columns of PROBE_CLOCKS: 0..6 the clock at the kernel's start, after the old rows are copied,
+after the wall loop (BVH walks, rules 1 and 2), after the new rows are written, after the
+forces, after the ended contacts' books, at the end; 8 and 9 minus the cycles spent in pass 1
+(BVH walk + one candidate per triangle) and pass 2 (rules 1 and 2), summed over walls.
+"""
+
+import pathlib
+import shutil
+import sys
+
+CLOCK_FUNC = '''PROBE = os.environ.get("WARPDEM_PROBE") == "1"
+NOINLINE = os.environ.get("WARPDEM_NOINLINE") == "1"
+INL = False if NOINLINE else None
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return clock64();
+#else
+return 0;
+#endif
+""")
+def cycle_clock() -> wp.int64: ...
+
+
+MESH_SLOTS = 8
+'''
+
+
+def mark(column: int, indent: str) -> str:
+    return f"{indent}if wp.static(PROBE):\n{indent}    stage_clock[i, {column}] = cycle_clock()\n"
+
+
+MESH_EDITS = [
+    ("import functools\nimport math\n", "import functools\nimport math\nimport os\n"),
+    ("MESH_SLOTS = 8\n", CLOCK_FUNC),
+    ("@wp.func\ndef closest_point_on_triangle(", "@wp.func(inline=INL)\ndef closest_point_on_triangle("),
+    ("@wp.func\ndef mesh_candidate(", "@wp.func(inline=INL)\ndef mesh_candidate("),
+    ("@wp.func\ndef collect_wall_contacts(", "@wp.func(inline=INL)\ndef collect_wall_contacts("),
+    ("    alarms: wp.array(dtype=wp.int32),\n) -> KeptContacts:",
+     "    alarms: wp.array(dtype=wp.int32),\n    stage_clock: wp.array2d(dtype=wp.int64),\n    i: int,\n"
+     ") -> KeptContacts:"),
+    ("    hit_code = HitInts()  # face * 4 + feature",
+     "    if wp.static(PROBE):\n        stage_clock[i, 8] = stage_clock[i, 8] + cycle_clock()\n"
+     "    hit_code = HitInts()  # face * 4 + feature"),
+    ("    tolerance = ON_TRIANGLE_TOLERANCE * r\n    tie = GAP_TIE * r\n    count = kept.count",
+     "    if wp.static(PROBE):\n        tq = cycle_clock()\n        stage_clock[i, 8] = stage_clock[i, 8] - tq\n"
+     "        stage_clock[i, 9] = stage_clock[i, 9] + tq\n"
+     "    tolerance = ON_TRIANGLE_TOLERANCE * r\n    tie = GAP_TIE * r\n    count = kept.count"),
+    ("    out = KeptContacts()\n    out.count = count\n",
+     "    if wp.static(PROBE):\n        stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
+     "    out = KeptContacts()\n    out.count = count\n"),
+    ("        report_elastic_energy: wp.array2d(dtype=float),\n    ):\n        i = wp.tid()\n",
+     "        report_elastic_energy: wp.array2d(dtype=float),\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
+     "    ):\n        i = wp.tid()\n" + mark(0, "        ")),
+    ("        kept = KeptContacts()\n        kept.count = 0\n\n",
+     "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ") + "\n"),
+    ("xb_prev, ri, rot, old_n, old_o, old_count, alarms)",
+     "xb_prev, ri, rot, old_n, old_o, old_count, alarms, stage_clock, i)"),
+    ("        count = kept.count\n        kept_w = kept.wall\n",
+     mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n"),
+    ("        count_out[i] = count\n\n", "        count_out[i] = count\n" + mark(3, "        ") + "\n"),
+    ("        if wp.static(track_energy and not report):\n            # old contacts no new one continues",
+     mark(4, "        ") + "        if wp.static(track_energy and not report):\n"
+     "            # old contacts no new one continues"),
+    ("        if wp.static(not report):\n            forces[i] = forces[i] + force\n",
+     mark(5, "        ") + "        if wp.static(not report):\n            forces[i] = forces[i] + force\n"),
+    ("                wp.atomic_min(alarms, ALARM_OVERLAP, i)\n\n    return mesh_contact_kernel",
+     "                wp.atomic_min(alarms, ALARM_OVERLAP, i)\n" + mark(6, "        ")
+     + "\n    return mesh_contact_kernel"),
+]
+
+NOINLINE_DECORATOR = "    @wp.func(inline=False if __import__('os').environ.get('WARPDEM_NOINLINE') == '1' else None)\n"
+CONTACT_EDITS = [
+    ("    @wp.func\n    def stored_energy(", NOINLINE_DECORATOR + "    def stored_energy("),
+    ("    @wp.func\n    def contact_response(", NOINLINE_DECORATOR + "    def contact_response("),
+]
+
+SOLVER_EDITS = [
+    ("            *report_rows])\n\n    def integrate_kick(",
+     "            *report_rows, probe_array(m)])\n\n    def integrate_kick("),
+    ("@dataclass\nclass ContactReport:", '''def probe_array(m):
+    """Stage clocks of the mesh kernel (probe copy only): (particle_count, 10) int64."""
+    global PROBE_CLOCKS
+    a = globals().get("PROBE_CLOCKS")
+    if a is None or a.shape[0] != m.particle_count or a.device != m.device:
+        PROBE_CLOCKS = wp.zeros((m.particle_count, 10), dtype=wp.int64, device=m.device)
+    return PROBE_CLOCKS
+
+
+@dataclass
+class ContactReport:'''),
+]
+
+
+def edit(path: pathlib.Path, edits):
+    text = path.read_text()
+    for old, new in edits:
+        if text.count(old) != 1:
+            sys.exit(f"{path}: anchor found {text.count(old)} times, expected once:\n{old}")
+        text = text.replace(old, new)
+    path.write_text(text)
+
+
+def main():
+    dest = pathlib.Path(sys.argv[1]).resolve()
+    root = pathlib.Path(__file__).resolve().parents[2]
+    dest.mkdir(parents=True, exist_ok=True)
+    for part in ("kernels", "warpdem", "scenes", "benchmarks"):
+        shutil.copytree(root / part, dest / part, dirs_exist_ok=True,
+                        ignore=shutil.ignore_patterns("__pycache__", ".bench_cache"))
+    edit(dest / "kernels" / "mesh.py", MESH_EDITS)
+    edit(dest / "kernels" / "contacts.py", CONTACT_EDITS)
+    edit(dest / "warpdem" / "solver.py", SOLVER_EDITS)
+    print(f"instrumented copy in {dest}")
+
+
+if __name__ == "__main__":
+    main()
