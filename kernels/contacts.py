@@ -38,7 +38,7 @@ import warp as wp
 from .normal import limit_damping
 from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rolling_spring_torque
 from .tangential import tangential_spring_force
-from .types import ContactResponse, LossTerms, PairProperties
+from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 from .integrate import acceleration
@@ -134,6 +134,23 @@ def write_report_row(
     report_normal_force[i, k] = c.normal_force
     report_tangential_force[i, k] = c.tangential_force
     report_elastic_energy[i, k] = c.elastic_energy
+
+
+@wp.func
+def summarize_contact(summary: ContactSummary, i: int, partner: int, depth: float, overlap: float, energy: float,
+                      counted_here: bool):
+    """Digest one contact of particle i into ``summary`` (:class:`.types.ContactSummary`): its
+    partner code, overlap over the smaller radius ``depth`` [-], overlap [m] and elastic energy
+    [J]; ``counted_here``: this side counts the contact among the deep ones (pairs: the lower
+    index)."""
+    if depth > summary.deepest[i]:
+        summary.deepest[i] = depth
+        summary.deepest_partner[i] = partner
+    if depth > summary.tolerance:
+        summary.deep_overlap[i] = wp.max(summary.deep_overlap[i], overlap)
+        if counted_here:
+            summary.deep_count[i] = summary.deep_count[i] + 1
+    summary.stored[i] = summary.stored[i] + energy
 
 
 @functools.cache
@@ -275,7 +292,9 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         report: instead of stepping, evaluate the current contacts without advancing their
             history and write one record per contact (overlap, forces, stored energy) in the
             column of the row it would take; the partners go to ``contact_other_out`` and their
-            count to ``contact_count_out``, which the caller points at scratch rows.
+            count to ``contact_count_out``, which the caller points at scratch rows. Report rows
+            of zero columns are not written; a ``summary`` of non-empty arrays gets each contact's
+            digest (:class:`.types.ContactSummary`). Stepping kernels ignore ``summary``.
         rolling_model: ``"constant"`` or ``"epsd"`` (see :mod:`.rolling`); ``"epsd"`` reads and
             writes the rolling history rows.
         capacity: columns of the contact rows (the size of the thread-local copy of a row),
@@ -366,6 +385,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         report_normal_force: wp.array2d(dtype=wp.vec3),
         report_tangential_force: wp.array2d(dtype=wp.vec3),
         report_elastic_energy: wp.array2d(dtype=float),
+        summary: ContactSummary,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -473,8 +493,14 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 force = force + c.normal_force + c.tangential_force
                 torque = torque + c.torque
                 if wp.static(report):
-                    write_report_row(report_overlap, report_normal_force, report_tangential_force,
-                                     report_elastic_energy, i, count, overlap, c)
+                    if report_overlap.shape[1] > 0:
+                        write_report_row(report_overlap, report_normal_force, report_tangential_force,
+                                         report_elastic_energy, i, count, overlap, c)
+                    if summary.deepest.shape[0] > 0:
+                        depth = overlap / wp.min(ri, rj)
+                        summarize_contact(summary, i, j, depth, overlap, c.elastic_energy, i < j)
+                        if wp.static(half_pairs):
+                            summarize_contact(summary, j, i, depth, overlap, c.elastic_energy, False)  # j's side
                 else:
                     if wp.static(track_energy):
                         # each side books the work done on its own body, and half of what the
@@ -564,8 +590,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     if count < capacity:
                         contact_other_out[i, count] = plane_id + p
                         if wp.static(report):
-                            write_report_row(report_overlap, report_normal_force, report_tangential_force,
-                                             report_elastic_energy, i, count, overlap, c)
+                            if report_overlap.shape[1] > 0:
+                                write_report_row(report_overlap, report_normal_force, report_tangential_force,
+                                                 report_elastic_energy, i, count, overlap, c)
                         else:
                             contact_spring_out[i, count] = c.spring
                             if wp.static(epsd):
@@ -573,7 +600,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         count += 1
                     else:
                         overflow += 1
-                    if wp.static(not report):
+                    if wp.static(report):
+                        if summary.deepest.shape[0] > 0:
+                            summarize_contact(summary, i, plane_id + p, overlap / ri, overlap, c.elastic_energy, True)
+                    else:
                         if wp.static(track_energy):
                             terms = add_loss_terms(terms, c, lever_i, 1.0)
                         deepest = wp.max(deepest, overlap / ri)

@@ -52,8 +52,8 @@ import math
 import warp as wp
 
 from .alarms import ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
-from .contacts import add_loss_terms, make_contact_response, make_stored_energy
-from .types import LossTerms, PairProperties
+from .contacts import add_loss_terms, make_contact_response, make_stored_energy, summarize_contact
+from .types import ContactSummary, LossTerms, PairProperties
 
 MESH_SLOTS = 8
 MeshRowInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
@@ -409,7 +409,9 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         moving: some wall moves rigidly (transform from device time); else walls are fixed.
         belts: some wall has a belt surface velocity.
         track_energy: accumulate dissipated energy.
-        report: evaluate without advancing history; write one record per contact slot.
+        report: evaluate without advancing history; write one record per contact slot (report
+            rows of zero columns: none), and digest each contact into ``summary`` if its arrays
+            are not empty (see :class:`.types.ContactSummary`).
         rolling_model: ``"constant"`` or ``"epsd"`` (reads and writes the rolling history rows).
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
@@ -481,6 +483,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         report_normal_force: wp.array2d(dtype=wp.vec3),
         report_tangential_force: wp.array2d(dtype=wp.vec3),
         report_elastic_energy: wp.array2d(dtype=float),
+        summary: ContactSummary,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -613,9 +616,13 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             force = force + c.normal_force + c.tangential_force
             torque = torque + c.torque
             if wp.static(report):
-                report_normal_force[i, k] = c.normal_force
-                report_tangential_force[i, k] = c.tangential_force
-                report_elastic_energy[i, k] = c.elastic_energy
+                if report_normal_force.shape[1] > 0:
+                    report_normal_force[i, k] = c.normal_force
+                    report_tangential_force[i, k] = c.tangential_force
+                    report_elastic_energy[i, k] = c.elastic_energy
+                if summary.deepest.shape[0] > 0:
+                    summarize_contact(summary, i, summary.wall_partner_base + w, overlap / ri, overlap,
+                                      c.elastic_energy, True)
             else:
                 spring_out[i, k] = c.spring
                 if wp.static(epsd):

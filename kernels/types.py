@@ -140,3 +140,30 @@ class LossTerms:
     """Change of the tangential springs' energy this step [J] (half of each pair's per side)."""
     stored_rolling: float
     """Change of the rolling springs' energy this step [J] (half of each pair's per side)."""
+
+
+@wp.struct
+class ContactSummary:
+    """Per-particle digest of the current contacts, written by the report kernels instead of (or
+    besides) one record per contact: what the start-up overlap check needs, at a few bytes per
+    particle (a full report holds ~36 bytes per row column). Arrays of particle_count, zeroed
+    before the launches, which only raise or add to them; empty arrays: no digest.
+
+    Pairs: in the full layout each side digests the pair from its own row; with half pairs the
+    lower index's thread digests it for both (see :mod:`.contacts`)."""
+
+    deepest: wp.array(dtype=float)
+    """Largest overlap over the smaller radius [-] of the particle's contacts."""
+    deepest_partner: wp.array(dtype=wp.int32)
+    """That contact's partner: a particle j, plane p as particle_count + p, mesh wall w as
+    ``wall_partner_base`` + w."""
+    deep_overlap: wp.array(dtype=float)
+    """Largest overlap [m] of its contacts deeper than ``tolerance`` (0 if none)."""
+    deep_count: wp.array(dtype=wp.int32)
+    """Its contacts deeper than ``tolerance``, each pair counted once (by its lower index)."""
+    stored: wp.array(dtype=float)
+    """Elastic energy [J] its contacts hold (a pair's energy counts for both particles)."""
+    tolerance: float
+    """Overlap over the smaller radius [-] above which a contact is deep."""
+    wall_partner_base: int
+    """particle_count + plane_count: mesh wall w is partner wall_partner_base + w."""

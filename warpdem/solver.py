@@ -16,7 +16,7 @@ from .kernels.integrate import integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, count_touching, flag_moved_particles,
                                 insert_cells, make_neighbor_kernel)
-from .kernels.types import LossTerms
+from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
 HALF_PAIRS_ON_CPU = True
@@ -219,6 +219,7 @@ class Solver:
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
         self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
+        self._no_summary = self._contact_summary(0, 0.0)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = model.device.is_cuda
         """Where the drift fills the cell list: the kick empties it (CUDA), else a memset after the
@@ -364,8 +365,9 @@ class Solver:
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
-                         dt: float, report_rows):
-        """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
+                         dt: float, report_rows, summary: ContactSummary | None = None):
+        """Add the forces of mesh-wall contacts (launched after the particle contact kernel); a
+        report kernel writes ``report_rows`` and digests into ``summary`` instead."""
         m = self.model
         w = m.meshes
         wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
@@ -379,7 +381,7 @@ class Solver:
             contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
             contacts.mesh_overlap, contacts.mesh_count, *out_rows,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
-            *report_rows])
+            *report_rows, self._no_summary if summary is None else summary])
 
     def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False):
         """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``)."""
@@ -419,7 +421,8 @@ class Solver:
         self.search.invalidate()
         self.search.update(state, self.alarms)
 
-    def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy):
+    def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy,
+                         summary: ContactSummary | None = None):
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
@@ -432,7 +435,8 @@ class Solver:
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
-            self.alarms, self._lower_contacts, overlap, fn, ft, energy])
+            self.alarms, self._lower_contacts, overlap, fn, ft, energy,
+            self._no_summary if summary is None else summary])
 
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
@@ -471,6 +475,49 @@ class Solver:
         if m.features.meshes:
             report = self._append_mesh_contacts(report, state, contacts)
         return report
+
+    def _contact_summary(self, n: int, tolerance: float) -> ContactSummary:
+        """Zeroed digest arrays for ``n`` particles (0: the empty digest the kernels skip)."""
+        device = self.model.device
+        summary = ContactSummary()
+        summary.deepest = wp.zeros(n, dtype=float, device=device)
+        summary.deepest_partner = wp.zeros(n, dtype=wp.int32, device=device)
+        summary.deep_overlap = wp.zeros(n, dtype=float, device=device)
+        summary.deep_count = wp.zeros(n, dtype=wp.int32, device=device)
+        summary.stored = wp.zeros(n, dtype=float, device=device)
+        summary.tolerance = float(tolerance)
+        summary.wall_partner_base = self.model.particle_count + self.model.plane_point.shape[0]
+        return summary
+
+    def summarize_contacts(self, state: State, contacts: ContactHistory, tolerance: float) -> dict:
+        """Each particle's digest of its current contacts (:class:`~warpdem.kernels.types.ContactSummary`,
+        ``tolerance`` the overlap over the smaller radius [-] above which a contact is deep) as
+        numpy arrays, without changing the history. Holds a few bytes per particle where a
+        :meth:`report_contacts` holds one record per contact (the start-up overlap check of
+        100 million spheres)."""
+        m = self.model
+        n, capacity, device = m.particle_count, contacts.capacity, m.device
+        summary = self._contact_summary(n, tolerance)
+        other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
+        no_rows_vec, no_rows_float = self._empty_vec2, self._empty_float2
+        count = wp.zeros(n, dtype=wp.int32, device=device)
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
+                              (other, no_rows_vec, no_rows_vec, count), 0.0, no_rows_float, no_rows_vec, no_rows_vec,
+                              no_rows_float, summary)
+        del other
+        if m.features.meshes:
+            def rows(dtype):
+                return wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device)
+
+            rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)
+            self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
+                                  contacts, (rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rolling, rows(float), count),
+                                  0.0, (no_rows_vec, no_rows_vec, no_rows_float), summary)
+        return {"deepest": summary.deepest.numpy().astype(np.float64),
+                "deepest_partner": summary.deepest_partner.numpy().astype(np.int64),
+                "deep_overlap": summary.deep_overlap.numpy().astype(np.float64),
+                "deep_count": summary.deep_count.numpy().astype(np.int64),
+                "stored": summary.stored.numpy().astype(np.float64)}
 
     def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
         """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""

@@ -130,35 +130,28 @@ class InitialOverlapRelaxation:
         self.sim = sim
         self.speed = float(speed)
         self.active = False
-        report = sim.contacts()
         n = sim.model.particle_count
-        radius = sim.model.host["radius"]
-        other_r = np.where(report.kind == "particle", radius[np.minimum(report.second, n - 1)], np.inf)
-        scale = np.minimum(radius[report.first], other_r)
-        depth = report.overlap / scale
-        if len(depth) == 0:
+        # a digest of a few bytes per particle, not a contact report (which holds a record per
+        # contact: for 1e8 spheres tens of GB on the device and on the host)
+        digest = sim.solver.summarize_contacts(sim.state, sim.contacts_history, INITIAL_OVERLAP_TOLERANCE)
+        depth = digest["deepest"]
+        if n == 0:
             return
         worst = int(np.argmax(depth))
         if depth[worst] > overlap_limit:
-            partner = (f"particle {report.second[worst]}" if report.kind[worst] == "particle"
-                       else f"{report.kind[worst]} {report.second[worst]}")
             raise ValueError(
-                f"particle {report.first[worst]} and {partner} are created overlapping by {depth[worst]:.1%} of the "
-                f"smaller radius, more than overlap_limit {overlap_limit:.0%}: move them apart or raise overlap_limit")
-        deep = depth > INITIAL_OVERLAP_TOLERANCE
+                f"particle {worst} and {self._partner(digest['deepest_partner'][worst])} are created overlapping by "
+                f"{depth[worst]:.1%} of the smaller radius, more than overlap_limit {overlap_limit:.0%}: move them "
+                f"apart or raise overlap_limit")
+        deep = digest["deep_overlap"] > 0.0  # particles with a contact deeper than the tolerance
         if not deep.any():
             return
         # hold only particles whose initial contacts store enough energy to launch them faster
         # than the cap (a sphere placed at its resting overlap is left alone)
         host = sim.model.host
-        stored = _stored_energy(report, n)
         start_speed = np.linalg.norm(sim.velocities(), axis=1)
         self.caps = np.maximum(self.speed, start_speed)
-        flagged = np.zeros(n, dtype=bool)
-        flagged[report.first[deep]] = True
-        pairs = deep & (report.kind == "particle")
-        flagged[report.second[pairs]] = True
-        flagged &= stored > 0.5 * host["mass"] * self.caps**2
+        flagged = deep & (digest["stored"] > 0.5 * host["mass"] * self.caps**2)
         if not flagged.any():
             return
         self.held = flagged
@@ -166,13 +159,23 @@ class InitialOverlapRelaxation:
         self.speed_caps = wp.array(np.where(flagged, self.caps, 0.0).astype(np.float32), dtype=float,
                                    device=sim.model.device)
         """Speed cap of each held particle [m/s], 0 for the others (device; dropped once all are let go)."""
-        self.duration = 4.0 * float(np.max(report.overlap[deep])) / self.speed
+        self.duration = 4.0 * float(np.max(digest["deep_overlap"])) / self.speed
         self.active = True
         warnings.warn(
-            f"{int(deep.sum())} contacts start overlapping (deepest {depth[worst]:.2%} of the smaller radius, "
-            f"particle {report.first[worst]}); the {int(flagged.sum())} particles whose contacts store the most "
+            f"{int(digest['deep_count'].sum())} contacts start overlapping (deepest {depth[worst]:.2%} of the smaller "
+            f"radius, particle {worst}); the {int(flagged.sum())} particles whose contacts store the most "
             f"energy are released at no more than initial_overlap_speed = {self.speed:g} m/s (or their initial "
             f"speed) for up to {self.duration:.3g} s", stacklevel=3)
+
+    def _partner(self, code: int) -> str:
+        """The words for a digest's partner code (see :class:`~warpdem.kernels.types.ContactSummary`)."""
+        n = self.sim.model.particle_count
+        planes = self.sim.model.plane_point.shape[0]
+        if code < n:
+            return f"particle {code}"
+        if code < n + planes:
+            return f"plane {code - n}"
+        return f"mesh {code - n - planes}"
 
     def apply(self):
         """Cap the flagged particles' speeds (after a step)."""
@@ -189,7 +192,8 @@ class InitialOverlapRelaxation:
         if self.sim.time >= self.duration:
             self._release()
             return
-        stored = _stored_energy(self.sim.contacts(), self.sim.model.particle_count)
+        stored = self.sim.solver.summarize_contacts(self.sim.state, self.sim.contacts_history,
+                                                    INITIAL_OVERLAP_TOLERANCE)["stored"]
         self.held &= stored > 0.5 * self.sim.model.host["mass"] * self.caps**2
         if not self.held.any():
             self._release()
@@ -225,12 +229,3 @@ class InitialOverlapRelaxation:
         self.active = True
         self.speed_caps = wp.array(np.where(self.held, self.caps, 0.0).astype(np.float32), dtype=float,
                                    device=self.sim.model.device)
-
-
-def _stored_energy(report, n: int) -> np.ndarray:
-    """Elastic energy [J] held by each particle's contacts (a pair's energy counts for both)."""
-    stored = np.zeros(n)
-    np.add.at(stored, report.first, report.elastic_energy)
-    pairs = report.kind == "particle"
-    np.add.at(stored, report.second[pairs], report.elastic_energy[pairs])
-    return stored
