@@ -61,6 +61,9 @@ class LastGoodState:
                 value = getattr(m.bodies, f.name)
                 if isinstance(value, wp.array):
                     yield "model.bodies." + f.name, value
+        if m.removal is not None:  # the counts and masses removed (a rerun of the chunk counts them again)
+            yield "model.removal.removed_count", m.removal.removed_count
+            yield "model.removal.removed_mass", m.removal.removed_mass
 
     def capture(self, sim):
         """Copy the state (asynchronously on CUDA: into pinned host memory, in stream order)."""
