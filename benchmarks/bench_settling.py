@@ -56,7 +56,7 @@ def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float
     """A block of ``count`` spheres on a jittered lattice above the floor of a box; ``rolling_friction``
     mu_r [-] (0: no rolling friction compiled in), ``rolling_model`` "epsd" or "constant",
     ``track_energy`` False drops the loss ledger, ``max_contacts`` columns of the contact rows
-    (None: the library's default, 12 for equal spheres)."""
+    (None: the library's default, 8 for equal spheres, growing on overflow)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller

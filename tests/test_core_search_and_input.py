@@ -122,7 +122,7 @@ def test_plane_contacts_share_the_contact_rows():
         sim = wd.Simulation(scene, device="cpu")
         sim.step(2)
     h = sim.contacts_history
-    assert h.other.shape == (2, 12) and not hasattr(h, "plane_spring")
+    assert h.other.shape == (2, 8) and not hasattr(h, "plane_spring")
     assert h.count.numpy()[0] == 4
     row = h.other.numpy()[0, :4]
     assert list(row) == [1] + [2 + p for p in (planes[0], planes[2], planes[4])]  # the lower x, y, z planes
@@ -138,14 +138,15 @@ def test_plane_contacts_share_the_contact_rows():
 
 
 def test_default_rows_of_equal_spheres():
-    """Equal spheres: contact rows of 12 (their kissing number); neighbour rows as many without a
-    skin (the neighbours are then the contacts), 16 + 8 with one."""
+    """Equal spheres: contact rows of 8 (a dense packing holds about 6 contacts a sphere; the rows
+    grow where one needs more, see test_rows.py); neighbour rows as many without a skin (the
+    neighbours are then the contacts), 16 + 8 with one."""
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
     sim = wd.Simulation(scene, device="cpu")
-    assert sim.contacts_history.capacity == 12 and sim.solver.search.neighbors.shape[1] == 12
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 8
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
-    assert sim.contacts_history.capacity == 12 and sim.solver.search.neighbors.shape[1] == 24
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 24
 
 
 def test_rayleigh_time_step_formula():

@@ -1,5 +1,6 @@
 """Device memory per sphere (issue #8): the dense settling block of benchmarks/bench_settling.py
-(Hertz-Mindlin, tangential history, EPSD rolling friction, rows of bench_settling.MAX_CONTACTS)
+(Hertz-Mindlin, tangential history, EPSD rolling friction, rows of bench_settling.MAX_CONTACTS, and
+the library's default rows: the same 8 columns, grown only where a particle needs more)
 holds at most 500 bytes per sphere, every array the simulation holds counted, so that 100 million
 spheres fit on an 80 GB card.
 
@@ -63,6 +64,14 @@ def test_dense_epsd_block_holds_at_most_500_bytes_per_sphere():
     assert small + BUCKET_BYTES <= BUDGET, f"{small:.0f} + {BUCKET_BYTES} bytes per sphere"
 
 
+def test_default_rows_hold_at_most_500_bytes_per_sphere():
+    """The same block with the library's default rows (max_contacts_per_particle unset: 8 columns
+    for equal spheres, growing only where a particle needs more, which this block never does)."""
+    default, _ = inventory(1000, 0.0, max_contacts=None)
+    assert default + BUCKET_BYTES <= BUDGET, f"{default:.0f} + {BUCKET_BYTES} bytes per sphere"
+    assert default == inventory(1000, 0.0)[0]
+
+
 def test_half_pairs_add_the_reaction_terms_and_a_counter():
     """The CPU's half pairs: the loss terms of each particle (6 vec3 and 2 floats, 80 bytes) and its
     count of contacts with lower partners (4 bytes), nothing else."""
@@ -71,11 +80,11 @@ def test_half_pairs_add_the_reaction_terms_and_a_counter():
     assert half - full == 80 + 4
 
 
-@pytest.mark.parametrize("options, change", [(dict(max_contacts=None), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
+@pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
 def test_bytes_per_sphere_follow_the_rows(options, change):
-    """The count above is not a constant: library default rows (12 columns) hold 4 x 32 bytes per
-    sphere more (28 of history and 4 of neighbour row a column, no skin); no rolling friction
-    holds 8 x 12 fewer (no rolling springs)."""
+    """The count above is not a constant: rows of 12 columns (the library's default before rows
+    grew on overflow) hold 4 x 32 bytes per sphere more (28 of history and 4 of neighbour row a
+    column, no skin); no rolling friction holds 8 x 12 fewer (no rolling springs)."""
     base, _ = inventory(1000, 0.0)
     other, _ = inventory(1000, 0.0, **options)
     assert other - base == change

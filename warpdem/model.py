@@ -177,6 +177,24 @@ class ContactHistory:
     def capacity(self) -> int:
         return self.other.shape[1]
 
+    def widen(self, capacity: int):
+        """Hold the particle rows in ``capacity`` columns (>= the current ones), in place: each
+        entry keeps its column, the new columns are empty and the counts unchanged, so no contact
+        loses its springs. One array at a time, the old one freed before the next is made (device
+        memory holds one array twice at most); the mesh rows (fixed size) stay as they are."""
+        old = self.capacity
+        if capacity < old:
+            raise ValueError(f"contact rows can only widen: {capacity} columns < the {old} they hold")
+        for name in ("other", "spring", "rolling"):
+            rows = getattr(self, name)
+            if rows is None:
+                continue
+            wider = wp.zeros((rows.shape[0], capacity if rows.shape[1] else 0), dtype=rows.dtype, device=rows.device)
+            if rows.size:
+                wp.copy(wider[:, :old], rows)  # a strided view: the first ``old`` columns
+            setattr(self, name, wider)
+            del rows  # the old rows go before the next are allocated
+
 
 def as_numpy(array: wp.array) -> np.ndarray:
     return array.numpy()

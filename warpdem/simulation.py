@@ -17,6 +17,7 @@ from .errors import CapacityError, SimulationUnstableError
 from .kernels.alarms import NO_PARTICLE
 from .kernels.mesh import MESH_SLOTS
 from .model import ContactHistory
+from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
 from .scene import Scene
 from .solver import ContactReport, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
@@ -43,14 +44,21 @@ class Simulation:
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
         max_contacts_per_particle: size of each particle's contact rows (the contact history
             against particles and planes together, 28 bytes a column with EPSD rolling, 16
-            without); default from the size ratio (12 for equal spheres, their kissing number).
-            Contacts beyond it stop the run with a CapacityError that asks for more, so a scene
-            whose spheres touch fewer (the simple-cubic block of benchmarks/bench_settling.py: at
-            most 6, planes included) can hold fewer columns.
+            without). Left unset (None), the rows start at 8 columns for equal spheres (a dense
+            packing holds about 6 contacts a sphere; 8 x ((1 + R_max/R_min) / 2)^2 for mixed
+            sizes, at most 512) and grow where a particle needs more: the simulation goes back to
+            its last good state (the start of the watchdog chunk, or the initial state), widens
+            the rows to max(needed, 1.5 x the old size) columns, at most 512, keeping every
+            contact's history, and runs the steps since again, with a warning naming the new size
+            (pass it to skip the rerun). The result equals a run with the wider rows from the
+            start (bit for bit on the CPU). A size that is set is respected: contacts beyond it
+            stop the run with a CapacityError that asks for more.
         max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
-            >= max_contacts_per_particle; default: max_contacts_per_particle without a skin (the
-            neighbours are then the pairs within r_i + r_j, the contacts), else from the size
-            ratio (16 for equal spheres).
+            >= max_contacts_per_particle. Left unset: as wide as the contact rows without a skin
+            (the neighbours are then the pairs within r_i + r_j, the contacts), growing with them;
+            with a skin max(max_contacts_per_particle, 16 for equal spheres, times the size
+            factor for mixed sizes), growing on overflow as the contact rows do. Set, a full row
+            raises CapacityError.
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
             of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
@@ -103,22 +111,29 @@ class Simulation:
                           f"{r_max / r_min:.3g} R_min: each neighbour query visits "
                           f"{grid_query_cells(self.grid_cell * r_min, r_max)} cells (slow but correct)")
         size_factor = ((1.0 + r_max / r_min) / 2.0) ** 2  # more and smaller neighbours around a large sphere
-        if max_contacts_per_particle is None:
-            max_contacts_per_particle = int(min(512, math.ceil(12 * size_factor)))
+        contacts_grow = max_contacts_per_particle is None
+        if contacts_grow:
+            max_contacts_per_particle = int(min(MAX_ROW_COLUMNS, math.ceil(DEFAULT_CONTACT_COLUMNS * size_factor)))
         capacity = check.positive_int("max_contacts_per_particle", max_contacts_per_particle)
         skin = check.non_negative("neighbor_skin", neighbor_skin, "R_min") * r_min
-        self._neighbor_setting = "max_neighbors_per_particle"
+        neighbors_follow = max_neighbors_per_particle is None and skin == 0.0
+        self._neighbor_setting = "max_contacts_per_particle" if neighbors_follow else "max_neighbors_per_particle"
         """The setting that sizes the neighbour rows (named when they overflow)."""
+        neighbors_grow = max_neighbors_per_particle is None and (contacts_grow or skin > 0.0)
         if max_neighbors_per_particle is None:
             if skin == 0.0:
                 max_neighbors_per_particle = capacity
-                self._neighbor_setting = "max_contacts_per_particle"
             else:
-                max_neighbors_per_particle = max(capacity, int(min(512, math.ceil(16 * size_factor))))
+                max_neighbors_per_particle = max(capacity, int(min(
+                    MAX_ROW_COLUMNS, math.ceil(DEFAULT_SKIN_NEIGHBOR_COLUMNS * size_factor))))
         neighbor_capacity = check.positive_int("max_neighbors_per_particle", max_neighbors_per_particle)
         if neighbor_capacity < capacity:
             raise ValueError(f"max_neighbors_per_particle ({neighbor_capacity}) must be >= max_contacts_per_particle "
                              f"({capacity}): contacts are found among the neighbours")
+        self.row_sizes = RowSizes(contacts=capacity, neighbors=neighbor_capacity, skin=skin > 0.0,
+                                  contacts_grow=contacts_grow, neighbors_grow=neighbors_grow,
+                                  neighbors_follow=neighbors_follow)
+        """Columns of the contact and neighbour rows now, and which grow on overflow (see :mod:`warpdem.rows`)."""
 
         self.rayleigh_time = min(
             rayleigh_time_step(float(r), mat.density, mat.shear_modulus, mat.poisson_ratio)
@@ -137,8 +152,7 @@ class Simulation:
             m.particle_count, capacity, m.device, mesh_slots=MESH_SLOTS if m.features.meshes else 0,
             rolling_history=m.features.rolling_friction and m.contact_model.rolling_model == "epsd")
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
-                             neighbor_capacity=neighbor_capacity if skin == 0.0
-                             else neighbor_capacity + max(8, neighbor_capacity // 2),
+                             neighbor_capacity=self.row_sizes.neighbor_rows,
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
         self.time = 0.0
         self.step_count = 0
@@ -149,17 +163,24 @@ class Simulation:
         """Host side of the scene's factories (insertion between chunks of steps), or None."""
         self.components: dict[str, object] = {}
         """Named parts with state of their own (factories, belts, sensors): see register_component."""
-        # initial forces, so the first half kick sees the contacts the scene starts with
-        self.solver.update_neighbors(self.state)
-        self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
-        self.solver.gather_clump_loads(self.state)
         self.last_good = LastGoodState()
-        """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`)."""
+        """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`); before
+        the first, the initial state (rows that overflow at once grow and start again from it)."""
+        self.last_good.capture(self)
+        self._initial_forces()
+        while self._grow_full_rows(self.solver.read_alarms(), stacklevel=3):
+            self._initial_forces()
         if np.any(self.solver.read_alarms()[2:] != 0):
             self._check_alarms()  # rows overflowed: CapacityError before looking at overlaps
         self.relaxation = InitialOverlapRelaxation(self, speed=initial_overlap_speed, overlap_limit=overlap_limit)
         """Gentle release of particles created overlapping."""
         self._check_alarms()
+
+    def _initial_forces(self):
+        """The forces of the contacts the scene starts with, for the first half kick."""
+        self.solver.update_neighbors(self.state)
+        self.solver.eval_contact_forces(self.state, self.contacts_history, 0.0)
+        self.solver.gather_clump_loads(self.state)
 
     # -- time-step checks --------------------------------------------------------------------
     @property
@@ -271,7 +292,11 @@ class Simulation:
                 chunk = min(chunk, 100)
             self.last_good.capture(self)
             self._steps(chunk)
-            self._check_alarms()
+            alarms = self.solver.read_alarms()
+            while self._grow_full_rows(alarms):
+                self._steps(chunk)  # again, from the last good state, with the wider rows
+                alarms = self.solver.read_alarms()
+            self._check_alarms(alarms)
             self.relaxation.update()
             count -= chunk
 
@@ -323,8 +348,51 @@ class Simulation:
             self._graphs[key] = capture.graph
         return self._graphs[key]
 
-    def _check_alarms(self):
-        alarms = self.solver.read_alarms()
+    # -- rows that grow ----------------------------------------------------------------------
+    def _grow_full_rows(self, alarms: np.ndarray, *, stacklevel: int = 4) -> bool:
+        """Where a contact or neighbour row overflowed (``alarms``, as read from the solver) and its
+        size was left unset: put the last good state back, widen the rows (see :mod:`warpdem.rows`)
+        and return True, for the caller to run the steps since that state again. False where no
+        row overflowed, or one whose size was set did (``_check_alarms`` then raises CapacityError)."""
+        contacts_needed, neighbors_needed, face_overflow = (int(a) for a in alarms[2:5])
+        if face_overflow or not (contacts_needed or neighbors_needed):
+            return False
+        old = self.row_sizes
+        new = old.grown(contacts_needed, neighbors_needed)
+        if new is None:
+            return False
+        self.last_good.restore(self)
+        self._resize_rows(new)
+        self.last_good.capture(self)  # in the new shapes, should the rerun overflow again
+        grew, settings = [], []
+        if new.contacts != old.contacts:
+            grew.append(f"contact rows from {old.contacts} to {new.contacts}")
+            settings.append(f"max_contacts_per_particle={new.contacts}")
+        if new.neighbor_rows != old.neighbor_rows and not new.neighbors_follow:
+            grew.append(f"neighbour rows from {old.neighbor_rows} to {new.neighbor_rows}")
+            settings.append(f"max_neighbors_per_particle={new.neighbors}")
+        needed = ([f"{contacts_needed} contacts (particles and planes)"] if contacts_needed else []) + (
+            [f"{neighbors_needed} neighbours"] if neighbors_needed else [])
+        warnings.warn(f"{' and '.join(grew).replace(' rows from', ' rows grew from', 1)} columns: a particle had "
+                      f"{' and '.join(needed)}; the simulation went back to t = {self.time:.6g} s and runs again "
+                      f"from there. Pass {' and '.join(settings)} to Simulation to start with rows that fit "
+                      f"(no rerun)", stacklevel=stacklevel)
+        return True
+
+    def _resize_rows(self, sizes: RowSizes):
+        """Rows of ``sizes`` (contact history kept column by column, neighbour rows rebuilt at the
+        next update), the kernels built for them, the step graphs to be captured again."""
+        self._graphs.clear()  # captured with the old kernels and rows (and holding them)
+        if sizes.contacts != self.contacts_history.capacity:
+            self.contacts_history.widen(sizes.contacts)
+        self.row_sizes = sizes
+        self.solver.resize_rows(capacity=sizes.contacts, neighbor_capacity=sizes.neighbor_rows)
+        self.solver.reset_alarms()
+
+    def _check_alarms(self, alarms: np.ndarray | None = None):
+        """Raise for the alarms up (``alarms`` as read from the solver; read now if None)."""
+        if alarms is None:
+            alarms = self.solver.read_alarms()
         unstable, overlap, contact_overflow, neighbor_overflow, face_overflow = (int(a) for a in alarms)
         capacity = self.contacts_history.capacity
         if face_overflow:

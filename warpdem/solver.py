@@ -120,6 +120,15 @@ class NeighborSearch:
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
         self.rebuild_flag.fill_(1)
 
+    def resize(self, capacity: int):
+        """Rows of ``capacity`` columns (empty: rebuilt at the next update)."""
+        if capacity != self.neighbors.shape[1]:
+            n = self.model.particle_count
+            self.neighbors = None  # freed before the new rows are allocated
+            self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=self.model.device)
+            self.neighbor_count.zero_()
+        self.invalidate()
+
     def update(self, state: State, alarms: wp.array):
         """Rebuild the rows if due (always without a skin); no host synchronisation."""
         if self.skin <= 0.0:
@@ -193,13 +202,7 @@ class Solver:
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
         particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
-        self._contact_kernel = make_contact_kernel(
-            law, rolling=f.rolling_friction, planes=f.planes, track_energy=track_energy, report=False,
-            rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs)
-        self._report_kernel = make_contact_kernel(
-            law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs)
+        self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -231,6 +234,30 @@ class Solver:
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
+
+    def _build_contact_kernels(self, capacity: int):
+        """The stepping and report kernels for contact rows of ``capacity`` columns (a compile-time
+        size: the thread-local copy of a row)."""
+        m, f = self.model, self.model.features
+        law = m.contact_model.normal_law
+        rolling_model = getattr(m.contact_model, "rolling_model", "constant")
+        self.capacity = int(capacity)
+        """Columns of the contact rows the kernels are built for."""
+        self._contact_kernel = make_contact_kernel(
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
+            rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
+            half_pairs=self.half_pairs)
+        self._report_kernel = make_contact_kernel(
+            law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
+            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs)
+
+    def resize_rows(self, *, capacity: int, neighbor_capacity: int):
+        """Kernels for contact rows of ``capacity`` columns and neighbour rows of
+        ``neighbor_capacity`` columns (reallocated empty; rebuilt at the next update). Graphs
+        captured before hold the old kernels and arrays: capture them again."""
+        if capacity != self.capacity:
+            self._build_contact_kernels(capacity)
+        self.search.resize(neighbor_capacity)
 
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):

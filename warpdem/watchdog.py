@@ -8,7 +8,9 @@ the device alarms
 (``kernels/alarms.py``) are read once. When an alarm is up, :func:`diagnose` names the
 particle, its position, the time and the likely cause; the simulation is put back to the last
 good state (and written as a checkpoint where ``failure_checkpoint`` is set) before
-:class:`SimulationUnstableError` is raised, so nothing before the chunk is lost.
+:class:`SimulationUnstableError` is raised, so nothing before the chunk is lost. A contact or
+neighbour row that overflowed and may grow also puts the last good state back: the rows widen
+and the chunk runs again (see :mod:`warpdem.rows`), so the copy holds everything a step changes.
 """
 
 from __future__ import annotations
