@@ -18,6 +18,7 @@ import pytest
 
 import warpdem as wd
 import warpdem.solver as solver_module
+from warpdem.checkpoint import load_checkpoint, save_checkpoint
 from warpdem.clumps import ClumpTemplate
 from warpdem.kernels.alarms import NO_PARTICLE
 from warpdem.ledger import EnergyLedger
@@ -226,6 +227,36 @@ def test_energy_ledger_after_growth_books_each_step_once():
     assert abs(last.residual_percent) < 1.0
 
 
+def test_checkpoint_of_grown_rows_restarts_in_default_rows(layout, tmp_path):
+    """A checkpoint written after the rows grew (12 columns) restarts a simulation built with the
+    defaults (8 columns: they widen to the file's) as the uninterrupted run continues; a set size
+    that is too small is refused; rows wider than the file's take its entries."""
+    run, _ = fcc_block()
+    stepped(run, 100)
+    assert run.contacts_history.capacity == 12
+    path = save_checkpoint(run, tmp_path / "grown.h5")
+    restarted, _ = fcc_block()
+    load_checkpoint(restarted, path)
+    assert restarted.contacts_history.capacity == 12 and restarted.row_sizes.contacts == 12
+    assert not stepped(restarted, 60) and not stepped(run, 60)
+    assert_same_run(restarted, run)
+    small, _ = fcc_block(max_contacts_per_particle=8)
+    with pytest.raises(ValueError, match=r"contact rows hold 12 columns, this simulation's max_contacts_per_particle "
+                                         r"= 8: build it with max_contacts_per_particle >= 12, or leave it unset"):
+        load_checkpoint(small, path)
+    # a checkpoint of rows of 8 (before they grew) into rows of 12 set from the start
+    early, _ = fcc_block()
+    stepped(early, 20)
+    path = save_checkpoint(early, tmp_path / "early.h5")
+    wide, _ = fcc_block(max_contacts_per_particle=12)
+    load_checkpoint(wide, path)
+    reference, _ = fcc_block(max_contacts_per_particle=12)
+    stepped(reference, 20)
+    assert_same_run(wide, reference)
+    assert not stepped(wide, 100) and not stepped(reference, 100)
+    assert_same_run(wide, reference)
+
+
 def test_row_growth_arithmetic():
     rows = RowSizes(contacts=8, neighbors=8, skin=False, contacts_grow=True, neighbors_grow=True,
                     neighbors_follow=True)
@@ -241,3 +272,5 @@ def test_row_growth_arithmetic():
     assert skin.neighbor_rows == 24
     assert skin.grown(0, 42) == RowSizes(8, 28, True, True, True, False)  # 28 + 14 = 42 columns
     assert skin.grown(30, 0) == RowSizes(30, 30, True, True, True, False)  # contacts are found among neighbours
+    assert skin.holding(12) == RowSizes(12, 16, True, True, True, False) and skin.holding(6) is skin
+    assert RowSizes(8, 16, True, False, True, False).holding(12) is None

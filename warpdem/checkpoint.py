@@ -17,6 +17,10 @@ What is saved, found by walking the dataclasses (so fields added later are saved
   every array of the Model's dataclass parts (clump bodies, removal counters, mesh walls), and the
   per-particle numpy arrays in ``Model.host``; nested dataclasses of State (clump state) too;
 * ``Simulation.time`` and ``step_count``;
+* the columns of the contact rows (attribute ``contact_capacity``): a simulation whose rows are
+  narrower widens them to the file's where ``max_contacts_per_particle`` was left unset (a run
+  whose rows grew restarts from simulations built with the defaults), else refuses the file
+  (ValueError naming the setting); wider rows take the file's entries in their first columns;
 * the layout of the particle contact rows (attribute ``contact_rows``): "full" where each pair is
   held in the rows of both its particles (CUDA), "half" where only in its lower index's row (the
   CPU: see :mod:`warpdem.kernels.contacts`); a restart converts a checkpoint of the other layout
@@ -273,6 +277,16 @@ def convert_contact_rows(rows: dict, particle_count: int, source: str, target: s
     return _packed_rows(rows, all_rows[order], values, n, where)
 
 
+def _widened_rows(rows: np.ndarray, columns: int) -> np.ndarray:
+    """Contact rows (numpy, (particles, c, ...)) in ``columns`` >= c columns, the new ones empty
+    (rows of no columns, the rolling rows without EPSD, stay as they are)."""
+    if rows.ndim < 2 or rows.shape[1] in (0, columns):
+        return rows
+    out = np.zeros((rows.shape[0], columns) + rows.shape[2:], dtype=rows.dtype)
+    out[:, :rows.shape[1]] = rows
+    return out
+
+
 def _check_attr(f, key, expected, path):
     got = f.attrs[key]
     if isinstance(expected, float):
@@ -316,13 +330,13 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
         model = sim.model
         _check_attr(f, "particle_count", int(model.particle_count), path)
         _check_attr(f, "plane_count", int(model.plane_count), path)
-        _check_attr(f, "contact_capacity", int(sim.contacts_history.capacity), path)
         _check_attr(f, "dt", float(sim.dt), path)
         _check_attr(f, "contact_model", model.contact_model.name, path)
         components = _components(sim, extra)
         missing = sorted(set(components) - set(f["components"]))
         if missing:
             raise ValueError(f"checkpoint {path} has no saved state for component(s) {missing}")
+        sim.fit_contact_rows(int(f.attrs["contact_capacity"]), f"checkpoint {path}")  # widens unset rows
         for group_name, arrays in (("state", _arrays_of(sim.state)), ("contacts", _arrays_of(sim.contacts_history)),
                                    ("model", _model_arrays(model))):
             arrays = dict(arrays)
@@ -332,6 +346,8 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
                                  f"simulation's {sorted(arrays)}")
             values = {name: f[group_name][name][()] for name in arrays}
             if group_name == "contacts":
+                for name in ("other", "spring", "rolling"):  # rows wider than the file's: its entries first
+                    values[name] = _widened_rows(values[name], sim.contacts_history.capacity)
                 source = str(f.attrs.get("contact_rows", "full"))
                 particle_rows = {name: values[name] for name in ("other", "spring", "rolling", "count")}
                 values.update(convert_contact_rows(particle_rows, int(model.particle_count), source,

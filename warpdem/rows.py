@@ -91,3 +91,14 @@ class RowSizes:
         elif self.neighbors_grow:
             neighbors = max(neighbors, contacts)  # contacts are found among the neighbours
         return dataclasses.replace(self, contacts=contacts, neighbors=neighbors)
+
+    def holding(self, contacts: int) -> RowSizes | None:
+        """Sizes whose contact rows hold ``contacts`` columns (a checkpoint's rows), or None where
+        they are narrower and may not grow; the neighbour rows keep up with them as on overflow."""
+        if contacts <= self.contacts:
+            return self
+        if not self.contacts_grow:
+            return None
+        neighbors = contacts if self.neighbors_follow else (
+            max(self.neighbors, contacts) if self.neighbors_grow else self.neighbors)
+        return dataclasses.replace(self, contacts=contacts, neighbors=neighbors)

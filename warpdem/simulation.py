@@ -389,6 +389,17 @@ class Simulation:
         self.solver.resize_rows(capacity=sizes.contacts, neighbor_capacity=sizes.neighbor_rows)
         self.solver.reset_alarms()
 
+    def fit_contact_rows(self, columns: int, where: str):
+        """Widen the contact rows to ``columns`` (those of a checkpoint) where they are narrower and
+        ``max_contacts_per_particle`` was left unset; a ValueError naming ``where`` where it was set."""
+        sizes = self.row_sizes.holding(columns)
+        if sizes is None:
+            raise ValueError(f"{where}: its contact rows hold {columns} columns, this simulation's "
+                             f"max_contacts_per_particle = {self.row_sizes.contacts}: build it with "
+                             f"max_contacts_per_particle >= {columns}, or leave it unset (rows then grow to fit)")
+        if sizes != self.row_sizes:
+            self._resize_rows(sizes)
+
     def _check_alarms(self, alarms: np.ndarray | None = None):
         """Raise for the alarms up (``alarms`` as read from the solver; read now if None)."""
         if alarms is None:
