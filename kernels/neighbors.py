@@ -65,6 +65,17 @@ def cell_bucket(cx: int, cy: int, cz: int, mask: int) -> int:
     return int(((h << wp.uint32(6)) | local) & wp.uint32(mask))
 
 
+@wp.func
+def within_reach(d: wp.vec3, reach: float, scale: float) -> bool:
+    """Whether two centres d [m] apart (float32 positions) may be closer than ``reach`` [m]: the
+    test is padded by 1e-6 of the reach and of ``scale``, the size of the coordinates [m]. The
+    contact kernels measure the distance with the positions' residuals added (a few float32
+    spacings of the coordinates), so an unpadded test could drop a pair they find touching by a
+    hair; with a skin the rows then held it, and a skin changed a result."""
+    padded = reach * 1.000001 + 1.0e-6 * scale
+    return wp.dot(d, d) < padded * padded
+
+
 @wp.kernel(enable_backward=False)
 def clear_cells(cell_head: wp.array(dtype=wp.int32)):
     """Empty every bucket."""
@@ -133,7 +144,8 @@ def make_neighbor_kernel(exclude_same_body: bool):
         rebuild_count: wp.array(dtype=wp.int32),
         alarms: wp.array(dtype=wp.int32),
     ):
-        """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin, ascending in j.
+        """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin, ascending in j
+        (padded for the contact kernels' residuals: :func:`within_reach`).
 
         Visits the cells within r_i + r_max + skin [m] of x_i (padded for float32 round-off),
         so the list is exact for polydisperse sizes and any cell width.
@@ -190,9 +202,7 @@ def make_neighbor_kernel(exclude_same_body: bool):
                                          and cell_coordinate(xj[1] * inv_cell) == cy
                                          and cell_coordinate(xj[2] * inv_cell) == cz)
                         if candidate:
-                            reach = ri + radius[j] + skin
-                            d = xj - xi
-                            if wp.dot(d, d) < reach * reach:
+                            if within_reach(xj - xi, ri + radius[j] + skin, scale):
                                 if count < capacity:  # insertion keeps the row ascending
                                     k = count
                                     while k > 0 and neighbors[i, k - 1] > j:
@@ -219,18 +229,17 @@ def count_touching(
     touching_count: wp.array(dtype=wp.int32),
 ):
     """touching_count[i]: the entries of i's neighbour row (built with a skin) that rows built
-    without one would hold, |x_j - x_i| < r_i + r_j (the same float32 test as the row build with
-    skin 0), so that what depends on a particle's contact count does not depend on the skin."""
+    without one would hold, |x_j - x_i| < r_i + r_j (the same padded float32 test as the row build
+    with skin 0, :func:`within_reach`), so that what depends on a particle's contact count does not depend on the skin."""
     i = wp.tid()
     count = int(0)
     if active[i] != 0:
         xi = positions[i]
         ri = radius[i]
+        scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
-            reach = ri + radius[j] + 0.0
-            d = positions[j] - xi
-            if wp.dot(d, d) < reach * reach:
+            if within_reach(positions[j] - xi, ri + radius[j] + 0.0, scale):
                 count += 1
     touching_count[i] = count
 

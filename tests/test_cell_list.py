@@ -251,6 +251,28 @@ def test_the_kick_or_a_memset_empties_the_cells_with_the_same_result(kick_emptie
     assert rows_of(sim.solver.search, 120) == rows_of(reference.solver.search, 120)
 
 
+@pytest.mark.parametrize("skin", [0.0, 0.4])
+def test_a_pair_touching_only_with_the_residuals_is_in_the_rows(skin):
+    """Two spheres 5.6e-9 m into each other by their compensated positions, while their float32
+    positions alone put them 4.3e-8 m apart (x = 1 m: a float32 spacing is 1.2e-7 m there): the
+    rows hold the pair and the contact kernel finds the contact, with a skin and without. The
+    rows' test once used the float32 positions alone: without a skin the contact was missed, with
+    one it was found, and the skin changed the trial transfer's result after 2500 steps."""
+    radius = 0.010004081763327122  # a float32, chosen so that the float32 difference rounds up
+    far = 1.0200081585266543
+    hi = np.float32(far)
+    assert (hi - np.float32(1.0)) ** 2 >= np.float32(2.0 * radius) ** 2 and far - 1.0 < 2.0 * radius
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_spheres([(1.0, 0.0, 0.0), (far, 0.0, 0.0)], radius, rock(restitution=0.5, static_friction=0.5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(scene, device="cpu", neighbor_skin=skin)
+    assert sim.state.position_residuals.numpy()[1, 0] != 0.0
+    report = sim.contacts()
+    assert list(report.kind) == ["particle"]
+    assert 0.0 < report.overlap[0] < 1.0e-8
+
+
 @pytest.mark.parametrize("rolling_model", ["epsd", "constant"])
 def test_a_skin_changes_no_result(rolling_model):
     """100 spheres thrown about a box, rolling friction 0.1: with a 0.4 R_min skin (rows rebuilt
