@@ -15,6 +15,8 @@ ALARM_NEIGHBOR_OVERFLOW = wp.constant(3)
 """atomic_max: neighbour count that did not fit a neighbour row."""
 ALARM_MESH_FACE_OVERFLOW = wp.constant(4)
 """atomic_max: triangles of one wall near one sphere beyond what a step considers (kernels/mesh.py)."""
-ALARM_COUNT = 5
+ALARM_MESH_CANDIDATE_OVERFLOW = wp.constant(5)
+"""atomic_max: candidate triangles of a particle that did not fit its mesh candidate row (kernels/mesh.py)."""
+ALARM_COUNT = 6
 NO_PARTICLE = 2147483647
 """Initial value of the atomic_min slots."""

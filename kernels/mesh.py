@@ -39,6 +39,13 @@ enters each contact's gap along its normal, as for pairs and planes. Vertices ar
 relative to their wall's frame (near them), so a wall far from the world's origin is as
 precise as one at it.
 
+Candidate rows (with a neighbour skin): where the neighbour rows are rebuilt,
+:func:`build_mesh_candidate_rows` lists for each particle the triangles of the static walls near
+its box enlarged by the skin; until the next rebuild the contact kernel (``cached``) reads them
+from that row instead of walking the static walls' BVHs, and gets the same triangles in the same
+order (see the kernel's docstring), so the same contacts to the last bit. Walls that move
+rigidly are walked every step.
+
 Wall motion: a wall either moves rigidly (position ``origin + v t``, rotation by ``omega t``
 about ``origin``; vertices are stored in the wall's own frame, so the BVH is never refitted), or
 is a belt: a static surface with a surface velocity (``speed * direction`` on the run,
@@ -51,7 +58,7 @@ import math
 
 import warp as wp
 
-from .alarms import ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
+from .alarms import ALARM_MESH_CANDIDATE_OVERFLOW, ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
 from .contacts import add_loss_terms, make_contact_response, make_stored_energy
 from .types import LossTerms, PairProperties
 
@@ -268,119 +275,256 @@ class KeptContacts:
 
 
 @wp.func
-def collect_wall_contacts(
-    kept: KeptContacts,
-    w: int,
-    mesh: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    indices: wp.array(dtype=wp.int32),
-    base: int,
-    lo: wp.vec3,
-    hi: wp.vec3,
-    xb: wp.vec3,
-    xb_low: wp.vec3,
-    xb_prev: wp.vec3,
-    r: float,
-    rot: wp.quat,
-    old_n: SlotVectors,
-    old_o: SlotFloats,
-    old_count: int,
-    alarms: wp.array(dtype=wp.int32),
-) -> KeptContacts:
-    """Add the genuine contacts of wall ``w`` (BVH ``mesh``, its triangles from ``base`` on in
-    ``indices``) with the sphere (in the wall's frame: centre xb, residual xb_low, centre one step
-    ago xb_prev, radius r [m]; search box lo..hi) to ``kept`` (rules 1 and 2 of the module's
-    docstring). ``rot`` takes the wall's frame to the world frame; ``old_n``, ``old_o``: the
-    particle's contacts of the last step (world normals, overlaps [m]).
+def boxes_overlap(lo: wp.vec3, hi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3) -> bool:
+    """Whether boxes lo..hi and box_lo..box_hi [m] overlap (touching counts): the test Warp's BVH
+    applies to each triangle's box in ``wp.mesh_query_aabb`` (``intersect_aabb_aabb``)."""
+    return not (lo[0] > box_hi[0] or lo[1] > box_hi[1] or lo[2] > box_hi[2] or hi[0] < box_lo[0]
+                or hi[1] < box_lo[1] or hi[2] < box_lo[2])
 
-    Each triangle's candidate is computed once, in the BVH traversal; rule 1 then compares the
-    stored candidates of the triangles that touch the sphere (a triangle that contains a contact
-    point lies within r of the centre, so it touches too), and tests containment only against a
-    triangle that would win. No BVH query runs inside another one, which on CUDA lost triangles
-    of the outer traversal (found on H100 and H200). Kept in a function so that the per-thread
-    lists below are set up only for the walls whose box the sphere's box overlaps.
+
+@wp.func
+def triangle_box_overlaps(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32), face: int,
+                          lo: wp.vec3, hi: wp.vec3) -> bool:
+    """Whether the bounding box of triangle ``face`` (global number) overlaps lo..hi [m]."""
+    a = triangle_vertex(points, indices, face, 0)
+    b = triangle_vertex(points, indices, face, 1)
+    c = triangle_vertex(points, indices, face, 2)
+    return boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c))
+
+
+@wp.func
+def wall_face_end(face_offset: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), w: int) -> int:
+    """One past the last global face number of wall ``w``."""
+    if w + 1 < face_offset.shape[0]:
+        return face_offset[w + 1]
+    return indices.shape[0] / 3
+
+
+@wp.func
+def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: wp.array(dtype=wp.vec3),
+                   w: int) -> bool:
+    """Wall ``w`` does not move rigidly (a belt's surface velocity leaves its triangles in place)."""
+    v = linear_velocity[w]
+    omega = angular_velocity[w]
+    return (v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0 and omega[0] == 0.0 and omega[1] == 0.0
+            and omega[2] == 0.0)
+
+
+@functools.cache
+def make_collect_wall_contacts(rows: bool):
+    """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
+    (the contact kernel's ``cached``), else it walks the BVH only."""
+
+    @wp.func
+    def collect_wall_contacts(
+        kept: KeptContacts,
+        w: int,
+        mesh: wp.uint64,
+        points: wp.array(dtype=wp.vec3),
+        indices: wp.array(dtype=wp.int32),
+        base: int,
+        lo: wp.vec3,
+        hi: wp.vec3,
+        xb: wp.vec3,
+        xb_low: wp.vec3,
+        xb_prev: wp.vec3,
+        r: float,
+        rot: wp.quat,
+        old_n: SlotVectors,
+        old_o: SlotFloats,
+        old_count: int,
+        alarms: wp.array(dtype=wp.int32),
+        row: wp.array2d(dtype=wp.int32),
+        i: int,
+        row_first: int,
+        row_last: int,
+    ) -> KeptContacts:
+        """Add the genuine contacts of wall ``w`` (BVH ``mesh``, its triangles from ``base`` on in
+        ``indices``) with the sphere (in the wall's frame: centre xb, residual xb_low, centre one step
+        ago xb_prev, radius r [m]; search box lo..hi) to ``kept`` (rules 1 and 2 of the module's
+        docstring). ``rot`` takes the wall's frame to the world frame; ``old_n``, ``old_o``: the
+        particle's contacts of the last step (world normals, overlaps [m]).
+
+        Each triangle's candidate is computed once, in the BVH traversal; rule 1 then compares the
+        stored candidates of the triangles that touch the sphere (a triangle that contains a contact
+        point lies within r of the centre, so it touches too), and tests containment only against a
+        triangle that would win. No BVH query runs inside another one, which on CUDA lost triangles
+        of the outer traversal (found on H100 and H200). Kept in a function so that the per-thread
+        lists below are set up only for the walls whose box the sphere's box overlaps.
+
+        With ``rows`` compiled in and ``row_last >= 0``, the triangles come from particle i's
+        candidate row, entries ``row_first`` to ``row_last`` (this wall's, global face numbers in
+        the order the BVH returned them for a box holding lo..hi: :func:`build_candidate_row`),
+        kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
+        walk would return, in its order, so the contacts are the same to the last bit. Else (a
+        moving wall, an overflowed row) the BVH is walked.
+        """
+        # the old contacts in this wall's frame: normals, and contact points one step ago
+        old_nb = SlotVectors()
+        old_pb = SlotVectors()
+        for k in range(old_count):
+            n_old = wp.quat_rotate_inv(rot, old_n[k])
+            old_nb[k] = n_old
+            old_pb[k] = xb_prev + n_old * (r - old_o[k])
+        # pass 1: the candidate of every triangle near the sphere, kept if it touches
+        # only what rule 1 compares is kept (8 bytes a triangle, not 40: a thread's local memory is
+        # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
+        hit_code = HitInts()  # face * 4 + feature
+        hit_gap = HitFloats()
+        hits = int(0)
+        walk = bool(True)
+        if wp.static(rows):
+            if row_last >= 0:
+                walk = False
+                for k in range(row_first, row_last):
+                    g = row[i, k]
+                    if triangle_box_overlaps(points, indices, g, lo, hi):
+                        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
+                                              triangle_vertex(points, indices, g, 1),
+                                              triangle_vertex(points, indices, g, 2), old_nb, old_pb, old_count)
+                        if cand.hit != 0:
+                            if hits < wp.static(MAX_NEAR_FACES):
+                                hit_code[hits] = (g - base) * 4 + cand.feature
+                                hit_gap[hits] = cand.gap
+                                hits += 1
+                            else:
+                                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+        if walk:
+            query = wp.mesh_query_aabb(mesh, lo, hi)
+            f = int(0)
+            while wp.mesh_query_next(query, f):
+                g = base + f
+                cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
+                                      triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                                      old_nb, old_pb, old_count)
+                if cand.hit != 0:
+                    if hits < wp.static(MAX_NEAR_FACES):
+                        hit_code[hits] = f * 4 + cand.feature
+                        hit_gap[hits] = cand.gap
+                        hits += 1
+                    else:
+                        wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+        tolerance = ON_TRIANGLE_TOLERANCE * r
+        tie = GAP_TIE * r
+        count = kept.count
+        kept_w = kept.wall
+        kept_n = kept.normal
+        kept_o = kept.overlap
+        for h in range(hits):
+            f = hit_code[h] >> 2
+            feature = hit_code[h] & 3
+            gap = hit_gap[h]
+            g = base + f
+            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
+                                  triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                                  old_nb, old_pb, old_count)
+            p = cand.point
+            # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
+            # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
+            genuine = bool(True)
+            for h2 in range(hits):
+                if genuine and h2 != h:
+                    f2 = hit_code[h2] >> 2
+                    feature2 = hit_code[h2] & 3
+                    gap2 = hit_gap[h2]
+                    if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
+                            feature2 == feature and f2 < f))):
+                        g2 = base + f2
+                        q = closest_point_on_triangle(p, triangle_vertex(points, indices, g2, 0),
+                                                      triangle_vertex(points, indices, g2, 1),
+                                                      triangle_vertex(points, indices, g2, 2)).point
+                        if wp.length(q - p) < tolerance:
+                            genuine = False
+            if genuine:
+                # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
+                n_world = wp.quat_rotate(rot, cand.normal)
+                overlap_h = cand.overlap
+                merged = bool(False)
+                for k in range(count):
+                    if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
+                        merged = True
+                        if overlap_h > kept_o[k]:
+                            kept_w[k] = w
+                            kept_n[k] = n_world
+                            kept_o[k] = overlap_h
+                if not merged and count < wp.static(MESH_SLOTS):
+                    kept_w[count] = w
+                    kept_n[count] = n_world
+                    kept_o[count] = overlap_h
+                    count += 1
+        out = KeptContacts()
+        out.count = count
+        out.wall = kept_w
+        out.normal = kept_n
+        out.overlap = kept_o
+        return out
+
+    return collect_wall_contacts
+
+
+@wp.kernel(enable_backward=False)
+def build_mesh_candidate_rows(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    skin: float,
+    mesh_ids: wp.array(dtype=wp.uint64),
+    face_offset: wp.array(dtype=wp.int32),
+    lower: wp.array(dtype=wp.vec3),
+    upper: wp.array(dtype=wp.vec3),
+    origin: wp.array(dtype=wp.vec3),
+    linear_velocity: wp.array(dtype=wp.vec3),
+    angular_velocity: wp.array(dtype=wp.vec3),
+    rows: wp.array2d(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    alarms: wp.array(dtype=wp.int32),
+):
+    """Fill each particle's candidate row: the global face number of every triangle of a static
+    wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
+    the frame's origin, r the radius, ``skin`` [m]), wall by wall in ascending order and, within
+    a wall, in the order its BVH returns them; ``row_count`` gets how many (0 for an empty slot).
+    A row that cannot hold them all gets -1 (the contact kernel then walks the BVHs for that
+    particle) and ``alarms[ALARM_MESH_CANDIDATE_OVERFLOW]`` the count. Launched where the
+    neighbour rows are rebuilt (with the same skin), from the positions that become the skin's
+    reference positions.
+
+    Why a row holds every triangle a later step's walk returns: the contact kernel uses the row
+    only while the centre now (x_j) and one step ago (x_j - dt v_j) both lie within skin / 2 of the
+    reference x (the neighbour search rebuilds when x_j leaves that ball; x_j - dt v_j is only
+    nearly the last position, the compensated drift leaves its residual out, so the contact kernel
+    checks both). Its query box, min/max of the two -/+ r, then lies inside (x - o) -/+ (r + skin / 2),
+    inside B with skin / 2 to spare for the float32 rounding of the differences with o (a few
+    spacings of the wall's extent; rows are kept only where skin / 2 dwarfs them, see
+    ``Simulation``). A triangle whose box overlaps the query box overlaps B. Warp's AABB query
+    returns exactly the triangles whose box overlaps the query box, in an order fixed by the tree
+    (a depth-first walk visiting children in a fixed order), so the triangles of a smaller box are
+    a subsequence, in order, of those of B (tests/test_mesh_skin.py checks it on the trial walls).
     """
-    # the old contacts in this wall's frame: normals, and contact points one step ago
-    old_nb = SlotVectors()
-    old_pb = SlotVectors()
-    for k in range(old_count):
-        n_old = wp.quat_rotate_inv(rot, old_n[k])
-        old_nb[k] = n_old
-        old_pb[k] = xb_prev + n_old * (r - old_o[k])
-    # pass 1: the candidate of every triangle near the sphere, kept if it touches
-    # only what rule 1 compares is kept (8 bytes a triangle, not 40: a thread's local memory is
-    # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
-    hit_code = HitInts()  # face * 4 + feature
-    hit_gap = HitFloats()
-    hits = int(0)
-    query = wp.mesh_query_aabb(mesh, lo, hi)
-    f = int(0)
-    while wp.mesh_query_next(query, f):
-        g = base + f
-        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
-                              triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
-                              old_nb, old_pb, old_count)
-        if cand.hit != 0:
-            if hits < wp.static(MAX_NEAR_FACES):
-                hit_code[hits] = f * 4 + cand.feature
-                hit_gap[hits] = cand.gap
-                hits += 1
-            else:
-                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
-    tolerance = ON_TRIANGLE_TOLERANCE * r
-    tie = GAP_TIE * r
-    count = kept.count
-    kept_w = kept.wall
-    kept_n = kept.normal
-    kept_o = kept.overlap
-    for h in range(hits):
-        f = hit_code[h] >> 2
-        feature = hit_code[h] & 3
-        gap = hit_gap[h]
-        g = base + f
-        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
-                              triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
-                              old_nb, old_pb, old_count)
-        p = cand.point
-        # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
-        # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
-        genuine = bool(True)
-        for h2 in range(hits):
-            if genuine and h2 != h:
-                f2 = hit_code[h2] >> 2
-                feature2 = hit_code[h2] & 3
-                gap2 = hit_gap[h2]
-                if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
-                        feature2 == feature and f2 < f))):
-                    g2 = base + f2
-                    q = closest_point_on_triangle(p, triangle_vertex(points, indices, g2, 0),
-                                                  triangle_vertex(points, indices, g2, 1),
-                                                  triangle_vertex(points, indices, g2, 2)).point
-                    if wp.length(q - p) < tolerance:
-                        genuine = False
-        if genuine:
-            # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-            n_world = wp.quat_rotate(rot, cand.normal)
-            overlap_h = cand.overlap
-            merged = bool(False)
-            for k in range(count):
-                if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
-                    merged = True
-                    if overlap_h > kept_o[k]:
-                        kept_w[k] = w
-                        kept_n[k] = n_world
-                        kept_o[k] = overlap_h
-            if not merged and count < wp.static(MESH_SLOTS):
-                kept_w[count] = w
-                kept_n[count] = n_world
-                kept_o[count] = overlap_h
-                count += 1
-    out = KeptContacts()
-    out.count = count
-    out.wall = kept_w
-    out.normal = kept_n
-    out.overlap = kept_o
-    return out
+    i = wp.tid()
+    if active[i] == 0:
+        row_count[i] = -1  # no row: a slot filled later is inserted, which rebuilds the rows
+        return
+    xi = positions[i]
+    reach = wp.vec3(radius[i] + skin)
+    capacity = rows.shape[1]
+    count = int(0)
+    for w in range(mesh_ids.shape[0]):
+        if wall_is_static(linear_velocity, angular_velocity, w):
+            xb = xi - origin[w]
+            lo = xb - reach
+            hi = xb + reach
+            if boxes_overlap(lo, hi, lower[w], upper[w]):
+                base = face_offset[w]
+                query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
+                f = int(0)
+                while wp.mesh_query_next(query, f):
+                    if count < capacity:
+                        rows[i, count] = base + f
+                    count += 1
+    if count > capacity:
+        wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)
+        count = -1
+    row_count[i] = count
 
 
 @wp.func
@@ -400,7 +544,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
-                             report: bool, rolling_model: str = "constant"):
+                             report: bool, rolling_model: str = "constant", cached: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -411,6 +555,13 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         track_energy: accumulate dissipated energy.
         report: evaluate without advancing history; write one record per contact slot.
         rolling_model: ``"constant"`` or ``"epsd"`` (reads and writes the rolling history rows).
+        cached: take the triangles of the static walls from each particle's candidate row
+            (:func:`build_mesh_candidate_rows`, built with the neighbour rows) while the centre,
+            now and one step ago, is within sqrt(``max_displacement_squared``) [m] (half the skin)
+            of ``reference_positions``, the row's build positions; the row and the BVH's own box
+            test give the walk's triangles in the walk's order (bit-identical contacts). Moving
+            walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
+            Without it the row arguments are not read (pass empty arrays).
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
@@ -418,12 +569,13 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
     """
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
-                   rolling_model=rolling_model if rolling else None)
+                   rolling_model=rolling_model if rolling else None, cached=bool(cached))
 
 
 @functools.cache
-def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model):
+def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached):
     """The cached build (arguments normalised by the public factory)."""
+    collect_wall_contacts = make_collect_wall_contacts(cached)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -459,6 +611,10 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         belt_pulley_axis: wp.array(dtype=wp.vec3),
         belt_pulley_radius: wp.array(dtype=float),
         time: wp.array(dtype=wp.float64),
+        candidate_faces: wp.array2d(dtype=wp.int32),
+        candidate_count: wp.array(dtype=wp.int32),
+        reference_positions: wp.array(dtype=wp.vec3),
+        max_displacement_squared: float,
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -514,6 +670,16 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             old_o[k] = overlap_in[i, k]
         kept = KeptContacts()
         kept.count = 0
+        # the candidate row, while the centre now and one step ago are within half the skin of
+        # where it was built (see build_mesh_candidate_rows); -1: walk the BVHs
+        row_count = int(-1)
+        if wp.static(cached):
+            reference = reference_positions[i]
+            d = xi - reference
+            d_prev = x_prev - reference
+            if wp.dot(d, d) <= max_displacement_squared and wp.dot(d_prev, d_prev) <= max_displacement_squared:
+                row_count = candidate_count[i]
+        row_next = int(0)
 
         # -- collect the genuine contacts of every wall ---------------------------------------
         for w in range(mesh_ids.shape[0]):
@@ -541,8 +707,22 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             wu = upper[w]
             if lo[0] > wu[0] or lo[1] > wu[1] or lo[2] > wu[2] or hi[0] < wl[0] or hi[1] < wl[1] or hi[2] < wl[2]:
                 continue
-            kept = collect_wall_contacts(kept, w, mesh_ids[w], points, indices, face_offset[w], lo, hi, xb, xb_low,
-                                         xb_prev, ri, rot, old_n, old_o, old_count, alarms)
+            row_first = int(0)
+            row_last = int(-1)
+            if wp.static(cached):
+                if row_count >= 0 and wall_is_static(linear_velocity, angular_velocity, w):
+                    # this wall's entries (the row is sorted by wall, walls ascending)
+                    first_face = face_offset[w]
+                    end_face = wall_face_end(face_offset, indices, w)
+                    while row_next < row_count and candidate_faces[i, row_next] < first_face:
+                        row_next += 1
+                    row_first = row_next
+                    while row_next < row_count and candidate_faces[i, row_next] < end_face:
+                        row_next += 1
+                    row_last = row_next
+            kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], points, indices, face_offset[w], lo, hi,
+                                                    xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
+                                                    candidate_faces, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

@@ -63,14 +63,19 @@ def local_bytes(ptx: str) -> int:
 
 
 def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path):
-    """The trial transfer (mesh walls, belts, factory, EPSD rolling), the same with rocks (clumps)
+    """The trial transfer (mesh walls, belts, factory, EPSD rolling; with mesh candidate rows and
+    without), the same with rocks (clumps)
     and the dense settling block's kernels (planes, with the energy ledger and without), plus
     every module-level kernel, compile to PTX; the mesh kernel stays within its local memory."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         trial = load("trial_transfer")
-        sims = [trial.build(device="cpu", feed_rate=100.0, duration_hint=0.5),
+        # a neighbour skin keeps mesh candidate rows (their kernel, the mesh kernel reading them);
+        # without one the mesh kernel walks the BVHs alone
+        sims = [trial.build(device="cpu", feed_rate=100.0, duration_hint=0.5, neighbor_skin=0.4),
+                trial.build(device="cpu", feed_rate=100.0, duration_hint=0.5, neighbor_skin=0.0),
                 trial.build(device="cpu", feed_rate=100.0, shape="rock3", duration_hint=0.5)]
+        assert sims[0].solver.mesh_rows is not None and sims[1].solver.mesh_rows is None
         rock = wd.Material(density=2500.0, shear_modulus=1e8, poisson_ratio=0.25, restitution=0.5,
                            static_friction=0.5, rolling_friction=0.05)
         for track_energy in (True, False):
@@ -83,10 +88,13 @@ def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path):
         modules[kernel.module.name] = kernel.module
     assert len(modules) >= 8
     mesh_local = []
+    entries = ""
     for k, (name, module) in enumerate(sorted(modules.items())):
         ptx = compile_ptx(module, tmp_path / str(k))
         assert ".entry" in ptx, f"{name}: no kernel in the PTX"
+        entries += "".join(re.findall(r"\.entry\s+(\w+)", ptx))
         if "mesh_contact_kernel" in name:
             mesh_local.append(local_bytes(ptx))
-    assert mesh_local, "no mesh-wall kernel among the compiled modules"
+    assert len(mesh_local) >= 3, "the mesh-wall kernels (rows, no rows, report) among the compiled modules"
+    assert "build_mesh_candidate_rows" in entries
     assert max(mesh_local) <= MESH_LOCAL_BYTES_LIMIT, f"mesh kernel local memory {mesh_local} B per thread"

@@ -18,7 +18,7 @@ from .kernels.alarms import NO_PARTICLE
 from .kernels.mesh import MESH_SLOTS
 from .model import ContactHistory
 from .scene import Scene
-from .solver import ContactReport, Solver, grid_query_cells
+from .solver import MAX_MESH_CANDIDATES, ContactReport, MeshCandidateRows, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
 
@@ -54,6 +54,17 @@ class Simulation:
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
             of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
+            With mesh walls, each particle also keeps the triangles of the static walls (belts
+            included) near its box enlarged by the skin, rebuilt with the neighbour rows, and the
+            walls' trees are not searched in between; the contacts are bit-identical to those of
+            skin 0. Walls that move rigidly are searched every step, and so are all walls when
+            the skin is below 1e-5 of the walls' extent (float32 rounding: see
+            ``warpdem.solver.MeshCandidateRows.smallest_skin``).
+        mesh_candidate_capacity: triangles each particle's mesh candidate row holds (4 bytes each,
+            1 ... MAX_MESH_CANDIDATES of warpdem.solver); default from the walls' median edge and
+            the largest radius plus the skin, at least DEFAULT_MESH_CANDIDATES. More stop the run
+            with a CapacityError that asks for more (the particle's walls are searched until then).
+            Only with mesh walls and a neighbour skin that keeps rows.
         expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
@@ -69,7 +80,7 @@ class Simulation:
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
                  max_contacts_per_particle: int | None = None, max_neighbors_per_particle: int | None = None,
-                 neighbor_skin: float = 0.0,
+                 neighbor_skin: float = 0.0, mesh_candidate_capacity: int | None = None,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
@@ -139,7 +150,8 @@ class Simulation:
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
                              neighbor_capacity=neighbor_capacity if skin == 0.0
                              else neighbor_capacity + max(8, neighbor_capacity // 2),
-                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy)
+                             overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
+                             mesh_candidate_capacity=self._mesh_candidate_capacity(skin, mesh_candidate_capacity))
         self.time = 0.0
         self.step_count = 0
         self._graphs: dict[int, object] = {}
@@ -160,6 +172,32 @@ class Simulation:
         self.relaxation = InitialOverlapRelaxation(self, speed=initial_overlap_speed, overlap_limit=overlap_limit)
         """Gentle release of particles created overlapping."""
         self._check_alarms()
+
+    def _mesh_candidate_capacity(self, skin: float, setting) -> int:
+        """The mesh candidate rows' capacity from ``mesh_candidate_capacity``, checked; 0: no rows
+        (no mesh walls, no skin [m], or one too small for the walls' extent)."""
+        m = self.model
+        if m.meshes is None or skin == 0.0:
+            if setting is not None:
+                raise ValueError("mesh_candidate_capacity applies to mesh walls with a neighbour skin, and this "
+                                 f"simulation has {'no mesh walls' if m.meshes is None else 'neighbor_skin 0'}: "
+                                 "leave it unset")
+            return 0
+        smallest = MeshCandidateRows.smallest_skin(m)
+        if skin < smallest:
+            # rows would need a margin the float32 rounding eats: search the walls every step
+            if setting is not None:
+                raise ValueError(f"mesh_candidate_capacity applies only where mesh candidate rows are kept, and "
+                                 f"neighbor_skin {skin / m.min_radius:g} R_min is below the "
+                                 f"{smallest / m.min_radius:.3g} R_min the mesh walls' extent needs (float32 "
+                                 f"rounding): leave it unset or use a larger neighbor_skin")
+            return 0
+        if setting is None:
+            return MeshCandidateRows.default_capacity(m, skin)
+        capacity = check.positive_int("mesh_candidate_capacity", setting)
+        if capacity > MAX_MESH_CANDIDATES:
+            raise ValueError(f"mesh_candidate_capacity must be in 1 ... {MAX_MESH_CANDIDATES}, got {capacity}")
+        return capacity
 
     # -- time-step checks --------------------------------------------------------------------
     @property
@@ -325,8 +363,15 @@ class Simulation:
 
     def _check_alarms(self):
         alarms = self.solver.read_alarms()
-        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow = (int(a) for a in alarms)
+        unstable, overlap, contact_overflow, neighbor_overflow, face_overflow, candidate_overflow = (
+            int(a) for a in alarms)
         capacity = self.contacts_history.capacity
+        if candidate_overflow:
+            rows = self.solver.mesh_rows.capacity
+            raise CapacityError(f"a particle had {candidate_overflow} mesh triangles within the neighbour skin "
+                                f"(neighbor_skin {self.solver.search.skin / self.model.min_radius:g} R_min) but "
+                                f"mesh candidate rows hold {rows}: pass mesh_candidate_capacity >= "
+                                f"{candidate_overflow} to Simulation (or a smaller neighbor_skin)")
         if face_overflow:
             from .kernels.mesh import MAX_NEAR_FACES
 

@@ -13,7 +13,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import MESH_SLOTS, make_mesh_contact_kernel
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, count_touching, flag_moved_particles,
                                 insert_cells, make_neighbor_kernel)
 from .kernels.types import LossTerms
@@ -23,6 +23,14 @@ HALF_PAIRS_ON_CPU = True
 """On Warp's CPU device, evaluate each particle pair once (``half_pairs`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`; the contact rows then hold the half
 layout). False runs the CPU on the full rows of CUDA (both paths are compared in the tests)."""
+
+MESH_ROWS_ROUNDING = 1.0e-5
+"""Mesh candidate rows are kept only with a skin of at least this fraction of the mesh walls'
+extent (float32 spacing: 6e-8 of it; see ``MeshCandidateRows.smallest_skin``)."""
+DEFAULT_MESH_CANDIDATES = 48
+"""Least triangles a mesh candidate row holds by default (more for walls finer than the particles)."""
+MAX_MESH_CANDIDATES = 4096
+"""Most triangles a mesh candidate row holds (``Simulation``'s ``mesh_candidate_capacity``)."""
 
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
@@ -97,6 +105,9 @@ class NeighborSearch:
         self.drift_inserts = self.skin <= 0.0 and bodies is None
         """In ``Solver.step`` the kick-drift kernel fills the cell list and the kick empties it (rows
         rebuilt every step, no clump spheres placed after the drift): the rows are one launch."""
+        self.rebuild_stages: list = []
+        """Callables ``(state, alarms)`` that each rebuild launches first, in its conditional node:
+        other per-particle rows kept for the skin (the Solver's mesh candidate rows)."""
 
     @property
     def max_displacement_squared(self) -> float:
@@ -133,9 +144,11 @@ class NeighborSearch:
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
-        """Insert the active particles, list the neighbours, empty the buckets (three launches or,
-        on the CPU, two and a memset)."""
+        """Run the ``rebuild_stages``, insert the active particles, list the neighbours, empty the
+        buckets (three launches or, on the CPU, two and a memset)."""
         m = self.model
+        for stage in self.rebuild_stages:
+            stage(state, alarms)
         wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[
             state.positions, m.particle_active, 1.0 / self.cell_size, self.cell_head, self.cell_next,
             self.reference_positions, self.rebuild_flag])
@@ -163,6 +176,70 @@ class NeighborSearch:
         return int(self._rebuilds.numpy()[0])
 
 
+class MeshCandidateRows:
+    """Per-particle rows of candidate triangles of the static mesh walls, kept with the neighbour
+    rows of a skin.
+
+    Each row holds the triangles whose box overlaps the particle's box enlarged by ``skin`` [m]
+    (the neighbour skin), in the order the walls' BVHs return them. The rows are built by
+    :meth:`build`, a stage of the neighbour search's rebuild (so in its conditional graph node:
+    exactly when the neighbour rows are rebuilt, which ``NeighborSearch.invalidate`` forces at the
+    start, after a restore and after an insertion), and read by the mesh contact kernel, which then
+    walks no static wall's BVH while the particle is within half the skin of the rebuild's
+    positions (``search.reference_positions``). Rows are derived state: checkpoints do not hold
+    them. See :func:`warpdem.kernels.mesh.build_mesh_candidate_rows`.
+    """
+
+    def __init__(self, model: Model, search: NeighborSearch, *, capacity: int):
+        self.model = model
+        self.search = search
+        self.skin = search.skin
+        n = model.particle_count
+        self.faces = wp.zeros((n, capacity), dtype=wp.int32, device=model.device)
+        """Global face numbers of each row, int32 (particle_count, capacity)."""
+        self.count = wp.full(n, -1, dtype=wp.int32, device=model.device)
+        """Entries of each row, int32 (particle_count,); -1: no row (never built, empty slot, or
+        overflowed), the contact kernel walks the BVHs for that particle."""
+        self._kernel = build_mesh_candidate_rows
+        search.rebuild_stages.append(self.build)
+
+    @property
+    def capacity(self) -> int:
+        return self.faces.shape[1]
+
+    def build(self, state: State, alarms: wp.array):
+        """Rebuild every row from the current positions (one launch, no host synchronisation)."""
+        m = self.model
+        w = m.meshes
+        wp.launch(self._kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
+            state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.face_offset, w.lower,
+            w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
+
+    def kernel_args(self) -> tuple:
+        """The mesh contact kernel's row arguments (``cached``)."""
+        return self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared
+
+    @staticmethod
+    def smallest_skin(model: Model) -> float:
+        """The smallest skin [m] with which rows are kept: half of it must dwarf the float32
+        rounding of a centre's position in a wall's frame (``MESH_ROWS_ROUNDING`` of the walls'
+        extent in their frames plus the largest radius)."""
+        host = model.meshes.host
+        extent = float(np.max(np.abs(np.concatenate([host["lower"] - host["origin"], host["upper"] - host["origin"]]))))
+        return MESH_ROWS_ROUNDING * (extent + model.max_radius)
+
+    @staticmethod
+    def default_capacity(model: Model, skin: float) -> int:
+        """Triangles a row holds by default: those of edge h (the walls' median) near a box of side
+        2 (r_max + skin) [m] on a surface, about 2 (2 (r_max + skin) / h + 1)^2, twice that for
+        curved and crowded places; within DEFAULT_MESH_CANDIDATES ... MAX_MESH_CANDIDATES."""
+        walls = model.meshes
+        corners = walls.points.numpy()[walls.indices.numpy().reshape(-1, 3)]
+        h = float(np.median(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)))
+        estimate = 4.0 * (2.0 * (model.max_radius + skin) / max(h, 1e-30) + 1.0) ** 2
+        return int(min(MAX_MESH_CANDIDATES, max(DEFAULT_MESH_CANDIDATES, math.ceil(estimate))))
+
+
 class Solver:
     """Velocity-Verlet DEM step for the contact model and features of ``model``.
 
@@ -173,7 +250,7 @@ class Solver:
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
-                 neighbor_capacity: int | None = None):
+                 neighbor_capacity: int | None = None, mesh_candidate_capacity: int = 0):
         self.model = model
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
@@ -219,15 +296,23 @@ class Solver:
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
         self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
+        self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
+                                   self._empty_vec, 0.0)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = model.device.is_cuda
         """Where the drift fills the cell list: the kick empties it (CUDA), else a memset after the
         rows (the CPU, where a memset beats one thread's loop over the buckets)."""
+        self.mesh_rows = None
+        """Mesh candidate rows kept with the neighbour skin (:class:`MeshCandidateRows`), or None:
+        no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
+        if f.meshes and self.search.skin > 0.0 and mesh_candidate_capacity > 0:
+            self.mesh_rows = MeshCandidateRows(model, self.search, capacity=mesh_candidate_capacity)
         if f.meshes:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
-                track_energy=track_energy, report=False, rolling_model=rolling_model)
+                track_energy=track_energy, report=False, rolling_model=rolling_model,
+                cached=self.mesh_rows is not None)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -364,8 +449,10 @@ class Solver:
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
-                         dt: float, report_rows):
-        """Add the forces of mesh-wall contacts (launched after the particle contact kernel)."""
+                         dt: float, report_rows, candidate_rows: tuple):
+        """Add the forces of mesh-wall contacts (launched after the particle contact kernel);
+        ``candidate_rows``: the row arguments of a ``cached`` kernel (``MeshCandidateRows.kernel_args``),
+        else empty ones."""
         m = self.model
         w = m.meshes
         wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
@@ -375,7 +462,7 @@ class Solver:
             w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.origin_residuals,
             w.linear_velocity,
             w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
-            w.belt_pulley_radius, state.time,
+            w.belt_pulley_radius, state.time, *candidate_rows,
             contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
             contacts.mesh_overlap, contacts.mesh_count, *out_rows,
             dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
@@ -412,7 +499,8 @@ class Solver:
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
-                              (self._empty_vec2, self._empty_vec2, self._empty_float2))
+                              (self._empty_vec2, self._empty_vec2, self._empty_float2),
+                              self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows)
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
@@ -486,7 +574,7 @@ class Solver:
         fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
         self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
                               contacts, (wall, normal, spring, rolling, overlap, count), 0.0,
-                              (fn, ft, energy))
+                              (fn, ft, energy), self._no_candidate_rows)
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(
             kind=np.concatenate([report.kind, np.array(["mesh"] * len(r))]),
@@ -500,7 +588,7 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE, 0, 0, 0], dtype=np.int32))
+        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE] + [0] * (ALARM_COUNT - 2), dtype=np.int32))
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()

@@ -1,0 +1,398 @@
+"""Mesh candidate rows (kept with the neighbour skin) change no result: runs with a skin equal the
+runs that walk the walls' BVHs every step (skin 0) bit for bit; between rebuilds the contact
+kernel reads the rows, not the static walls' BVHs."""
+
+import math
+import os
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpdem as wd
+from warpdem.checkpoint import load_checkpoint, save_checkpoint
+from warpdem.cli import load_scene
+from warpdem.errors import CapacityError
+from warpdem.kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW
+from warpdem.kernels.mesh import boxes_overlap
+
+from test_mesh import RADIUS, resting_overlap, rock, tessellated_square
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+STATE = ("positions", "position_residuals", "velocities", "angular_velocities", "orientations", "forces",
+         "torques", "dissipated")
+MESH_ROWS = ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_overlap", "mesh_rolling")
+
+
+def mesh_rows(sim):
+    """The mesh contact rows, entries past each row's count zeroed (they are left over)."""
+    h = sim.contacts_history
+    count = h.mesh_count.numpy()
+    out = [count]
+    for name in MESH_ROWS:
+        value = getattr(h, name).numpy()
+        if value.size:
+            mask = np.arange(value.shape[1])[None, :] < count[:, None]
+            out.append(np.where(mask.reshape(mask.shape + (1,) * (value.ndim - 2)), value, 0))
+    return out
+
+
+def assert_identical(a, b):
+    for name in STATE:
+        np.testing.assert_array_equal(getattr(a.state, name).numpy(), getattr(b.state, name).numpy(), err_msg=name)
+    for got, want in zip(mesh_rows(a), mesh_rows(b)):
+        np.testing.assert_array_equal(got, want)
+
+
+def trial_scene():
+    return load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
+
+
+def test_trial_transfer_with_a_skin_equals_the_search_every_step():
+    """The trial transfer (belts, CAD chute, factory) for 6000 steps, the feed starting late on the
+    belt: state and mesh contact rows with a 0.4 R_min skin equal those of skin 0 every 500 steps,
+    and the rows were kept across many steps."""
+    scene = trial_scene()
+    runs = [scene.build(device="cpu", feed_rate=400.0, feed_start=0.6, duration_hint=0.5, neighbor_skin=skin)
+            for skin in (0.0, 0.4)]
+    assert runs[0].solver.mesh_rows is None and runs[1].solver.mesh_rows is not None
+    contacts = 0
+    for _ in range(12):
+        for sim in runs:
+            sim.step(500)
+        assert_identical(*runs)
+        contacts = max(contacts, int(runs[1].contacts_history.mesh_count.numpy().sum()))
+    assert contacts > 20, "too few mesh contacts to compare"
+    assert runs[1].solver.search.rebuild_count < runs[1].step_count / 10
+
+
+def bvh_order_kernel():
+    @wp.kernel(enable_backward=False)
+    def compare(mesh: wp.uint64, centres: wp.array(dtype=wp.vec3), half: float, skin: float,
+                points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32),
+                found: wp.array(dtype=wp.int32), mismatches: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        lo = centres[i] - wp.vec3(half)
+        hi = centres[i] + wp.vec3(half)
+        # the small box's triangles, one by one, against the enlarged box's triangles kept by the box test
+        small = wp.mesh_query_aabb(mesh, lo, hi)
+        large = wp.mesh_query_aabb(mesh, lo - wp.vec3(skin), hi + wp.vec3(skin))
+        f = int(0)
+        g = int(0)
+        count = int(0)
+        while wp.mesh_query_next(small, f):
+            count += 1
+            matched = bool(False)
+            while not matched and wp.mesh_query_next(large, g):
+                a = points[indices[3 * g]]
+                b = points[indices[3 * g + 1]]
+                c = points[indices[3 * g + 2]]
+                if boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)):
+                    matched = True
+                    if g != f:
+                        wp.atomic_add(mismatches, 0, 1)
+            if not matched:
+                wp.atomic_add(mismatches, 0, 1)
+        # nothing the box test keeps is left in the enlarged box's list
+        while wp.mesh_query_next(large, g):
+            a = points[indices[3 * g]]
+            b = points[indices[3 * g + 1]]
+            c = points[indices[3 * g + 2]]
+            if boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)):
+                wp.atomic_add(mismatches, 0, 1)
+        found[i] = count
+
+    return compare
+
+
+def test_bvh_returns_a_smaller_box_triangles_as_an_ordered_subsequence(device):
+    """The claim the rows rest on, on the trial scene's walls (the chute's ~16k triangles and the
+    belts): a box's triangles are, in order, the enlarged box's triangles that pass the box test."""
+    sim = trial_scene().build(device=device, feed_rate=400.0, duration_hint=0.1)
+    walls = sim.model.meshes
+    kernel = bvh_order_kernel()
+    rng = np.random.default_rng(5)
+    total = 0
+    for w, mesh in enumerate(walls.meshes):
+        points = mesh.points.numpy()
+        # boxes around points near the surface (vertices, jittered by up to two radii)
+        picks = points[rng.integers(0, len(points), 400)] + rng.uniform(-0.025, 0.025, (400, 3))
+        centres = wp.array(picks.astype(np.float32), dtype=wp.vec3, device=device)
+        found = wp.zeros(len(picks), dtype=wp.int32, device=device)
+        mismatches = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(kernel, dim=len(picks), device=device, inputs=[
+            mesh.id, centres, 0.0125, 0.0125 * 2.0, mesh.points, mesh.indices, found, mismatches])
+        assert mismatches.numpy()[0] == 0, f"wall {walls.names[w]}"
+        total += int(found.numpy().sum())
+    assert total > 1000, "the boxes found too few triangles to test the order"
+
+
+def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
+    """Spheres thrown at 0.5 ... 20 m/s at a thin jittered tessellated wall, one sphere resting on a
+    tessellated floor, one sliding on it into the corner with a side wall (a mesh of its own),
+    (optionally) a plate moving at 1 m/s towards another sphere."""
+    mat = rock(shear_modulus=1.0e9, restitution=0.5, friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    vertices, faces = tessellated_square(6, half=0.1, jitter=0.3, seed=2)
+    wall = vertices[:, [2, 0, 1]]  # the square in the plane x = 0
+    scene.add_mesh((wall, faces), mat, name="thin_wall")
+    floor, floor_faces = tessellated_square(8, half=0.1, jitter=0.2, seed=3)
+    scene.add_mesh((floor + [0.3, 0.0, -0.1], floor_faces), mat, name="floor")
+    side, side_faces = tessellated_square(4, half=0.1, jitter=0.2, seed=5)
+    scene.add_mesh((side[:, [2, 0, 1]] + [0.4, 0.0, 0.0], side_faces), mat, name="side")
+    if moving_plate:
+        plate = np.array([[0.0, -0.05, -0.05], [0.0, 0.05, -0.05], [0.0, 0.05, 0.05], [0.0, -0.05, 0.05]])
+        scene.add_mesh((plate + [0.5, 0.0, 0.0], [(0, 1, 2), (0, 2, 3)]), mat, linear_velocity=(1.0, 0.0, 0.0),
+                       name="plate")
+        scene.add_sphere((0.5 + RADIUS + 0.005, 0.0, 0.0), RADIUS, mat)
+    ys = np.linspace(-0.06, 0.06, 4)
+    speeds = np.array([0.5, 3.0, 10.0, speed])
+    for y, v in zip(ys, speeds):
+        scene.add_sphere((-RADIUS - 0.0005 * v, y, 0.02 * y), RADIUS, mat, velocity=(v, 0.0, 0.0))
+    scene.add_sphere((0.3, 0.0, -0.1 + RADIUS), RADIUS, mat)
+    scene.add_sphere((0.4 - RADIUS - 0.0005, 0.05, -0.1 + RADIUS), RADIUS, mat, velocity=(0.5, 0.0, 0.0))
+    return wd.Simulation(scene, device="cpu", neighbor_skin=skin, mesh_candidate_capacity=capacity,
+                         expected_impact_speed=speed)
+
+
+@pytest.mark.parametrize("moving_plate", [False, True])
+def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate):
+    """Fast impacts on a thin wall, a resting sphere, a moving wall (always searched): 3000 steps
+    bit-identical to skin 0, every 25 steps."""
+    runs = [impact_scene(20.0, skin=s, moving_plate=moving_plate) for s in (0.0, 0.5)]
+    assert runs[1].solver.mesh_rows is not None
+    touched = np.zeros(runs[0].model.particle_count, dtype=bool)
+    corner_contacts = 0
+    for _ in range(120):
+        for sim in runs:
+            sim.step(25)
+        assert_identical(*runs)
+        touched |= runs[1].contacts_history.mesh_count.numpy() > 0
+        corner_contacts = max(corner_contacts, int(runs[1].contacts_history.mesh_count.numpy()[-1]))
+    assert touched.sum() >= 6 + moving_plate, "too few mesh contacts to compare"
+    assert corner_contacts >= 2, "the corner sphere touches the floor and the side wall at once"
+    thrown = slice(1, 5) if moving_plate else slice(0, 4)
+    assert np.all(runs[1].velocities()[thrown, 0] < 0.0), "every thrown sphere bounced back"
+
+
+def test_a_sphere_far_from_its_rows_build_still_bounces_at_20_m_s():
+    """A skin of 4 R: a sphere at 20 m/s meets the thin wall more than 1 R from where its rows
+    were built, and still meets the wall's triangles (no triangle missed): it rebounds with the
+    restitution, on its side, as with skin 0, bit for bit."""
+    speed = 20.0
+    runs = [impact_scene(speed, skin=s) for s in (0.0, 4.0)]
+    sim = runs[1]
+    start = sim.solver.search.rebuild_count
+    x_max, away = -1.0, 0.0
+    for _ in range(300):
+        for run in runs:
+            run.step(1)
+        x_max = max(x_max, float(sim.positions()[3, 0]))
+        built_at = sim.solver.search.reference_positions.numpy()[3]
+        away = max(away, float(np.linalg.norm(sim.state.positions.numpy()[3] - built_at)))
+    travelled = speed * 300 * sim.dt
+    assert travelled > 4.0 * RADIUS  # the test needs several rows' worth of travel
+    rebuilds = sim.solver.search.rebuild_count - start
+    assert rebuilds <= travelled / (2.0 * RADIUS) + 1, "the rows were rebuilt more often than the skin asks"
+    assert RADIUS < away <= 2.0 * RADIUS
+    assert x_max < 0.0, "the centre never crosses the wall"
+    assert sim.velocities()[3, 0] == pytest.approx(-0.5 * speed, rel=0.05)
+    assert_identical(*runs)
+
+
+def test_a_step_that_jumps_a_thin_wall_is_caught_though_the_rows_end_behind_it():
+    """One step carries the centre 3 cm, from 1 mm in front of a thin wall to 1.9 R behind it,
+    beyond the box of the rows built there: the step's swept box reaches back past the rows, so
+    that particle walks the BVH (its centre one step ago is far from the rows' build), finds the
+    crossing and is pushed back, as with skin 0, bit for bit."""
+    wall = np.array([[0.0, -0.2, -0.2], [0.0, 0.2, -0.2], [0.0, 0.2, 0.2], [0.0, -0.2, 0.2]])
+    mat = rock(shear_modulus=1.0e7, restitution=0.5, friction=0.0)
+
+    def build(skin):
+        scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+        scene.add_mesh((wall, [(0, 1, 2), (0, 2, 3)]), mat)
+        scene.add_sphere((-RADIUS - 0.001, 0.0, 0.0), RADIUS, mat, velocity=(30.0, 0.0, 0.0))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # deliberately far too coarse
+            return wd.Simulation(scene, device="cpu", dt=1.0e-3, overlap_limit=1.0, expected_impact_speed=30.0,
+                                 neighbor_skin=skin)
+
+    runs = [build(0.0), build(0.4)]
+    for sim in runs:  # the solver's own steps: the watchdog would stop an overlap beyond r
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    x = float(runs[1].state.positions.numpy()[0, 0])
+    assert x > RADIUS + runs[1].solver.search.skin  # behind the wall, out of the rows' reach
+    for _ in range(5):
+        for sim in runs:
+            sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    assert_identical(*runs)
+    assert float(runs[1].state.velocities.numpy()[0, 0]) < 0.0
+
+
+def test_a_row_triangle_outside_the_steps_box_is_left_out():
+    """A sphere 1.5 R behind a thin wall whose contact of the last step (made up here) remembers
+    the front side: the wall's triangles are in its rows (a 4 R skin) but outside the step's box,
+    so the BVH does not return them and the rows' box test must drop them too; else the
+    remembered side would push the sphere back through the wall, which skin 0 does not. (A fin
+    far off, 0.1 m behind, makes the wall's box reach the sphere's.)"""
+    wall = np.array([[0.0, -0.2, -0.2], [0.0, 0.2, -0.2], [0.0, 0.2, 0.2], [0.0, -0.2, 0.2],
+                     [0.0, 0.3, 0.0], [0.1, 0.3, 0.0], [0.0, 0.35, 0.05]])
+    mat = rock(shear_modulus=1.0e7, restitution=0.5, friction=0.0)
+
+    def build(skin):
+        scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+        scene.add_mesh((wall, [(0, 1, 2), (0, 2, 3), (4, 5, 6)]), mat)
+        scene.add_sphere((1.5 * RADIUS, 0.0, 0.0), RADIUS, mat)
+        sim = wd.Simulation(scene, device="cpu", neighbor_skin=skin, overlap_limit=1.0)
+        h = sim.contacts_history
+        h.mesh_count.assign(np.array([1], dtype=np.int32))
+        h.mesh_wall.assign(np.zeros((1, h.mesh_wall.shape[1]), dtype=np.int32))
+        normal = np.zeros((1, h.mesh_normal.shape[1], 3), dtype=np.float32)
+        normal[0, 0] = (1.0, 0.0, 0.0)  # from the centre towards the wall: the sphere belongs in front
+        h.mesh_normal.assign(normal)
+        overlap = np.zeros((1, h.mesh_overlap.shape[1]), dtype=np.float32)
+        overlap[0, 0] = 2.5 * RADIUS  # the contact point on the wall's plane
+        h.mesh_overlap.assign(overlap)
+        return sim
+
+    runs = [build(0.0), build(4.0)]
+    assert runs[1].solver.mesh_rows.count.numpy()[0] == 2  # the wall's two triangles
+    for sim in runs:
+        sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    assert runs[0].contacts_history.mesh_count.numpy()[0] == 0
+    assert_identical(*runs)
+
+
+def test_far_from_origin_wall_with_a_skin_equals_the_search_every_step():
+    """A sphere thrown onto a jittered inclined plate 1 km from the origin (it bounces, slides and
+    rolls across the triangles): 2500 steps with a 0.4 R_min skin equal those of skin 0 bit for bit."""
+    offset = np.array([1000.3, -999.7, 1000.1])
+    tilt = math.radians(25.0)
+    turn = np.array([[math.cos(tilt), 0.0, math.sin(tilt)], [0.0, 1.0, 0.0], [-math.sin(tilt), 0.0, math.cos(tilt)]])
+    vertices, faces = tessellated_square(12, half=0.3, jitter=0.3, seed=3)
+
+    def build(skin):
+        material = rock()
+        scene = wd.Scene()
+        scene.add_mesh((vertices @ turn.T + offset, faces), material)
+        scene.add_sphere(offset + (-0.05, 0.01, 0.05), RADIUS, material, velocity=(0.5, 0.2, -0.5))
+        return wd.Simulation(scene, device="cpu", neighbor_skin=skin)
+
+    runs = [build(0.0), build(0.4)]
+    assert runs[1].solver.mesh_rows is not None
+    start = runs[1].positions()
+    for _ in range(5):
+        for sim in runs:
+            sim.step(500)
+        assert_identical(*runs)
+    assert float(np.abs(runs[1].positions() - start).max()) > 0.02  # it moved along the plate
+    assert runs[1].energy().dissipated > 0.0  # contacts happened
+    assert 1 < runs[1].solver.search.rebuild_count < runs[1].step_count / 10
+
+
+def resting_scene(*, skin=0.4):
+    """Sphere 0 resting on a static tessellated floor, sphere 1 on a floor sliding at 1 mm/s."""
+    mat = rock(shear_modulus=1.0e9, restitution=0.5, friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    floor, faces = tessellated_square(8, half=0.1, jitter=0.2, seed=4)
+    scene.add_mesh((floor, faces), mat, name="floor")
+    scene.add_mesh((floor + [0.5, 0.0, 0.0], faces), mat, linear_velocity=(1.0e-3, 0.0, 0.0), name="sliding")
+    z = RADIUS - resting_overlap(mat)
+    scene.add_sphere((0.003, 0.002, z), RADIUS, mat)
+    scene.add_sphere((0.503, 0.002, z), RADIUS, mat)
+    return wd.Simulation(scene, device="cpu", neighbor_skin=skin)
+
+
+def test_between_rebuilds_the_static_walls_come_from_the_rows_alone():
+    """Emptying the rows of a run at rest (no rebuild due) takes the static floor from under
+    sphere 0, and only from it: the sliding floor is searched every step. An invalidation (as at
+    an insertion or a restore) rebuilds the rows, and the floor is back."""
+    sim = resting_scene()
+    sim.step(200)
+    assert list(sim.contacts_history.mesh_count.numpy()) == [1, 1]
+    rebuilds = sim.solver.search.rebuild_count
+    sim.solver.mesh_rows.count.fill_(0)  # valid, empty rows: stale on purpose
+    sim.step(50)
+    assert sim.solver.search.rebuild_count == rebuilds, "nothing moved half the skin"
+    assert list(sim.contacts_history.mesh_count.numpy()) == [0, 1]
+    assert sim.velocities()[0, 2] < -0.5 * 9.81 * 50 * sim.dt, "sphere 0 falls freely"
+    sim.solver.search.invalidate()
+    sim.step(1)
+    assert list(sim.contacts_history.mesh_count.numpy()) == [1, 1]
+    assert sim.solver.search.rebuild_count == rebuilds + 1
+
+
+def falling_scene(*, skin, capacity=None):
+    """A sphere falling at 2 m/s onto a floor of triangles the size of its radius (it starts out of
+    the skin's reach, so its rows are rebuilt in flight)."""
+    mat = rock(shear_modulus=1.0e9, restitution=0.5, friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    floor, faces = tessellated_square(20, half=0.1, jitter=0.2, seed=4)
+    scene.add_mesh((floor, faces), mat)
+    scene.add_sphere((0.003, 0.002, 3.0 * RADIUS), RADIUS, mat, velocity=(0.0, 0.0, -2.0))
+    return wd.Simulation(scene, device="cpu", neighbor_skin=skin, mesh_candidate_capacity=capacity)
+
+
+def test_candidate_row_overflow_names_the_setting():
+    """A row too small for the triangles near a sphere stops the run with a CapacityError naming
+    mesh_candidate_capacity and the count needed."""
+    sim = falling_scene(skin=0.5, capacity=2)
+    with pytest.raises(CapacityError, match=r"had \d+ mesh triangles within.*mesh_candidate_capacity >= \d+"):
+        sim.step(1500)
+
+
+def test_overflowing_rows_miss_no_triangle():
+    """Until the error is raised (the watchdog's check), a particle whose row overflowed walks the
+    BVHs: the steps equal the search every step."""
+    runs = [falling_scene(skin=s, capacity=c) for s, c in ((0.0, None), (0.5, 2))]
+    for _ in range(1500):
+        for sim in runs:
+            sim.solver.step(sim.state, sim.contacts_history, sim.dt)
+    assert runs[1].solver.read_alarms()[ALARM_MESH_CANDIDATE_OVERFLOW] > 2
+    assert runs[1].contacts_history.mesh_count.numpy()[0] > 0 or runs[1].velocities()[0, 2] > 0.0, "it landed"
+    assert_identical(*runs)
+
+
+def test_restart_with_a_skin_reproduces_the_uninterrupted_run(tmp_path):
+    """Checkpoint mid-impact; a simulation loaded from it ends equal to the uninterrupted run: the
+    load rebuilds the mesh rows (checkpoints do not hold them), whatever they held before."""
+    reference = impact_scene(20.0, skin=0.5)
+    reference.step(400)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    reference.step(1200)
+    restarted = impact_scene(20.0, skin=0.5)
+    restarted.step(100)
+    restarted.solver.mesh_rows.count.fill_(0)  # rows that are no use at the checkpoint's positions
+    load_checkpoint(restarted, path)
+    restarted.step(1200)
+    assert_identical(restarted, reference)
+
+
+def test_a_skin_too_small_for_the_walls_extent_searches_them_every_step():
+    """Below 1e-5 of the walls' extent a skin keeps no mesh rows (float32 rounding would eat their
+    margin): the walls are searched every step, with the same results; setting the rows' capacity
+    then is refused."""
+    runs = [impact_scene(20.0, skin=s) for s in (0.0, 1.0e-5)]
+    assert runs[1].solver.search.skin > 0.0 and runs[1].solver.mesh_rows is None
+    for sim in runs:
+        sim.step(500)
+    assert_identical(*runs)
+    with pytest.raises(ValueError, match="mesh_candidate_capacity applies only.*below the .* R_min"):
+        impact_scene(20.0, skin=1.0e-5, capacity=64)
+
+
+def test_mesh_row_settings_are_checked():
+    with pytest.raises(ValueError, match="mesh_candidate_capacity"):
+        impact_scene(20.0, skin=0.5, capacity=0)
+    with pytest.raises(ValueError, match="mesh_candidate_capacity must be in 1 ... 4096"):
+        impact_scene(20.0, skin=0.5, capacity=5000)
+    with pytest.raises(ValueError, match="mesh_candidate_capacity applies.*neighbor_skin 0"):
+        impact_scene(20.0, skin=0.0, capacity=64)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    scene.add_sphere((0.0, 0.0, 0.0), RADIUS, rock())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ValueError, match="mesh_candidate_capacity applies.*no mesh walls"):
+            wd.Simulation(scene, device="cpu", neighbor_skin=0.5, mesh_candidate_capacity=64)
+    assert impact_scene(20.0, skin=0.5).solver.mesh_rows.capacity >= 48
