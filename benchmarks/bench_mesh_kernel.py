@@ -3,7 +3,9 @@
 Fills the trial transfer scene for ``--fill`` simulated seconds (saved as a checkpoint in
 ``--cache`` so later runs, e.g. of another kernel version, start from the same state), then
 launches the mesh contact kernel ``--launches`` times on that state (it reads the state and
-writes the next contact rows, so every launch does the same work) and prints the time per
+writes the next contact rows, so every launch does the same work; with a neighbour skin, the
+scene's default, it reads the mesh candidate rows that loading the state built and walks no
+static wall's BVH: ``--neighbor-skin 0`` times the walk every step) and prints the time per
 launch (wall, and the launching thread's CPU time, which a busy machine disturbs less). ``--dump`` writes the kernel's outputs (rows, counts, forces) to an .npz for comparing
 two kernel versions exactly (``--compare`` another dump). On the CPU (one thread per particle,
 run serially) the time is the kernel's total work; on CUDA with ~400 threads it follows the
@@ -11,6 +13,7 @@ longest thread's chain.
 
     python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --feed-rate 400
     python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --dump new.npz --compare old.npz
+    python benchmarks/bench_mesh_kernel.py --device cuda --fill 1.0 --neighbor-skin 0 --block-dims 32
 """
 
 from __future__ import annotations
@@ -34,7 +37,9 @@ from warpdem.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 
 def build(args):
     scene = load_trial_scene()
-    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    skin = {} if args.neighbor_skin is None else {"neighbor_skin": args.neighbor_skin}
+    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0, **skin)
+    # the skin changes no result: runs with and without one share the cached state
     path = os.path.join(args.cache, f"trial_{args.feed_rate:g}_{args.fill:g}.h5")
     if os.path.exists(path):
         load_checkpoint(sim, path)
@@ -123,6 +128,8 @@ def main(argv=None):
     parser.add_argument("--cache", default=os.path.join(HERE, "..", ".bench_cache"))
     parser.add_argument("--block-dims", type=int, nargs="*", default=[],
                         help="CUDA: also time these threads per block (graph replay)")
+    parser.add_argument("--neighbor-skin", type=float, default=None,
+                        help="the scene's neighbor_skin [R_min] (default: the scene's; 0: the BVHs walked every launch)")
     parser.add_argument("--dump")
     parser.add_argument("--compare")
     args = parser.parse_args(argv)
@@ -139,7 +146,8 @@ def main(argv=None):
     sim.model.particle_active.assign(saved)
     active = int(sim.active().sum())
     contacts = int(out["mesh_count"].sum())
-    print(f"device {device}, {active} particles, {contacts} mesh contacts: mesh kernel "
+    rows = "mesh candidate rows" if sim.solver.mesh_rows is not None else "BVH walk every launch"
+    print(f"device {device}, {active} particles, {contacts} mesh contacts, {rows}: mesh kernel "
           f"{statistics.median(times) * 1e6:.1f} us/launch wall (median of {args.repeats}, min {min(times) * 1e6:.1f}), "
           f"{statistics.median(cpu_times) * 1e6:.1f} us/launch thread CPU time (min {min(cpu_times) * 1e6:.1f}; "
           f"{statistics.median(base) * 1e6:.1f} of it with no particle active)")

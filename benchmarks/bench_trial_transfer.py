@@ -36,11 +36,15 @@ def main(argv=None):
     parser.add_argument("--fill", type=float, default=2.0, help="simulated seconds before timing")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--neighbor-skin", type=float, default=None,
+                        help="the scene's neighbor_skin [R_min] (default: the scene's; 0: neighbour rows and "
+                             "the walls' BVH searches every step)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     scene = load_scene()
     wp.init()
-    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0)
+    skin = {} if args.neighbor_skin is None else {"neighbor_skin": args.neighbor_skin}
+    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0, **skin)
     device = sim.model.device
     sim.run(args.fill)
     active = int(sim.active().sum())
@@ -65,13 +69,16 @@ def main(argv=None):
         per_step.append((time.perf_counter() - t0) / (GRAPH_STEPS * replays))
     steps_only = statistics.median(per_step)
     name = device.name if device.is_cuda else "CPU (1 thread)"
-    print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s")
+    print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s, "
+          f"neighbor_skin {sim.solver.search.skin / sim.model.min_radius:g} R_min"
+          f"{' (mesh candidate rows)' if sim.solver.mesh_rows is not None else ''}")
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
     print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
+                       "neighbor_skin": sim.solver.search.skin / sim.model.min_radius,
                        "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6}, f, indent=2)
 
 
