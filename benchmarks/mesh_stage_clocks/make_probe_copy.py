@@ -16,10 +16,10 @@ Usage (on the GPU machine, warp on PYTHONPATH):
     cd /tmp/probe && WARPDEM_PROBE=1 PYTHONPATH=$PWD:$PYTHONPATH \
         python3 benchmarks/mesh_stage_clocks/probe_mesh.py
 
-Columns of PROBE_CLOCKS: 0..6 the clock at the kernel's start, after the old rows are copied,
+Columns of PROBE_CLOCKS: 0..6 the clock at the kernel's start, after the old rows are copied (and, with candidate rows, before the row is looked up),
 after the wall loop (BVH walks, rules 1 and 2), after the new rows are written, after the
 forces, after the ended contacts' books, at the end; 8 and 9 minus the cycles spent in pass 1
-(BVH walk + one candidate per triangle) and pass 2 (rules 1 and 2), summed over walls.
+(BVH walk or candidate row, one candidate per triangle) and pass 2 (rules 1 and 2), summed over walls.
 """
 
 import pathlib
@@ -54,29 +54,29 @@ MESH_EDITS = [
     ("MESH_SLOTS = 8\n", CLOCK_FUNC),
     ("@wp.func\ndef closest_point_on_triangle(", "@wp.func(inline=INL)\ndef closest_point_on_triangle("),
     ("@wp.func\ndef mesh_candidate(", "@wp.func(inline=INL)\ndef mesh_candidate("),
-    ("@wp.func\ndef collect_wall_contacts(", "@wp.func(inline=INL)\ndef collect_wall_contacts("),
-    ("    alarms: wp.array(dtype=wp.int32),\n) -> KeptContacts:",
-     "    alarms: wp.array(dtype=wp.int32),\n    stage_clock: wp.array2d(dtype=wp.int64),\n    i: int,\n"
-     ") -> KeptContacts:"),
-    ("    hit_code = HitInts()  # face * 4 + feature",
-     "    if wp.static(PROBE):\n        stage_clock[i, 8] = stage_clock[i, 8] + cycle_clock()\n"
-     "    hit_code = HitInts()  # face * 4 + feature"),
-    ("    tolerance = ON_TRIANGLE_TOLERANCE * r\n    tie = GAP_TIE * r\n    count = kept.count",
-     "    if wp.static(PROBE):\n        tq = cycle_clock()\n        stage_clock[i, 8] = stage_clock[i, 8] - tq\n"
-     "        stage_clock[i, 9] = stage_clock[i, 9] + tq\n"
-     "    tolerance = ON_TRIANGLE_TOLERANCE * r\n    tie = GAP_TIE * r\n    count = kept.count"),
-    ("    out = KeptContacts()\n    out.count = count\n",
-     "    if wp.static(PROBE):\n        stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
-     "    out = KeptContacts()\n    out.count = count\n"),
-    ("        report_elastic_energy: wp.array2d(dtype=float),\n    ):\n        i = wp.tid()\n",
-     "        report_elastic_energy: wp.array2d(dtype=float),\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
+    ("    @wp.func\n    def collect_wall_contacts(", "    @wp.func(inline=INL)\n    def collect_wall_contacts("),
+    ("        row_last: int,\n    ) -> KeptContacts:",
+     "        row_last: int,\n        stage_clock: wp.array2d(dtype=wp.int64),\n    ) -> KeptContacts:"),
+    ("        hit_code = HitInts()  # face * 4 + feature",
+     "        if wp.static(PROBE):\n            stage_clock[i, 8] = stage_clock[i, 8] + cycle_clock()\n"
+     "        hit_code = HitInts()  # face * 4 + feature"),
+    ("        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count",
+     "        if wp.static(PROBE):\n            tq = cycle_clock()\n            stage_clock[i, 8] = stage_clock[i, 8] - tq\n"
+     "            stage_clock[i, 9] = stage_clock[i, 9] + tq\n"
+     "        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count"),
+    ("        out = KeptContacts()\n        out.count = count\n",
+     "        if wp.static(PROBE):\n            stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
+     "        out = KeptContacts()\n        out.count = count\n"),
+    ("        summary: ContactSummary,\n    ):\n        i = wp.tid()\n",
+     "        summary: ContactSummary,\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
      "    ):\n        i = wp.tid()\n" + mark(0, "        ")),
-    ("        kept = KeptContacts()\n        kept.count = 0\n\n",
-     "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ") + "\n"),
-    ("xb_prev, ri, rot, old_n, old_o, old_count, alarms)",
-     "xb_prev, ri, rot, old_n, old_o, old_count, alarms, stage_clock, i)"),
-    ("        count = kept.count\n        kept_w = kept.wall\n",
-     mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n"),
+    ("        kept = KeptContacts()\n        kept.count = 0\n",
+     "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ")),
+    ("candidate_faces, i, row_first, row_last)", "candidate_faces, i, row_first, row_last, stage_clock)"),
+    ("        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n        kept_o = kept.overlap\n"
+     "        for k in range(count):\n            wall_out",
+     mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n"
+     "        kept_o = kept.overlap\n        for k in range(count):\n            wall_out"),
     ("        count_out[i] = count\n\n", "        count_out[i] = count\n" + mark(3, "        ") + "\n"),
     ("        if wp.static(track_energy and not report):\n            # old contacts no new one continues",
      mark(4, "        ") + "        if wp.static(track_energy and not report):\n"
@@ -95,8 +95,9 @@ CONTACT_EDITS = [
 ]
 
 SOLVER_EDITS = [
-    ("            *report_rows])\n\n    def integrate_kick(",
-     "            *report_rows, probe_array(m)])\n\n    def integrate_kick("),
+    ("            *report_rows, self._no_summary if summary is None else summary])\n\n    def integrate_kick(",
+     "            *report_rows, self._no_summary if summary is None else summary, probe_array(m)])\n\n"
+     "    def integrate_kick("),
     ("@dataclass\nclass ContactReport:", '''def probe_array(m):
     """Stage clocks of the mesh kernel (probe copy only): (particle_count, 10) int64."""
     global PROBE_CLOCKS

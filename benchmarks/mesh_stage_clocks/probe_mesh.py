@@ -15,7 +15,8 @@ import bench_mesh_kernel as bmk
 import warpdem.solver as solver_module
 
 class A: pass
-args = A(); args.device = os.environ.get("DEV", "cuda:0"); args.feed_rate = 400.0; args.fill = 1.0; args.cache = "/tmp/mesh_cache"
+args = A(); args.device = os.environ.get("DEV", "cuda:0"); args.feed_rate = 400.0; args.fill = 1.0; args.cache = os.environ.get("CACHE", "/tmp/mesh_cache")
+args.neighbor_skin = float(os.environ["SKIN"]) if "SKIN" in os.environ else None  # None: the scene's default
 wp.init()
 sim = bmk.build(args)
 kernel = sim.solver._mesh_kernel
