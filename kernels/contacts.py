@@ -334,12 +334,15 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     books = track_energy and not report
 
     @wp.func
-    def column_of(ids: row_ids, count: int, partner: int) -> int:
-        """The column of ``partner`` among the first ``count`` entries of a row copy, -1 if absent."""
+    def column_of(ids: row_ids, first: int, count: int, partner: int) -> int:
+        """The column of ``partner`` among entries ``first`` to ``count - 1`` of a row copy (the row
+        ascends: the scan stops at the first larger entry), -1 if absent."""
         column = int(-1)
-        for k in range(count):
-            if column < 0 and ids[k] == partner:
-                column = k
+        for k in range(first, count):
+            if ids[k] >= partner:
+                if ids[k] == partner:
+                    column = k
+                break
         return column
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -422,9 +425,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
         old_ids = row_ids()
         old_springs = row_vectors()
+        old_planes = old_count  # the old row's first plane entry (particles ascend first, then planes)
         for k in range(old_count):
             old_ids[k] = contact_other_in[i, k]
             old_springs[k] = contact_spring_in[i, k]
+            if old_planes == old_count and old_ids[k] >= plane_id:
+                old_planes = k
         if wp.static(epsd):
             old_rolling = row_vectors()
             for k in range(old_count):
@@ -463,7 +469,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
                 m_t = 1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_ij)
-                old = column_of(old_ids, old_count, j)  # this contact's column in the old row, -1 if new
+                old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
@@ -563,7 +569,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap
-                old = column_of(old_ids, old_count, plane_id + p)  # -1 if the plane was not touched
+                old = column_of(old_ids, old_planes, old_count, plane_id + p)  # -1 if the plane was not touched
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
