@@ -482,7 +482,7 @@ def build_mesh_candidate_rows(
     """Fill each particle's candidate row: the global face number of every triangle of a static
     wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
     the frame's origin, r the radius, ``skin`` [m]), wall by wall in ascending order and, within
-    a wall, in the order its BVH returns them; ``row_count`` gets how many (0 for an empty slot).
+    a wall, in the order its BVH returns them; ``row_count`` gets how many (-1 for an empty slot).
     A row that cannot hold them all gets -1 (the contact kernel then walks the BVHs for that
     particle) and ``alarms[ALARM_MESH_CANDIDATE_OVERFLOW]`` the count. Launched where the
     neighbour rows are rebuilt (with the same skin), from the positions that become the skin's
