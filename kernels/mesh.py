@@ -354,10 +354,10 @@ def make_collect_wall_contacts(rows: bool):
 
         With ``rows`` compiled in and ``row_last >= 0``, the triangles come from particle i's
         candidate row, entries ``row_first`` to ``row_last`` (this wall's, global face numbers in
-        the order the BVH returned them for a box holding lo..hi: :func:`build_candidate_row`),
+        the order the BVH returned them for a box holding lo..hi: :func:`build_mesh_candidate_rows`),
         kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
-        walk would return, in its order, so the contacts are the same to the last bit. Else (a
-        moving wall, an overflowed row) the BVH is walked.
+        walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
+        the same to the last bit. Else (a moving wall, an overflowed row) the BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
         old_nb = SlotVectors()
@@ -404,6 +404,19 @@ def make_collect_wall_contacts(rows: bool):
                         hits += 1
                     else:
                         wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+        # in ascending face order: rules 1 and 2 then see the same list whether it came from the
+        # row or from a walk, on every device (the BVH returns a box's triangles in an order that
+        # differs between Warp's CPU and CUDA traversals)
+        for a in range(1, hits):
+            code = hit_code[a]
+            gap_a = hit_gap[a]
+            k = a
+            while k > 0 and hit_code[k - 1] > code:
+                hit_code[k] = hit_code[k - 1]
+                hit_gap[k] = hit_gap[k - 1]
+                k -= 1
+            hit_code[k] = code
+            hit_gap[k] = gap_a
         tolerance = ON_TRIANGLE_TOLERANCE * r
         tie = GAP_TIE * r
         count = kept.count
@@ -495,10 +508,10 @@ def build_mesh_candidate_rows(
     checks both). Its query box, min/max of the two -/+ r, then lies inside (x - o) -/+ (r + skin / 2),
     inside B with skin / 2 to spare for the float32 rounding of the differences with o (a few
     spacings of the wall's extent; rows are kept only where skin / 2 dwarfs them, see
-    ``Simulation``). A triangle whose box overlaps the query box overlaps B. Warp's AABB query
-    returns exactly the triangles whose box overlaps the query box, in an order fixed by the tree
-    (a depth-first walk visiting children in a fixed order), so the triangles of a smaller box are
-    a subsequence, in order, of those of B (tests/test_mesh_skin.py checks it on the trial walls).
+    ``Simulation``). A triangle whose box overlaps the query box overlaps B, so the row holds it,
+    and the contact kernel keeps exactly the row's triangles whose box overlaps the query box: the
+    set a walk returns. The order does not matter: the kernel sorts a wall's hits by face before
+    rules 1 and 2 (Warp's traversal order differs between its CPU and CUDA BVH walks).
     """
     i = wp.tid()
     if active[i] == 0:
@@ -561,7 +574,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             (:func:`build_mesh_candidate_rows`, built with the neighbour rows) while the centre,
             now and one step ago, is within sqrt(``max_displacement_squared``) [m] (half the skin)
             of ``reference_positions``, the row's build positions; the row and the BVH's own box
-            test give the walk's triangles in the walk's order (bit-identical contacts). Moving
+            test give the walk's triangles (sorted by face, as the walk's are: bit-identical
+            contacts). Moving
             walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
 

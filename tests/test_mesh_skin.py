@@ -8,14 +8,12 @@ import warnings
 
 import numpy as np
 import pytest
-import warp as wp
 
 import warpdem as wd
 from warpdem.checkpoint import load_checkpoint, save_checkpoint
 from warpdem.cli import load_scene
 from warpdem.errors import CapacityError
 from warpdem.kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW
-from warpdem.kernels.mesh import boxes_overlap
 
 from test_mesh import RADIUS, resting_overlap, rock, tessellated_square
 
@@ -49,12 +47,15 @@ def trial_scene():
     return load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
 
 
-def test_trial_transfer_with_a_skin_equals_the_search_every_step():
+def test_trial_transfer_with_a_skin_equals_the_search_every_step(device):
     """The trial transfer (belts, CAD chute, factory) for 6000 steps, the feed starting late on the
     belt: state and mesh contact rows with a 0.4 R_min skin equal those of skin 0 every 500 steps,
-    and the rows were kept across many steps."""
+    and the rows were kept across many steps. On CUDA too, whose BVH walk returns a box's
+    triangles in another order than the CPU's (on an H100, 1096 triangles came out of the order a
+    smaller box's walk gave them, over 400 boxes per trial wall; the kernel sorts a wall's hits
+    by face, so the order does not matter)."""
     scene = trial_scene()
-    runs = [scene.build(device="cpu", feed_rate=400.0, feed_start=0.6, duration_hint=0.5, neighbor_skin=skin)
+    runs = [scene.build(device=device, feed_rate=400.0, feed_start=0.6, duration_hint=0.5, neighbor_skin=skin)
             for skin in (0.0, 0.4)]
     assert runs[0].solver.mesh_rows is None and runs[1].solver.mesh_rows is not None
     contacts = 0
@@ -65,67 +66,6 @@ def test_trial_transfer_with_a_skin_equals_the_search_every_step():
         contacts = max(contacts, int(runs[1].contacts_history.mesh_count.numpy().sum()))
     assert contacts > 20, "too few mesh contacts to compare"
     assert runs[1].solver.search.rebuild_count < runs[1].step_count / 10
-
-
-def bvh_order_kernel():
-    @wp.kernel(enable_backward=False)
-    def compare(mesh: wp.uint64, centres: wp.array(dtype=wp.vec3), half: float, skin: float,
-                points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32),
-                found: wp.array(dtype=wp.int32), mismatches: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        lo = centres[i] - wp.vec3(half)
-        hi = centres[i] + wp.vec3(half)
-        # the small box's triangles, one by one, against the enlarged box's triangles kept by the box test
-        small = wp.mesh_query_aabb(mesh, lo, hi)
-        large = wp.mesh_query_aabb(mesh, lo - wp.vec3(skin), hi + wp.vec3(skin))
-        f = int(0)
-        g = int(0)
-        count = int(0)
-        while wp.mesh_query_next(small, f):
-            count += 1
-            matched = bool(False)
-            while not matched and wp.mesh_query_next(large, g):
-                a = points[indices[3 * g]]
-                b = points[indices[3 * g + 1]]
-                c = points[indices[3 * g + 2]]
-                if boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)):
-                    matched = True
-                    if g != f:
-                        wp.atomic_add(mismatches, 0, 1)
-            if not matched:
-                wp.atomic_add(mismatches, 0, 1)
-        # nothing the box test keeps is left in the enlarged box's list
-        while wp.mesh_query_next(large, g):
-            a = points[indices[3 * g]]
-            b = points[indices[3 * g + 1]]
-            c = points[indices[3 * g + 2]]
-            if boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)):
-                wp.atomic_add(mismatches, 0, 1)
-        found[i] = count
-
-    return compare
-
-
-def test_bvh_returns_a_smaller_box_triangles_as_an_ordered_subsequence(device):
-    """The claim the rows rest on, on the trial scene's walls (the chute's ~16k triangles and the
-    belts): a box's triangles are, in order, the enlarged box's triangles that pass the box test."""
-    sim = trial_scene().build(device=device, feed_rate=400.0, duration_hint=0.1)
-    walls = sim.model.meshes
-    kernel = bvh_order_kernel()
-    rng = np.random.default_rng(5)
-    total = 0
-    for w, mesh in enumerate(walls.meshes):
-        points = mesh.points.numpy()
-        # boxes around points near the surface (vertices, jittered by up to two radii)
-        picks = points[rng.integers(0, len(points), 400)] + rng.uniform(-0.025, 0.025, (400, 3))
-        centres = wp.array(picks.astype(np.float32), dtype=wp.vec3, device=device)
-        found = wp.zeros(len(picks), dtype=wp.int32, device=device)
-        mismatches = wp.zeros(1, dtype=wp.int32, device=device)
-        wp.launch(kernel, dim=len(picks), device=device, inputs=[
-            mesh.id, centres, 0.0125, 0.0125 * 2.0, mesh.points, mesh.indices, found, mismatches])
-        assert mismatches.numpy()[0] == 0, f"wall {walls.names[w]}"
-        total += int(found.numpy().sum())
-    assert total > 1000, "the boxes found too few triangles to test the order"
 
 
 def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
