@@ -138,11 +138,11 @@ def write_report_row(
 
 @wp.func
 def summarize_contact(summary: ContactSummary, i: int, partner: int, depth: float, overlap: float, energy: float,
-                      counted_here: bool):
+                      counted_here: bool, share: float):
     """Digest one contact of particle i into ``summary`` (:class:`.types.ContactSummary`): its
     partner code, overlap over the smaller radius ``depth`` [-], overlap [m] and elastic energy
     [J]; ``counted_here``: this side counts the contact among the deep ones (pairs: the lower
-    index)."""
+    index); ``share``: i's share of the energy (pairs 0.5, walls 1)."""
     if depth > summary.deepest[i]:
         summary.deepest[i] = depth
         summary.deepest_partner[i] = partner
@@ -151,6 +151,7 @@ def summarize_contact(summary: ContactSummary, i: int, partner: int, depth: floa
         if counted_here:
             summary.deep_count[i] = summary.deep_count[i] + 1
     summary.stored[i] = summary.stored[i] + energy
+    summary.elastic[i] = summary.elastic[i] + share * energy
 
 
 @functools.cache
@@ -504,9 +505,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                                          report_elastic_energy, i, count, overlap, c)
                     if summary.deepest.shape[0] > 0:
                         depth = overlap / wp.min(ri, rj)
-                        summarize_contact(summary, i, j, depth, overlap, c.elastic_energy, i < j)
+                        summarize_contact(summary, i, j, depth, overlap, c.elastic_energy, i < j, 0.5)
                         if wp.static(half_pairs):
-                            summarize_contact(summary, j, i, depth, overlap, c.elastic_energy, False)  # j's side
+                            summarize_contact(summary, j, i, depth, overlap, c.elastic_energy, False, 0.5)  # j's side
                 else:
                     if wp.static(track_energy):
                         # each side books the work done on its own body, and half of what the
@@ -608,7 +609,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         overflow += 1
                     if wp.static(report):
                         if summary.deepest.shape[0] > 0:
-                            summarize_contact(summary, i, plane_id + p, overlap / ri, overlap, c.elastic_energy, True)
+                            summarize_contact(summary, i, plane_id + p, overlap / ri, overlap, c.elastic_energy, True,
+                                              1.0)
                     else:
                         if wp.static(track_energy):
                             terms = add_loss_terms(terms, c, lever_i, 1.0)

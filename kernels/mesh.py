@@ -816,7 +816,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     report_elastic_energy[i, k] = c.elastic_energy
                 if summary.deepest.shape[0] > 0:
                     summarize_contact(summary, i, summary.wall_partner_base + w, overlap / ri, overlap,
-                                      c.elastic_energy, True)
+                                      c.elastic_energy, True, 1.0)
             else:
                 spring_out[i, k] = c.spring
                 if wp.static(epsd):

@@ -163,6 +163,9 @@ class ContactSummary:
     """Its contacts deeper than ``tolerance``, each pair counted once (by its lower index)."""
     stored: wp.array(dtype=float)
     """Elastic energy [J] its contacts hold (a pair's energy counts for both particles)."""
+    elastic: wp.array(dtype=float)
+    """Its share of the elastic energy [J]: half of each pair's, all of each wall contact's (the
+    shares sum to the energy the contacts hold)."""
     tolerance: float
     """Overlap over the smaller radius [-] above which a contact is deep."""
     wall_partner_base: int

@@ -110,3 +110,20 @@ def test_building_a_simulation_makes_no_contact_report(monkeypatch):
     with pytest.raises(ValueError, match=r"particle 75 and particle 76 are created overlapping by 80\.0% of the "
                                          r"smaller radius, more than overlap_limit 30%"):
         wd.Simulation(scene, device="cpu")
+
+
+def test_the_elastic_energy_is_the_reports_sum(device, monkeypatch):
+    """Simulation.elastic_energy (and so energy() and the ledger) from the digest's shares equals
+    the report's sum over its contacts, pairs, planes and mesh walls, on both pair layouts."""
+    for half_pairs in ([True, False] if device == "cpu" else [False]):
+        monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = wd.Simulation(overlapping_scene(6), device=device, initial_overlap_speed=0.1)
+        sim.step(40)  # springs loaded: tangential and rolling energy too
+        report = sim.contacts()
+        assert set(report.kind) == {"particle", "plane", "mesh"}
+        expected = float(report.elastic_energy.sum())
+        assert expected > 0.0
+        assert sim.elastic_energy() == pytest.approx(expected, rel=1e-6)
+        assert sim.energy().elastic == pytest.approx(expected, rel=1e-6)

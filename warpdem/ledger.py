@@ -163,13 +163,13 @@ class EnergyLedger:
                        "time": now, "ids": ids}
 
     def sample(self) -> LedgerEntry:
-        """The ledger now (one contact report and a few host copies)."""
+        """The ledger now (one contact digest and a few host copies)."""
         sim = self.sim
         model, state = sim.model, sim.state
         self.track()
         kin_t, kin_r, potential = _mechanical(model, state)
         lost = state.dissipated.numpy().astype(np.float64).sum(axis=0)
-        elastic = float(sim.contacts().elastic_energy.sum())
+        elastic = sim.elastic_energy()
         mechanical = kin_t + kin_r + potential + elastic
         if self.initial is None:
             self.initial = mechanical

@@ -545,6 +545,13 @@ class Simulation:
         """The current contacts, each once, with overlap and forces on the first body."""
         return self.solver.report_contacts(self.state, self.contacts_history)
 
+    def elastic_energy(self) -> float:
+        """Energy [J] held by the contacts' springs now: the sum of each particle's share from the
+        contact digest (a few bytes per particle on the device, where a contact report holds a
+        record per contact), summed in float64 on the host."""
+        digest = self.solver.summarize_contacts(self.state, self.contacts_history, 0.0)
+        return float(digest["elastic"].sum())
+
     def energy(self) -> EnergyReport:
         """Kinetic, potential, elastic and dissipated energy [J] (float64 sums on the host)."""
         active = self.model.particle_active.numpy() != 0
@@ -554,7 +561,7 @@ class Simulation:
             kinetic_translational=kinetic_t,
             kinetic_rotational=kinetic_r,
             potential=potential,
-            elastic=float(self.contacts().elastic_energy.sum()),
+            elastic=self.elastic_energy(),
             dissipated_normal=float(lost[0]),
             dissipated_sliding=float(lost[1]),
             dissipated_rolling=float(lost[2]),

@@ -599,6 +599,7 @@ class Solver:
         summary.deep_overlap = wp.zeros(n, dtype=float, device=device)
         summary.deep_count = wp.zeros(n, dtype=wp.int32, device=device)
         summary.stored = wp.zeros(n, dtype=float, device=device)
+        summary.elastic = wp.zeros(n, dtype=float, device=device)
         summary.tolerance = float(tolerance)
         summary.wall_partner_base = self.model.particle_count + self.model.plane_point.shape[0]
         return summary
@@ -631,7 +632,8 @@ class Solver:
                 "deepest_partner": summary.deepest_partner.numpy().astype(np.int64),
                 "deep_overlap": summary.deep_overlap.numpy().astype(np.float64),
                 "deep_count": summary.deep_count.numpy().astype(np.int64),
-                "stored": summary.stored.numpy().astype(np.float64)}
+                "stored": summary.stored.numpy().astype(np.float64),
+                "elastic": summary.elastic.numpy().astype(np.float64)}
 
     def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
         """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""
