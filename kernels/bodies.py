@@ -10,7 +10,7 @@ quaternion unit, and the kinetic energy of a torque-free asymmetric body without
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
-from .integrate import acceleration, compensated_drift
+from .integrate import acceleration, compensated_drift, runaway
 
 
 @wp.struct
@@ -134,8 +134,7 @@ def integrate_bodies_kick(
     angular_momenta[b] = momentum
     w = world_angular_velocity(q, momentum, inertia_b)
     angular_velocities[b] = w
-    finite = wp.isfinite(positions[b]) and wp.isfinite(v) and wp.isfinite(w)
-    if not finite or wp.length(v) > speed_limit:
+    if runaway(positions[b], v, w, speed_limit):
         wp.atomic_min(alarms, ALARM_UNSTABLE, b)
 
 
