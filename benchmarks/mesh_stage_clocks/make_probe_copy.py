@@ -35,7 +35,7 @@ INL = False if NOINLINE else None
 #if defined(__CUDA_ARCH__)
 return clock64();
 #else
-return 0;
+return (long long)__builtin_readcyclecounter();
 #endif
 """)
 def cycle_clock() -> wp.int64: ...

@@ -4,7 +4,7 @@
 Fills the trial transfer scene for 1 s (bench_mesh_kernel.build, cached in /tmp/mesh_cache),
 then launches the mesh kernel three times with only the particle with the most mesh contacts
 active, and three times with all active, printing cycles per stage (one thread; or median and
-maximum over the threads). DEV=cpu runs it on the CPU (the clocks read 0 there: a smoke test).
+maximum over the threads). DEV=cpu runs it on the CPU (the clocks then read the host's cycle counter).
 """
 import os, sys, statistics
 import numpy as np
