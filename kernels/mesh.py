@@ -311,9 +311,11 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-def make_collect_wall_contacts(rows: bool):
+@functools.cache
+def make_collect_wall_contacts(rows: bool, moving: bool):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
-    (the contact kernel's ``cached``), else it walks the BVH only."""
+    (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
+    frame is the world's orientation and no vector is rotated."""
 
     @wp.func
     def collect_wall_contacts(
@@ -363,7 +365,9 @@ def make_collect_wall_contacts(rows: bool):
         old_nb = SlotVectors()
         old_pb = SlotVectors()
         for k in range(old_count):
-            n_old = wp.quat_rotate_inv(rot, old_n[k])
+            n_old = old_n[k]
+            if wp.static(moving):
+                n_old = wp.quat_rotate_inv(rot, n_old)
             old_nb[k] = n_old
             old_pb[k] = xb_prev + n_old * (r - old_o[k])
         # pass 1: the candidate of every triangle near the sphere, kept if it touches
@@ -450,7 +454,9 @@ def make_collect_wall_contacts(rows: bool):
                             genuine = False
             if genuine:
                 # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-                n_world = wp.quat_rotate(rot, cand.normal)
+                n_world = cand.normal
+                if wp.static(moving):
+                    n_world = wp.quat_rotate(rot, n_world)
                 overlap_h = cand.overlap
                 merged = bool(False)
                 for k in range(count):
@@ -591,7 +597,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
 @functools.cache
 def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached)
+    collect_wall_contacts = make_collect_wall_contacts(cached, moving)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -715,9 +721,14 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     rot_prev = wp.quat_from_axis_angle(omega / speed, speed * (t - dt))
                 rel = rel - linear_velocity[w] * t
                 rel_prev = rel_prev - linear_velocity[w] * (t - dt)
-            xb = wp.quat_rotate_inv(rot, rel)
-            xb_low = wp.quat_rotate_inv(rot, xi_low - origin_residuals[w])
-            xb_prev = wp.quat_rotate_inv(rot_prev, rel_prev)
+            # the centre in the wall's frame (walls that never move: the world's orientation)
+            xb = rel
+            xb_low = xi_low - origin_residuals[w]
+            xb_prev = rel_prev
+            if wp.static(moving):
+                xb = wp.quat_rotate_inv(rot, xb)
+                xb_low = wp.quat_rotate_inv(rot, xb_low)
+                xb_prev = wp.quat_rotate_inv(rot_prev, xb_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
             wl = lower[w]
