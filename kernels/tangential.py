@@ -7,12 +7,13 @@ from .types import TangentialResponse
 
 @wp.func
 def rotate_into_tangent_plane(spring: wp.vec3, normal: wp.vec3) -> wp.vec3:
-    """Project a stored tangential displacement [m] onto the current tangent plane, keeping its length."""
-    length = wp.length(spring)
+    """Project a stored tangential displacement [m] onto the current tangent plane, keeping its
+    length (one square root: the ratio of the squared lengths; a projection shorter than 1e-18 m,
+    whose square float32 no longer resolves, is dropped)."""
     projected = spring - normal * wp.dot(normal, spring)
-    plen = wp.length(projected)
-    if plen > 1.0e-30:
-        return projected * (length / plen)
+    projected_sq = wp.dot(projected, projected)
+    if projected_sq > 1.0e-36:
+        return projected * wp.sqrt(wp.dot(spring, spring) / projected_sq)
     return wp.vec3(0.0)
 
 
@@ -53,8 +54,9 @@ def tangential_spring_force(
     spring = spring + slip
     force = -stiffness * spring - damping * tangential_velocity
     limit = friction * normal_force
-    magnitude = wp.length(force)
-    if magnitude > limit:
+    magnitude_sq = wp.dot(force, force)
+    if magnitude_sq > limit * limit:  # |F_t| > mu_s F_n (limit >= 0): a root only where it slides
+        magnitude = wp.sqrt(magnitude_sq)
         if magnitude > 0.0:
             force = force * (limit / magnitude)
         else:

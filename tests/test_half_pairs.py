@@ -31,6 +31,9 @@ ENERGY = 1e-5
 CONTACT_FORCE = 2e-2
 """Largest difference of a reported normal force after a few hundred steps, relative to the
 largest one (measured 3e-3 on the slope: stiff contacts turn the position round-off into force)."""
+HAIR = 1e-5
+"""Overlap [R] below which a contact is round-off, in one path and not in the other (measured: one
+of 90 contacts of the dense block after 200 steps, at 1.9e-7 R)."""
 
 
 def dense_block(side=6, layers=6, skin=0.4):
@@ -110,14 +113,16 @@ def assert_paths_agree(full, half, steps):
     for name in ENERGY_CHANNELS:
         assert abs(getattr(ea, name) - getattr(eb, name)) < ENERGY * scale, name
     assert ea.dissipated_rolling > 0.0 and ea.dissipated_sliding > 0.0  # the books have something to compare
-    # the same contacts, each listed once, with the same forces
+    # the same contacts, each listed once, with the same forces; a contact touching by a hair
+    # (HAIR of R: a float32 spacing of the positions) may be in one path and not the other
     ca, cb = full.contacts(), half.contacts()
     assert len(ca) > 0
-    key_a = list(zip(ca.kind, ca.first, ca.second))
-    key_b = list(zip(cb.kind, cb.first, cb.second))
+    keep_a, keep_b = ca.overlap > HAIR * R, cb.overlap > HAIR * R
+    key_a = list(zip(ca.kind[keep_a], ca.first[keep_a], ca.second[keep_a]))
+    key_b = list(zip(cb.kind[keep_b], cb.first[keep_b], cb.second[keep_b]))
     assert sorted(key_a) == sorted(key_b)
     order_a, order_b = np.argsort([str(k) for k in key_a]), np.argsort([str(k) for k in key_b])
-    fa, fb = ca.normal_force[order_a], cb.normal_force[order_b]
+    fa, fb = ca.normal_force[keep_a][order_a], cb.normal_force[keep_b][order_b]
     assert np.abs(fa - fb).max() < CONTACT_FORCE * np.abs(fa).max()
 
 
