@@ -14,6 +14,7 @@ from warpdem.checkpoint import load_checkpoint, save_checkpoint
 from warpdem.cli import load_scene
 from warpdem.errors import CapacityError
 from warpdem.kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW
+from warpdem.solver import MeshCandidateRows
 
 from test_mesh import RADIUS, resting_overlap, rock, tessellated_square
 
@@ -280,6 +281,23 @@ def test_candidate_row_overflow_names_the_setting():
     sim = falling_scene(skin=0.5, capacity=2)
     with pytest.raises(CapacityError, match=r"had \d+ mesh triangles within.*mesh_candidate_capacity >= \d+"):
         sim.step(1500)
+
+
+def test_rows_left_at_their_default_grow_where_they_overflow(monkeypatch):
+    """Rows sized by default (here 2 triangles) widen where a particle needs more, with a warning
+    naming the size to pass, and the run equals one with rows wide enough from the start (the
+    particle's walls were searched meanwhile); a size that was set still raises (test above)."""
+    monkeypatch.setattr(MeshCandidateRows, "default_capacity", staticmethod(lambda model, skin: 2))
+    grown = falling_scene(skin=0.5)
+    assert grown.solver.mesh_rows.capacity == 2
+    with pytest.warns(UserWarning, match=r"mesh candidate rows grew from 2 to (\d+) triangles: a particle had "
+                                         r"\d+ .*mesh_candidate_capacity=\d+"):
+        grown.step(1500)
+    assert grown.solver.mesh_rows.capacity > 2
+    wide = falling_scene(skin=0.5, capacity=grown.solver.mesh_rows.capacity)
+    wide.step(1500)
+    assert wide.contacts_history.mesh_count.numpy()[0] > 0 or wide.velocities()[0, 2] > 0.0, "it landed"
+    assert_identical(grown, wide)
 
 
 def test_overflowing_rows_miss_no_triangle():

@@ -14,7 +14,7 @@ from . import _validate as check
 from .contact_models import ContactModel
 from .energy import EnergyReport, mechanical_energy
 from .errors import CapacityError, SimulationUnstableError
-from .kernels.alarms import NO_PARTICLE
+from .kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW, NO_PARTICLE
 from .kernels.mesh import MESH_SLOTS
 from .model import ContactHistory
 from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
@@ -70,9 +70,11 @@ class Simulation:
             ``warpdem.solver.MeshCandidateRows.smallest_skin``).
         mesh_candidate_capacity: triangles each particle's mesh candidate row holds (4 bytes each,
             1 ... MAX_MESH_CANDIDATES of warpdem.solver); default from the walls' median edge and
-            the largest radius plus the skin, at least DEFAULT_MESH_CANDIDATES. More stop the run
-            with a CapacityError that asks for more (the particle's walls are searched until then).
-            Only with mesh walls and a neighbour skin that keeps rows.
+            the largest radius plus the skin, at least DEFAULT_MESH_CANDIDATES. A particle with
+            more has its walls searched instead (the same contacts); left unset, the rows then
+            widen to max(needed, 1.5 x) at the next rebuild, with a warning naming the size to
+            pass; set, the run stops with a CapacityError that asks for more. Only with mesh
+            walls and a neighbour skin that keeps rows.
         expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
             from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
@@ -166,6 +168,8 @@ class Simulation:
                              neighbor_capacity=self.row_sizes.neighbor_rows,
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
                              mesh_candidate_capacity=self._mesh_candidate_capacity(skin, mesh_candidate_capacity))
+        self._mesh_candidates_grow = mesh_candidate_capacity is None
+        """Mesh candidate rows left at their default size widen where a particle needs more."""
         self.time = 0.0
         self.step_count = 0
         self._graphs: dict[int, object] = {}
@@ -438,6 +442,25 @@ class Simulation:
         if sizes != self.row_sizes:
             self._resize_rows(sizes)
 
+    def _grow_mesh_candidate_rows(self, needed: int) -> bool:
+        """Widen the mesh candidate rows left at their default size to hold ``needed`` triangles
+        (max(needed, 1.5 x the old size), at most MAX_MESH_CANDIDATES), rebuilt at the next step;
+        False where the size was set or cannot grow enough. No rerun: a particle whose row
+        overflowed had its walls searched, which gives the same contacts."""
+        rows = self.solver.mesh_rows
+        if not self._mesh_candidates_grow or needed > MAX_MESH_CANDIDATES:
+            return False
+        old = rows.capacity
+        new = min(MAX_MESH_CANDIDATES, max(needed, math.ceil(1.5 * old)))
+        self._graphs.clear()  # captured with the old rows
+        rows.resize(new)
+        self.solver.search.invalidate()  # the rows are rebuilt with the neighbour rows
+        self.solver.clear_alarm(ALARM_MESH_CANDIDATE_OVERFLOW)
+        warnings.warn(f"mesh candidate rows grew from {old} to {new} triangles: a particle had {needed} within "
+                      f"the neighbour skin (its walls were searched meanwhile: same contacts). Pass "
+                      f"mesh_candidate_capacity={new} to Simulation to start with rows that fit", stacklevel=4)
+        return True
+
     def _check_alarms(self, alarms: np.ndarray | None = None):
         """Raise for the alarms up (``alarms`` as read from the solver; read now if None)."""
         if alarms is None:
@@ -445,6 +468,8 @@ class Simulation:
         unstable, overlap, contact_overflow, neighbor_overflow, face_overflow, candidate_overflow = (
             int(a) for a in alarms)
         capacity = self.contacts_history.capacity
+        if candidate_overflow and self._grow_mesh_candidate_rows(candidate_overflow):
+            candidate_overflow = 0
         if candidate_overflow:
             rows = self.solver.mesh_rows.capacity
             raise CapacityError(f"a particle had {candidate_overflow} mesh triangles within the neighbour skin "

@@ -216,6 +216,12 @@ class MeshCandidateRows:
     def capacity(self) -> int:
         return self.faces.shape[1]
 
+    def resize(self, capacity: int):
+        """Rows of ``capacity`` triangles, empty until the next rebuild (graphs captured before
+        hold the old array: capture them again)."""
+        self.faces = wp.zeros((self.model.particle_count, capacity), dtype=wp.int32, device=self.model.device)
+        self.count.fill_(-1)
+
     def build(self, state: State, alarms: wp.array):
         """Rebuild every row from the current positions (one launch, no host synchronisation)."""
         m = self.model
@@ -667,6 +673,12 @@ class Solver:
 
     def read_alarms(self) -> np.ndarray:
         return self.alarms.numpy()
+
+    def clear_alarm(self, slot: int):
+        """Put one alarm slot back to zero (an overflow counter that has been dealt with)."""
+        values = self.alarms.numpy().copy()
+        values[slot] = 0
+        self.alarms.assign(values)
 
 
 def grid_query_cells(cell_size: float, max_radius: float) -> int:
