@@ -26,8 +26,9 @@ def runaway(x: wp.vec3, v: wp.vec3, w: wp.vec3, speed_limit: float) -> bool:
     """Whether a body at x [m] moving at v [m/s], spinning at w [rad/s] is non-finite or faster
     than ``speed_limit`` [m/s] (the watchdog's instability test). One finiteness test of the sum
     of the nine components' magnitudes (a NaN or an infinity in any makes it non-finite) and the
-    squared speed against the squared limit: on Warp's CPU this halves the second kick's cost
-    against nine component tests and a square root (20 -> 13 ns a particle in the dense block of benchmarks/bench_settling.py)."""
+    squared speed against the squared limit: on Warp's CPU this cuts the second kick by a third
+    against nine component tests and a square root (20 -> 13 ns a particle in the dense block of
+    benchmarks/bench_settling.py)."""
     size = (wp.abs(x[0]) + wp.abs(x[1]) + wp.abs(x[2]) + wp.abs(v[0]) + wp.abs(v[1]) + wp.abs(v[2])
             + wp.abs(w[0]) + wp.abs(w[1]) + wp.abs(w[2]))
     return not wp.isfinite(size) or wp.dot(v, v) > speed_limit * speed_limit

@@ -6,44 +6,66 @@ then launches the mesh kernel three times with only the particle with the most m
 active, and three times with all active, printing cycles per stage (one thread; or median and
 maximum over the threads). DEV=cpu runs it on the CPU (the clocks then read the host's cycle counter).
 """
-import os, sys, statistics
+import argparse
+import os
+import sys
+
 import numpy as np
 import warp as wp
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, HERE)
-import bench_mesh_kernel as bmk
-import warpdem.solver as solver_module
+import bench_mesh_kernel as bmk  # noqa: E402
 
-class A: pass
-args = A(); args.device = os.environ.get("DEV", "cuda:0"); args.feed_rate = 400.0; args.fill = 1.0; args.cache = os.environ.get("CACHE", "/tmp/mesh_cache")
-args.neighbor_skin = float(os.environ["SKIN"]) if "SKIN" in os.environ else None  # None: the scene's default
-wp.init()
-sim = bmk.build(args)
-kernel = sim.solver._mesh_kernel
-out = bmk.first_launch_outputs(sim)
-saved = sim.model.particle_active.numpy().copy()
-one = int(np.argmax(out["mesh_count"]))
-names = ["rows in", "walls (collect)", "rows out", "forces", "books", "end"]
-def stages(idx):
-    c = solver_module.PROBE_CLOCKS.numpy()[idx]
-    d = np.diff(c[:, :7], axis=1)
-    return d, -c[:, 8], -c[:, 9]
-def run_once():
+import warpdem.solver as solver_module  # noqa: E402
+
+STAGES = ["rows in", "walls (collect)", "rows out", "forces", "books", "end"]
+"""Differences of PROBE_CLOCKS columns 0..6 (see make_probe_copy.py)."""
+
+
+def stage_cycles(particles: np.ndarray):
+    """(cycles per stage (particles, 6), pass 1 cycles, pass 2 cycles) of the last launch."""
+    clocks = solver_module.PROBE_CLOCKS.numpy()[particles]
+    return np.diff(clocks[:, :7], axis=1), -clocks[:, 8], -clocks[:, 9]
+
+
+def launch_once(sim):
     solver_module.PROBE_CLOCKS.zero_()
-    bmk.launch(sim, kernel); wp.synchronize_device(sim.model.device)
-for label, mask in (("only particle %d" % one, "one"), ("all active", "all")):
-    if mask == "one":
-        sim.model.particle_active.zero_()
-        wp.copy(sim.model.particle_active, wp.array(saved[one:one + 1], dtype=wp.int32, device=sim.model.device), one, 0, 1)
-        idx = np.array([one])
-    else:
-        sim.model.particle_active.assign(saved); idx = np.nonzero(saved)[0]
-    for rep in range(3):
-        run_once()
-        d, p1, p2 = stages(idx)
-        tot = d.sum(axis=1)
-        if mask == "one":
-            print(f"{label} launch {rep}: total {tot[0]} cycles; " + ", ".join(f"{n} {v}" for n, v in zip(names, d[0])) + f"; pass1 {p1[0]} pass2 {p2[0]}")
+    bmk.launch(sim, sim.solver._mesh_kernel)
+    wp.synchronize_device(sim.model.device)
+
+
+def main():
+    args = argparse.Namespace(device=os.environ.get("DEV", "cuda:0"), feed_rate=400.0, fill=1.0,
+                              cache=os.environ.get("CACHE", "/tmp/mesh_cache"),
+                              neighbor_skin=float(os.environ["SKIN"]) if "SKIN" in os.environ else None)
+    wp.init()
+    sim = bmk.build(args)
+    out = bmk.first_launch_outputs(sim)
+    active = sim.model.particle_active
+    saved = active.numpy().copy()
+    one = int(np.argmax(out["mesh_count"]))
+    for label in (f"only particle {one}", "all active"):
+        if label == "all active":
+            active.assign(saved)
+            particles = np.nonzero(saved)[0]
         else:
-            print(f"{label} launch {rep}: total median {np.median(tot):.0f} max {tot.max()} cycles; per stage median/max: " + ", ".join(f"{n} {np.median(d[:, k]):.0f}/{d[:, k].max()}" for k, n in enumerate(names)) + f"; pass1 {np.median(p1):.0f}/{p1.max()} pass2 {np.median(p2):.0f}/{p2.max()}")
-sim.model.particle_active.assign(saved)
+            active.zero_()
+            wp.copy(active, wp.array(saved[one:one + 1], dtype=wp.int32, device=sim.model.device), one, 0, 1)
+            particles = np.array([one])
+        for rep in range(3):
+            launch_once(sim)
+            d, pass1, pass2 = stage_cycles(particles)
+            total = d.sum(axis=1)
+            if len(particles) == 1:
+                stages = ", ".join(f"{name} {v}" for name, v in zip(STAGES, d[0]))
+                print(f"{label} launch {rep}: total {total[0]} cycles; {stages}; pass1 {pass1[0]} pass2 {pass2[0]}")
+            else:
+                stages = ", ".join(f"{name} {np.median(d[:, k]):.0f}/{d[:, k].max()}" for k, name in enumerate(STAGES))
+                print(f"{label} launch {rep}: total median {np.median(total):.0f} max {total.max()} cycles; "
+                      f"per stage median/max: {stages}; pass1 {np.median(pass1):.0f}/{pass1.max()} "
+                      f"pass2 {np.median(pass2):.0f}/{pass2.max()}")
+    active.assign(saved)
+
+
+if __name__ == "__main__":
+    main()
