@@ -37,7 +37,8 @@ import bench_settling  # noqa: E402
 from bench_settling import array_bytes  # noqa: E402
 
 import warpdem as wd  # noqa: E402
-from warpdem.kernels.neighbors import cell_bucket, cell_coordinate, insert_cells  # noqa: E402
+from warpdem.kernels.neighbors import (cell_bucket, cell_coordinate, coordinate_scale, insert_cells,  # noqa: E402
+                                       query_half_width, within_reach)
 
 
 def load_trial_scene():
@@ -74,14 +75,14 @@ def _query_statistics(
     stats: wp.array2d(dtype=wp.int32),
 ):
     """Per active particle: cells visited, list entries walked, entries of the visited cell
-    itself, neighbours found (the walk of kernels/neighbors.py, counted)."""
+    itself, neighbours found (the walk of kernels/neighbors.py, with its reach test, counted)."""
     i = wp.tid()
     if active[i] == 0:
         return
     xi = positions[i]
     ri = radius[i]
-    scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
-    q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+    scale = coordinate_scale(xi)
+    q = query_half_width(ri, max_radius, skin, scale)
     lo = wp.vec3i(cell_coordinate((xi[0] - q) * inv_cell), cell_coordinate((xi[1] - q) * inv_cell),
                   cell_coordinate((xi[2] - q) * inv_cell))
     hi = wp.vec3i(cell_coordinate((xi[0] + q) * inv_cell), cell_coordinate((xi[1] + q) * inv_cell),
@@ -102,8 +103,7 @@ def _query_statistics(
                     if (cell_coordinate(xj[0] * inv_cell) == cx and cell_coordinate(xj[1] * inv_cell) == cy
                             and cell_coordinate(xj[2] * inv_cell) == cz):
                         own += 1
-                        reach = ri + radius[j] + skin
-                        if j != i and wp.length_sq(xj - xi) < reach * reach:
+                        if j != i and within_reach(xj - xi, ri + radius[j] + skin, scale):
                             found += 1
                     j = cell_next[j]
     stats[i, 0] = cells

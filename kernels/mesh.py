@@ -731,9 +731,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 xb_prev = wp.quat_rotate_inv(rot_prev, xb_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-            wl = lower[w]
-            wu = upper[w]
-            if lo[0] > wu[0] or lo[1] > wu[1] or lo[2] > wu[2] or hi[0] < wl[0] or hi[1] < wl[1] or hi[2] < wl[2]:
+            if not boxes_overlap(lo, hi, lower[w], upper[w]):
                 continue
             row_first = int(0)
             row_last = int(-1)

@@ -66,6 +66,20 @@ def cell_bucket(cx: int, cy: int, cz: int, mask: int) -> int:
 
 
 @wp.func
+def coordinate_scale(x: wp.vec3) -> float:
+    """The largest magnitude among x's coordinates [m]: what float32 rounding of x scales with."""
+    return wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
+
+
+@wp.func
+def query_half_width(radius: float, max_radius: float, skin: float, scale: float) -> float:
+    """Half-width [m] of the box a neighbour query of a sphere of ``radius`` visits: the reach
+    r + r_max + skin [m], padded so that float32 rounding of x -/+ it (``scale``, see
+    :func:`coordinate_scale`) never skips a cell."""
+    return (radius + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+
+
+@wp.func
 def within_reach(d: wp.vec3, reach: float, scale: float) -> bool:
     """Whether two centres d [m] apart (float32 positions) may be closer than ``reach`` [m]: the
     test is padded by 1e-6 of the reach and of ``scale``, the size of the coordinates [m]. The
@@ -166,9 +180,8 @@ def make_neighbor_kernel(exclude_same_body: bool):
         capacity = neighbors.shape[1]
         mask = cell_head.shape[0] - 1
         slots = cell_next.shape[0]
-        # query half-width, padded so that float32 rounding of x -/+ q never skips a cell
-        scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
-        q = (ri + max_radius + skin) * 1.0001 + 1.0e-6 * scale
+        scale = coordinate_scale(xi)
+        q = query_half_width(ri, max_radius, skin, scale)
         lo_x = cell_coordinate((xi[0] - q) * inv_cell)
         lo_y = cell_coordinate((xi[1] - q) * inv_cell)
         lo_z = cell_coordinate((xi[2] - q) * inv_cell)
@@ -236,7 +249,7 @@ def count_touching(
     if active[i] != 0:
         xi = positions[i]
         ri = radius[i]
-        scale = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
+        scale = coordinate_scale(xi)
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
             if within_reach(positions[j] - xi, ri + radius[j] + 0.0, scale):
