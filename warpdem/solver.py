@@ -627,13 +627,7 @@ class Solver:
                               no_rows_float, summary)
         del other
         if m.features.meshes:
-            def rows(dtype):
-                return wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device)
-
-            rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)
-            self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
-                                  contacts, (rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rolling, rows(float), count),
-                                  0.0, (no_rows_vec, no_rows_vec, no_rows_float), self._no_candidate_rows, summary)
+            self._launch_mesh_report(state, contacts, (no_rows_vec, no_rows_vec, no_rows_float), summary)
         return {"deepest": summary.deepest.numpy().astype(np.float64),
                 "deepest_partner": summary.deepest_partner.numpy().astype(np.int64),
                 "deep_overlap": summary.deep_overlap.numpy().astype(np.float64),
@@ -641,10 +635,12 @@ class Solver:
                 "stored": summary.stored.numpy().astype(np.float64),
                 "elastic": summary.elastic.numpy().astype(np.float64)}
 
-    def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
-        """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""
-        m = self.model
-        n, device = m.particle_count, m.device
+    def _launch_mesh_report(self, state: State, contacts: ContactHistory, report_rows,
+                            summary: ContactSummary | None = None):
+        """The mesh report kernel on scratch mesh rows (the history is not advanced), writing
+        ``report_rows`` (normal force, tangential force, elastic energy; or zero-column rows) and
+        digesting into ``summary``. Returns the scratch (wall, overlap, count) rows."""
+        n, device = self.model.particle_count, self.model.device
 
         def rows(dtype):
             return wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device)
@@ -652,10 +648,16 @@ class Solver:
         wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
         rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # the report writes no history
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        fn, ft, energy = rows(wp.vec3), rows(wp.vec3), rows(float)
         self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
-                              contacts, (wall, normal, spring, rolling, overlap, count), 0.0,
-                              (fn, ft, energy), self._no_candidate_rows)
+                              contacts, (wall, normal, spring, rolling, overlap, count), 0.0, report_rows,
+                              self._no_candidate_rows, summary)
+        return wall, overlap, count
+
+    def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
+        """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""
+        n, device = self.model.particle_count, self.model.device
+        fn, ft, energy = (wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device) for dtype in (wp.vec3, wp.vec3, float))
+        wall, overlap, count = self._launch_mesh_report(state, contacts, (fn, ft, energy))
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(
             kind=np.concatenate([report.kind, np.array(["mesh"] * len(r))]),
