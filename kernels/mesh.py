@@ -44,7 +44,9 @@ Candidate rows (with a neighbour skin): where the neighbour rows are rebuilt,
 its box enlarged by the skin; until the next rebuild the contact kernel (``cached``) reads them
 from that row instead of walking the static walls' BVHs, and gets the same triangles in the same
 order (see the kernel's docstring), so the same contacts to the last bit. Walls that move
-rigidly are walked every step.
+rigidly are walked every step. In a scene where no wall moves, the row also says which walls a
+particle visits at all: only those it names (the walls' frames, box tests and per-wall set-up of
+the others cost nothing), where otherwise every wall is tried in turn.
 
 Wall motion: a wall either moves rigidly (position ``origin + v t``, rotation by ``omega t``
 about ``origin``; vertices are stored in the wall's own frame, so the BVH is never refitted), or
@@ -175,8 +177,9 @@ def inside_triangle(q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, n: wp.vec3, 
 
 
 @wp.func
-def triangle_vertex(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32), face: int, corner: int) -> wp.vec3:
-    return points[indices[3 * face + corner]]
+def triangle_vertex(corners: wp.array(dtype=wp.vec3), face: int, corner: int) -> wp.vec3:
+    """Corner 0, 1 or 2 of global face ``face`` (``MeshWalls.corners``) [m]."""
+    return corners[3 * face + corner]
 
 
 @wp.func
@@ -283,21 +286,17 @@ def boxes_overlap(lo: wp.vec3, hi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3) ->
 
 
 @wp.func
-def triangle_box_overlaps(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32), face: int,
-                          lo: wp.vec3, hi: wp.vec3) -> bool:
-    """Whether the bounding box of triangle ``face`` (global number) overlaps lo..hi [m]."""
-    a = triangle_vertex(points, indices, face, 0)
-    b = triangle_vertex(points, indices, face, 1)
-    c = triangle_vertex(points, indices, face, 2)
+def triangle_box_overlaps(a: wp.vec3, b: wp.vec3, c: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> bool:
+    """Whether the bounding box of triangle abc overlaps lo..hi [m]."""
     return boxes_overlap(lo, hi, wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c))
 
 
 @wp.func
-def wall_face_end(face_offset: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), w: int) -> int:
+def wall_face_end(face_offset: wp.array(dtype=wp.int32), face_wall: wp.array(dtype=wp.int32), w: int) -> int:
     """One past the last global face number of wall ``w``."""
     if w + 1 < face_offset.shape[0]:
         return face_offset[w + 1]
-    return indices.shape[0] / 3
+    return face_wall.shape[0]
 
 
 @wp.func
@@ -322,8 +321,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
         kept: KeptContacts,
         w: int,
         mesh: wp.uint64,
-        points: wp.array(dtype=wp.vec3),
-        indices: wp.array(dtype=wp.int32),
+        corners: wp.array(dtype=wp.vec3),
         base: int,
         lo: wp.vec3,
         hi: wp.vec3,
@@ -341,8 +339,8 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
         row_first: int,
         row_last: int,
     ) -> KeptContacts:
-        """Add the genuine contacts of wall ``w`` (BVH ``mesh``, its triangles from ``base`` on in
-        ``indices``) with the sphere (in the wall's frame: centre xb, residual xb_low, centre one step
+        """Add the genuine contacts of wall ``w`` (BVH ``mesh``, its triangles from global face ``base``
+        on in ``corners``) with the sphere (in the wall's frame: centre xb, residual xb_low, centre one step
         ago xb_prev, radius r [m]; search box lo..hi) to ``kept`` (rules 1 and 2 of the module's
         docstring). ``rot`` takes the wall's frame to the world frame; ``old_n``, ``old_o``: the
         particle's contacts of the last step (world normals, overlaps [m]).
@@ -382,10 +380,11 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
                 walk = False
                 for k in range(row_first, row_last):
                     g = row[i, k]
-                    if triangle_box_overlaps(points, indices, g, lo, hi):
-                        cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
-                                              triangle_vertex(points, indices, g, 1),
-                                              triangle_vertex(points, indices, g, 2), old_nb, old_pb, old_count)
+                    a = triangle_vertex(corners, g, 0)
+                    b = triangle_vertex(corners, g, 1)
+                    c = triangle_vertex(corners, g, 2)
+                    if triangle_box_overlaps(a, b, c, lo, hi):
+                        cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
                         if cand.hit != 0:
                             if hits < wp.static(MAX_NEAR_FACES):
                                 hit_code[hits] = (g - base) * 4 + cand.feature
@@ -398,8 +397,8 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
             f = int(0)
             while wp.mesh_query_next(query, f):
                 g = base + f
-                cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
-                                      triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+                cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
+                                      triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
                                       old_nb, old_pb, old_count)
                 if cand.hit != 0:
                     if hits < wp.static(MAX_NEAR_FACES):
@@ -432,8 +431,8 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
             feature = hit_code[h] & 3
             gap = hit_gap[h]
             g = base + f
-            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(points, indices, g, 0),
-                                  triangle_vertex(points, indices, g, 1), triangle_vertex(points, indices, g, 2),
+            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
+                                  triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
                                   old_nb, old_pb, old_count)
             p = cand.point
             # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
@@ -447,9 +446,9 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
                     if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
                             feature2 == feature and f2 < f))):
                         g2 = base + f2
-                        q = closest_point_on_triangle(p, triangle_vertex(points, indices, g2, 0),
-                                                      triangle_vertex(points, indices, g2, 1),
-                                                      triangle_vertex(points, indices, g2, 2)).point
+                        q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
+                                                      triangle_vertex(corners, g2, 1),
+                                                      triangle_vertex(corners, g2, 2)).point
                         if wp.length(q - p) < tolerance:
                             genuine = False
             if genuine:
@@ -581,8 +580,8 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             now and one step ago, is within sqrt(``max_displacement_squared``) [m] (half the skin)
             of ``reference_positions``, the row's build positions; the row and the BVH's own box
             test give the walk's triangles (sorted by face, as the walk's are: bit-identical
-            contacts). Moving
-            walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
+            contacts). Where no wall moves (``moving`` off), a particle with a row visits only the walls
+            it names. Moving walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
@@ -617,8 +616,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         active: wp.array(dtype=wp.int32),
         pair_properties: wp.array2d(dtype=PairProperties),
         mesh_ids: wp.array(dtype=wp.uint64),
-        points: wp.array(dtype=wp.vec3),
-        indices: wp.array(dtype=wp.int32),
+        corners: wp.array(dtype=wp.vec3),
+        face_wall: wp.array(dtype=wp.int32),
         face_offset: wp.array(dtype=wp.int32),
         lower: wp.array(dtype=wp.vec3),
         upper: wp.array(dtype=wp.vec3),
@@ -705,7 +704,30 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         row_next = int(0)
 
         # -- collect the genuine contacts of every wall ---------------------------------------
-        for w in range(mesh_ids.shape[0]):
+        # no wall moves and the particle has its row: only the walls the row names, one segment
+        # each (a wall it does not name has no triangle near the sphere); else every wall in turn
+        walls_walked = mesh_ids.shape[0]
+        if wp.static(cached and not moving):
+            if row_count >= 0:
+                walls_walked = 0
+                k = int(0)
+                while k < row_count:
+                    w = face_wall[candidate_faces[i, k]]
+                    row_first = k
+                    end_face = wall_face_end(face_offset, face_wall, w)
+                    k += 1
+                    while k < row_count and candidate_faces[i, k] < end_face:
+                        k += 1
+                    # as below, in the world's orientation
+                    xb = xi - origin[w]
+                    xb_prev = x_prev - origin[w]
+                    lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+                    hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+                    kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
+                                                            xi_low - origin_residuals[w], xb_prev, ri,
+                                                            wp.quat_identity(), old_n, old_o, old_count, alarms,
+                                                            candidate_faces, i, row_first, k)
+        for w in range(walls_walked):
             rot = wp.quat_identity()
             rot_prev = rot
             # the centre relative to the frame's origin first: both are large far from the world's
@@ -735,18 +757,18 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 continue
             row_first = int(0)
             row_last = int(-1)
-            if wp.static(cached):
+            if wp.static(cached and moving):
                 if row_count >= 0 and wall_is_static(linear_velocity, angular_velocity, w):
                     # this wall's entries (the row is sorted by wall, walls ascending)
                     first_face = face_offset[w]
-                    end_face = wall_face_end(face_offset, indices, w)
+                    end_face = wall_face_end(face_offset, face_wall, w)
                     while row_next < row_count and candidate_faces[i, row_next] < first_face:
                         row_next += 1
                     row_first = row_next
                     while row_next < row_count and candidate_faces[i, row_next] < end_face:
                         row_next += 1
                     row_last = row_next
-            kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], points, indices, face_offset[w], lo, hi,
+            kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
                                                     candidate_faces, i, row_first, row_last)
         count = kept.count

@@ -245,7 +245,7 @@ def main():
     sim = build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.duration, shape=args.shape)
     print(f"trial transfer on {sim.model.device}: feed {args.feed_rate:g} {args.shape} particles/s at {BELT_SPEED:g} m/s, "
           f"dt = {sim.dt:.3g} s ({sim.rayleigh_percent:.0f} % of Rayleigh), "
-          f"{sim.model.meshes.points.shape[0]} mesh vertices")
+          f"{sim.model.meshes.face_wall.shape[0]} mesh triangles")
     started = time.time()
     frames = 5
     for _ in range(frames):

@@ -327,6 +327,37 @@ def test_restart_with_a_skin_reproduces_the_uninterrupted_run(tmp_path):
     assert_identical(restarted, reference)
 
 
+def test_a_checkpoint_holding_mesh_vertices_and_vertex_numbers_restarts_the_same(tmp_path):
+    """Checkpoints written before the walls' triangles were held as corners (``meshes.points``,
+    vertices, and ``meshes.indices``, three vertex numbers a face) still restart, bit for bit."""
+    import h5py
+
+    reference = impact_scene(20.0, skin=0.5)
+    reference.step(400)
+    path = save_checkpoint(reference, tmp_path / "ckpt.h5")
+    reference.step(800)
+    walls = reference.model.meshes
+    with h5py.File(path, "r+") as f:
+        group = f["model"]
+        corners = group["meshes.corners"][()]
+        assert corners.shape == (walls.face_wall.shape[0] * 3, 3)
+        del group["meshes.corners"], group["meshes.face_wall"]
+        # the older layout: each wall's vertices once, faces as global vertex numbers
+        points, indices, base = [], [], 0
+        for mesh in walls.meshes:
+            points.append(mesh.points.numpy())
+            indices.append(mesh.indices.numpy() + base)
+            base += mesh.points.shape[0]
+        group["meshes.points"] = np.concatenate(points)
+        group["meshes.indices"] = np.concatenate(indices).astype(np.int32)
+        np.testing.assert_array_equal(group["meshes.points"][()][group["meshes.indices"][()]], corners)
+    restarted = impact_scene(20.0, skin=0.5)
+    load_checkpoint(restarted, path)
+    np.testing.assert_array_equal(restarted.model.meshes.face_wall.numpy(), walls.face_wall.numpy())
+    restarted.step(800)
+    assert_identical(restarted, reference)
+
+
 def test_a_skin_too_small_for_the_walls_extent_searches_them_every_step():
     """Below 1e-5 of the walls' extent a skin keeps no mesh rows (float32 rounding would eat their
     margin): the walls are searched every step, with the same results; setting the rows' capacity

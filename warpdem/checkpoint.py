@@ -92,6 +92,22 @@ def _model_arrays(model):
             yield from ((k, a) for k, a in _arrays_of(value, f.name + ".") if a.dtype != wp.uint64)
 
 
+def _current_mesh_arrays(stored: dict) -> dict:
+    """A model group's arrays by name, with the mesh triangles of checkpoints written before
+    ``MeshWalls.corners`` (vertices ``meshes.points`` and vertex numbers ``meshes.indices``)
+    given as the corners and face walls this warpdem holds."""
+    if "meshes.points" not in stored or "meshes.indices" not in stored:
+        return stored
+    stored = dict(stored)
+    points = stored.pop("meshes.points")[()]
+    indices = stored.pop("meshes.indices")[()]
+    offsets = stored["meshes.face_offset"][()]
+    stored["meshes.corners"] = points[indices]
+    faces = np.arange(len(indices) // 3)
+    stored["meshes.face_wall"] = (np.searchsorted(offsets, faces, side="right") - 1).astype(np.int32)
+    return stored
+
+
 def _host_arrays(model):
     n = model.particle_count
     for key, value in model.host.items():
@@ -340,11 +356,13 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
         for group_name, arrays in (("state", _arrays_of(sim.state)), ("contacts", _arrays_of(sim.contacts_history)),
                                    ("model", _model_arrays(model))):
             arrays = dict(arrays)
-            saved = set(f[group_name])
-            if set(arrays) != saved:
-                raise ValueError(f"checkpoint {path}: {group_name} arrays {sorted(saved)} do not match this "
+            stored = {name: f[group_name][name] for name in f[group_name]}
+            if group_name == "model":
+                stored = _current_mesh_arrays(stored)
+            if set(arrays) != set(stored):
+                raise ValueError(f"checkpoint {path}: {group_name} arrays {sorted(stored)} do not match this "
                                  f"simulation's {sorted(arrays)}")
-            values = {name: f[group_name][name][()] for name in arrays}
+            values = {name: stored[name][()] for name in arrays}
             if group_name == "contacts":
                 for name in ("other", "spring", "rolling"):  # rows wider than the file's: its entries first
                     values[name] = _widened_rows(values[name], sim.contacts_history.capacity)

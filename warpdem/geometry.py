@@ -128,8 +128,9 @@ class MeshWalls:
     """Mesh walls on the device (part of :class:`warpdem.model.Model`).
 
     Every wall has its own ``wp.Mesh`` (vertices in the wall's frame: world minus the frame's
-    origin); ``points`` and ``indices`` repeat all walls' triangles (global vertex numbers) so that
-    the contact kernel can read any triangle's corners from one array.
+    origin, for the BVH walks); ``corners`` repeats all walls' triangles, three corners a global
+    face (wall k's faces are ``face_offset[k]`` on), so that the contact kernel reads a triangle's
+    corners in one step (no vertex numbers to load first), and ``face_wall`` says whose each face is.
 
     The frame's origin is the point a rotating wall turns about, and the centre of the bounding
     box of a wall that does not rotate (for which any origin gives the same motion). It is held
@@ -144,8 +145,10 @@ class MeshWalls:
     meshes: list
     """The ``wp.Mesh`` objects (kept alive here)."""
     ids: wp.array
-    points: wp.array
-    indices: wp.array
+    corners: wp.array
+    """vec3 (3 * faces,): corners a, b, c of global face g at 3 g, 3 g + 1, 3 g + 2, in its wall's frame [m]."""
+    face_wall: wp.array
+    """int32 (faces,): the wall of each global face."""
     face_offset: wp.array
     lower: wp.array
     """Bounding box of each wall in its own frame [m]."""
@@ -171,12 +174,12 @@ class MeshWalls:
 
     @classmethod
     def build(cls, specs: list[MeshWallSpec], device) -> "MeshWalls":
-        meshes, all_points, all_indices, offsets, lowers, uppers = [], [], [], [], [], []
+        meshes, all_corners, face_wall, offsets, lowers, uppers = [], [], [], [], [], []
         origins = np.array([frame_origin(s) for s in specs], dtype=np.float64).reshape(-1, 3)
         origin_hi = origins.astype(np.float32)
         origin_lo = (origins - origin_hi.astype(np.float64)).astype(np.float32)
         origins = origin_hi.astype(np.float64) + origin_lo.astype(np.float64)  # exactly what the device holds
-        vertex_base = face_base = 0
+        face_base = 0
         for spec, frame in zip(specs, origins):
             local = (spec.vertices - frame).astype(np.float32)
             points = wp.array(local, dtype=wp.vec3, device=device)
@@ -186,12 +189,11 @@ class MeshWalls:
             # query returns, on the CPU and on CUDA (the walls are built once, never refitted)
             meshes.append(wp.Mesh(points=points, indices=wp.array(idx, dtype=wp.int32, device=device),
                                   bvh_constructor="sah"))
-            all_points.append(local)
-            all_indices.append(idx + vertex_base)
+            all_corners.append(local[spec.faces.reshape(-1)])
+            face_wall.append(np.full(len(spec.faces), len(offsets), dtype=np.int32))
             offsets.append(face_base)
             lowers.append(local.min(axis=0))
             uppers.append(local.max(axis=0))
-            vertex_base += len(local)
             face_base += len(spec.faces)
 
         def v3(rows):
@@ -207,8 +209,8 @@ class MeshWalls:
             count=len(specs),
             meshes=meshes,
             ids=wp.array(np.array([m.id for m in meshes], dtype=np.uint64), dtype=wp.uint64, device=device),
-            points=v3(np.concatenate(all_points)),
-            indices=wp.array(np.concatenate(all_indices), dtype=wp.int32, device=device),
+            corners=v3(np.concatenate(all_corners)),
+            face_wall=wp.array(np.concatenate(face_wall), dtype=wp.int32, device=device),
             face_offset=wp.array(np.array(offsets, dtype=np.int32), dtype=wp.int32, device=device),
             lower=v3(lowers),
             upper=v3(uppers),

@@ -249,7 +249,7 @@ class MeshCandidateRows:
         2 (r_max + skin) [m] on a surface, about 2 (2 (r_max + skin) / h + 1)^2, twice that for
         curved and crowded places; within DEFAULT_MESH_CANDIDATES ... MAX_MESH_CANDIDATES."""
         walls = model.meshes
-        corners = walls.points.numpy()[walls.indices.numpy().reshape(-1, 3)]
+        corners = walls.corners.numpy().reshape(-1, 3, 3)
         h = float(np.median(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)))
         estimate = 4.0 * (2.0 * (model.max_radius + skin) / max(h, 1e-30) + 1.0) ** 2
         return int(min(MAX_MESH_CANDIDATES, max(DEFAULT_MESH_CANDIDATES, math.ceil(estimate))))
@@ -493,7 +493,7 @@ class Solver:
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
-            w.ids, w.points, w.indices, w.face_offset, w.lower, w.upper, w.material, w.origin, w.origin_residuals,
+            w.ids, w.corners, w.face_wall, w.face_offset, w.lower, w.upper, w.material, w.origin, w.origin_residuals,
             w.linear_velocity,
             w.angular_velocity, w.belt_speed, w.belt_direction, w.belt_pulley_center, w.belt_pulley_axis,
             w.belt_pulley_radius, state.time, *candidate_rows,
