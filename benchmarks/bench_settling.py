@@ -231,7 +231,14 @@ def main(argv=None):
     parser.add_argument("--scaling", action="store_true", help="N = 1e4, 1e5, ... 1e8 (instead of --sizes)")
     parser.add_argument("--max-bytes", type=float, default=None,
                         help="skip sizes whose arrays would exceed this many bytes (from the size before)")
+    parser.add_argument("--block-dim", type=int, default=None,
+                        help="threads per block of the per-particle launches other than the mesh kernel "
+                             "(warpdem.solver.PARTICLE_BLOCK_DIM)")
     args = parser.parse_args(argv)
+    if args.block_dim is not None:
+        import warpdem.solver
+
+        warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
 
     wp.init()
     device = str(wp.get_device(args.device))

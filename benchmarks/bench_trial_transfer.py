@@ -40,7 +40,14 @@ def main(argv=None):
                         help="the scene's neighbor_skin [R_min] (default: the scene's; 0: neighbour rows and "
                              "the walls' BVH searches every step)")
     parser.add_argument("--json")
+    parser.add_argument("--block-dim", type=int, default=None,
+                        help="threads per block of the per-particle launches other than the mesh kernel "
+                             "(warpdem.solver.PARTICLE_BLOCK_DIM)")
     args = parser.parse_args(argv)
+    if args.block_dim is not None:
+        import warpdem.solver
+
+        warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
     scene = load_scene()
     wp.init()
     skin = {} if args.neighbor_skin is None else {"neighbor_skin": args.neighbor_skin}

@@ -41,7 +41,7 @@ from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
-from .integrate import acceleration
+from .integrate import acceleration, step_losses
 
 
 ROLLING_MODELS = ("constant", "epsd")
@@ -84,18 +84,6 @@ def make_stored_energy(normal_law, epsd: bool):
         return out
 
     return stored_energy
-
-
-@wp.func
-def step_losses(t: LossTerms, v: wp.vec3, w: wp.vec3, dt: float) -> wp.vec3d:
-    """(normal damping, sliding, rolling) losses of one step [J] from a particle's loss terms
-    and the velocity v [m/s] and spin w [rad/s] it ends the step with (see :class:`LossTerms`):
-    minus the work of each channel's forces, plus the walls' work, minus what the springs stored."""
-    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
-    sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
-        - t.stored_tangential
-    rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling
-    return wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
 
 
 @wp.kernel(enable_backward=False)

@@ -10,6 +10,7 @@ import warp as wp
 from .alarms import ALARM_UNSTABLE
 from .insertion import remove_particle, removal_bin
 from .neighbors import clear_cells_strided, insert_into_cell
+from .types import LossTerms
 
 
 @wp.func
@@ -140,6 +141,18 @@ def make_kick_drift_kernel(removal: bool):
     return integrate_kick_drift
 
 
+@wp.func
+def step_losses(t: LossTerms, v: wp.vec3, w: wp.vec3, dt: float) -> wp.vec3d:
+    """(normal damping, sliding, rolling) losses of one step [J] from a particle's loss terms
+    and the velocity v [m/s] and spin w [rad/s] it ends the step with (see :class:`LossTerms`):
+    minus the work of each channel's forces, plus the walls' work, minus what the springs stored."""
+    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
+    sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
+        - t.stored_tangential
+    rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling
+    return wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
+
+
 @wp.kernel(enable_backward=False)
 def integrate_kick(
     positions: wp.array(dtype=wp.vec3),
@@ -155,11 +168,15 @@ def integrate_kick(
     speed_limit: float,
     alarms: wp.array(dtype=wp.int32),
     cell_head: wp.array(dtype=wp.int32),
+    losses: wp.array(dtype=LossTerms),
+    dissipated: wp.array(dtype=wp.vec3d),
 ):
     """Second half kick with the new forces; flags the first particle that is non-finite or too fast.
 
     With ``cell_head`` not empty, also empties the neighbour cell list's buckets (filled by the
-    drift kernel of the same step, read by the neighbour rows since).
+    drift kernel of the same step, read by the neighbour rows since). With ``losses`` not empty,
+    also books the step's contact losses into ``dissipated`` [J] with the velocities the kick
+    gives (as ``book_contact_losses`` does in a launch of its own; see :func:`step_losses`).
     """
     i = wp.tid()
     if cell_head.shape[0] > 0:
@@ -170,5 +187,7 @@ def integrate_kick(
     w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
     velocities[i] = v
     angular_velocities[i] = w
+    if losses.shape[0] > 0:
+        dissipated[i] = dissipated[i] + step_losses(losses[i], v, w, dt)
     if runaway(positions[i], v, w, speed_limit):
         wp.atomic_min(alarms, ALARM_UNSTABLE, i)

@@ -32,6 +32,9 @@ DEFAULT_MESH_CANDIDATES = 48
 MAX_MESH_CANDIDATES = 4096
 """Most triangles a mesh candidate row holds (``Simulation``'s ``mesh_candidate_capacity``)."""
 
+PARTICLE_BLOCK_DIM = 256
+"""Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
+
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
@@ -122,7 +125,7 @@ class NeighborSearch:
         if self.skin <= 0.0:
             return self.neighbor_count
         m = self.model
-        wp.launch(count_touching, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(count_touching, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self.neighbors, self.neighbor_count,
             self.touching_count])
         return self.touching_count
@@ -147,9 +150,9 @@ class NeighborSearch:
             return
         m = self.model
         if not self.drift_checks_displacement:
-            wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, inputs=[
-                state.positions, self.reference_positions, m.particle_active, self.max_displacement_squared,
-                self.rebuild_flag])
+            wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
+                      inputs=[state.positions, self.reference_positions, m.particle_active,
+                              self.max_displacement_squared, self.rebuild_flag])
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
@@ -158,7 +161,7 @@ class NeighborSearch:
         m = self.model
         for stage in self.rebuild_stages:
             stage(state, alarms)
-        wp.launch(insert_cells, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(insert_cells, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_active, 1.0 / self.cell_size, self.cell_head, self.cell_next,
             self.reference_positions, self.rebuild_flag])
         self.list_inserted(state, alarms)
@@ -167,7 +170,7 @@ class NeighborSearch:
     def list_inserted(self, state: State, alarms: wp.array):
         """The rows from the particles in the cell list (inserted by ``rebuild`` or by the drift)."""
         m = self.model
-        wp.launch(self._kernel, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(self._kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self._sphere_body, self.cell_head, self.cell_next,
             1.0 / self.cell_size, m.max_radius, self.skin, self.neighbors, self.neighbor_count, self._rebuilds,
             alarms])
@@ -281,6 +284,10 @@ class Solver:
         """The particle contact kernel sees every force and the kick alone moves the spheres (no mesh
         walls, no clumps): it books the step's losses itself, with the velocities the kick will give
         (no loss-term array, no booking launch)."""
+        self.books_in_kick = track_energy and not self.books_in_contact_kernel and model.bodies is None
+        """Else, without clumps (whose spheres get their velocities from the bodies' kick after the
+        spheres' kick), the second half kick books the losses with the velocities it gives (no
+        booking launch)."""
         self.half_pairs = HALF_PAIRS_ON_CPU and not model.device.is_cuda
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
@@ -298,6 +305,8 @@ class Solver:
         self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
                                 dtype=LossTerms, device=model.device)
         self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
+        self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
+        self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
         (the overflow alarm checks the columns the full layout needs)."""
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
@@ -400,7 +409,7 @@ class Solver:
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
                        self._empty_vec, 1.0, self._empty_int, self._empty_time)
-        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
@@ -476,10 +485,10 @@ class Solver:
     def book_contact_losses(self, state: State, dt: float):
         """Book this step's contact losses with the velocities the particles end it with (the
         exact kinetic-energy change of velocity Verlet between mid-steps; see kernels.types.LossTerms)."""
-        if not self.track_energy or self.books_in_contact_kernel:
+        if not self.track_energy or self.books_in_contact_kernel or self.books_in_kick:
             return
         m = self.model
-        wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
@@ -505,10 +514,11 @@ class Solver:
     def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False):
         """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``)."""
         m = self.model
-        wp.launch(integrate_kick, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(integrate_kick, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
-            self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int])
+            self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int,
+            *((self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d))])
 
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
         """Contact forces and torques at the current positions; advances the contact history by dt.
@@ -548,7 +558,7 @@ class Solver:
             self._lower_contacts.zero_()
         # the rolling caps' shares: only the rolling torque reads them
         share_count = self.search.share_counts(state) if m.features.rolling_friction else self.search.neighbor_count
-        wp.launch(kernel, dim=m.particle_count, device=m.device, inputs=[
+        wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
             m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
