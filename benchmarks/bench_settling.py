@@ -191,7 +191,9 @@ def run_size(count: int, device: str, skin: float, args) -> dict:
     if pool:
         wp.synchronize_device(d)
         base = wp.get_mempool_used_mem_current(d)
+    started = time.perf_counter()
     sim = build(count, device, skin)
+    built = time.perf_counter() - started
     sim.step(args.settle_steps)
     per_step = time_steps(sim, args.steps, args.repeats)
     stages = time_stages(sim, args.stage_steps)
@@ -200,7 +202,7 @@ def run_size(count: int, device: str, skin: float, args) -> dict:
     row = {"device": device_name(device), "N": count, "skin": skin, "steps": args.steps * args.repeats,
            "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
            "contacts_per_particle": mean_contacts(sim), "bytes_per_sphere": held / count,
-           "peak_bytes_per_sphere": peak, "stages_s": stages}
+           "peak_bytes_per_sphere": peak, "stages_s": stages, "build_s": built}
     del sim
     return row
 
@@ -212,7 +214,8 @@ def print_row(r: dict, stage_names: list[str]):
     peak = f"{r['peak_bytes_per_sphere']:>10.0f}" if r["peak_bytes_per_sphere"] else f"{'-':>10}"
     print(f"{r['N']:>10} {r['skin']:>5.2f} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} "
           f"{r['seconds_per_step'] * 1e6:>9.1f} {r['contacts_per_particle']:>6.2f} {r['bytes_per_sphere']:>6.0f} "
-          f"{peak} | " + " ".join(f"{r['stages_s'][name] * 1e6:>14.1f}" for name in stage_names), flush=True)
+          f"{peak} | " + " ".join(f"{r['stages_s'][name] * 1e6:>14.1f}" for name in stage_names)
+          + f" | built in {r['build_s']:.1f} s", flush=True)
 
 
 def main(argv=None):
