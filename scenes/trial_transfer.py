@@ -65,7 +65,7 @@ PARAMETERS = {
     "shape": (SHAPE, "sphere or rock3 (the seed's 3-sphere rock)"),
     "contact_model": (CONTACT_MODEL, "hertz_mindlin or linear (k_n matched to Hertz at the impact speed)"),
     "rayleigh_fraction": (RAYLEIGH_FRACTION, "time step as a fraction of the Rayleigh time"),
-    "grid_cell": (0.0, "hash-grid cell in R_min (0: the largest particle's diameter)"),
+    "grid_cell": (0.0, "hash-grid cell in R_min (0: the largest particle's diameter plus the skin)"),
     "seed": (SEED, "factory seed (positions, sizes, orientations)"),
     "feed_start": (0.1, "start of the feed zone along the feed belt, from its tail [m]"),
     "feed_length": (0.8, "length of the feed zone along the feed belt [m]"),
@@ -123,7 +123,7 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
     sizes spread as the spheres' are). ``contact_model`` is "hertz_mindlin" or "linear" (see
     :func:`contact_model_for`); ``rayleigh_fraction`` sets the step; ``grid_cell`` is the hash-grid
-    cell in R_min (0 or None: the engine's default, the largest diameter); ``seed`` seeds the factory;
+    cell in R_min (0 or None: the engine's default, the largest diameter plus the skin); ``seed`` seeds the factory;
     the feed zone runs along the feed belt from ``feed_start`` [m] (from the tail) for ``feed_length``
     [m], within the belt's 2 m (a later start brings the first particles to the chute sooner).
     ``neighbor_skin`` [R_min] keeps neighbour rows and the chute's and belts' candidate triangles

@@ -39,8 +39,10 @@ class Simulation:
             smallest particle.
         rayleigh_fraction: step as a fraction of the Rayleigh time, in (0, 1]; used when dt is None.
         grid_cell: neighbour cell-list cell size as a multiple of R_min (> 0); default: the
-            largest particle's diameter. Any size is exact; a query visits the cells within
-            r_i + r_max + skin, so cells much larger than that make each query scan more particles.
+            largest particle's diameter plus the neighbour skin, the farthest a query reaches
+            (r_i + r_max + skin), so that it visits at most 27 cells. Any size is exact (the
+            neighbour rows and the results do not depend on it); cells much larger than the reach
+            make each query scan more particles, much smaller ones more cells.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None`` (Warp's default: CUDA if present).
         max_contacts_per_particle: size of each particle's contact rows (the contact history
             against particles and planes together, 28 bytes a column with EPSD rolling, 16
@@ -117,7 +119,8 @@ class Simulation:
         m.host["particle_id"] = np.where(initially, np.cumsum(initially) - 1, -1).astype(np.int64)
         r_min, r_max = m.min_radius, m.max_radius
         if grid_cell is None:
-            grid_cell = 2.0 * r_max / r_min
+            # a query reaches r_i + r_max + skin <= one cell: it visits at most 3 cells an axis (27), not 4 (64)
+            grid_cell = 2.0 * r_max / r_min + check.non_negative("neighbor_skin", neighbor_skin, "R_min")
         self.grid_cell = check.positive("grid_cell", grid_cell, "R_min")
         if grid_query_cells(self.grid_cell * r_min, r_max) > 50_000:
             warnings.warn(f"grid_cell = {self.grid_cell:g} R_min is small for particles up to "
