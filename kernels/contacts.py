@@ -78,7 +78,7 @@ def make_stored_energy(normal_law, epsd: bool):
         normal = wp.static(law)(overlap, 0.0, r_eff, m_eff, props)
         out = wp.vec2(0.5 * normal.tangential_stiffness * wp.dot(spring, spring), 0.0)
         if wp.static(epsd):
-            k_r = rolling_spring_stiffness(normal.elastic_force / overlap, props.rolling_friction, rolling_radius)
+            k_r = rolling_spring_stiffness(normal.secant_stiffness, props.rolling_friction, rolling_radius)
             if k_r > 0.0:
                 out[1] = 0.5 * wp.dot(rolling_spring, rolling_spring) / k_r
         return out
@@ -204,7 +204,7 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
         normal = wp.static(law)(overlap, approach, r_eff, m_eff, props)
         normal = limit_damping(normal, approach, m_eff, m_tangential, dt)
         stiffness_before = normal.tangential_stiffness
-        secant_before = normal.elastic_force / overlap
+        secant_before = normal.secant_stiffness
         if wp.static(track_energy):
             # k_t (and k_n) at the overlap of the previous step
             before = wp.max(overlap_before, 0.0)
@@ -212,7 +212,7 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
             stiffness_before = normal_before.tangential_stiffness
             secant_before = float(0.0)
             if before > 0.0:
-                secant_before = normal_before.elastic_force / before
+                secant_before = normal_before.secant_stiffness
         tang = tangential_spring_force(
             spring_old, n, slip, v_t, dt, normal.tangential_stiffness, normal.tangential_damping,
             normal.force, props.static_friction, stiffness_before,
@@ -234,13 +234,14 @@ def make_contact_response(normal_law, rolling_model, track_energy: bool):
                 w_est, n, normal.force, props.rolling_friction, rolling_radius, rolling_inv_inertia, dt)
         if wp.static(epsd):
             # k_n: the secant stiffness F_el / delta of the normal spring (Hertz: 4/3 E* sqrt(R* delta))
-            k_r = rolling_spring_stiffness(normal.elastic_force / overlap, props.rolling_friction, rolling_radius)
+            k_r = rolling_spring_stiffness(normal.secant_stiffness, props.rolling_friction, rolling_radius)
             k_r_before = rolling_spring_stiffness(secant_before, props.rolling_friction, rolling_radius)
             # dashpot C_r = 2 eta_r sqrt(I_r k_r) (Ai et al. 2011, eq. 19), capped like the constant
             # law's torque so that one step cannot reverse the relative spin of the bodies' contacts
             damping = 2.0 * props.rolling_damping * wp.sqrt(rolling_inertia * k_r)
             if dt > 0.0:
-                damping = wp.min(damping, 1.0 / (rolling_inv_inertia * dt))
+                if damping * rolling_inv_inertia * dt > 1.0:  # C_r > 1 / (inv_inertia_sum dt)
+                    damping = 1.0 / (rolling_inv_inertia * dt)
             roll = rolling_spring_torque(rolling_old, n, w_mid, dt, k_r, k_r_before, normal.force,
                                          props.rolling_friction, rolling_radius, damping)
             out.rolling_torque = roll.torque
@@ -393,6 +394,14 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         mi = mass[i]
         inv_ii = inv_inertia[i]
         mat_i = material[i]
+        # i's own terms of the pair quantities below, once per particle instead of per contact
+        inv_mi = 1.0 / mi
+        lever_inv_inertia_i = ri * ri * inv_ii  # r_i^2 / I_i [1/kg]
+        inv_rolling_inertia_i = float(0.0)
+        if wp.static(epsd):
+            # 1 / (I_i + m_i r_i^2) [1/(kg m^2)], written as (1/I_i) / (1 + m_i r_i^2 / I_i): one
+            # division, and 0 for a body whose inverse inertia is 0
+            inv_rolling_inertia_i = inv_ii / (1.0 + mi * lever_inv_inertia_i)
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
@@ -457,7 +466,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 v_rel = vi_est + wp.cross(wi_est, lever_i) - velocity_estimates[j] - wp.cross(w_j_est, lever_j)
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
-                m_t = 1.0 / (1.0 / mi + 1.0 / mj + ri * ri * inv_ii + rj * rj * inv_ij)
+                m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
                 old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
@@ -481,7 +490,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     rolling_cap = inv_ii * share_i + inv_ij * float(share_count[j] + plane_total)
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
-                        rolling_inertia = 1.0 / (1.0 / (1.0 / inv_ii + mi * ri * ri) + 1.0 / (1.0 / inv_ij + mj * rj * rj))
+                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inv_ij / (1.0 + mj * rj * rj * inv_ij))
                 c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi - wj, wi_est - w_j_est,
                                         r_eff, m_eff, m_t, props, spring_old, rolling_old, 2.0 * r_eff, rolling_cap,
                                         rolling_inertia, dt)
@@ -576,9 +585,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         overlap_before = ri - (gap - dt * wp.dot(vi, pn))
                     rolling_inertia = float(0.0)
                     if wp.static(epsd):
-                        rolling_inertia = 1.0 / inv_ii + mi * ri * ri
+                        rolling_inertia = 1.0 / inv_rolling_inertia_i  # Ai et al. 2011, eq. 20, against a wall
                     c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi, wi_est, ri, mi,
-                                            1.0 / (1.0 / mi + ri * ri * inv_ii), props, spring_old,
+                                            1.0 / (inv_mi + lever_inv_inertia_i), props, spring_old,
                                             rolling_old, ri, inv_ii * share_i, rolling_inertia, dt)
                     force = force + c.normal_force + c.tangential_force
                     torque = torque + c.torque

@@ -30,17 +30,19 @@ def hertz_mindlin_normal(
 
     F_n = 4/3 E* sqrt(R*) delta^(3/2) + 2 sqrt(5/6) beta sqrt(S_n m*) d(delta)/dt,
     S_n = 2 E* sqrt(R* delta), S_t = 8 G* sqrt(R* delta),
-    c_t = 2 sqrt(5/6) beta sqrt(S_t m*).
+    c_t = 2 sqrt(5/6) beta sqrt(S_t m*); secant stiffness F_el / delta = 2/3 S_n.
     """
     sqrt_rd = wp.sqrt(radius_eff * overlap)
     stiffness_n = 2.0 * props.youngs_modulus_eff * sqrt_rd
     stiffness_t = 8.0 * props.shear_modulus_eff * sqrt_rd
-    elastic = (2.0 / 3.0) * stiffness_n * overlap
+    secant = (2.0 / 3.0) * stiffness_n
+    elastic = secant * overlap
     damping_n = HERTZ_MINDLIN_DAMPING_FACTOR * props.damping * wp.sqrt(stiffness_n * mass_eff)
     r = NormalResponse()
     r.normal_damping = damping_n
     r.force = wp.max(elastic + damping_n * approach_speed, 0.0)
     r.elastic_force = elastic
+    r.secant_stiffness = secant
     r.elastic_energy = 0.4 * elastic * overlap
     r.tangential_stiffness = stiffness_t
     r.tangential_damping = HERTZ_MINDLIN_DAMPING_FACTOR * props.damping * wp.sqrt(stiffness_t * mass_eff)
@@ -76,6 +78,7 @@ def linear_spring_dashpot_normal(
     r.normal_damping = 2.0 * props.damping * wp.sqrt(k_n * mass_eff)
     r.force = wp.max(elastic + r.normal_damping * approach_speed, 0.0)
     r.elastic_force = elastic
+    r.secant_stiffness = k_n
     r.elastic_energy = 0.5 * elastic * overlap
     r.tangential_stiffness = k_t
     r.tangential_damping = 2.0 * props.damping * wp.sqrt(k_t * mass_eff)
@@ -95,12 +98,14 @@ def limit_damping(
     9 for the tangential motion) went unstable on stiff steel below 40 % of the Rayleigh step
     without this cap. The cap binds only where fewer than about 3 / zeta steps resolve one
     damping time, so calibrated restitution is unchanged at the usual steps (see
-    docs/stability.md). ``dt = 0`` (evaluation without a step) applies no cap.
+    docs/stability.md). ``dt = 0`` (evaluation without a step) applies no cap. The tests are
+    c dt > m, so a cap that does not bind costs no division.
     """
     if dt > 0.0:
-        cap_n = mass_normal / dt
-        if r.normal_damping > cap_n:
+        if r.normal_damping * dt > mass_normal:
+            cap_n = mass_normal / dt
             r.normal_damping = cap_n
             r.force = wp.max(r.elastic_force + cap_n * approach_speed, 0.0)
-        r.tangential_damping = wp.min(r.tangential_damping, mass_tangential / dt)
+        if r.tangential_damping * dt > mass_tangential:
+            r.tangential_damping = mass_tangential / dt
     return r

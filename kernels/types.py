@@ -37,6 +37,9 @@ class NormalResponse:
     """Normal force magnitude [N], >= 0 (repulsive; never attractive)."""
     elastic_force: float
     """Elastic part of the normal force [N] (before damping and clipping)."""
+    secant_stiffness: float
+    """F_el / delta [N/m]: the normal spring's secant stiffness (Hertz: 4/3 E* sqrt(R* delta), 2/3
+    of the tangent stiffness S_n; linear: k_n), without dividing by the overlap."""
     elastic_energy: float
     """Energy stored by the normal spring [J]."""
     normal_damping: float
