@@ -305,10 +305,10 @@ class Solver:
         self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
                                 dtype=LossTerms, device=model.device)
         self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
-        self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
-        self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
         (the overflow alarm checks the columns the full layout needs)."""
+        self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
+        self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
@@ -409,7 +409,8 @@ class Solver:
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
                        self._empty_vec, 1.0, self._empty_int, self._empty_time)
-        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
+                  inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
