@@ -4,7 +4,9 @@
 # each under its own time limit (T_<PART> seconds; 0 skips the part). Logs go to $OUT.
 # Assumes PYTHONPATH holds warp and trimesh (../shared/gpu/README.md); XDIST=N runs the tests in
 # N processes (needs pytest-xdist staged, e.g. from .gpu/xdist).
-#   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_SETTLE=160 T_EFFECTS=0 (defaults)
+#   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
+#   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
+#   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
 set -u
@@ -32,6 +34,16 @@ fi
 if on "${T_MESH:-60}"; then
     timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 \
         --cache /tmp/mesh_cache --block-dims 32 128 256 2>&1 | grep -v "^Module" | tail -9 | tee "$out/bench_mesh_cuda.log"
+fi
+if on "${T_PROBE:-0}"; then
+    python3 benchmarks/mesh_stage_clocks/make_probe_copy.py /tmp/warpdem_probe > /dev/null \
+        && (cd /tmp/warpdem_probe && WARPDEM_PROBE=1 CACHE=/tmp/mesh_cache PYTHONPATH=$PWD:$PYTHONPATH \
+            timeout "$T_PROBE" python3 benchmarks/mesh_stage_clocks/probe_mesh.py 2>&1 | grep -v "^Module" | tail -6) \
+        | tee "$out/probe_mesh_cuda.log"
+fi
+if on "${T_LAUNCH:-0}"; then
+    timeout "$T_LAUNCH" python3 benchmarks/bench_launch_params.py --device cuda:0 2>&1 | grep -v "^Module" \
+        | tee "$out/bench_launch_cuda.log"
 fi
 if on "${T_SETTLE:-160}"; then
     timeout "${T_SETTLE:-160}" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SIZES:-10000 1000000} \
