@@ -30,6 +30,10 @@ fi
 if on "${T_TRIAL:-60}"; then
     timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 --steps 2000 \
         --repeats 3 --json "$out/bench_trial_cuda.json" 2>&1 | grep -v "^Module" | tail -4 | tee "$out/bench_trial_cuda.log"
+    # and at the scene's steady size (about 1,050 particles after 3 s at 400 particles/s)
+    timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 3.0 --steps 2000 \
+        --repeats 3 --json "$out/bench_trial_full_cuda.json" 2>&1 | grep -v "^Module" | tail -4 \
+        | tee "$out/bench_trial_full_cuda.log"
 fi
 if on "${T_MESH:-60}"; then
     timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 \
