@@ -36,7 +36,8 @@ import functools
 import warp as wp
 
 from .normal import limit_damping
-from .rolling import rolling_resistance_torque, rolling_spring_stiffness, rolling_spring_torque
+from .rolling import (inverse_rolling_inertia, rolling_resistance_torque, rolling_spring_stiffness,
+                      rolling_spring_torque)
 from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
@@ -399,9 +400,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         lever_inv_inertia_i = ri * ri * inv_ii  # r_i^2 / I_i [1/kg]
         inv_rolling_inertia_i = float(0.0)
         if wp.static(epsd):
-            # 1 / (I_i + m_i r_i^2) [1/(kg m^2)], written as (1/I_i) / (1 + m_i r_i^2 / I_i): one
-            # division, and 0 for a body whose inverse inertia is 0
-            inv_rolling_inertia_i = inv_ii / (1.0 + mi * lever_inv_inertia_i)
+            inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, mi, ri)
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
@@ -490,7 +489,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     rolling_cap = inv_ii * share_i + inv_ij * float(share_count[j] + plane_total)
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
-                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inv_ij / (1.0 + mj * rj * rj * inv_ij))
+                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))
                 c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi - wj, wi_est - w_j_est,
                                         r_eff, m_eff, m_t, props, spring_old, rolling_old, 2.0 * r_eff, rolling_cap,
                                         rolling_inertia, dt)

@@ -62,6 +62,7 @@ import warp as wp
 
 from .alarms import ALARM_MESH_CANDIDATE_OVERFLOW, ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
 from .contacts import add_loss_terms, make_contact_response, make_stored_energy, summarize_contact
+from .rolling import inverse_rolling_inertia
 from .types import ContactSummary, LossTerms, PairProperties
 
 MESH_SLOTS = 8
@@ -798,7 +799,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         m_t = 1.0 / (1.0 / mi + ri * ri * inv_ii)
         rolling_inertia = float(0.0)
         if wp.static(epsd):
-            rolling_inertia = 1.0 / inv_ii + mi * ri * ri  # Ai et al. 2011, eq. 20, against a wall
+            rolling_inertia = 1.0 / inverse_rolling_inertia(inv_ii, mi, ri)  # Ai et al. 2011, eq. 20, at a wall
         matched = int(0)  # bit m: old contact m continues in this step
         for k in range(count):
             w = kept_w[k]

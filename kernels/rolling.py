@@ -47,6 +47,15 @@ def rolling_resistance_torque(
 
 
 @wp.func
+def inverse_rolling_inertia(inv_inertia: float, mass: float, radius: float) -> float:
+    """1 / (I + m r^2) [1/(kg m^2)]: one body's term of the EPSD dashpot's equivalent inertia,
+    1/I_r = 1/(I_1 + m_1 r_1^2) + 1/(I_2 + m_2 r_2^2) (Ai et al. 2011, eq. 20; a wall adds no term),
+    from its inverse inertia [1/(kg m^2)], mass [kg] and radius [m]. Written (1/I) / (1 + m r^2 / I):
+    one division, and 0 for a body whose inverse inertia is 0."""
+    return inv_inertia / (1.0 + mass * (radius * radius * inv_inertia))
+
+
+@wp.func
 def rolling_spring_stiffness(normal_stiffness: float, rolling_friction: float, radius: float) -> float:
     """k_r [N m/rad] = 2.25 k_n mu_r^2 R_r^2 (Ai et al. 2011, eq. 16), k_n [N/m] the normal stiffness."""
     return ROLLING_STIFFNESS_FACTOR * normal_stiffness * rolling_friction * rolling_friction * radius * radius
