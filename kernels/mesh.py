@@ -582,14 +582,11 @@ def flag_mesh_candidate_hits(
     that never move) touches the sphere, else 0: the test the mesh contact kernel's row loop makes
     (the triangle's box against the sphere's swept box, then :func:`mesh_candidate` with the old
     contacts of ``normal_in``/``overlap_in``), one thread per entry, launched just before a
-    ``flagged`` mesh contact kernel on the same state. Threads run entry-major (thread t: particle
-    t mod N, entry t div N), so a warp holds one entry of 32 particles and the warps past the
-    longest row end at once. Every entry of every row is written (also for a particle that has moved
+    ``flagged`` mesh contact kernel on the same state, over (row entries, particles): the particle
+    index runs fastest, so a warp holds one entry of 32 particles and the warps past the longest
+    row end at once. Every entry of every row is written (also for a particle that has moved
     too far for its row to be used), so no flag is ever left from an earlier step."""
-    t = wp.tid()
-    n = positions.shape[0]
-    i = t % n
-    k = t // n
+    k, i = wp.tid()
     if active[i] == 0 or k >= candidate_count[i]:
         return
     xi = positions[i]

@@ -252,7 +252,7 @@ class MeshCandidateRows:
         entry; with :attr:`hit_flags` only), just before the mesh contact kernel reads them."""
         m = self.model
         w = m.meshes
-        wp.launch(flag_mesh_candidate_hits, dim=m.particle_count * self.capacity, device=m.device,
+        wp.launch(flag_mesh_candidate_hits, dim=(self.capacity, m.particle_count), device=m.device,
                   block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, m.particle_radius, m.particle_active,
             w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
