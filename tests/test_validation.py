@@ -87,7 +87,8 @@ def simple_scene():
     (dict(grid_cell=0.0), r"grid_cell must be > 0"),
     (dict(max_contacts_per_particle=0), r"max_contacts_per_particle must be an integer >= 1"),
     (dict(max_contacts_per_particle=2.5), r"max_contacts_per_particle must be an integer >= 1"),
-    (dict(expected_impact_speed=-1.0), r"expected_impact_speed must be > 0"),
+    (dict(expected_impact_speed=-1.0), r"expected_impact_speed \[m/s\] must be in \(0, 10000\]"),
+    (dict(expected_impact_speed=1e300), r"expected_impact_speed \[m/s\] must be in \(0, 10000\]"),
     (dict(overlap_limit=0.0), r"overlap_limit must be in \(0, 1\]"),
     (dict(speed_limit=float("nan")), r"speed_limit must be finite"),
     (dict(watchdog_interval=0), r"watchdog_interval must be an integer >= 1"),
@@ -100,6 +101,17 @@ def simple_scene():
 def test_simulation_errors_name_the_setting_and_range(kwargs, message):
     with pytest.raises(ValueError, match=message):
         wd.Simulation(simple_scene(), **{"device": "cpu", **kwargs})
+
+
+def test_an_initial_speed_faster_than_sound_in_rock_is_refused_by_name():
+    """Impacts the scene's own velocities imply (no expected_impact_speed given) beyond 1e4 m/s
+    stop with an error that names the cause and the setting, not an overflow in the step check."""
+    scene = wd.Scene()
+    scene.add_sphere((0.0, 0.0, 0.1), 0.01, wd.Material(density=2500.0, shear_modulus=1e8, poisson_ratio=0.25,
+                                                          restitution=0.5, static_friction=0.5),
+                     velocity=(2.0e4, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"impacts at 2e\+04 m/s.*expected_impact_speed in \(0, 10000\]"):
+        wd.Simulation(scene, device="cpu")
 
 
 def test_step_and_run_arguments_are_checked():

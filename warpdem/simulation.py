@@ -27,6 +27,8 @@ GRAPH_STEPS = 16
 """Steps in the long step graph (even: see ``Simulation._graph``)."""
 RAYLEIGH_WARN_FRACTION = 0.4
 MIN_STEPS_PER_CONTACT = 10
+MAX_IMPACT_SPEED = 1.0e4
+"""Largest ``expected_impact_speed`` [m/s] accepted (sound crosses rock at about 5e3 m/s)."""
 
 
 class Simulation:
@@ -77,8 +79,8 @@ class Simulation:
             widen to max(needed, 1.5 x) at the next rebuild, with a warning naming the size to
             pass; set, the run stops with a CapacityError that asks for more. Only with mesh
             walls and a neighbour skin that keeps rows.
-        expected_impact_speed: fastest impact [m/s] for the steps-per-contact check; default
-            from initial speeds and the fall height to the lowest floor.
+        expected_impact_speed: fastest impact [m/s] for the steps-per-contact check, in (0, 1e4];
+            default from initial speeds and the fall height to the lowest floor.
         overlap_limit: stop when an overlap exceeds this fraction of the radius (watchdog).
         speed_limit: stop when a particle is faster than this [m/s] (watchdog).
         watchdog_interval: steps between watchdog checks (>= 1); the last good state is copied
@@ -253,7 +255,14 @@ class Simulation:
                     height = float(np.ptp(x @ up))
             expected_impact_speed = float(speeds.max()) + math.sqrt(2.0 * g_norm * max(height, 0.0))
             expected_impact_speed = max(expected_impact_speed, 0.1)
-        self.expected_impact_speed = check.positive("expected_impact_speed", expected_impact_speed, "m/s")
+            if not expected_impact_speed <= MAX_IMPACT_SPEED:
+                raise ValueError(
+                    f"the scene's initial speeds and fall height give impacts at {expected_impact_speed:.3g} m/s, "
+                    f"above {MAX_IMPACT_SPEED:g} m/s (faster than sound in rock): check the particles' "
+                    "velocities and the gravity, or pass expected_impact_speed in (0, "
+                    f"{MAX_IMPACT_SPEED:g}] m/s")
+        self.expected_impact_speed = check.in_range("expected_impact_speed [m/s]", expected_impact_speed, 0.0,
+                                                    MAX_IMPACT_SPEED, low_open=True, high_open=False)
 
         if self.dt > RAYLEIGH_WARN_FRACTION * self.rayleigh_time:
             warnings.warn(f"dt = {self.dt:.3g} s is {self.rayleigh_percent:.0f} % of the Rayleigh time "
