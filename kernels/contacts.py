@@ -54,7 +54,6 @@ def add_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3, stored_
     """The particle's loss terms plus one contact's forces on the particle (``lever`` [m] from its
     centre to the contact) and ``stored_share`` of its springs' stored-energy change."""
     terms.normal_force = terms.normal_force + c.damping_force
-    terms.normal_torque = terms.normal_torque + wp.cross(lever, c.damping_force)
     terms.tangential_force = terms.tangential_force + c.tangential_force
     terms.tangential_torque = terms.tangential_torque + wp.cross(lever, c.tangential_force)
     terms.rolling_torque = terms.rolling_torque + c.rolling_torque
@@ -261,7 +260,6 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
     is ``c`` (forces and torques reversed; ``lever`` [m] from the second body's centre to the
     contact)."""
     terms.normal_force = terms.normal_force - c.damping_force
-    terms.normal_torque = terms.normal_torque - wp.cross(lever, c.damping_force)
     terms.tangential_force = terms.tangential_force - c.tangential_force
     terms.tangential_torque = terms.tangential_torque - wp.cross(lever, c.tangential_force)
     terms.rolling_torque = terms.rolling_torque - c.rolling_torque

@@ -146,7 +146,7 @@ def step_losses(t: LossTerms, v: wp.vec3, w: wp.vec3, dt: float) -> wp.vec3d:
     """(normal damping, sliding, rolling) losses of one step [J] from a particle's loss terms
     and the velocity v [m/s] and spin w [rad/s] it ends the step with (see :class:`LossTerms`):
     minus the work of each channel's forces, plus the walls' work, minus what the springs stored."""
-    normal = -(wp.dot(t.normal_force, v) + wp.dot(t.normal_torque, w) - t.wall_power[0]) * dt
+    normal = -(wp.dot(t.normal_force, v) - t.wall_power[0]) * dt  # the normal forces pass through the centre
     sliding = -(wp.dot(t.tangential_force, v) + wp.dot(t.tangential_torque, w) - t.wall_power[1]) * dt \
         - t.stored_tangential
     rolling = -(wp.dot(t.rolling_torque, w) - t.wall_power[2]) * dt - t.stored_rolling

@@ -127,9 +127,8 @@ class LossTerms:
     dashpots use overshoots where damping is heavy (restitution 0.01: 3-6x)."""
 
     normal_force: wp.vec3
-    """Sum of the normal dashpot (and clipping) forces on the particle [N]."""
-    normal_torque: wp.vec3
-    """Their torque about the particle's centre [N m]."""
+    """Sum of the normal dashpot (and clipping) forces on the particle [N]. They act along the
+    contact normal, through the centre of a sphere, so they have no torque about it: no term."""
     tangential_force: wp.vec3
     """Sum of the tangential forces [N]."""
     tangential_torque: wp.vec3

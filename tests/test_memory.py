@@ -73,11 +73,11 @@ def test_default_rows_hold_at_most_500_bytes_per_sphere():
 
 
 def test_half_pairs_add_the_reaction_terms_and_a_counter():
-    """The CPU's half pairs: the loss terms of each particle (6 vec3 and 2 floats, 80 bytes) and its
+    """The CPU's half pairs: the loss terms of each particle (5 vec3 and 2 floats, 68 bytes) and its
     count of contacts with lower partners (4 bytes), nothing else."""
     full, _ = inventory(1000, 0.0)
     half, _ = inventory(1000, 0.0, half_pairs=True)
-    assert half - full == 80 + 4
+    assert half - full == 68 + 4
 
 
 @pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
