@@ -8,6 +8,7 @@
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
 #   T_FLAGS: the mesh rows' hits flagged first (MESH_HIT_FLAGS) against the default, outputs and times
+#   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
 set -u
@@ -72,5 +73,18 @@ if on "${T_EFFECTS:-0}"; then
     timeout "$T_EFFECTS" python3 benchmarks/bench_effects.py --device cuda:0 --count ${EFFECTS_N:-1000000} --skin 0.4 \
         --settle-steps 50 --steps 100 --repeats 5 --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" \
         | tail -7 | tee "$out/bench_effects_cuda.log"
+fi
+if on "${T_NCU:-0}"; then
+    # Nsight Compute: each kernel's duration, DRAM and SM throughput, registers, achieved occupancy
+    # and local-memory loads, over eager steps of the trial scene and of the 1M dense block
+    metrics=gpu__time_duration.sum,dram__throughput.avg.pct_of_peak_sustained_elapsed,sm__throughput.avg.pct_of_peak_sustained_elapsed
+    metrics=$metrics,launch__registers_per_thread,sm__warps_active.avg.pct_of_peak_sustained_active
+    metrics=$metrics,l1tex__t_sectors_pipe_lsu_mem_local_op_ld.sum
+    timeout "$T_NCU" ncu --csv --metrics $metrics --launch-skip 40 --launch-count 80 python3 benchmarks/ncu_step.py \
+        --scene trial --cache /tmp/mesh_cache --warmup 3 --steps 6 > "$out/ncu_trial.csv" 2> "$out/ncu_trial.err"
+    python3 benchmarks/ncu_summary.py "$out/ncu_trial.csv" | tee "$out/ncu_trial_summary.txt"
+    timeout "$T_NCU" ncu --csv --metrics $metrics --launch-skip 10 --launch-count 40 python3 benchmarks/ncu_step.py \
+        --count ${NCU_N:-1000000} --warmup 3 --steps 3 > "$out/ncu_dense.csv" 2> "$out/ncu_dense.err"
+    python3 benchmarks/ncu_summary.py "$out/ncu_dense.csv" | tee "$out/ncu_dense_summary.txt"
 fi
 tar czf "$out/logs.tgz" -C "$out" --exclude logs.tgz . 2>/dev/null
