@@ -270,7 +270,7 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
 
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
-                        half_pairs: bool = False):
+                        half_pairs: bool = False, plane_masks: bool = False, plane_count: int | None = None):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -301,18 +301,27 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             ``lower_contacts`` (its contacts with lower partners, counted by their threads, so that the
             overflow alarm counts the columns the full layout would need) before every launch; the
             rows hold the half layout.
+        plane_masks: with ``planes``, test only the planes whose bit is set in ``plane_mask[i]``
+            (:func:`.neighbors.build_plane_masks`, kept with the neighbour rows of a skin: a plane
+            whose bit is clear can have no contact with the sphere, now or in the last step); else
+            ``plane_mask`` is not read and every plane is tested.
+        plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in:
+            Warp unrolls the plane loop (9 % of the CPU contact stage of a dense block in a box).
     """
+    if planes and (plane_count is None or int(plane_count) < 1):
+        raise ValueError(f"a contact kernel with planes needs plane_count >= 1, got {plane_count!r}")
     track_energy = bool(track_energy)
     report = bool(report)
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=track_energy,
                                  report=report, rolling_model=rolling_model if rolling else None,
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
-                                 half_pairs=bool(half_pairs))
+                                 half_pairs=bool(half_pairs), plane_masks=bool(plane_masks) and bool(planes),
+                                 plane_count=int(plane_count) if planes else 0)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs):
+                          half_pairs, plane_masks, plane_count):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -364,6 +373,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         plane_point_residuals: wp.array(dtype=wp.vec3),
         plane_normal: wp.array(dtype=wp.vec3),
         plane_material: wp.array(dtype=wp.int32),
+        plane_mask: wp.array(dtype=wp.int32),
         gravity: wp.vec3,
         dt: float,
         overlap_limit: float,
@@ -560,7 +570,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
 
         if wp.static(planes):
             # plane contacts follow the particle contacts in the same row
-            for p in range(plane_point.shape[0]):
+            near_planes = int(-1)  # one bit a plane: those that may touch (every plane without masks)
+            if wp.static(plane_masks):
+                near_planes = plane_mask[i]
+            for p in range(wp.static(plane_count)):
+                if wp.static(plane_masks):
+                    if ((near_planes >> p) & 1) == 0:
+                        continue  # farther than r + skin / 2: no contact now or in the last step
                 pn = plane_normal[p]
                 gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
                 overlap = ri - gap

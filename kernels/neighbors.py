@@ -257,6 +257,45 @@ def count_touching(
     touching_count[i] = count
 
 
+MAX_MASKED_PLANES = 32
+"""Most planes a scene may have for :func:`build_plane_masks` (one bit a plane in an int32)."""
+
+
+@wp.kernel(enable_backward=False)
+def build_plane_masks(
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    plane_point: wp.array(dtype=wp.vec3),
+    plane_point_residuals: wp.array(dtype=wp.vec3),
+    plane_normal: wp.array(dtype=wp.vec3),
+    skin: float,
+    plane_mask: wp.array(dtype=wp.int32),
+):
+    """plane_mask[i]: bit p set where plane p is within r_i + ``skin`` [m] of sphere i's centre (the
+    contact kernel's gap, padded by 1e-5 of the coordinates' size for float32 rounding); 0 for
+    an empty slot. Built with the neighbour rows of a skin, from the positions that become the
+    reference positions: until the next rebuild no centre moves more than skin / 2, so a plane
+    whose bit is clear is farther than r_i + skin / 2 and touches neither now nor in the last
+    step (a plane contact of the last step has its bit set). The contact kernel tests only the
+    planes whose bit is set: a box's interior spheres test none."""
+    i = wp.tid()
+    mask = int(0)
+    if active[i] != 0:
+        xi = positions[i]
+        xi_low = position_residuals[i]
+        reach = radius[i] + skin
+        for p in range(plane_point.shape[0]):
+            pn = plane_normal[p]
+            point = plane_point[p]
+            gap = wp.dot(xi - point, pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
+            slack = 1.0e-5 * (coordinate_scale(xi) + coordinate_scale(point))
+            if gap < reach + slack:
+                mask = mask | (1 << p)
+    plane_mask[i] = mask
+
+
 @wp.kernel(enable_backward=False)
 def flag_moved_particles(
     positions: wp.array(dtype=wp.vec3),

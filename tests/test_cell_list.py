@@ -189,7 +189,7 @@ def test_a_plain_step_is_four_launches():
     contacts, kick (emptying it); with a skin and no rebuild due, kick-drift (with the
     displacement check), contacts, kick, and with rolling friction the count of each row's
     touching entries (the rolling caps' shares, so that the skin changes no result); a due
-    rebuild adds insert, rows, clear. Energy tracking (on by default) adds no launch: without
+    rebuild adds the plane masks, insert, rows, clear. Energy tracking (on by default) adds no launch: without
     mesh walls or clumps the contact kernel books the losses itself."""
     sim = settling_box("cpu", 0.0)
     assert sim.solver.track_energy
@@ -202,7 +202,10 @@ def test_a_plain_step_is_four_launches():
     assert count_step_launches(skinned) == 3 + shares
     skinned.solver.search.invalidate()
     launches = count_step_launches(skinned)
-    assert launches == 5 + shares  # + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
+    masks = 1 if skinned.solver.search.plane_mask.shape[0] > 0 else 0
+    assert masks == 1
+    # + plane masks + insert + rows; the clear is a memset on the CPU (a kernel on CUDA)
+    assert launches == 5 + masks + shares
     assert np.all(skinned.solver.search.cell_head.numpy() == -1)
 
 

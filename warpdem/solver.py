@@ -15,8 +15,8 @@ from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import (MESH_FLAG_LANES, MESH_SLOTS, build_mesh_candidate_rows, flag_mesh_candidate_hits,
                            make_mesh_contact_kernel)
-from .kernels.neighbors import (MAX_QUERY_SPAN, bucket_count, clear_cells, count_touching, flag_moved_particles,
-                                insert_cells, make_neighbor_kernel)
+from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
+                                count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
@@ -40,6 +40,11 @@ DEFAULT_MESH_CANDIDATES = 48
 """Least triangles a mesh candidate row holds by default (more for walls finer than the particles)."""
 MAX_MESH_CANDIDATES = 4096
 """Most triangles a mesh candidate row holds (``Simulation``'s ``mesh_candidate_capacity``)."""
+
+PLANE_MASKS = True
+"""With a neighbour skin, keep each particle's nearby planes as a bitmask built with the rows, so
+that the contact kernel tests only those (``NeighborSearch.plane_mask``); False tests every plane
+every step (the same contacts: the tests compare both)."""
 
 PARTICLE_BLOCK_DIM = 256
 """Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
@@ -119,7 +124,21 @@ class NeighborSearch:
         rebuilt every step, no clump spheres placed after the drift): the rows are one launch."""
         self.rebuild_stages: list = []
         """Callables ``(state, alarms)`` that each rebuild launches first, in its conditional node:
-        other per-particle rows kept for the skin (the Solver's mesh candidate rows)."""
+        other per-particle rows kept for the skin (the plane masks below, the Solver's mesh
+        candidate rows)."""
+        masked = self.skin > 0.0 and PLANE_MASKS and 0 < model.plane_count <= MAX_MASKED_PLANES
+        self.plane_mask = wp.zeros(n if masked else 0, dtype=wp.int32, device=device)
+        """With a skin and at most MAX_MASKED_PLANES planes: each particle's planes within r + skin
+        at the last rebuild, one bit a plane (:func:`~warpdem.kernels.neighbors.build_plane_masks`);
+        the contact kernel tests only those. Empty otherwise (every plane tested)."""
+        if masked:
+            self.rebuild_stages.append(self._build_plane_masks)
+
+    def _build_plane_masks(self, state: State, alarms: wp.array):
+        m = self.model
+        wp.launch(build_plane_masks, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+            state.positions, state.position_residuals, m.particle_radius, m.particle_active, m.plane_point,
+            m.plane_point_residuals, m.plane_normal, self.skin, self.plane_mask])
 
     @property
     def max_displacement_squared(self) -> float:
@@ -375,10 +394,10 @@ class Solver:
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs)
+            half_pairs=self.half_pairs, plane_masks=self.search.plane_mask.shape[0] > 0, plane_count=m.plane_count)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs)
+            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
@@ -594,7 +613,7 @@ class Solver:
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
             m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
-            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, self.search.plane_mask,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary])
