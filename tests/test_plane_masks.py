@@ -35,23 +35,26 @@ def box_scene(rolling_friction):
     return scene
 
 
-def build(monkeypatch, masks, *, rolling_friction, track_energy, half_pairs=True):
+def build(monkeypatch, masks, *, rolling_friction, track_energy, half_pairs=True, device="cpu"):
     monkeypatch.setattr(solver_module, "PLANE_MASKS", masks)
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return wd.Simulation(box_scene(rolling_friction), device="cpu", neighbor_skin=0.4, track_energy=track_energy)
+        return wd.Simulation(box_scene(rolling_friction), device=device, neighbor_skin=0.4, track_energy=track_energy)
 
 
 @pytest.mark.parametrize("rolling_friction, track_energy, half_pairs", [
     (0.05, True, True), (0.0, False, True), (0.05, True, False)])
-def test_a_box_with_plane_masks_equals_the_test_of_every_plane(monkeypatch, rolling_friction, track_energy,
+def test_a_box_with_plane_masks_equals_the_test_of_every_plane(monkeypatch, device, rolling_friction, track_energy,
                                                                half_pairs):
     """1500 steps of the settling block and the thrown sphere: state, energy ledger and contact
     rows with the masks equal those without, every 100 steps; the masks were in use (the
-    interior spheres' are empty) and the thrown sphere met a side wall and left its reach."""
+    interior spheres' are empty) and the thrown sphere met a side wall and left its reach. (CUDA
+    has full rows only: its runs of the CPU's half-pair switch are the same run.)"""
+    if device != "cpu" and not half_pairs:
+        pytest.skip("CUDA always holds full rows")
     runs = [build(monkeypatch, masks, rolling_friction=rolling_friction, track_energy=track_energy,
-                  half_pairs=half_pairs) for masks in (False, True)]
+                  half_pairs=half_pairs, device=device) for masks in (False, True)]
     plain, masked = runs
     assert plain.solver.search.plane_mask.shape == (0,)
     assert masked.solver.search.plane_mask.shape == (masked.model.particle_count,)
