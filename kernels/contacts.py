@@ -43,6 +43,7 @@ from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 from .integrate import acceleration, step_losses
+from .neighbors import plane_gap
 
 
 ROLLING_MODELS = ("constant", "epsd")
@@ -578,7 +579,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     if ((near_planes >> p) & 1) == 0:
                         continue  # farther than r + skin / 2: no contact now or in the last step
                 pn = plane_normal[p]
-                gap = wp.dot(xi - plane_point[p], pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
+                gap = plane_gap(xi, xi_low, plane_point[p], plane_point_residuals[p], pn)
                 overlap = ri - gap
                 old = column_of(old_ids, old_planes, old_count, plane_id + p)  # -1 if the plane was not touched
                 spring_old = wp.vec3(0.0)

@@ -257,6 +257,15 @@ def count_touching(
     touching_count[i] = count
 
 
+@wp.func
+def plane_gap(x: wp.vec3, x_low: wp.vec3, point: wp.vec3, point_low: wp.vec3, normal: wp.vec3) -> float:
+    """Signed distance [m] of the centre x + x_low (position and residual) from the plane through
+    point + point_low with unit ``normal``: the centre relative to the point first (the difference
+    of nearby float32 numbers is exact), then the residuals' small terms. The contact kernel's
+    test and the plane masks' use this one formula, so that they agree to the last bit."""
+    return wp.dot(x - point, normal) + wp.dot(x_low - point_low, normal)
+
+
 MAX_MASKED_PLANES = 32
 """Most planes a scene may have for :func:`build_plane_masks` (one bit a plane in an int32)."""
 
@@ -289,7 +298,7 @@ def build_plane_masks(
         for p in range(plane_point.shape[0]):
             pn = plane_normal[p]
             point = plane_point[p]
-            gap = wp.dot(xi - point, pn) + wp.dot(xi_low - plane_point_residuals[p], pn)
+            gap = plane_gap(xi, xi_low, point, plane_point_residuals[p], pn)
             slack = 1.0e-5 * (coordinate_scale(xi) + coordinate_scale(point))
             if gap < reach + slack:
                 mask = mask | (1 << p)
