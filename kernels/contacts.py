@@ -422,9 +422,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
         plane_id = positions.shape[0]  # plane p's contacts are listed as partner plane_id + p
-        plane_total = int(0)
-        if wp.static(planes):
-            plane_total = plane_point.shape[0]
+        plane_total = wp.static(plane_count)  # the scene's planes, compiled in (0 without planes)
         share_i = float(share_count[i] + plane_total)  # contacts it may have (touching neighbours, planes)
         # the old row (particles ascending, then planes ascending), copied before the new one is
         # written over it (in place)

@@ -311,7 +311,6 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-@functools.cache
 def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
