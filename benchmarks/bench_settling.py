@@ -237,11 +237,15 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
+    parser.add_argument("--no-plane-masks", action="store_true",
+                        help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
     args = parser.parse_args(argv)
-    if args.block_dim is not None:
-        import warpdem.solver
+    import warpdem.solver
 
+    if args.block_dim is not None:
         warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
+    if args.no_plane_masks:
+        warpdem.solver.PLANE_MASKS = False
 
     wp.init()
     device = str(wp.get_device(args.device))
