@@ -271,7 +271,7 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
 
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
-                        half_pairs: bool = False, plane_masks: bool = False, plane_count: int | None = None):
+                        half_pairs: bool = False, plane_count: int | None = None):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -302,10 +302,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             ``lower_contacts`` (its contacts with lower partners, counted by their threads, so that the
             overflow alarm counts the columns the full layout would need) before every launch; the
             rows hold the half layout.
-        plane_masks: with ``planes``, test only the planes whose bit is set in ``plane_mask[i]``
+        Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
+            kernel test only the planes whose bit is set in ``plane_mask[i]``
             (:func:`.neighbors.build_plane_masks`, kept with the neighbour rows of a skin: a plane
-            whose bit is clear can have no contact with the sphere, now or in the last step); else
-            ``plane_mask`` is not read and every plane is tested.
+            whose bit is clear can have no contact with the sphere, now or in the last step); an
+            empty one tests every plane. The choice is made at run time, so that runs with and
+            without masks run the same machine code and agree to the bit on every device (CUDA
+            contracts multiplies and adds into FMAs by the code's shape, so a kernel compiled
+            without the mask test may round differently).
         plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in:
             Warp unrolls the plane loop (9 % of the CPU contact stage of a dense block in a box).
     """
@@ -316,13 +320,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=track_energy,
                                  report=report, rolling_model=rolling_model if rolling else None,
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
-                                 half_pairs=bool(half_pairs), plane_masks=bool(plane_masks) and bool(planes),
-                                 plane_count=int(plane_count) if planes else 0)
+                                 half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_masks, plane_count):
+                          half_pairs, plane_count):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -570,10 +573,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         if wp.static(planes):
             # plane contacts follow the particle contacts in the same row
             near_planes = int(-1)  # one bit a plane: those that may touch (every plane without masks)
-            if wp.static(plane_masks):
+            if plane_mask.shape[0] > 0:
                 near_planes = plane_mask[i]
             for p in range(wp.static(plane_count)):
-                if wp.static(plane_masks):
+                if p < 32:  # masks are kept for at most 32 planes (MAX_MASKED_PLANES)
                     if ((near_planes >> p) & 1) == 0:
                         continue  # farther than r + skin / 2: no contact now or in the last step
                 pn = plane_normal[p]

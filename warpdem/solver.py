@@ -359,7 +359,7 @@ class Solver:
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
-        self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)
+        self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)  # also: no plane masks (every plane)
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
@@ -394,7 +394,7 @@ class Solver:
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs, plane_masks=self.search.plane_mask.shape[0] > 0, plane_count=m.plane_count)
+            half_pairs=self.half_pairs, plane_count=m.plane_count)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count)
@@ -602,7 +602,8 @@ class Solver:
         self.search.update(state, self.alarms)
 
     def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy,
-                         summary: ContactSummary | None = None):
+                         summary: ContactSummary | None = None, plane_masks: bool = True):
+        """One launch of a contact kernel; ``plane_masks`` False has it test every plane (reports)."""
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
@@ -613,8 +614,8 @@ class Solver:
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
             m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
-            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material, self.search.plane_mask,
-            self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
+            m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
+            self.search.plane_mask if plane_masks else self._empty_int, self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary])
 
@@ -634,7 +635,7 @@ class Solver:
         no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
         self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
-                              (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy)
+                              (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, plane_masks=False)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
         rows, cols = np.nonzero(np.arange(capacity)[None, :] < count_h[:, None])
@@ -684,7 +685,7 @@ class Solver:
         count = wp.zeros(n, dtype=wp.int32, device=device)
         self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
                               (other, no_rows_vec, no_rows_vec, count), 0.0, no_rows_float, no_rows_vec, no_rows_vec,
-                              no_rows_float, summary)
+                              no_rows_float, summary, plane_masks=False)
         del other
         if m.features.meshes:
             self._launch_mesh_report(state, contacts, (no_rows_vec, no_rows_vec, no_rows_float), summary)
