@@ -35,7 +35,7 @@ import warnings
 import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_settling import array_bytes, build, device_name  # noqa: E402
+from bench_settling import array_bytes, build, device_name, set_contact_cuda_options  # noqa: E402
 
 CONFIGURATIONS = {
     "bare": dict(rolling_friction=0.0, track_energy=False),
@@ -55,8 +55,13 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=200, help="steps per timed round")
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds per configuration")
     parser.add_argument("--only", nargs="+", choices=list(CONFIGURATIONS), help="a subset of the configurations")
+    parser.add_argument("--max-registers", type=int, default=None,
+                        help="CUDA: cap the contact kernel's registers a thread (warpdem.solver.CONTACT_CUDA_OPTIONS)")
+    parser.add_argument("--smem-spilling", action="store_true",
+                        help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
+    set_contact_cuda_options(args)
     wp.init()
     device = str(wp.get_device(args.device))
     names = args.only or list(CONFIGURATIONS)

@@ -218,6 +218,18 @@ def print_row(r: dict, stage_names: list[str]):
           + f" | built in {r['build_s']:.1f} s", flush=True)
 
 
+def set_contact_cuda_options(args) -> None:
+    """``--max-registers`` and ``--smem-spilling`` into ``warpdem.solver.CONTACT_CUDA_OPTIONS``."""
+    import warpdem.solver
+
+    options = {}
+    if args.max_registers is not None:
+        options["cuda_max_registers"] = args.max_registers
+    if args.smem_spilling:
+        options.update(enable_cuda_smem_spilling=True, launch_bounds=256)
+    warpdem.solver.CONTACT_CUDA_OPTIONS = options
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: Warp's default)")
@@ -237,6 +249,10 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
+    parser.add_argument("--max-registers", type=int, default=None,
+                        help="CUDA: cap the contact kernel's registers a thread (warpdem.solver.CONTACT_CUDA_OPTIONS)")
+    parser.add_argument("--smem-spilling", action="store_true",
+                        help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
     args = parser.parse_args(argv)
@@ -246,6 +262,7 @@ def main(argv=None):
         warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
     if args.no_plane_masks:
         warpdem.solver.PLANE_MASKS = False
+    set_contact_cuda_options(args)
 
     wp.init()
     device = str(wp.get_device(args.device))

@@ -269,9 +269,14 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
     return terms
 
 
+CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_spilling")
+"""The ``wp.kernel`` options ``make_contact_kernel`` passes on (CUDA code generation only)."""
+
+
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
-                        half_pairs: bool = False, plane_count: int | None = None):
+                        half_pairs: bool = False, plane_count: int | None = None,
+                        cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -312,20 +317,33 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             without the mask test may round differently).
         plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in:
             Warp unrolls the plane loop (9 % of the CPU contact stage of a dense block in a box).
+        cuda_options: CUDA-only options of ``wp.kernel``, as ``(name, value)`` pairs:
+            ``cuda_max_registers`` (16-255: the most registers a thread may use, ``__maxnreg__``;
+            fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
+            ``enable_cuda_smem_spilling`` (spills to shared memory; CUDA 13 toolkits). Ignored on
+            the CPU.
     """
     if planes and (plane_count is None or int(plane_count) < 1):
         raise ValueError(f"a contact kernel with planes needs plane_count >= 1, got {plane_count!r}")
+    cuda_options = tuple(sorted(dict(cuda_options).items()))
+    unknown = {name for name, _ in cuda_options} - set(CUDA_KERNEL_OPTIONS)
+    if unknown:
+        raise ValueError(f"cuda_options: unknown {sorted(unknown)}; allowed {sorted(CUDA_KERNEL_OPTIONS)}")
+    registers = dict(cuda_options).get("cuda_max_registers")
+    if registers is not None and not 16 <= int(registers) <= 255:
+        raise ValueError(f"cuda_options: cuda_max_registers must be in [16, 255], got {registers!r}")
     track_energy = bool(track_energy)
     report = bool(report)
     return _build_contact_kernel(normal_law, rolling=bool(rolling), planes=bool(planes), track_energy=track_energy,
                                  report=report, rolling_model=rolling_model if rolling else None,
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
-                                 half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0)
+                                 half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
+                                 cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count):
+                          half_pairs, plane_count, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -347,7 +365,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 break
         return column
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", **dict(cuda_options))
     def contact_kernel(
         positions: wp.array(dtype=wp.vec3),
         position_residuals: wp.array(dtype=wp.vec3),

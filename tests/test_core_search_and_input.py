@@ -260,3 +260,23 @@ def test_unstable_run_names_particle_and_cause():
         sim = wd.Simulation(scene, dt=1.0e-4, device="cpu")
     with pytest.raises(wd.SimulationUnstableError, match=r"particle \d at \(.*\) m (overlaps|moves at) .* Rayleigh"):
         sim.step(20)
+
+
+def test_contact_kernel_cuda_options_are_checked_and_keyed():
+    """The contact kernel's CUDA code-generation options (a register cap, shared-memory spills):
+    an unknown option or a cap outside [16, 255] is refused by name; the same options in any
+    order give the same cached kernel, other options another."""
+    from warpdem.kernels.contacts import make_contact_kernel
+    from warpdem.kernels.normal import hertz_mindlin_normal
+
+    def build(options):
+        return make_contact_kernel(hertz_mindlin_normal, rolling=False, planes=False, track_energy=False,
+                                   report=False, capacity=8, cuda_options=options)
+
+    with pytest.raises(ValueError, match="unknown.*max_regs"):
+        build((("max_regs", 64),))
+    with pytest.raises(ValueError, match=r"cuda_max_registers must be in \[16, 255\], got 300"):
+        build((("cuda_max_registers", 300),))
+    spills = build((("enable_cuda_smem_spilling", True), ("launch_bounds", 256)))
+    assert spills is build((("launch_bounds", 256), ("enable_cuda_smem_spilling", True)))
+    assert build((("cuda_max_registers", 128),)) is not build(()) is not spills

@@ -49,6 +49,11 @@ every step (the same contacts: the tests compare both)."""
 PARTICLE_BLOCK_DIM = 256
 """Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
 
+CONTACT_CUDA_OPTIONS: dict = {}
+"""CUDA code generation options of the stepping contact kernel (``cuda_options`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
+empty: the compiler's choice. Benchmarks set it (``--max-registers``, ``--smem-spilling``)."""
+
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
@@ -394,7 +399,7 @@ class Solver:
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs, plane_count=m.plane_count)
+            half_pairs=self.half_pairs, plane_count=m.plane_count, cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count)
