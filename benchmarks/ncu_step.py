@@ -34,7 +34,12 @@ def main(argv=None):
     parser.add_argument("--cache", default="/tmp/mesh_cache", help="trial scene: where its filled state is cached")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--max-registers", type=int, default=None, help="cap the contact kernel's registers")
+    parser.add_argument("--smem-spilling", action="store_true", help="the contact kernel spills to shared memory")
     args = parser.parse_args(argv)
+    from bench_settling import set_contact_cuda_options
+
+    set_contact_cuda_options(args)
     wp.config.quiet = True
     wp.init()
     if args.scene == "settling":
