@@ -43,15 +43,11 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
-    parser.add_argument("--hit-flags", action="store_true",
-                        help="flag the mesh candidate rows' hits in a launch of their own before the mesh "
-                             "kernel (warpdem.solver.MESH_HIT_FLAGS)")
     args = parser.parse_args(argv)
-    import warpdem.solver
-
     if args.block_dim is not None:
+        import warpdem.solver
+
         warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
-    warpdem.solver.MESH_HIT_FLAGS = args.hit_flags
     scene = load_scene()
     wp.init()
     skin = {} if args.neighbor_skin is None else {"neighbor_skin": args.neighbor_skin}
@@ -82,9 +78,7 @@ def main(argv=None):
     name = device.name if device.is_cuda else "CPU (1 thread)"
     print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s, "
           f"neighbor_skin {sim.solver.search.skin / sim.model.min_radius:g} R_min"
-          f"{' (mesh candidate rows' if sim.solver.mesh_rows is not None else ''}"
-          f"{', hits flagged first)' if sim.solver.mesh_rows is not None and sim.solver.mesh_rows.hit_flags else ''}"
-          f"{')' if sim.solver.mesh_rows is not None and not sim.solver.mesh_rows.hit_flags else ''}")
+          f"{' (mesh candidate rows)' if sim.solver.mesh_rows is not None else ''}")
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
     print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
@@ -92,7 +86,6 @@ def main(argv=None):
         with open(args.json, "w") as f:
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
                        "neighbor_skin": sim.solver.search.skin / sim.model.min_radius,
-                       "mesh_hit_flags": bool(sim.solver.mesh_rows is not None and sim.solver.mesh_rows.hit_flags),
                        "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6}, f, indent=2)
 
 

@@ -7,7 +7,6 @@
 #   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
-#   T_FLAGS: the mesh rows' hits flagged first (MESH_HIT_FLAGS) against the default, outputs and times
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -36,19 +35,6 @@ if on "${T_TRIAL:-60}"; then
     timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 3.0 --steps 2000 \
         --repeats 3 --json "$out/bench_trial_full_cuda.json" 2>&1 | grep -v "^Module" | tail -4 \
         | tee "$out/bench_trial_full_cuda.log"
-fi
-if on "${T_FLAGS:-0}"; then
-    # the mesh candidate rows' hits flagged in a launch of their own (warpdem.solver.MESH_HIT_FLAGS,
-    # off by default until this measures it): the mesh kernel's outputs against the default path
-    # (bit for bit on the CPU), the mesh kernel alone and the trial step, each with and without
-    mk="benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 --cache /tmp/mesh_cache"
-    timeout "$T_FLAGS" python3 $mk --dump /tmp/mesh_default.npz 2>&1 | grep -v "^Module" | tail -5 | tee "$out/flags_mesh.log"
-    timeout "$T_FLAGS" python3 $mk --hit-flags --compare /tmp/mesh_default.npz 2>&1 | grep -v "^Module" | tail -15 \
-        | tee -a "$out/flags_mesh.log"
-    for flags in "" --hit-flags; do
-        timeout "$T_FLAGS" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
-            --steps 2000 --repeats 3 $flags 2>&1 | grep -v "^Module" | tail -4 | tee -a "$out/flags_trial.log"
-    done
 fi
 if on "${T_MESH:-60}"; then
     timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 \

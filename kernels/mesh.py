@@ -601,36 +601,27 @@ def flag_mesh_candidate_hits(
     ri = radius[i]
     x_prev = xi - velocities[i] * dt
     old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
-    # the old contacts as the row loop sees them (static walls: the world's orientation), their
-    # points in the frame of wall ``frame_wall`` (a row lists its walls in turn: set up once each)
-    old_nb = SlotVectors()
-    old_pb = SlotVectors()
-    for m in range(old_count):
-        old_nb[m] = normal_in[i, m]
-    frame_wall = int(-1)
-    xb = wp.vec3(0.0)
-    xb_prev = wp.vec3(0.0)
-    xb_low = wp.vec3(0.0)
-    lo = wp.vec3(0.0)
-    hi = wp.vec3(0.0)
     for k in range(lane, count, wp.static(MESH_FLAG_LANES)):
         g = candidate_faces[i, k]
         w = face_wall[g]
-        if w != frame_wall:
-            frame_wall = w
-            xb = xi - origin[w]
-            xb_prev = x_prev - origin[w]
-            xb_low = x_low - origin_residuals[w]
-            lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-            hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-            for m in range(old_count):
-                old_pb[m] = xb_prev + old_nb[m] * (ri - overlap_in[i, m])
+        xb = xi - origin[w]
+        xb_prev = x_prev - origin[w]
+        lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+        hi = wp.max(xb, xb_prev) + wp.vec3(ri)
         a = triangle_vertex(corners, g, 0)
         b = triangle_vertex(corners, g, 1)
         c = triangle_vertex(corners, g, 2)
         hit = int(0)
         if triangle_box_overlaps(a, b, c, lo, hi):
-            hit = mesh_candidate(xb, xb_low, xb_prev, ri, a, b, c, old_nb, old_pb, old_count).hit
+            # the old contacts as the row loop sees them (static walls: the world's orientation)
+            old_nb = SlotVectors()
+            old_pb = SlotVectors()
+            for m in range(old_count):
+                n_old = normal_in[i, m]
+                old_nb[m] = n_old
+                old_pb[m] = xb_prev + n_old * (ri - overlap_in[i, m])
+            hit = mesh_candidate(xb, x_low - origin_residuals[w], xb_prev, ri, a, b, c, old_nb, old_pb,
+                                 old_count).hit
         candidate_hits[i, k] = wp.int8(hit)
 
 

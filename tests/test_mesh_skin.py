@@ -46,9 +46,9 @@ def assert_identical(a, b):
 
 
 def use_hit_flags(monkeypatch, on: bool):
-    """Runs built after this flag the rows' hits in a launch of their own first (``on``), or
-    evaluate every row entry in the mesh contact kernel (the default)."""
-    monkeypatch.setattr(solver_module, "MESH_HIT_FLAGS", on)
+    """CPU runs built after this flag the rows' hits in a launch of their own first (``on``), as
+    CUDA does, or evaluate every row entry in the mesh contact kernel (the CPU's default)."""
+    monkeypatch.setattr(solver_module, "MESH_HIT_FLAGS_ON_CPU", on)
 
 
 def assert_hit_flags(sim, on: bool):
@@ -60,20 +60,17 @@ def trial_scene():
     return load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
 
 
-@pytest.mark.parametrize("hit_flags", [False, True])
-def test_trial_transfer_with_a_skin_equals_the_search_every_step(device, hit_flags, monkeypatch):
+def test_trial_transfer_with_a_skin_equals_the_search_every_step(device):
     """The trial transfer (belts, CAD chute, factory) for 6000 steps, the feed starting late on the
     belt: state and mesh contact rows with a 0.4 R_min skin equal those of skin 0 every 500 steps,
     and the rows were kept across many steps. On CUDA too, whose BVH walk returns a box's
     triangles in another order than the CPU's (on an H100, 1096 triangles came out of the order a
     smaller box's walk gave them, over 400 boxes per trial wall; the kernel sorts a wall's hits
     by face, so the order does not matter)."""
-    use_hit_flags(monkeypatch, hit_flags)
     scene = trial_scene()
     runs = [scene.build(device=device, feed_rate=400.0, feed_start=0.6, duration_hint=0.5, neighbor_skin=skin)
             for skin in (0.0, 0.4)]
-    assert runs[0].solver.mesh_rows is None
-    assert_hit_flags(runs[1], hit_flags)
+    assert runs[0].solver.mesh_rows is None and runs[1].solver.mesh_rows is not None
     contacts = 0
     for _ in range(12):
         for sim in runs:
@@ -115,8 +112,8 @@ def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
 @pytest.mark.parametrize("moving_plate, hit_flags", [(False, False), (False, True), (True, False)])
 def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate, hit_flags, monkeypatch):
     """Fast impacts on a thin wall, a resting sphere, a moving wall (always searched): 3000 steps
-    bit-identical to skin 0, every 25 steps; also with the rows' hits flagged first (a scene with
-    a moving wall never flags)."""
+    bit-identical to skin 0, every 25 steps; also with the rows' hits flagged first (the CUDA path;
+    a scene with a moving wall never flags)."""
     use_hit_flags(monkeypatch, hit_flags)
     runs = [impact_scene(20.0, skin=s, moving_plate=moving_plate) for s in (0.0, 0.5)]
     assert_hit_flags(runs[1], hit_flags)

@@ -25,13 +25,11 @@ HALF_PAIRS_ON_CPU = True
 :func:`~warpdem.kernels.contacts.make_contact_kernel`; the contact rows then hold the half
 layout). False runs the CPU on the full rows of CUDA (both paths are compared in the tests)."""
 
-MESH_HIT_FLAGS = False
-"""Flag the mesh candidate rows' hits in a launch of their own first (a few row entries a thread),
-so that the mesh contact kernel evaluates only the entries that touch their sphere (scenes whose
-walls never move). The contacts are the same to the bit (tested on the CPU). Meant for CUDA, where
-a thread's serial walk over its whole row sets the mesh kernel's time; on the CPU, which runs every
-thread in turn, the extra launch only adds its loop. Off everywhere until a GPU measurement shows
-the gain (``--hit-flags`` of bench_trial_transfer.py and bench_mesh_kernel.py switch it on)."""
+MESH_HIT_FLAGS_ON_CPU = False
+"""On Warp's CPU device, also flag the mesh candidate rows' hits in a launch of their own before the
+mesh contact kernel (as on CUDA, where it shortens each thread's serial chain to its hits; the CPU
+runs every thread in turn, so the extra launch only adds its loop). True runs the CPU on the CUDA
+path; the tests compare both."""
 
 MESH_ROWS_ROUNDING = 1.0e-5
 """Mesh candidate rows are kept only with a skin of at least this fraction of the mesh walls'
@@ -245,10 +243,10 @@ class MeshCandidateRows:
         self.count = wp.full(n, -1, dtype=wp.int32, device=model.device)
         """Entries of each row, int32 (particle_count,); -1: no row (never built, empty slot, or
         overflowed), the contact kernel walks the BVHs for that particle."""
-        self.hit_flags = MESH_HIT_FLAGS and not model.meshes.moving
+        self.hit_flags = (not model.meshes.moving) and (model.device.is_cuda or MESH_HIT_FLAGS_ON_CPU)
         """Each step flags the entries whose triangle touches the sphere first, a few entries a thread
         (:func:`~warpdem.kernels.mesh.flag_mesh_candidate_hits`), and the mesh contact kernel
-        evaluates only those (with MESH_HIT_FLAGS, where no wall moves)."""
+        evaluates only those (walls that never move; CUDA, or the CPU with MESH_HIT_FLAGS_ON_CPU)."""
         self.hits = wp.zeros((n, capacity) if self.hit_flags else (0, 0), dtype=wp.int8, device=model.device)
         """The flags of :attr:`hit_flags`, int8 (particle_count, capacity), or empty."""
         self._kernel = build_mesh_candidate_rows
