@@ -361,8 +361,8 @@ def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
         kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
         walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
         the same to the last bit. With ``flagged`` compiled in, ``row_hit[i, k]`` says which
-        entries touch the sphere (the same box test and candidate, computed in parallel, a few
-        entries a thread, before this kernel): only those are evaluated again. Else (a moving wall, an
+        entries touch the sphere (the same box test and candidate, computed by one thread per
+        entry before this kernel): only those are evaluated again. Else (a moving wall, an
         overflowed row) the BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
@@ -558,11 +558,6 @@ def build_mesh_candidate_rows(
     row_count[i] = count
 
 
-MESH_FLAG_LANES = 8
-"""Threads per particle of :func:`flag_mesh_candidate_hits` (each takes every MESH_FLAG_LANES-th
-entry of the particle's row: a few entries a thread, and 8 N threads however wide the rows)."""
-
-
 @wp.kernel(enable_backward=False)
 def flag_mesh_candidate_hits(
     positions: wp.array(dtype=wp.vec3),
@@ -585,44 +580,38 @@ def flag_mesh_candidate_hits(
     """candidate_hits[i, k] = 1 where the triangle of entry k of particle i's candidate row (walls
     that never move) touches the sphere, else 0: the test the mesh contact kernel's row loop makes
     (the triangle's box against the sphere's swept box, then :func:`mesh_candidate` with the old
-    contacts of ``normal_in``/``overlap_in``), launched just before a ``flagged`` mesh contact
-    kernel on the same state, over (MESH_FLAG_LANES, particles): thread (lane, i) takes entries
-    lane, lane + MESH_FLAG_LANES, ... of row i. The particle index runs fastest, so a warp holds one
-    lane of 32 particles. Every entry of every row is written (also for a particle that has moved
+    contacts of ``normal_in``/``overlap_in``), one thread per entry, launched just before a
+    ``flagged`` mesh contact kernel on the same state, over (row entries, particles): the particle
+    index runs fastest, so a warp holds one entry of 32 particles and the warps past the longest
+    row end at once. Every entry of every row is written (also for a particle that has moved
     too far for its row to be used), so no flag is ever left from an earlier step."""
-    lane, i = wp.tid()
-    if active[i] == 0:
-        return
-    count = candidate_count[i]
-    if lane >= count:
+    k, i = wp.tid()
+    if active[i] == 0 or k >= candidate_count[i]:
         return
     xi = positions[i]
-    x_low = position_residuals[i]
     ri = radius[i]
-    x_prev = xi - velocities[i] * dt
-    old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
-    for k in range(lane, count, wp.static(MESH_FLAG_LANES)):
-        g = candidate_faces[i, k]
-        w = face_wall[g]
-        xb = xi - origin[w]
-        xb_prev = x_prev - origin[w]
-        lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-        hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-        a = triangle_vertex(corners, g, 0)
-        b = triangle_vertex(corners, g, 1)
-        c = triangle_vertex(corners, g, 2)
-        hit = int(0)
-        if triangle_box_overlaps(a, b, c, lo, hi):
-            # the old contacts as the row loop sees them (static walls: the world's orientation)
-            old_nb = SlotVectors()
-            old_pb = SlotVectors()
-            for m in range(old_count):
-                n_old = normal_in[i, m]
-                old_nb[m] = n_old
-                old_pb[m] = xb_prev + n_old * (ri - overlap_in[i, m])
-            hit = mesh_candidate(xb, x_low - origin_residuals[w], xb_prev, ri, a, b, c, old_nb, old_pb,
-                                 old_count).hit
-        candidate_hits[i, k] = wp.int8(hit)
+    g = candidate_faces[i, k]
+    w = face_wall[g]
+    xb = xi - origin[w]
+    xb_prev = (xi - velocities[i] * dt) - origin[w]
+    lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+    hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+    a = triangle_vertex(corners, g, 0)
+    b = triangle_vertex(corners, g, 1)
+    c = triangle_vertex(corners, g, 2)
+    hit = int(0)
+    if triangle_box_overlaps(a, b, c, lo, hi):
+        # the old contacts as the row loop sees them (static walls: the world's orientation)
+        old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
+        old_nb = SlotVectors()
+        old_pb = SlotVectors()
+        for m in range(old_count):
+            n_old = normal_in[i, m]
+            old_nb[m] = n_old
+            old_pb[m] = xb_prev + n_old * (ri - overlap_in[i, m])
+        hit = mesh_candidate(xb, position_residuals[i] - origin_residuals[w], xb_prev, ri, a, b, c, old_nb, old_pb,
+                             old_count).hit
+    candidate_hits[i, k] = wp.int8(hit)
 
 
 @wp.func
@@ -668,7 +657,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             entry, whether its triangle touches the sphere (:func:`flag_mesh_candidate_hits`,
             launched just before with the same state), and only those entries are evaluated. The
             contacts are the same; the serial work of a thread shrinks from its whole row to its
-            few hits (the entries are tested in parallel, a few a thread). Else not read.
+            few hits (the entries are tested in parallel, one thread each). Else not read.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving

@@ -13,8 +13,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import (MESH_FLAG_LANES, MESH_SLOTS, build_mesh_candidate_rows, flag_mesh_candidate_hits,
-                           make_mesh_contact_kernel)
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, flag_mesh_candidate_hits, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
@@ -244,7 +243,7 @@ class MeshCandidateRows:
         """Entries of each row, int32 (particle_count,); -1: no row (never built, empty slot, or
         overflowed), the contact kernel walks the BVHs for that particle."""
         self.hit_flags = (not model.meshes.moving) and (model.device.is_cuda or MESH_HIT_FLAGS_ON_CPU)
-        """Each step flags the entries whose triangle touches the sphere first, a few entries a thread
+        """Each step flags the entries whose triangle touches the sphere first, one thread an entry
         (:func:`~warpdem.kernels.mesh.flag_mesh_candidate_hits`), and the mesh contact kernel
         evaluates only those (walls that never move; CUDA, or the CPU with MESH_HIT_FLAGS_ON_CPU)."""
         self.hits = wp.zeros((n, capacity) if self.hit_flags else (0, 0), dtype=wp.int8, device=model.device)
@@ -273,11 +272,11 @@ class MeshCandidateRows:
             w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
 
     def flag_hits(self, state: State, contacts: ContactHistory, dt: float):
-        """Flag which entries of the rows touch their sphere at ``state`` (one launch, MESH_FLAG_LANES
-        threads a particle; with :attr:`hit_flags` only), just before the mesh contact kernel reads them."""
+        """Flag which entries of the rows touch their sphere at ``state`` (one launch, a thread an
+        entry; with :attr:`hit_flags` only), just before the mesh contact kernel reads them."""
         m = self.model
         w = m.meshes
-        wp.launch(flag_mesh_candidate_hits, dim=(MESH_FLAG_LANES, m.particle_count), device=m.device,
+        wp.launch(flag_mesh_candidate_hits, dim=(self.capacity, m.particle_count), device=m.device,
                   block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, m.particle_radius, m.particle_active,
             w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
