@@ -130,17 +130,10 @@ def main(argv=None):
                         help="CUDA: also time these threads per block (graph replay)")
     parser.add_argument("--neighbor-skin", type=float, default=None,
                         help="the scene's neighbor_skin [R_min] (default: the scene's; 0: the BVHs walked every launch)")
-    parser.add_argument("--hit-flags", action="store_true",
-                        help="CPU: flag the candidate rows' hits in a launch of their own first, as CUDA does "
-                             "(warpdem.solver.MESH_HIT_FLAGS_ON_CPU)")
     parser.add_argument("--dump")
     parser.add_argument("--compare")
     args = parser.parse_args(argv)
     wp.init()
-    if args.hit_flags:
-        import warpdem.solver as solver_module
-
-        solver_module.MESH_HIT_FLAGS_ON_CPU = True
     sim = build(args)
     kernel = sim.solver._mesh_kernel
     device = sim.model.device

@@ -311,12 +311,10 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
+def make_collect_wall_contacts(rows: bool, moving: bool):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
-    frame is the world's orientation and no vector is rotated; ``flagged`` (with ``rows``, without
-    ``moving``): a row's triangles that touch the sphere were flagged before, in parallel
-    (:func:`flag_mesh_candidate_hits`), and only those are evaluated."""
+    frame is the world's orientation and no vector is rotated."""
 
     @wp.func
     def collect_wall_contacts(
@@ -337,7 +335,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
         old_count: int,
         alarms: wp.array(dtype=wp.int32),
         row: wp.array2d(dtype=wp.int32),
-        row_hit: wp.array2d(dtype=wp.int8),
         i: int,
         row_first: int,
         row_last: int,
@@ -360,10 +357,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
         the order the BVH returned them for a box holding lo..hi: :func:`build_mesh_candidate_rows`),
         kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
         walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
-        the same to the last bit. With ``flagged`` compiled in, ``row_hit[i, k]`` says which
-        entries touch the sphere (the same box test and candidate, computed by one thread per
-        entry before this kernel): only those are evaluated again. Else (a moving wall, an
-        overflowed row) the BVH is walked.
+        the same to the last bit. Else (a moving wall, an overflowed row) the BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
         old_nb = SlotVectors()
@@ -386,25 +380,18 @@ def make_collect_wall_contacts(rows: bool, moving: bool, flagged: bool = False):
                 walk = False
                 for k in range(row_first, row_last):
                     g = row[i, k]
-                    cand = MeshCandidate()
-                    if wp.static(flagged):
-                        if row_hit[i, k] != wp.int8(0):
-                            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
-                                                  triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
-                                                  old_nb, old_pb, old_count)
-                    else:
-                        a = triangle_vertex(corners, g, 0)
-                        b = triangle_vertex(corners, g, 1)
-                        c = triangle_vertex(corners, g, 2)
-                        if triangle_box_overlaps(a, b, c, lo, hi):
-                            cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
-                    if cand.hit != 0:
-                        if hits < wp.static(MAX_NEAR_FACES):
-                            hit_code[hits] = (g - base) * 4 + cand.feature
-                            hit_gap[hits] = cand.gap
-                            hits += 1
-                        else:
-                            wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+                    a = triangle_vertex(corners, g, 0)
+                    b = triangle_vertex(corners, g, 1)
+                    c = triangle_vertex(corners, g, 2)
+                    if triangle_box_overlaps(a, b, c, lo, hi):
+                        cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
+                        if cand.hit != 0:
+                            if hits < wp.static(MAX_NEAR_FACES):
+                                hit_code[hits] = (g - base) * 4 + cand.feature
+                                hit_gap[hits] = cand.gap
+                                hits += 1
+                            else:
+                                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
         if walk:
             query = wp.mesh_query_aabb(mesh, lo, hi)
             f = int(0)
@@ -558,62 +545,6 @@ def build_mesh_candidate_rows(
     row_count[i] = count
 
 
-@wp.kernel(enable_backward=False)
-def flag_mesh_candidate_hits(
-    positions: wp.array(dtype=wp.vec3),
-    position_residuals: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    corners: wp.array(dtype=wp.vec3),
-    face_wall: wp.array(dtype=wp.int32),
-    origin: wp.array(dtype=wp.vec3),
-    origin_residuals: wp.array(dtype=wp.vec3),
-    candidate_faces: wp.array2d(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
-    normal_in: wp.array2d(dtype=wp.vec3),
-    overlap_in: wp.array2d(dtype=float),
-    count_in: wp.array(dtype=wp.int32),
-    dt: float,
-    candidate_hits: wp.array2d(dtype=wp.int8),
-):
-    """candidate_hits[i, k] = 1 where the triangle of entry k of particle i's candidate row (walls
-    that never move) touches the sphere, else 0: the test the mesh contact kernel's row loop makes
-    (the triangle's box against the sphere's swept box, then :func:`mesh_candidate` with the old
-    contacts of ``normal_in``/``overlap_in``), one thread per entry, launched just before a
-    ``flagged`` mesh contact kernel on the same state, over (row entries, particles): the particle
-    index runs fastest, so a warp holds one entry of 32 particles and the warps past the longest
-    row end at once. Every entry of every row is written (also for a particle that has moved
-    too far for its row to be used), so no flag is ever left from an earlier step."""
-    k, i = wp.tid()
-    if active[i] == 0 or k >= candidate_count[i]:
-        return
-    xi = positions[i]
-    ri = radius[i]
-    g = candidate_faces[i, k]
-    w = face_wall[g]
-    xb = xi - origin[w]
-    xb_prev = (xi - velocities[i] * dt) - origin[w]
-    lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-    hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-    a = triangle_vertex(corners, g, 0)
-    b = triangle_vertex(corners, g, 1)
-    c = triangle_vertex(corners, g, 2)
-    hit = int(0)
-    if triangle_box_overlaps(a, b, c, lo, hi):
-        # the old contacts as the row loop sees them (static walls: the world's orientation)
-        old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
-        old_nb = SlotVectors()
-        old_pb = SlotVectors()
-        for m in range(old_count):
-            n_old = normal_in[i, m]
-            old_nb[m] = n_old
-            old_pb[m] = xb_prev + n_old * (ri - overlap_in[i, m])
-        hit = mesh_candidate(xb, position_residuals[i] - origin_residuals[w], xb_prev, ri, a, b, c, old_nb, old_pb,
-                             old_count).hit
-    candidate_hits[i, k] = wp.int8(hit)
-
-
 @wp.func
 def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: wp.vec3, pulley_axis: wp.vec3,
                   pulley_radius: float) -> wp.vec3:
@@ -631,8 +562,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
-                             report: bool, rolling_model: str = "constant", cached: bool = False,
-                             flagged: bool = False):
+                             report: bool, rolling_model: str = "constant", cached: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -653,28 +583,20 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             contacts). Where no wall moves (``moving`` off), a particle with a row visits only the walls
             it names. Moving walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
-        flagged: with ``cached`` and without ``moving``: ``candidate_hits`` holds, for each row
-            entry, whether its triangle touches the sphere (:func:`flag_mesh_candidate_hits`,
-            launched just before with the same state), and only those entries are evaluated. The
-            contacts are the same; the serial work of a thread shrinks from its whole row to its
-            few hits (the entries are tested in parallel, one thread each). Else not read.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
     walls on each particle (force times the wall's surface velocity, times dt) in ``wall_work``.
     """
-    if flagged and (moving or not cached):
-        raise ValueError("flagged needs cached candidate rows and no moving wall")
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
-                   rolling_model=rolling_model if rolling else None, cached=bool(cached), flagged=bool(flagged))
+                   rolling_model=rolling_model if rolling else None, cached=bool(cached))
 
 
 @functools.cache
-def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
-                               flagged):
+def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached, moving, flagged)
+    collect_wall_contacts = make_collect_wall_contacts(cached, moving)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -714,7 +636,6 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         candidate_count: wp.array(dtype=wp.int32),
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
-        candidate_hits: wp.array2d(dtype=wp.int8),
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -805,7 +726,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
                                                             xi_low - origin_residuals[w], xb_prev, ri,
                                                             wp.quat_identity(), old_n, old_o, old_count, alarms,
-                                                            candidate_faces, candidate_hits, i, row_first, k)
+                                                            candidate_faces, i, row_first, k)
         for w in range(walls_walked):
             rot = wp.quat_identity()
             rot_prev = rot
@@ -849,7 +770,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     row_last = row_next
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
-                                                    candidate_faces, candidate_hits, i, row_first, row_last)
+                                                    candidate_faces, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

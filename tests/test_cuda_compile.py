@@ -62,10 +62,9 @@ def local_bytes(ptx: str) -> int:
     return max([int(b) for b in re.findall(r"__local_depot\d+\[(\d+)\]", ptx)], default=0)
 
 
-def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path, monkeypatch):
-    """The trial transfer (mesh walls, belts, factory, EPSD rolling; with mesh candidate rows, with
-    them and their hits flagged first as on CUDA, and without), the same with rocks (clumps)
-    and the dense settling block's kernels (planes, with the energy ledger and without), plus
+def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path):
+    """The trial transfer (mesh walls, belts, factory, EPSD rolling; with mesh candidate rows and
+    without), the same with rocks (clumps) and the dense settling block's kernels (planes, with the energy ledger and without), plus
     every module-level kernel, compile to PTX; the mesh kernel stays within its local memory."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -76,10 +75,6 @@ def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path, monkeypatch):
                 trial.build(device="cpu", feed_rate=100.0, duration_hint=0.5, neighbor_skin=0.0),
                 trial.build(device="cpu", feed_rate=100.0, shape="rock3", duration_hint=0.5)]
         assert sims[0].solver.mesh_rows is not None and sims[1].solver.mesh_rows is None
-        monkeypatch.setattr(wd.solver, "MESH_HIT_FLAGS_ON_CPU", True)  # the mesh kernel CUDA builds
-        sims.append(trial.build(device="cpu", feed_rate=100.0, duration_hint=0.5, neighbor_skin=0.4))
-        assert sims[-1].solver.mesh_rows.hit_flags
-        monkeypatch.setattr(wd.solver, "MESH_HIT_FLAGS_ON_CPU", False)
         rock = wd.Material(density=2500.0, shear_modulus=1e8, poisson_ratio=0.25, restitution=0.5,
                            static_friction=0.5, rolling_friction=0.05)
         for track_energy in (True, False):
@@ -99,6 +94,6 @@ def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path, monkeypatch):
         entries += "".join(re.findall(r"\.entry\s+(\w+)", ptx))
         if "mesh_contact_kernel" in name:
             mesh_local.append(local_bytes(ptx))
-    assert len(mesh_local) >= 4, "the mesh-wall kernels (rows, flagged rows, no rows, report) among the modules"
-    assert "build_mesh_candidate_rows" in entries and "flag_mesh_candidate_hits" in entries
+    assert len(mesh_local) >= 3, "the mesh-wall kernels (rows, no rows, report) among the compiled modules"
+    assert "build_mesh_candidate_rows" in entries
     assert max(mesh_local) <= MESH_LOCAL_BYTES_LIMIT, f"mesh kernel local memory {mesh_local} B per thread"

@@ -14,7 +14,6 @@ from warpdem.checkpoint import load_checkpoint, save_checkpoint
 from warpdem.cli import load_scene
 from warpdem.errors import CapacityError
 from warpdem.kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW
-import warpdem.solver as solver_module
 from warpdem.solver import MeshCandidateRows
 
 from test_mesh import RADIUS, resting_overlap, rock, tessellated_square
@@ -43,17 +42,6 @@ def assert_identical(a, b):
         np.testing.assert_array_equal(getattr(a.state, name).numpy(), getattr(b.state, name).numpy(), err_msg=name)
     for got, want in zip(mesh_rows(a), mesh_rows(b)):
         np.testing.assert_array_equal(got, want)
-
-
-def use_hit_flags(monkeypatch, on: bool):
-    """CPU runs built after this flag the rows' hits in a launch of their own first (``on``), as
-    CUDA does, or evaluate every row entry in the mesh contact kernel (the CPU's default)."""
-    monkeypatch.setattr(solver_module, "MESH_HIT_FLAGS_ON_CPU", on)
-
-
-def assert_hit_flags(sim, on: bool):
-    rows = sim.solver.mesh_rows
-    assert rows is not None and rows.hit_flags == on and (rows.hits.shape == rows.faces.shape) == on
 
 
 def trial_scene():
@@ -109,14 +97,12 @@ def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
                          expected_impact_speed=speed)
 
 
-@pytest.mark.parametrize("moving_plate, hit_flags", [(False, False), (False, True), (True, False)])
-def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate, hit_flags, monkeypatch):
+@pytest.mark.parametrize("moving_plate", [False, True])
+def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate):
     """Fast impacts on a thin wall, a resting sphere, a moving wall (always searched): 3000 steps
-    bit-identical to skin 0, every 25 steps; also with the rows' hits flagged first (the CUDA path;
-    a scene with a moving wall never flags)."""
-    use_hit_flags(monkeypatch, hit_flags)
+    bit-identical to skin 0, every 25 steps."""
     runs = [impact_scene(20.0, skin=s, moving_plate=moving_plate) for s in (0.0, 0.5)]
-    assert_hit_flags(runs[1], hit_flags)
+    assert runs[1].solver.mesh_rows is not None
     touched = np.zeros(runs[0].model.particle_count, dtype=bool)
     corner_contacts = 0
     for _ in range(120):
@@ -131,16 +117,13 @@ def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_pl
     assert np.all(runs[1].velocities()[thrown, 0] < 0.0), "every thrown sphere bounced back"
 
 
-@pytest.mark.parametrize("hit_flags", [False, True])
-def test_a_sphere_far_from_its_rows_build_still_bounces_at_20_m_s(hit_flags, monkeypatch):
+def test_a_sphere_far_from_its_rows_build_still_bounces_at_20_m_s():
     """A skin of 4 R: a sphere at 20 m/s meets the thin wall more than 1 R from where its rows
     were built, and still meets the wall's triangles (no triangle missed): it rebounds with the
-    restitution, on its side, as with skin 0, bit for bit (also with the hits flagged first)."""
-    use_hit_flags(monkeypatch, hit_flags)
+    restitution, on its side, as with skin 0, bit for bit."""
     speed = 20.0
     runs = [impact_scene(speed, skin=s) for s in (0.0, 4.0)]
     sim = runs[1]
-    assert_hit_flags(sim, hit_flags)
     start = sim.solver.search.rebuild_count
     x_max, away = -1.0, 0.0
     for _ in range(300):
@@ -188,14 +171,12 @@ def test_a_step_that_jumps_a_thin_wall_is_caught_though_the_rows_end_behind_it()
     assert float(runs[1].state.velocities.numpy()[0, 0]) < 0.0
 
 
-@pytest.mark.parametrize("hit_flags", [False, True])
-def test_a_row_triangle_outside_the_steps_box_is_left_out(hit_flags, monkeypatch):
+def test_a_row_triangle_outside_the_steps_box_is_left_out():
     """A sphere 1.5 R behind a thin wall whose contact of the last step (made up here) remembers
     the front side: the wall's triangles are in its rows (a 4 R skin) but outside the step's box,
-    so the BVH does not return them and the rows' box test must drop them too (also where the hits
-    are flagged first); else the remembered side would push the sphere back through the wall,
-    which skin 0 does not. (A fin far off, 0.1 m behind, makes the wall's box reach the sphere's.)"""
-    use_hit_flags(monkeypatch, hit_flags)
+    so the BVH does not return them and the rows' box test must drop them too; else the
+    remembered side would push the sphere back through the wall, which skin 0 does not. (A fin
+    far off, 0.1 m behind, makes the wall's box reach the sphere's.)"""
     wall = np.array([[0.0, -0.2, -0.2], [0.0, 0.2, -0.2], [0.0, 0.2, 0.2], [0.0, -0.2, 0.2],
                      [0.0, 0.3, 0.0], [0.1, 0.3, 0.0], [0.0, 0.35, 0.05]])
     mat = rock(shear_modulus=1.0e7, restitution=0.5, friction=0.0)
@@ -217,7 +198,6 @@ def test_a_row_triangle_outside_the_steps_box_is_left_out(hit_flags, monkeypatch
         return sim
 
     runs = [build(0.0), build(4.0)]
-    assert_hit_flags(runs[1], hit_flags)
     assert runs[1].solver.mesh_rows.count.numpy()[0] == 2  # the wall's two triangles
     for sim in runs:
         sim.solver.step(sim.state, sim.contacts_history, sim.dt)
@@ -225,12 +205,9 @@ def test_a_row_triangle_outside_the_steps_box_is_left_out(hit_flags, monkeypatch
     assert_identical(*runs)
 
 
-@pytest.mark.parametrize("hit_flags", [False, True])
-def test_far_from_origin_wall_with_a_skin_equals_the_search_every_step(hit_flags, monkeypatch):
+def test_far_from_origin_wall_with_a_skin_equals_the_search_every_step():
     """A sphere thrown onto a jittered inclined plate 1 km from the origin (it bounces, slides and
-    rolls across the triangles): 2500 steps with a 0.4 R_min skin equal those of skin 0 bit for bit
-    (also with the rows' hits flagged first)."""
-    use_hit_flags(monkeypatch, hit_flags)
+    rolls across the triangles): 2500 steps with a 0.4 R_min skin equal those of skin 0 bit for bit."""
     offset = np.array([1000.3, -999.7, 1000.1])
     tilt = math.radians(25.0)
     turn = np.array([[math.cos(tilt), 0.0, math.sin(tilt)], [0.0, 1.0, 0.0], [-math.sin(tilt), 0.0, math.cos(tilt)]])
@@ -244,7 +221,7 @@ def test_far_from_origin_wall_with_a_skin_equals_the_search_every_step(hit_flags
         return wd.Simulation(scene, device="cpu", neighbor_skin=skin)
 
     runs = [build(0.0), build(0.4)]
-    assert_hit_flags(runs[1], hit_flags)
+    assert runs[1].solver.mesh_rows is not None
     start = runs[1].positions()
     for _ in range(5):
         for sim in runs:

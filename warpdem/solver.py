@@ -13,7 +13,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, flag_mesh_candidate_hits, make_mesh_contact_kernel
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
@@ -23,12 +23,6 @@ HALF_PAIRS_ON_CPU = True
 """On Warp's CPU device, evaluate each particle pair once (``half_pairs`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`; the contact rows then hold the half
 layout). False runs the CPU on the full rows of CUDA (both paths are compared in the tests)."""
-
-MESH_HIT_FLAGS_ON_CPU = False
-"""On Warp's CPU device, also flag the mesh candidate rows' hits in a launch of their own before the
-mesh contact kernel (as on CUDA, where it shortens each thread's serial chain to its hits; the CPU
-runs every thread in turn, so the extra launch only adds its loop). True runs the CPU on the CUDA
-path; the tests compare both."""
 
 MESH_ROWS_ROUNDING = 1.0e-5
 """Mesh candidate rows are kept only with a skin of at least this fraction of the mesh walls'
@@ -242,12 +236,6 @@ class MeshCandidateRows:
         self.count = wp.full(n, -1, dtype=wp.int32, device=model.device)
         """Entries of each row, int32 (particle_count,); -1: no row (never built, empty slot, or
         overflowed), the contact kernel walks the BVHs for that particle."""
-        self.hit_flags = (not model.meshes.moving) and (model.device.is_cuda or MESH_HIT_FLAGS_ON_CPU)
-        """Each step flags the entries whose triangle touches the sphere first, one thread an entry
-        (:func:`~warpdem.kernels.mesh.flag_mesh_candidate_hits`), and the mesh contact kernel
-        evaluates only those (walls that never move; CUDA, or the CPU with MESH_HIT_FLAGS_ON_CPU)."""
-        self.hits = wp.zeros((n, capacity) if self.hit_flags else (0, 0), dtype=wp.int8, device=model.device)
-        """The flags of :attr:`hit_flags`, int8 (particle_count, capacity), or empty."""
         self._kernel = build_mesh_candidate_rows
         search.rebuild_stages.append(self.build)
 
@@ -259,8 +247,6 @@ class MeshCandidateRows:
         """Rows of ``capacity`` triangles, empty until the next rebuild (graphs captured before
         hold the old array: capture them again)."""
         self.faces = wp.zeros((self.model.particle_count, capacity), dtype=wp.int32, device=self.model.device)
-        if self.hit_flags:
-            self.hits = wp.zeros(self.faces.shape, dtype=wp.int8, device=self.model.device)
         self.count.fill_(-1)
 
     def build(self, state: State, alarms: wp.array):
@@ -271,20 +257,9 @@ class MeshCandidateRows:
             state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.face_offset, w.lower,
             w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
 
-    def flag_hits(self, state: State, contacts: ContactHistory, dt: float):
-        """Flag which entries of the rows touch their sphere at ``state`` (one launch, a thread an
-        entry; with :attr:`hit_flags` only), just before the mesh contact kernel reads them."""
-        m = self.model
-        w = m.meshes
-        wp.launch(flag_mesh_candidate_hits, dim=(self.capacity, m.particle_count), device=m.device,
-                  block_dim=PARTICLE_BLOCK_DIM, inputs=[
-            state.positions, state.position_residuals, state.velocities, m.particle_radius, m.particle_active,
-            w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
-            contacts.mesh_overlap, contacts.mesh_count, dt, self.hits])
-
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
-        return self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared, self.hits
+        return self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -365,7 +340,7 @@ class Solver:
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
-                                   self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device))
+                                   self._empty_vec, 0.0)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = model.device.is_cuda
         """Where the drift fills the cell list: the kick empties it (CUDA), else a memset after the
@@ -380,7 +355,7 @@ class Solver:
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
-                cached=self.mesh_rows is not None, flagged=self.mesh_rows is not None and self.mesh_rows.hit_flags)
+                cached=self.mesh_rows is not None)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -590,8 +565,6 @@ class Solver:
 
     def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
         """The step's mesh-wall contacts: forces added, the mesh rows rebuilt in place."""
-        if self.mesh_rows is not None and self.mesh_rows.hit_flags:
-            self.mesh_rows.flag_hits(state, contacts, dt)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
