@@ -99,7 +99,8 @@ def _arrays_in(value, name, seen, depth=0):
 
 def array_bytes(sim: wd.Simulation, *, host_copies: bool = False) -> list[tuple[str, int, tuple]]:
     """(name, bytes, shape) of every distinct array ``sim`` holds on its device, largest first;
-    with ``host_copies``, instead the watchdog's copy of the last good state (host memory)."""
+    with ``host_copies``, instead the watchdog's copy of the last good state (in device memory
+    where it fits, else in pinned host memory: ``sim.last_good.on_device``)."""
     roots = {"model": sim.model, "state": sim.state, "contacts": sim.contacts_history, "solver": sim.solver,
              "factories": sim.factories, "relaxation": sim.relaxation}
     if host_copies:
@@ -198,11 +199,13 @@ def run_size(count: int, device: str, skin: float, args) -> dict:
     per_step = time_steps(sim, args.steps, args.repeats)
     stages = time_stages(sim, args.stage_steps)
     held = sum(b for _, b, _ in array_bytes(sim))
+    snapshot = sum(b for _, b, _ in array_bytes(sim, host_copies=True))
     peak = (wp.get_mempool_used_mem_high(d) - base) / count if pool else None
     row = {"device": device_name(device), "N": count, "skin": skin, "steps": args.steps * args.repeats,
            "particle_steps_per_s": count / per_step, "seconds_per_step": per_step,
            "contacts_per_particle": mean_contacts(sim), "bytes_per_sphere": held / count,
-           "peak_bytes_per_sphere": peak, "stages_s": stages, "build_s": built}
+           "peak_bytes_per_sphere": peak, "stages_s": stages, "build_s": built,
+           "snapshot_bytes_per_sphere": snapshot / count, "snapshot_on_device": bool(sim.last_good.on_device)}
     del sim
     return row
 
@@ -215,7 +218,8 @@ def print_row(r: dict, stage_names: list[str]):
     print(f"{r['N']:>10} {r['skin']:>5.2f} {r['steps']:>6} {r['particle_steps_per_s']:>10.3g} "
           f"{r['seconds_per_step'] * 1e6:>9.1f} {r['contacts_per_particle']:>6.2f} {r['bytes_per_sphere']:>6.0f} "
           f"{peak} | " + " ".join(f"{r['stages_s'][name] * 1e6:>14.1f}" for name in stage_names)
-          + f" | built in {r['build_s']:.1f} s", flush=True)
+          + f" | built in {r['build_s']:.1f} s | last good state {r['snapshot_bytes_per_sphere']:.0f} B/sph "
+          + ("on the device" if r["snapshot_on_device"] else "in host memory"), flush=True)
 
 
 def set_contact_cuda_options(args) -> None:
@@ -253,6 +257,9 @@ def main(argv=None):
                         help="CUDA: cap the contact kernel's registers a thread (warpdem.solver.CONTACT_CUDA_OPTIONS)")
     parser.add_argument("--smem-spilling", action="store_true",
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
+    parser.add_argument("--snapshot-host", action="store_true",
+                        help="keep the watchdog's last good state in host memory (warpdem.watchdog."
+                             "SNAPSHOT_FREE_FRACTION = 0), for an A/B of where it is kept")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
     args = parser.parse_args(argv)
@@ -262,6 +269,10 @@ def main(argv=None):
         warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
     if args.no_plane_masks:
         warpdem.solver.PLANE_MASKS = False
+    if args.snapshot_host:
+        import warpdem.watchdog
+
+        warpdem.watchdog.SNAPSHOT_FREE_FRACTION = 0.0
     set_contact_cuda_options(args)
 
     wp.init()

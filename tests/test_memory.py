@@ -2,7 +2,9 @@
 (Hertz-Mindlin, tangential history, EPSD rolling friction, rows of bench_settling.MAX_CONTACTS, and
 the library's default rows: the same 8 columns, grown only where a particle needs more)
 holds at most 500 bytes per sphere, every array the simulation holds counted, so that 100 million
-spheres fit on an 80 GB card.
+spheres fit on an 80 GB card. The watchdog's copy of the last good state is not counted: it takes
+device memory only while a quarter of the free memory holds it (``warpdem.watchdog.
+SNAPSHOT_FREE_FRACTION``), else it is kept in host memory.
 
 Counted on the CPU at small N, honestly per sphere: every array whose first dimension is the
 particle count scales with N and is divided by it; the cell list's bucket table (a power of two

@@ -652,3 +652,39 @@ def test_heavily_damped_steel_on_a_mesh_floor(fraction):
     assert sim.positions()[:, 2].min() > 0.99 * r
     assert peak < 0.01
     assert e_max <= e0 * (1 + 1e-6)
+
+
+def test_last_good_state_is_kept_where_it_fits_and_restores_exactly(device, monkeypatch):
+    """The watchdog's copy of the last good state goes to device memory on CUDA while it takes at
+    most SNAPSHOT_FREE_FRACTION of the free memory, else to pinned host memory (on the CPU it is
+    host memory anyway). From either place a restore puts the state back bit for bit: the chunk
+    run again from it ends where the first run ended."""
+    from warpdem import watchdog
+
+    class Cuda:
+        is_cuda = True
+        free_memory = 1000
+
+    cuda = Cuda()
+    assert watchdog.snapshot_device(cuda, 250, 0.25) == (str(cuda), False)
+    assert watchdog.snapshot_device(cuda, 251, 0.25) == ("cpu", True)
+    assert watchdog.snapshot_device(wd.Simulation(fast_impact_scene(), device="cpu").model.device, 1) == ("cpu", False)
+    for fraction in (1.0, 0.0):
+        monkeypatch.setattr(watchdog, "SNAPSHOT_FREE_FRACTION", fraction)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = wd.Simulation(fast_impact_scene(), device=device, expected_impact_speed=30.0)
+        sim.step(300)  # the fast sphere hits the floor
+        start = sim.positions()
+        sim.step(400)  # one chunk: the state at its start is the last good one
+        first = sim.positions(), sim.state.velocities.numpy(), sim.contacts_history.spring.numpy()
+        assert sim.last_good.on_device == (fraction == 1.0 and sim.model.device.is_cuda)
+        assert np.array_equal(sim.last_good.positions(), start)
+        sim.last_good.restore(sim)
+        assert np.array_equal(sim.positions(), start)
+        sim.step(400)
+        again = sim.positions(), sim.state.velocities.numpy(), sim.contacts_history.spring.numpy()
+        for a, b in zip(first, again):
+            np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(first[0], start), "the chunk moved the spheres"
+        assert np.any(sim.contacts_history.count.numpy() > 0), "the contact rows were part of the state"

@@ -2,9 +2,12 @@
 release of particles that a scene creates overlapping.
 
 ``Simulation.step`` runs in chunks of at most ``watchdog_interval`` steps. Before each chunk
-:class:`LastGoodState` copies the state (device to host memory, pinned on CUDA, so the copy
-costs no device memory; the contact rows included); after it
-the device alarms
+:class:`LastGoodState` copies the state, the contact rows included. On CUDA the copy stays in
+device memory while it fits comfortably in what is free (:data:`SNAPSHOT_FREE_FRACTION`). A
+million spheres' 364 MB then move at device bandwidth (well under a millisecond) instead of over
+PCIe (roughly 7-15 ms at 25-50 GB/s, estimated: a tenth of a 100-step call of the dense block).
+Larger states go to pinned host memory, which costs no device memory, so the largest systems
+still fit. After it the device alarms
 (``kernels/alarms.py``) are read once. When an alarm is up, :func:`diagnose` names the
 particle, its position, the time and the likely cause; the simulation is put back to the last
 good state (and written as a checkpoint where ``failure_checkpoint`` is set) before
@@ -22,6 +25,10 @@ import numpy as np
 import warp as wp
 
 from .kernels.relax import cap_relaxing_speed
+
+SNAPSHOT_FREE_FRACTION = 0.25
+"""On CUDA the last good state is kept in device memory while it takes at most this fraction of the
+device's free memory (checked when its copies are allocated); otherwise in pinned host memory."""
 
 INITIAL_OVERLAP_TOLERANCE = 1.0e-3
 """Initial overlaps deeper than this fraction of the smaller radius are warned about and relaxed."""
@@ -41,14 +48,30 @@ def _state_arrays(obj, prefix=""):
             yield from _state_arrays(value, prefix + f.name + ".")
 
 
+def snapshot_device(device, nbytes: int, free_fraction: float | None = None) -> tuple[str, bool]:
+    """(device, pinned) for a copy of ``nbytes`` of ``device``'s state: the device itself where it is
+    the CPU, or a CUDA device with ``nbytes`` at most ``free_fraction`` (default
+    :data:`SNAPSHOT_FREE_FRACTION`) of its free memory; else pinned host memory."""
+    if free_fraction is None:
+        free_fraction = SNAPSHOT_FREE_FRACTION
+    if not device.is_cuda:
+        return str(device), False
+    if nbytes <= free_fraction * device.free_memory:
+        return str(device), False
+    return "cpu", True
+
+
 class LastGoodState:
-    """Device copies of everything a step changes, taken at the start of each watchdog chunk."""
+    """Copies of everything a step changes, taken at the start of each watchdog chunk (in device
+    memory where it fits, see :func:`snapshot_device`, else in pinned host memory)."""
 
     def __init__(self):
         self._copies: dict[str, wp.array] = {}
         self.time: float | None = None
         self.step_count: int | None = None
         self._device = None
+        self.on_device: bool | None = None
+        """Whether the copies are in the simulation's device memory (None before the first capture)."""
 
     def _arrays(self, sim):
         yield from _state_arrays(sim.state, "state.")
@@ -71,12 +94,18 @@ class LastGoodState:
         """Copy the state (asynchronously on CUDA: into pinned host memory, in stream order)."""
         device = sim.model.device
         self._device = device
-        for name, array in self._arrays(sim):
-            copy = self._copies.get(name)
-            if copy is None or copy.shape != array.shape or copy.dtype != array.dtype:
-                copy = wp.empty(array.shape, dtype=array.dtype, device="cpu", pinned=device.is_cuda)
-                self._copies[name] = copy
-            wp.copy(copy, array)
+        arrays = list(self._arrays(sim))
+        if {name for name, _ in arrays} != set(self._copies) or any(
+                self._copies[name].shape != array.shape or self._copies[name].dtype != array.dtype
+                for name, array in arrays):
+            # (re)allocate all copies in one place, chosen for their total size
+            self._copies = {}
+            target, pinned = snapshot_device(device, sum(array.capacity for _, array in arrays))
+            for name, array in arrays:
+                self._copies[name] = wp.empty(array.shape, dtype=array.dtype, device=target, pinned=pinned)
+            self.on_device = target == str(device) and device.is_cuda
+        for name, array in arrays:
+            wp.copy(self._copies[name], array)
         self.time, self.step_count = sim.time, sim.step_count
 
     def restore(self, sim):
