@@ -276,7 +276,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        cuda_options: tuple = ()):
+                        unroll_planes: bool = True, cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -315,8 +315,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             without masks run the same machine code and agree to the bit on every device (CUDA
             contracts multiplies and adds into FMAs by the code's shape, so a kernel compiled
             without the mask test may round differently).
-        plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in:
-            Warp unrolls the plane loop (9 % of the CPU contact stage of a dense block in a box).
+        plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in.
+        unroll_planes: with ``planes``, loop over the compiled-in ``plane_count``, which Warp
+            unrolls (9 % of the CPU contact stage of a dense block in a box); else over the plane
+            array at run time. For CPU kernels: on CUDA the unrolled copies raise the kernel's
+            registers (NVRTC, sm_90, dense block in a box: 255 with 192 B of spills against 222 and
+            none with the EPSD law and the ledger; 185 against 128 with neither).
         cuda_options: CUDA-only options of ``wp.kernel``, as ``(name, value)`` pairs:
             ``cuda_max_registers`` (16-255: the most registers a thread may use, ``__maxnreg__``;
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
@@ -338,12 +342,13 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  report=report, rolling_model=rolling_model if rolling else None,
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
+                                 unroll_planes=bool(unroll_planes) and bool(planes),
                                  cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, cuda_options):
+                          half_pairs, plane_count, unroll_planes, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -593,7 +598,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             near_planes = int(-1)  # one bit a plane: those that may touch (every plane without masks)
             if plane_mask.shape[0] > 0:
                 near_planes = plane_mask[i]
-            for p in range(wp.static(plane_count)):
+            for p in range(wp.static(plane_count) if wp.static(unroll_planes) else plane_point.shape[0]):
                 if p < 32:  # masks are kept for at most 32 planes (MAX_MASKED_PLANES)
                     if ((near_planes >> p) & 1) == 0:
                         continue  # farther than r + skin / 2: no contact now or in the last step

@@ -4,8 +4,10 @@ GPU. The mesh-wall kernel's local memory per thread is bounded too: on an H100 i
 the threads per block while its per-thread lists were 2.4 KB (benchmarks/RESULTS.md)."""
 
 import importlib
+import os
 import pkgutil
 import re
+import sys
 import warnings
 
 import pytest
@@ -97,3 +99,20 @@ def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path):
     assert len(mesh_local) >= 3, "the mesh-wall kernels (rows, no rows, report) among the compiled modules"
     assert "build_mesh_candidate_rows" in entries
     assert max(mesh_local) <= MESH_LOCAL_BYTES_LIMIT, f"mesh kernel local memory {mesh_local} B per thread"
+
+
+def test_dense_contact_kernel_registers_leave_room_for_warps():
+    """The contact kernel CUDA builds for the dense block (full rows, the plane loop at run time)
+    compiles for sm_90 without spilling beyond its thread-local row copies, and without the
+    ledger it fits 128 registers: two 256-thread blocks an SM (25 % occupancy). With the plane loop
+    unrolled, as on the CPU, the default build took 255 registers and 160 B of spills, and Nsight
+    Compute measured 11.5 % occupancy on an H100 (benchmarks/RESULTS.md)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import cuda_resources
+
+    default = cuda_resources.compile_resources(cuda_resources.dense_contact_kernel(rolling_model="epsd"))
+    assert default["registers"] < 255 and default["frame"] <= 224, default  # 224 B: the EPSD row copies
+    lean = cuda_resources.compile_resources(
+        cuda_resources.dense_contact_kernel(rolling_model="constant", track_energy=False))
+    assert lean["registers"] <= 128 and lean["frame"] <= 128, lean
+    assert cuda_resources.occupancy(lean["registers"], 256) == 0.25

@@ -40,6 +40,12 @@ every step (the same contacts: the tests compare both)."""
 PARTICLE_BLOCK_DIM = 256
 """Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
 
+UNROLL_PLANES = {"cpu": True, "cuda": False}
+"""Whether the contact kernel unrolls its plane loop, by device kind (``unroll_planes`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`): 9 % of the CPU contact stage of a dense
+block in a box; on CUDA the unrolled copies cost registers (255 and 192 B of spills against 222
+and none, with the EPSD law and the ledger; NVRTC for sm_90)."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -371,10 +377,13 @@ class Solver:
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs, plane_count=m.plane_count, cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
+            half_pairs=self.half_pairs, plane_count=m.plane_count,
+            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
-            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count)
+            rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
+            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"])
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
