@@ -468,11 +468,33 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         count = int(0)
         overflow = int(0)  # contacts that did not fit the row
         if wp.static(books):
-            # which old entries a contact of this step continues (the others ended: booked below)
-            if wp.static(row_columns <= 32):
-                continued_mask = int(0)
-            else:
-                continued = row_ids()
+            # contacts with particles of the last step that end in this one: their springs' energy
+            # leaves the books' elastic energy, so it is booked as lost (half per side of the pair).
+            # A contact continues where the pair loop below finds it touching (the same overlap,
+            # computed alike; a row too short for it raises the overflow alarm, and the chunk is
+            # run again); booked here, before that loop, with few other values live (on CUDA the
+            # same booking after the loop took 56 more registers a thread). Planes: in their loop.
+            for k in range(old_planes):
+                j = old_ids[k]
+                rj = radius[j]
+                d = (positions[j] - xi) + (position_residuals[j] - xi_low)
+                dist = wp.length(d)
+                if not (ri + rj - dist > 0.0 and dist > 0.0):
+                    overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
+                    rolling_old = wp.vec3(0.0)
+                    if wp.static(epsd):
+                        rolling_old = wp.vec3(old_rolling[k])
+                    lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
+                                                    pair_properties[mat_i, material[j]], wp.vec3(old_springs[k]),
+                                                    rolling_old, 2.0 * ri * rj / (ri + rj))
+                    terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
+                    terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
+                    if wp.static(half_pairs):
+                        # j's share (its row does not hold the pair)
+                        terms_j = losses[j]
+                        terms_j.stored_tangential = terms_j.stored_tangential - 0.5 * lost[0]
+                        terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
+                        losses[j] = terms_j
 
         for s in range(neighbor_count[i]):
             j = neighbors[i, s]
@@ -506,11 +528,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     spring_old = wp.vec3(old_springs[old])
                     if wp.static(epsd):
                         rolling_old = wp.vec3(old_rolling[old])
-                    if wp.static(books):
-                        if wp.static(row_columns <= 32):
-                            continued_mask = continued_mask | (1 << old)
-                        else:
-                            continued[old] = 1
                 overlap_before = overlap
                 if wp.static(track_energy and not report):
                     # the overlap of the previous step (positions moved by dt * velocities)
@@ -562,37 +579,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 overflow += 1
                 if wp.static(half_pairs):
                     lower_contacts[j] = lower_contacts[j] + 1
-        if wp.static(books):
-            # contacts of the last step that ended in this one: their springs' energy leaves the
-            # books' elastic energy, so it is booked as lost (half per side of the pair)
-            for k in range(old_count):
-                j = old_ids[k]
-                kept = bool(j >= plane_id)  # planes: booked in the plane loop
-                if wp.static(row_columns <= 32):
-                    if (continued_mask & (1 << k)) != 0:
-                        kept = True
-                else:
-                    if continued[k] != 0:
-                        kept = True
-                if not kept:
-                    rj = radius[j]
-                    d = (positions[j] - xi) + (position_residuals[j] - xi_low)
-                    overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
-                    rolling_old = wp.vec3(0.0)
-                    if wp.static(epsd):
-                        rolling_old = wp.vec3(old_rolling[k])
-                    lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
-                                                    pair_properties[mat_i, material[j]], wp.vec3(old_springs[k]),
-                                                    rolling_old, 2.0 * ri * rj / (ri + rj))
-                    terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
-                    terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
-                    if wp.static(half_pairs):
-                        # j's share (its row does not hold the pair)
-                        terms_j = losses[j]
-                        terms_j.stored_tangential = terms_j.stored_tangential - 0.5 * lost[0]
-                        terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
-                        losses[j] = terms_j
-
         if wp.static(planes):
             # plane contacts follow the particle contacts in the same row
             near_planes = int(-1)  # one bit a plane: those that may touch (every plane without masks)

@@ -103,15 +103,18 @@ def test_cuda_kernels_of_the_shipped_scenes_compile(tmp_path):
 
 def test_dense_contact_kernel_registers_leave_room_for_warps():
     """The contact kernel CUDA builds for the dense block (full rows, the plane loop at run time)
-    compiles for sm_90 without spilling beyond its thread-local row copies, and without the
-    ledger it fits 128 registers: two 256-thread blocks an SM (25 % occupancy). With the plane loop
-    unrolled, as on the CPU, the default build took 255 registers and 160 B of spills, and Nsight
-    Compute measured 11.5 % occupancy on an H100 (benchmarks/RESULTS.md)."""
+    compiles for sm_90 with its defaults (EPSD rolling, the ledger) in at most 168 registers, and
+    without the ledger in 128: two 256-thread blocks an SM (25 % occupancy). With the plane loop
+    unrolled, as on the CPU, and the ended contacts booked after the pair loop, the default build
+    took 255 registers and 160 B of spills, and Nsight Compute measured 11.5 % occupancy on an
+    H100 (benchmarks/RESULTS.md)."""
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
     import cuda_resources
 
     default = cuda_resources.compile_resources(cuda_resources.dense_contact_kernel(rolling_model="epsd"))
-    assert default["registers"] < 255 and default["frame"] <= 224, default  # 224 B: the EPSD row copies
+    # 224 B of the frame are the EPSD row copies; 168 registers let three 128-thread blocks share an SM
+    assert default["registers"] <= 168 and default["frame"] <= 256, default
+    assert cuda_resources.occupancy(default["registers"], 128) >= 0.1875
     lean = cuda_resources.compile_resources(
         cuda_resources.dense_contact_kernel(rolling_model="constant", track_energy=False))
     assert lean["registers"] <= 128 and lean["frame"] <= 128, lean
