@@ -7,6 +7,8 @@
 #   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
+#   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch of this session:
+#   --block-dim 128, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -35,6 +37,14 @@ if on "${T_TRIAL:-60}"; then
     timeout "${T_TRIAL:-60}" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 3.0 --steps 2000 \
         --repeats 3 --json "$out/bench_trial_full_cuda.json" 2>&1 | grep -v "^Module" | tail -4 \
         | tee "$out/bench_trial_full_cuda.log"
+fi
+if on "${T_AB:-0}"; then
+    ab="benchmarks/bench_settling.py --device cuda:0 --sizes ${AB_N:-1000000} --skins 0.4 --settle-steps 50 --steps 100
+        --repeats 3 --stage-steps 5 --no-baseline"
+    for flags in "" "--block-dim 128" "--max-registers 128" "--snapshot-host" "--no-plane-masks" ""; do
+        echo "== dense ${AB_N:-1000000} $flags" | tee -a "$out/ab.log"
+        timeout "$T_AB" python3 $ab $flags 2>&1 | grep -v "^Module\|^step took" | tail -1 | tee -a "$out/ab.log"
+    done
 fi
 if on "${T_MESH:-60}"; then
     timeout "${T_MESH:-60}" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 \
