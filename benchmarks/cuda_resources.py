@@ -15,6 +15,7 @@ effect the scene compiles in, so a change to a kernel can be checked before devi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import struct
 import sys
@@ -91,11 +92,9 @@ CONFIGURATIONS = {
 """The dense block's effects, as bench_effects.py switches them."""
 
 
-def dense_contact_kernel(*, unroll_planes: bool = False, **options) -> wp.Kernel:
-    """The contact kernel CUDA builds for the dense block in its box (bench_settling.build, skin 0.4),
-    built on the CPU with the CUDA choices (full rows, the plane loop as ``unroll_planes``)."""
-    import bench_settling
-
+@contextlib.contextmanager
+def cuda_choices(unroll_planes: bool = False):
+    """Build on the CPU as CUDA builds: full rows, the plane loop as ``unroll_planes``."""
     import warpdem.solver as solver_module
 
     saved = solver_module.HALF_PAIRS_ON_CPU, dict(solver_module.UNROLL_PLANES)
@@ -104,10 +103,18 @@ def dense_contact_kernel(*, unroll_planes: bool = False, **options) -> wp.Kernel
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sim = bench_settling.build(1000, "cpu", 0.4, **options)
+            yield
     finally:
         solver_module.HALF_PAIRS_ON_CPU = saved[0]
         solver_module.UNROLL_PLANES.update(saved[1])
+
+
+def dense_contact_kernel(*, unroll_planes: bool = False, **options) -> wp.Kernel:
+    """The contact kernel CUDA builds for the dense block in its box (bench_settling.build, skin 0.4)."""
+    import bench_settling
+
+    with cuda_choices(unroll_planes):
+        sim = bench_settling.build(1000, "cpu", 0.4, **options)
     return sim.solver._contact_kernel
 
 
@@ -125,8 +132,9 @@ def main(argv=None):
     if args.trial:
         import bench_mesh_kernel
 
-        trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
-                                                           fill=0.05, cache=tempfile.mkdtemp()))
+        with cuda_choices(args.unroll_planes):
+            trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
+                                                               fill=0.05, cache=tempfile.mkdtemp()))
         rows.append(("trial mesh contacts", trial.solver._mesh_kernel))
         rows.append(("trial particle contacts", trial.solver._contact_kernel))
     for label, kernel in rows:
