@@ -307,25 +307,26 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             ``lower_contacts`` (its contacts with lower partners, counted by their threads, so that the
             overflow alarm counts the columns the full layout would need) before every launch; the
             rows hold the half layout.
-        Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
-            kernel test only the planes whose bit is set in ``plane_mask[i]``
-            (:func:`.neighbors.build_plane_masks`, kept with the neighbour rows of a skin: a plane
-            whose bit is clear can have no contact with the sphere, now or in the last step); an
-            empty one tests every plane. The choice is made at run time, so that runs with and
-            without masks run the same machine code and agree to the bit on every device (CUDA
-            contracts multiplies and adds into FMAs by the code's shape, so a kernel compiled
-            without the mask test may round differently).
         plane_count: with ``planes`` (and then needed), the scene's number of planes, compiled in.
         unroll_planes: with ``planes``, loop over the compiled-in ``plane_count``, which Warp
             unrolls (9 % of the CPU contact stage of a dense block in a box); else over the plane
             array at run time. For CPU kernels: on CUDA the unrolled copies raise the kernel's
-            registers (NVRTC, sm_90, dense block in a box: 255 with 192 B of spills against 222 and
-            none with the EPSD law and the ledger; 185 against 128 with neither).
+            registers (NVRTC, sm_90, dense block in a box: 255 with 160 B of spills against 222 and
+            none with the EPSD law and the ledger; 184 against 119 with neither).
         cuda_options: CUDA-only options of ``wp.kernel``, as ``(name, value)`` pairs:
             ``cuda_max_registers`` (16-255: the most registers a thread may use, ``__maxnreg__``;
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
             ``enable_cuda_smem_spilling`` (spills to shared memory; CUDA 13 toolkits). Ignored on
             the CPU.
+
+    Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
+    kernel test only the planes whose bit is set in ``plane_mask[i]``
+    (:func:`.neighbors.build_plane_masks`, kept with the neighbour rows of a skin: a plane whose
+    bit is clear can have no contact with the sphere, now or in the last step); an empty one tests
+    every plane. The choice is made at run time, so that runs with and without masks run the same
+    machine code and agree to the bit on every device. Two kernels, one compiled with the mask test
+    and one without, disagreed on CUDA in a 1,500-step run with the ledger and EPSD rolling, likely
+    because CUDA contracts multiplies and adds into FMAs by the code's shape.
     """
     if planes and (plane_count is None or int(plane_count) < 1):
         raise ValueError(f"a contact kernel with planes needs plane_count >= 1, got {plane_count!r}")
@@ -473,7 +474,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             # A contact continues where the pair loop below finds it touching (the same overlap,
             # computed alike; a row too short for it raises the overflow alarm, and the chunk is
             # run again); booked here, before that loop, with few other values live (on CUDA the
-            # same booking after the loop took 56 more registers a thread). Planes: in their loop.
+            # same booking after the loop took 66 more registers a thread). Planes: in their loop.
             for k in range(old_planes):
                 j = old_ids[k]
                 rj = radius[j]

@@ -1,8 +1,8 @@
 """Plane masks kept with the neighbour skin change no result: the contact kernel tests only the
 planes a sphere was near at the last rebuild, and runs with the masks equal runs that test every
 plane every step, bit for bit (``warpdem.solver.PLANE_MASKS``). Both runs launch the same kernel
-(an empty mask array tests every plane), so the comparison holds on CUDA too, where a kernel
-compiled without the mask test contracted its multiplies and adds differently."""
+(an empty mask array tests every plane), so the comparison holds on CUDA too, where two kernels
+compiled with and without the mask test disagreed (likely FMA contraction by the code's shape)."""
 
 import warnings
 

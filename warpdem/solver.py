@@ -43,8 +43,8 @@ PARTICLE_BLOCK_DIM = 256
 UNROLL_PLANES = {"cpu": True, "cuda": False}
 """Whether the contact kernel unrolls its plane loop, by device kind (``unroll_planes`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`): 9 % of the CPU contact stage of a dense
-block in a box; on CUDA the unrolled copies cost registers (255 and 192 B of spills against 222
-and none, with the EPSD law and the ledger; NVRTC for sm_90)."""
+block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
+and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
 
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
