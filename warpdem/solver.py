@@ -599,7 +599,8 @@ class Solver:
             m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
-            self.search.plane_mask if plane_masks else self._empty_int, self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
+            self.search.plane_mask if plane_masks else self._empty_int,
+            self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary])
 
