@@ -377,6 +377,7 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
                 array[...] = f["model_host"][name][()]
         sim.step_count = int(f.attrs["step_count"])
         sim.time = float(f.attrs["time"])
+        sim.solver.search.cover_active()  # the restored particles' slots
         sim._graphs.clear()
         sim.solver.reset_alarms()
         # neighbour rows of the restored positions, for reports before the next step (the step

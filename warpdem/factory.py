@@ -634,6 +634,8 @@ class FactoryRunner:
             sim.state.positions, sim.state.position_residuals, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
             sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
             m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.count])
+        if sim.solver.search.cover_slot(int(slots.max())):
+            sim._graphs.clear()  # captured over fewer slots
         # host copies (energy reports read them)
         dens = np.array([mat.density for mat in m.materials])[mats]
         r32 = r_arr.astype(np.float32).astype(np.float64)

@@ -37,6 +37,14 @@ PLANE_MASKS = True
 that the contact kernel tests only those (``NeighborSearch.plane_mask``); False tests every plane
 every step (the same contacts: the tests compare both)."""
 
+LAUNCH_SPAN = True
+"""Launch the per-particle kernels over the slots 0 .. span - 1 that hold every slot ever active
+(``NeighborSearch.span``), not over all slots: factories fill the lowest free slots first, so the
+slots sized for a run's whole feed that are never used cost nothing (on the CPU each empty thread
+still unpacks its kernel's arguments: 20 % of the trial scene's step at 1,224 against 2,064
+slots). Scenes with clumps launch over every slot. False launches over every slot (the tests
+compare both)."""
+
 PARTICLE_BLOCK_DIM = 256
 """Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
 
@@ -111,6 +119,11 @@ class NeighborSearch:
         self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=device)
         bodies = getattr(model, "bodies", None)
+        self.span = n
+        """Slots the per-particle launches cover (0 .. span - 1): every slot that has held a particle
+        (see :meth:`cover_active`, :meth:`cover_slot` and LAUNCH_SPAN); the others stay untouched."""
+        self._spans_slots = LAUNCH_SPAN and bodies is None
+        self.cover_active()
         self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32, device=device)
         self._kernel = make_neighbor_kernel(bodies is not None)
         self.reference_positions = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.vec3, device=device)
@@ -136,9 +149,32 @@ class NeighborSearch:
         if masked:
             self.rebuild_stages.append(self._build_plane_masks)
 
+    def cover_active(self):
+        """Set :attr:`span` to cover the slots active now (host read; at the start and after a restore)."""
+        if not self._spans_slots:
+            self.span = self.model.particle_count
+            return
+        active = np.nonzero(self.model.particle_active.numpy())[0]
+        self.span = self._rounded(int(active[-1]) + 1 if active.size else 1)
+
+    def cover_slot(self, slot: int) -> bool:
+        """Widen :attr:`span` to cover ``slot`` (a factory filled it); True if it grew (captured
+        step graphs then launch too few threads: capture them again)."""
+        if slot < self.span:
+            return False
+        self.span = self._rounded(slot + 1)
+        return True
+
+    def _rounded(self, needed: int) -> int:
+        """``needed`` slots rounded up to a sixteenth of the slots (at least 64): a run widens the
+        span, and captures its step graphs again, at most 16 times."""
+        n = self.model.particle_count
+        step = max(64, -(-n // 16))
+        return min(n, -(-needed // step) * step)
+
     def _build_plane_masks(self, state: State, alarms: wp.array):
         m = self.model
-        wp.launch(build_plane_masks, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(build_plane_masks, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, m.particle_radius, m.particle_active, m.plane_point,
             m.plane_point_residuals, m.plane_normal, self.skin, self.plane_mask])
 
@@ -155,7 +191,7 @@ class NeighborSearch:
         if self.skin <= 0.0:
             return self.neighbor_count
         m = self.model
-        wp.launch(count_touching, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(count_touching, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self.neighbors, self.neighbor_count,
             self.touching_count])
         return self.touching_count
@@ -180,7 +216,7 @@ class NeighborSearch:
             return
         m = self.model
         if not self.drift_checks_displacement:
-            wp.launch(flag_moved_particles, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
+            wp.launch(flag_moved_particles, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
                       inputs=[state.positions, self.reference_positions, m.particle_active,
                               self.max_displacement_squared, self.rebuild_flag])
         wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
@@ -191,7 +227,7 @@ class NeighborSearch:
         m = self.model
         for stage in self.rebuild_stages:
             stage(state, alarms)
-        wp.launch(insert_cells, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(insert_cells, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_active, 1.0 / self.cell_size, self.cell_head, self.cell_next,
             self.reference_positions, self.rebuild_flag])
         self.list_inserted(state, alarms)
@@ -200,7 +236,7 @@ class NeighborSearch:
     def list_inserted(self, state: State, alarms: wp.array):
         """The rows from the particles in the cell list (inserted by ``rebuild`` or by the drift)."""
         m = self.model
-        wp.launch(self._kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(self._kernel, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self._sphere_body, self.cell_head, self.cell_next,
             1.0 / self.cell_size, m.max_radius, self.skin, self.neighbors, self.neighbor_count, self._rebuilds,
             alarms])
@@ -259,7 +295,7 @@ class MeshCandidateRows:
         """Rebuild every row from the current positions (one launch, no host synchronisation)."""
         m = self.model
         w = m.meshes
-        wp.launch(self._kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
+        wp.launch(self._kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.face_offset, w.lower,
             w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
 
@@ -442,7 +478,7 @@ class Solver:
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
                        self._empty_vec, 1.0, self._empty_int, self._empty_time)
-        wp.launch(self._kick_drift_kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
+        wp.launch(self._kick_drift_kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
                   inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
@@ -522,7 +558,7 @@ class Solver:
         if not self.track_energy or self.books_in_contact_kernel or self.books_in_kick:
             return
         m = self.model
-        wp.launch(book_contact_losses, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(book_contact_losses, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
@@ -532,7 +568,7 @@ class Solver:
         else empty ones. A report kernel writes ``report_rows`` and digests into ``summary`` instead."""
         m = self.model
         w = m.meshes
-        wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
+        wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
@@ -548,7 +584,7 @@ class Solver:
     def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False):
         """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``)."""
         m = self.model
-        wp.launch(integrate_kick, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(integrate_kick, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
             self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int,
@@ -593,7 +629,7 @@ class Solver:
             self._lower_contacts.zero_()
         # the rolling caps' shares: only the rolling torque reads them
         share_count = self.search.share_counts(state) if m.features.rolling_friction else self.search.neighbor_count
-        wp.launch(kernel, dim=m.particle_count, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
             m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
