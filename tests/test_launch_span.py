@@ -13,15 +13,20 @@ import warpdem.solver as solver_module
 STATE = ("positions", "velocities", "angular_velocities", "forces", "torques", "dissipated")
 
 
-def feed_onto_a_floor(device, skin):
-    """600 spheres/s dropped onto a floor for 0.4 s, 1,000 slots; a sink at one end of the floor
-    removes what lands there (its slots are reused), the rest piles up and touches."""
+def feed_onto_a_floor(device, skin, clumps=False):
+    """600 spheres/s (or 3-sphere rocks) dropped onto a floor for 0.4 s, 1,000 slots; a sink at one
+    end of the floor removes what lands there (its slots are reused), the rest piles up and touches."""
     mat = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5,
                       static_friction=0.5, rolling_friction=0.05)
     scene = wd.Scene()
     scene.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), mat)
-    scene.add_factory(wd.Region.box((-0.1, -0.05, 0.05), (0.1, 0.05, 0.12)), mat, wd.Uniform(0.006, 0.01),
-                      particles_per_second=600.0, stop=0.4, capacity=1000, seed=3)
+    region = wd.Region.box((-0.1, -0.05, 0.05), (0.1, 0.05, 0.12))
+    if clumps:
+        scene.add_factory(region, mat, wd.Uniform(0.008, 0.012), template=wd.shapes.rock3(0.01),
+                          particles_per_second=300.0, stop=0.4, capacity=330, seed=3)
+    else:
+        scene.add_factory(region, mat, wd.Uniform(0.006, 0.01), particles_per_second=600.0, stop=0.4,
+                          capacity=1000, seed=3)
     scene.add_sink((0.06, -1.0, -1.0), (1.0, 1.0, 0.03), name="end")
     scene.set_domain((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
     with warnings.catch_warnings():
@@ -29,12 +34,12 @@ def feed_onto_a_floor(device, skin):
         return wd.Simulation(scene, device=device, neighbor_skin=skin, expected_impact_speed=2.0)
 
 
-@pytest.mark.parametrize("skin", [0.0, 0.4])
-def test_launches_over_the_used_slots_equal_launches_over_all(device, skin, monkeypatch):
+@pytest.mark.parametrize("skin, clumps", [(0.0, False), (0.4, False), (0.4, True)])
+def test_launches_over_the_used_slots_equal_launches_over_all(device, skin, clumps, monkeypatch):
     runs = {}
     for spans in (False, True):
         monkeypatch.setattr(solver_module, "LAUNCH_SPAN", spans)
-        runs[spans] = feed_onto_a_floor(device, skin)
+        runs[spans] = feed_onto_a_floor(device, skin, clumps)
     full, spanned = runs[False], runs[True]
     n = spanned.model.particle_count
     assert full.solver.search.span == n and spanned.solver.search.span == 64  # no particle yet

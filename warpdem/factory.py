@@ -715,6 +715,8 @@ class FactoryRunner:
             state.forces, state.torques, bodies.sphere_offset, m.particle_radius, m.particle_mass,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_material, m.particle_active,
             sim.contacts_history.count])
+        if sim.solver.search.cover_slot(int(max(s_slot))):
+            sim._graphs.clear()  # captured over fewer slots
         # host copies (energy reports read them)
         slots = np.array(s_slot)
         r32 = np.asarray(s_r, dtype=np.float32).astype(np.float64)

@@ -42,8 +42,8 @@ LAUNCH_SPAN = True
 (``NeighborSearch.span``), not over all slots: factories fill the lowest free slots first, so the
 slots sized for a run's whole feed that are never used cost nothing (on the CPU each empty thread
 still unpacks its kernel's arguments: 20 % of the trial scene's step at 1,224 against 2,064
-slots). Scenes with clumps launch over every slot. False launches over every slot (the tests
-compare both)."""
+slots). Clump factories fill their reserved clumps, and so those clumps' sphere slots, lowest
+first too. False launches over every slot (the tests compare both)."""
 
 PARTICLE_BLOCK_DIM = 256
 """Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
@@ -122,7 +122,7 @@ class NeighborSearch:
         self.span = n
         """Slots the per-particle launches cover (0 .. span - 1): every slot that has held a particle
         (see :meth:`cover_active`, :meth:`cover_slot` and LAUNCH_SPAN); the others stay untouched."""
-        self._spans_slots = LAUNCH_SPAN and bodies is None
+        self._spans_slots = LAUNCH_SPAN
         self.cover_active()
         self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32, device=device)
         self._kernel = make_neighbor_kernel(bodies is not None)
@@ -507,7 +507,7 @@ class Solver:
         if bodies is None:
             return
         b = state.bodies
-        wp.launch(scatter_bodies_to_spheres, dim=self.model.particle_count, device=self.model.device, inputs=[
+        wp.launch(scatter_bodies_to_spheres, dim=self.search.span, device=self.model.device, inputs=[
             bodies.sphere_body, bodies.active, bodies.sphere_offset, b.positions, b.position_residuals, b.velocities,
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
