@@ -14,8 +14,9 @@ STATE = ("positions", "velocities", "angular_velocities", "forces", "torques", "
 
 
 def feed_onto_a_floor(device, skin, clumps=False):
-    """600 spheres/s (or 3-sphere rocks) dropped onto a floor for 0.4 s, 1,000 slots; a sink at one
-    end of the floor removes what lands there (its slots are reused), the rest piles up and touches."""
+    """600 spheres/s (1,000 slots) or 300 3-sphere rocks/s (330 clumps) dropped onto a floor for
+    0.4 s; a sink at one end of the floor removes what lands there (its slots are reused), the rest
+    piles up and touches."""
     mat = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5,
                       static_friction=0.5, rolling_friction=0.05)
     scene = wd.Scene()
