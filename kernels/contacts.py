@@ -269,6 +269,15 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
     return terms
 
 
+@wp.func
+def centre_offset(positions: wp.array(dtype=wp.vec3), position_residuals: wp.array(dtype=wp.vec3), j: int,
+                  xi: wp.vec3, xi_low: wp.vec3) -> wp.vec3:
+    """Centre of particle j relative to the centre xi + xi_low [m]: the difference of two nearby
+    float32 positions is exact, the residuals add the rest. The pair loop and the booking of ended
+    contacts both use it, so that they agree to the bit on which contacts still touch."""
+    return (positions[j] - xi) + (position_residuals[j] - xi_low)
+
+
 CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_spilling")
 """The ``wp.kernel`` options ``make_contact_kernel`` passes on (CUDA code generation only)."""
 
@@ -478,7 +487,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             for k in range(old_planes):
                 j = old_ids[k]
                 rj = radius[j]
-                d = (positions[j] - xi) + (position_residuals[j] - xi_low)
+                d = centre_offset(positions, position_residuals, j, xi, xi_low)
                 dist = wp.length(d)
                 if not (ri + rj - dist > 0.0 and dist > 0.0):
                     overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
@@ -503,8 +512,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 if j < i:
                     continue  # evaluated by j's thread
             rj = radius[j]
-            # the difference of two nearby float32 positions is exact; the residuals add the rest
-            d = (positions[j] - xi) + (position_residuals[j] - xi_low)
+            d = centre_offset(positions, position_residuals, j, xi, xi_low)
             dist = wp.length(d)
             overlap = ri + rj - dist
             if overlap > 0.0 and dist > 0.0 and count < capacity:

@@ -70,8 +70,6 @@ class LastGoodState:
         self.time: float | None = None
         self.step_count: int | None = None
         self._device = None
-        self.on_device: bool | None = None
-        """Whether the copies are in the simulation's device memory (None before the first capture)."""
 
     def _arrays(self, sim):
         yield from _state_arrays(sim.state, "state.")
@@ -103,10 +101,16 @@ class LastGoodState:
             target, pinned = snapshot_device(device, sum(array.capacity for _, array in arrays))
             for name, array in arrays:
                 self._copies[name] = wp.empty(array.shape, dtype=array.dtype, device=target, pinned=pinned)
-            self.on_device = target == str(device) and device.is_cuda
         for name, array in arrays:
             wp.copy(self._copies[name], array)
         self.time, self.step_count = sim.time, sim.step_count
+
+    @property
+    def on_device(self) -> bool | None:
+        """Whether the copies are in a CUDA device's memory (None before the first capture)."""
+        if not self._copies:
+            return None
+        return next(iter(self._copies.values())).device.is_cuda
 
     def restore(self, sim):
         """Put ``sim`` back to the captured state (arrays copied in place, clock reset)."""
