@@ -64,6 +64,11 @@ MESH_BLOCK_DIM = 64
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
 counts 64 still fills an SM: 32 blocks of 2 warps)."""
 
+MESH_ROW_PREFETCH = {"cpu": False, "cuda": False}
+"""Whether the mesh contact kernel walks its candidate rows software-pipelined (``prefetch_rows``
+of :func:`~warpdem.kernels.mesh.make_mesh_contact_kernel`), by device kind. Same contacts either
+way; benchmarks switch it (``--mesh-prefetch``)."""
+
 
 @dataclass
 class ContactReport:
@@ -397,7 +402,7 @@ class Solver:
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
-                cached=self.mesh_rows is not None)
+                cached=self.mesh_rows is not None, prefetch_rows=MESH_ROW_PREFETCH["cuda" if model.device.is_cuda else "cpu"])
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
