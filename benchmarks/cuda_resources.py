@@ -135,7 +135,8 @@ def main(argv=None):
         with cuda_choices(args.unroll_planes):
             trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
                                                                fill=0.05, cache=tempfile.mkdtemp()))
-        rows.append(("trial mesh contacts", trial.solver._mesh_kernel))
+        for prefetch, kernel in bench_mesh_kernel.prefetch_variants(trial).items():
+            rows.append((f"trial mesh contacts{', rows prefetched' if prefetch else ''}", kernel))
         rows.append(("trial particle contacts", trial.solver._contact_kernel))
     for label, kernel in rows:
         r = compile_resources(kernel)
