@@ -54,6 +54,12 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
 
+LAZY_HISTORY = {"cpu": False, "cuda": False}
+"""Whether the contact kernel reads the old springs from the contact rows themselves and copies
+only the old partners into thread-local storage (``lazy_history`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind. The same results either
+way; benchmarks switch it (``--lazy-history``)."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -420,11 +426,13 @@ class Solver:
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count,
             unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
-            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()),
+            lazy_history=LAZY_HISTORY["cuda" if m.device.is_cuda else "cpu"])
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"])
+            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
+            lazy_history=LAZY_HISTORY["cuda" if m.device.is_cuda else "cpu"])
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
