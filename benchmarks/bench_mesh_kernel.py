@@ -81,8 +81,7 @@ def prefetch_variants(sim) -> dict:
                 m.contact_model.normal_law, rolling=m.features.rolling_friction, moving=m.meshes.moving,
                 belts=m.meshes.belts, track_energy=solver.track_energy, report=False,
                 rolling_model=getattr(m.contact_model, "rolling_model", "constant"),
-                cached=solver.mesh_rows is not None, prefetch_rows=prefetch,
-                particles_per_task=solver.particles_per_task)
+                cached=solver.mesh_rows is not None, prefetch_rows=prefetch)
     return variants
 
 

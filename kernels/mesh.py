@@ -63,7 +63,7 @@ import warp as wp
 from .alarms import ALARM_MESH_CANDIDATE_OVERFLOW, ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
 from .contacts import add_loss_terms, make_contact_response, make_stored_energy, summarize_contact
 from .rolling import inverse_rolling_inertia
-from .types import ContactSummary, LossTerms, PairProperties, checked_particles_per_task
+from .types import ContactSummary, LossTerms, PairProperties
 
 MESH_SLOTS = 8
 MeshRowInts = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
@@ -607,7 +607,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
                              report: bool, rolling_model: str = "constant", cached: bool = False,
-                             prefetch_rows: bool = False, particles_per_task: int = 1):
+                             prefetch_rows: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -631,9 +631,6 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
         prefetch_rows: with ``cached``, walk a candidate row software-pipelined (the next entry's
             face number and corners loaded before this entry is tested): the same contacts to
             the bit, for a GPU thread whose chain otherwise waits on each triangle's loads.
-        particles_per_task: particles one thread of the launch runs in turn (launch
-            ceil(n / particles_per_task) threads): on the CPU, where every thread first copies
-            the kernel's arguments (Warp's CPU code), several a thread amortise that copy.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
@@ -642,13 +639,12 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
                    rolling_model=rolling_model if rolling else None, cached=bool(cached),
-                   prefetch_rows=bool(prefetch_rows) and bool(cached),
-                   particles_per_task=checked_particles_per_task(particles_per_task))
+                   prefetch_rows=bool(prefetch_rows) and bool(cached))
 
 
 @functools.cache
 def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
-                               prefetch_rows, particles_per_task):
+                               prefetch_rows):
     """The cached build (arguments normalised by the public factory)."""
     collect_wall_contacts = make_collect_wall_contacts(cached, moving, prefetch_rows)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
@@ -714,234 +710,230 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         report_elastic_energy: wp.array2d(dtype=float),
         summary: ContactSummary,
     ):
-        # on the CPU a task (a thread of the launch) runs several particles in turn: the launch
-        # copies its arguments once a task, not once a particle (wp.static: one on CUDA)
-        task = wp.tid()
-        first = task * wp.static(particles_per_task)
-        for i in range(first, wp.min(first + wp.static(particles_per_task), active.shape[0])):
-            if active[i] == 0:
-                count_out[i] = 0
-                continue
-            xi = positions[i]
-            xi_low = position_residuals[i]
-            vi = velocities[i]
-            ri = radius[i]
-            # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
-            x_prev = xi - vi * dt
-            # the old row, copied before the new one is written over it (in place)
-            old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
-            old_wall = MeshRowInts()
-            old_spring = SlotVectors()
+        i = wp.tid()
+        if active[i] == 0:
+            count_out[i] = 0
+            return
+        xi = positions[i]
+        xi_low = position_residuals[i]
+        vi = velocities[i]
+        ri = radius[i]
+        # velocity Verlet drifted x by dt * v (v the half-step velocity): this is exact
+        x_prev = xi - vi * dt
+        # the old row, copied before the new one is written over it (in place)
+        old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
+        old_wall = MeshRowInts()
+        old_spring = SlotVectors()
+        for m in range(old_count):
+            old_wall[m] = wall_in[i, m]
+            old_spring[m] = spring_in[i, m]
+        if wp.static(epsd):
+            old_rolling = SlotVectors()
             for m in range(old_count):
-                old_wall[m] = wall_in[i, m]
-                old_spring[m] = spring_in[i, m]
-            if wp.static(epsd):
-                old_rolling = SlotVectors()
-                for m in range(old_count):
-                    old_rolling[m] = rolling_in[i, m]
-            t = float(0.0)
-            if wp.static(moving):
-                t = float(time[0])
-            # the contact rows of the last step, read once
-            old_n = SlotVectors()
-            old_o = SlotFloats()
-            for k in range(old_count):
-                old_n[k] = normal_in[i, k]
-                old_o[k] = overlap_in[i, k]
-            kept = KeptContacts()
-            kept.count = 0
-            # the candidate row, while the centre now and one step ago are within half the skin of
-            # where it was built (see build_mesh_candidate_rows); -1: walk the BVHs
-            row_count = int(-1)
-            if wp.static(cached):
-                reference = reference_positions[i]
-                d = xi - reference
-                d_prev = x_prev - reference
-                if wp.dot(d, d) <= max_displacement_squared and wp.dot(d_prev, d_prev) <= max_displacement_squared:
-                    row_count = candidate_count[i]
-            row_next = int(0)
+                old_rolling[m] = rolling_in[i, m]
+        t = float(0.0)
+        if wp.static(moving):
+            t = float(time[0])
+        # the contact rows of the last step, read once
+        old_n = SlotVectors()
+        old_o = SlotFloats()
+        for k in range(old_count):
+            old_n[k] = normal_in[i, k]
+            old_o[k] = overlap_in[i, k]
+        kept = KeptContacts()
+        kept.count = 0
+        # the candidate row, while the centre now and one step ago are within half the skin of
+        # where it was built (see build_mesh_candidate_rows); -1: walk the BVHs
+        row_count = int(-1)
+        if wp.static(cached):
+            reference = reference_positions[i]
+            d = xi - reference
+            d_prev = x_prev - reference
+            if wp.dot(d, d) <= max_displacement_squared and wp.dot(d_prev, d_prev) <= max_displacement_squared:
+                row_count = candidate_count[i]
+        row_next = int(0)
 
-            # -- collect the genuine contacts of every wall ---------------------------------------
-            # no wall moves and the particle has its row: only the walls the row names, one segment
-            # each (a wall it does not name has no triangle near the sphere); else every wall in turn
-            walls_walked = mesh_ids.shape[0]
-            if wp.static(cached and not moving):
-                if row_count >= 0:
-                    walls_walked = 0
-                    k = int(0)
-                    while k < row_count:
-                        w = face_wall[candidate_faces[i, k]]
-                        row_first = k
-                        end_face = wall_face_end(face_offset, face_wall, w)
+        # -- collect the genuine contacts of every wall ---------------------------------------
+        # no wall moves and the particle has its row: only the walls the row names, one segment
+        # each (a wall it does not name has no triangle near the sphere); else every wall in turn
+        walls_walked = mesh_ids.shape[0]
+        if wp.static(cached and not moving):
+            if row_count >= 0:
+                walls_walked = 0
+                k = int(0)
+                while k < row_count:
+                    w = face_wall[candidate_faces[i, k]]
+                    row_first = k
+                    end_face = wall_face_end(face_offset, face_wall, w)
+                    k += 1
+                    while k < row_count and candidate_faces[i, k] < end_face:
                         k += 1
-                        while k < row_count and candidate_faces[i, k] < end_face:
-                            k += 1
-                        # as below, in the world's orientation
-                        xb = xi - origin[w]
-                        xb_prev = x_prev - origin[w]
-                        lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-                        hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-                        kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
-                                                                xi_low - origin_residuals[w], xb_prev, ri,
-                                                                wp.quat_identity(), old_n, old_o, old_count, alarms,
-                                                                candidate_faces, i, row_first, k)
-            for w in range(walls_walked):
-                rot = wp.quat_identity()
-                rot_prev = rot
-                # the centre relative to the frame's origin first: both are large far from the world's
-                # origin, their difference is exact (Sterbenz), and the small terms follow
-                rel = xi - origin[w]
-                rel_prev = x_prev - origin[w]
-                if wp.static(moving):
-                    # the wall where it is now, and where it was one step ago (for the swept test)
-                    omega = angular_velocity[w]
-                    speed = wp.length(omega)
-                    if speed > 0.0:
-                        rot = wp.quat_from_axis_angle(omega / speed, speed * t)
-                        rot_prev = wp.quat_from_axis_angle(omega / speed, speed * (t - dt))
-                    rel = rel - linear_velocity[w] * t
-                    rel_prev = rel_prev - linear_velocity[w] * (t - dt)
-                # the centre in the wall's frame (walls that never move: the world's orientation)
-                xb = rel
-                xb_low = xi_low - origin_residuals[w]
-                xb_prev = rel_prev
-                if wp.static(moving):
-                    xb = wp.quat_rotate_inv(rot, xb)
-                    xb_low = wp.quat_rotate_inv(rot, xb_low)
-                    xb_prev = wp.quat_rotate_inv(rot_prev, xb_prev)
-                lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-                hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-                if not boxes_overlap(lo, hi, lower[w], upper[w]):
-                    continue
-                row_first = int(0)
-                row_last = int(-1)
-                if wp.static(cached and moving):
-                    if row_count >= 0 and wall_is_static(linear_velocity, angular_velocity, w):
-                        # this wall's entries (the row is sorted by wall, walls ascending)
-                        first_face = face_offset[w]
-                        end_face = wall_face_end(face_offset, face_wall, w)
-                        while row_next < row_count and candidate_faces[i, row_next] < first_face:
-                            row_next += 1
-                        row_first = row_next
-                        while row_next < row_count and candidate_faces[i, row_next] < end_face:
-                            row_next += 1
-                        row_last = row_next
-                kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
-                                                        xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
-                                                        candidate_faces, i, row_first, row_last)
-            count = kept.count
-            kept_w = kept.wall
-            kept_n = kept.normal
-            kept_o = kept.overlap
-            for k in range(count):
-                wall_out[i, k] = kept_w[k]
-                normal_out[i, k] = kept_n[k]
-                overlap_out[i, k] = kept_o[k]
-            count_out[i] = count
+                    # as below, in the world's orientation
+                    xb = xi - origin[w]
+                    xb_prev = x_prev - origin[w]
+                    lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+                    hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+                    kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
+                                                            xi_low - origin_residuals[w], xb_prev, ri,
+                                                            wp.quat_identity(), old_n, old_o, old_count, alarms,
+                                                            candidate_faces, i, row_first, k)
+        for w in range(walls_walked):
+            rot = wp.quat_identity()
+            rot_prev = rot
+            # the centre relative to the frame's origin first: both are large far from the world's
+            # origin, their difference is exact (Sterbenz), and the small terms follow
+            rel = xi - origin[w]
+            rel_prev = x_prev - origin[w]
+            if wp.static(moving):
+                # the wall where it is now, and where it was one step ago (for the swept test)
+                omega = angular_velocity[w]
+                speed = wp.length(omega)
+                if speed > 0.0:
+                    rot = wp.quat_from_axis_angle(omega / speed, speed * t)
+                    rot_prev = wp.quat_from_axis_angle(omega / speed, speed * (t - dt))
+                rel = rel - linear_velocity[w] * t
+                rel_prev = rel_prev - linear_velocity[w] * (t - dt)
+            # the centre in the wall's frame (walls that never move: the world's orientation)
+            xb = rel
+            xb_low = xi_low - origin_residuals[w]
+            xb_prev = rel_prev
+            if wp.static(moving):
+                xb = wp.quat_rotate_inv(rot, xb)
+                xb_low = wp.quat_rotate_inv(rot, xb_low)
+                xb_prev = wp.quat_rotate_inv(rot_prev, xb_prev)
+            lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+            hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+            if not boxes_overlap(lo, hi, lower[w], upper[w]):
+                continue
+            row_first = int(0)
+            row_last = int(-1)
+            if wp.static(cached and moving):
+                if row_count >= 0 and wall_is_static(linear_velocity, angular_velocity, w):
+                    # this wall's entries (the row is sorted by wall, walls ascending)
+                    first_face = face_offset[w]
+                    end_face = wall_face_end(face_offset, face_wall, w)
+                    while row_next < row_count and candidate_faces[i, row_next] < first_face:
+                        row_next += 1
+                    row_first = row_next
+                    while row_next < row_count and candidate_faces[i, row_next] < end_face:
+                        row_next += 1
+                    row_last = row_next
+            kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
+                                                    xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
+                                                    candidate_faces, i, row_first, row_last)
+        count = kept.count
+        kept_w = kept.wall
+        kept_n = kept.normal
+        kept_o = kept.overlap
+        for k in range(count):
+            wall_out[i, k] = kept_w[k]
+            normal_out[i, k] = kept_n[k]
+            overlap_out[i, k] = kept_o[k]
+        count_out[i] = count
 
-            # -- forces of the kept contacts ------------------------------------------------------
-            wi = angular_velocities[i]
-            vi_est = velocity_estimates[i]
-            wi_est = angular_velocity_estimates[i]
-            mi = mass[i]
-            inv_ii = inv_inertia[i]
-            mat_i = material[i]
-            force = wp.vec3(0.0)
-            torque = wp.vec3(0.0)
-            terms = LossTerms()
+        # -- forces of the kept contacts ------------------------------------------------------
+        wi = angular_velocities[i]
+        vi_est = velocity_estimates[i]
+        wi_est = angular_velocity_estimates[i]
+        mi = mass[i]
+        inv_ii = inv_inertia[i]
+        mat_i = material[i]
+        force = wp.vec3(0.0)
+        torque = wp.vec3(0.0)
+        terms = LossTerms()
+        if wp.static(track_energy and not report):
+            terms = losses[i]  # the particle contact kernel wrote this step's terms of the other contacts
+        work = float(0.0)
+        deepest = float(0.0)
+        m_t = 1.0 / (1.0 / mi + ri * ri * inv_ii)
+        rolling_inertia = float(0.0)
+        if wp.static(epsd):
+            rolling_inertia = 1.0 / inverse_rolling_inertia(inv_ii, mi, ri)  # Ai et al. 2011, eq. 20, at a wall
+        matched = int(0)  # bit m: old contact m continues in this step
+        for k in range(count):
+            w = kept_w[k]
+            n = kept_n[k]
+            overlap = kept_o[k]
+            lever = n * (ri - overlap)
+            contact = xi + lever
+            wall_v = wp.vec3(0.0)
+            wall_w = wp.vec3(0.0)
+            if wp.static(moving):
+                wall_w = angular_velocity[w]
+                wall_v = linear_velocity[w] + wp.cross(wall_w, (contact - origin[w]) - linear_velocity[w] * t)
+            if wp.static(belts):
+                wall_v = wall_v + belt_velocity(contact, belt_speed[w], belt_direction[w], belt_pulley_center[w],
+                                                belt_pulley_axis[w], belt_pulley_radius[w])
+            # history: the old contact with the closest normal
+            spring_old = wp.vec3(0.0)
+            rolling_old = wp.vec3(0.0)
+            best = float(MATCH_COS)
+            best_m = int(-1)
+            for m in range(old_count):
+                alignment = wp.dot(old_n[m], n)
+                if alignment > best:
+                    best = alignment
+                    best_m = m
+            if best_m >= 0:
+                matched = matched | (1 << best_m)
+                spring_old = wp.vec3(old_spring[best_m])  # the thread's copy: the row is rewritten in place
+                if wp.static(epsd):
+                    rolling_old = wp.vec3(old_rolling[best_m])
+            props = pair_properties[mat_i, mesh_material[w]]
+            v_mid = vi + wp.cross(wi, lever) - wall_v
+            v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
+            overlap_before = overlap
             if wp.static(track_energy and not report):
-                terms = losses[i]  # the particle contact kernel wrote this step's terms of the other contacts
-            work = float(0.0)
-            deepest = float(0.0)
-            m_t = 1.0 / (1.0 / mi + ri * ri * inv_ii)
-            rolling_inertia = float(0.0)
-            if wp.static(epsd):
-                rolling_inertia = 1.0 / inverse_rolling_inertia(inv_ii, mi, ri)  # Ai et al. 2011, eq. 20, at a wall
-            matched = int(0)  # bit m: old contact m continues in this step
-            for k in range(count):
-                w = kept_w[k]
-                n = kept_n[k]
-                overlap = kept_o[k]
-                lever = n * (ri - overlap)
-                contact = xi + lever
-                wall_v = wp.vec3(0.0)
-                wall_w = wp.vec3(0.0)
-                if wp.static(moving):
-                    wall_w = angular_velocity[w]
-                    wall_v = linear_velocity[w] + wp.cross(wall_w, (contact - origin[w]) - linear_velocity[w] * t)
-                if wp.static(belts):
-                    wall_v = wall_v + belt_velocity(contact, belt_speed[w], belt_direction[w], belt_pulley_center[w],
-                                                    belt_pulley_axis[w], belt_pulley_radius[w])
-                # history: the old contact with the closest normal
-                spring_old = wp.vec3(0.0)
-                rolling_old = wp.vec3(0.0)
-                best = float(MATCH_COS)
-                best_m = int(-1)
-                for m in range(old_count):
-                    alignment = wp.dot(old_n[m], n)
-                    if alignment > best:
-                        best = alignment
-                        best_m = m
-                if best_m >= 0:
-                    matched = matched | (1 << best_m)
-                    spring_old = wp.vec3(old_spring[best_m])  # the thread's copy: the row is rewritten in place
-                    if wp.static(epsd):
-                        rolling_old = wp.vec3(old_rolling[best_m])
-                props = pair_properties[mat_i, mesh_material[w]]
-                v_mid = vi + wp.cross(wi, lever) - wall_v
-                v_rel = vi_est + wp.cross(wi_est, lever) - wall_v
-                overlap_before = overlap
-                if wp.static(track_energy and not report):
-                    # the previous step's overlap (the centre moved by dt * v_mid)
-                    overlap_before = overlap - dt * wp.dot(v_mid, n)
-                c = wp.static(response)(overlap, overlap_before, n, lever, v_mid, v_rel, wi - wall_w, wi_est - wall_w,
-                                        ri, mi, m_t, props, spring_old, rolling_old, ri, inv_ii, rolling_inertia, dt)
-                force = force + c.normal_force + c.tangential_force
-                torque = torque + c.torque
-                if wp.static(report):
-                    if report_normal_force.shape[1] > 0:
-                        report_normal_force[i, k] = c.normal_force
-                        report_tangential_force[i, k] = c.tangential_force
-                        report_elastic_energy[i, k] = c.elastic_energy
-                    if summary.deepest.shape[0] > 0:
-                        summarize_contact(summary, i, summary.wall_partner_base + w, overlap / ri, overlap,
-                                          c.elastic_energy, True, 1.0)
-                else:
-                    spring_out[i, k] = c.spring
-                    if wp.static(epsd):
-                        rolling_out[i, k] = c.rolling_spring
-                    if wp.static(track_energy and (moving or belts)):
-                        work += wp.dot(c.normal_force + c.tangential_force, wall_v) * dt  # the wall's force times its velocity
-                    if wp.static(track_energy):
-                        terms = add_loss_terms(terms, c, lever, 1.0)
-                        # what the wall's motion puts into each channel (booked as wall work too)
-                        terms.wall_power = terms.wall_power + wp.vec3(
-                            wp.dot(c.damping_force, wall_v), wp.dot(c.tangential_force, wall_v),
-                            wp.dot(c.rolling_torque, wall_w))
-                    deepest = wp.max(deepest, overlap / ri)
-
-            if wp.static(track_energy and not report):
-                # old contacts no new one continues: their springs' energy is booked as lost
-                for m in range(old_count):
-                    if (matched & (1 << m)) == 0:
-                        rolling_old = wp.vec3(0.0)
-                        if wp.static(epsd):
-                            rolling_old = wp.vec3(old_rolling[m])
-                        lost = wp.static(stored_energy)(old_o[m], ri, mi,
-                                                        pair_properties[mat_i, mesh_material[old_wall[m]]],
-                                                        wp.vec3(old_spring[m]), rolling_old, ri)
-                        terms.stored_tangential = terms.stored_tangential - lost[0]
-                        terms.stored_rolling = terms.stored_rolling - lost[1]
-
-            if wp.static(not report):
-                forces[i] = forces[i] + force
-                torques[i] = torques[i] + torque
+                # the previous step's overlap (the centre moved by dt * v_mid)
+                overlap_before = overlap - dt * wp.dot(v_mid, n)
+            c = wp.static(response)(overlap, overlap_before, n, lever, v_mid, v_rel, wi - wall_w, wi_est - wall_w,
+                                    ri, mi, m_t, props, spring_old, rolling_old, ri, inv_ii, rolling_inertia, dt)
+            force = force + c.normal_force + c.tangential_force
+            torque = torque + c.torque
+            if wp.static(report):
+                if report_normal_force.shape[1] > 0:
+                    report_normal_force[i, k] = c.normal_force
+                    report_tangential_force[i, k] = c.tangential_force
+                    report_elastic_energy[i, k] = c.elastic_energy
+                if summary.deepest.shape[0] > 0:
+                    summarize_contact(summary, i, summary.wall_partner_base + w, overlap / ri, overlap,
+                                      c.elastic_energy, True, 1.0)
+            else:
+                spring_out[i, k] = c.spring
+                if wp.static(epsd):
+                    rolling_out[i, k] = c.rolling_spring
+                if wp.static(track_energy and (moving or belts)):
+                    work += wp.dot(c.normal_force + c.tangential_force, wall_v) * dt  # the wall's force times its velocity
                 if wp.static(track_energy):
-                    if wp.static(moving or belts):
-                        wall_work[i] = wall_work[i] + wp.float64(work)
-                    losses[i] = terms  # booked after the second half kick (book_contact_losses)
-                if deepest > overlap_limit:
-                    wp.atomic_min(alarms, ALARM_OVERLAP, i)
+                    terms = add_loss_terms(terms, c, lever, 1.0)
+                    # what the wall's motion puts into each channel (booked as wall work too)
+                    terms.wall_power = terms.wall_power + wp.vec3(
+                        wp.dot(c.damping_force, wall_v), wp.dot(c.tangential_force, wall_v),
+                        wp.dot(c.rolling_torque, wall_w))
+                deepest = wp.max(deepest, overlap / ri)
+
+        if wp.static(track_energy and not report):
+            # old contacts no new one continues: their springs' energy is booked as lost
+            for m in range(old_count):
+                if (matched & (1 << m)) == 0:
+                    rolling_old = wp.vec3(0.0)
+                    if wp.static(epsd):
+                        rolling_old = wp.vec3(old_rolling[m])
+                    lost = wp.static(stored_energy)(old_o[m], ri, mi,
+                                                    pair_properties[mat_i, mesh_material[old_wall[m]]],
+                                                    wp.vec3(old_spring[m]), rolling_old, ri)
+                    terms.stored_tangential = terms.stored_tangential - lost[0]
+                    terms.stored_rolling = terms.stored_rolling - lost[1]
+
+        if wp.static(not report):
+            forces[i] = forces[i] + force
+            torques[i] = torques[i] + torque
+            if wp.static(track_energy):
+                if wp.static(moving or belts):
+                    wall_work[i] = wall_work[i] + wp.float64(work)
+                losses[i] = terms  # booked after the second half kick (book_contact_losses)
+            if deepest > overlap_limit:
+                wp.atomic_min(alarms, ALARM_OVERLAP, i)
 
     return mesh_contact_kernel
 

@@ -172,17 +172,3 @@ class ContactSummary:
     """Overlap over the smaller radius [-] above which a contact is deep."""
     wall_partner_base: int
     """particle_count + plane_count: mesh wall w is partner wall_partner_base + w."""
-
-
-def checked_particles_per_task(particles_per_task) -> int:
-    """``particles_per_task`` of the per-particle kernel factories as an int >= 1 (ValueError
-    naming the field otherwise): the particles one thread of a launch runs in turn."""
-    value = int(particles_per_task)
-    if value != particles_per_task or value < 1:
-        raise ValueError(f"particles_per_task must be an integer >= 1, got {particles_per_task!r}")
-    return value
-
-
-def task_count(particles: int, particles_per_task: int) -> int:
-    """Threads of a launch over ``particles`` slots, ``particles_per_task`` a thread."""
-    return (int(particles) + particles_per_task - 1) // particles_per_task

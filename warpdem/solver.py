@@ -16,7 +16,7 @@ from .kernels.integrate import integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
-from .kernels.types import ContactSummary, LossTerms, task_count
+from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
 HALF_PAIRS_ON_CPU = True
@@ -53,11 +53,6 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 :func:`~warpdem.kernels.contacts.make_contact_kernel`): 9 % of the CPU contact stage of a dense
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
-
-PARTICLES_PER_TASK = {"cpu": 32, "cuda": 1}
-"""Particles one thread of a per-particle launch runs in turn, by device kind. Warp's CPU code
-copies a kernel's whole argument block (40-60 arrays) at the start of every thread, which was
-about 30 % of the CPU mesh kernel's samples; on CUDA one particle a thread."""
 
 LAZY_HISTORY = {"cpu": False, "cuda": False}
 """Whether the contact kernel reads the old springs from the contact rows themselves and copies
@@ -355,8 +350,6 @@ class Solver:
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
         self.track_energy = track_energy
-        self.particles_per_task = PARTICLES_PER_TASK["cuda" if model.device.is_cuda else "cpu"]
-        """Particles one thread of the chunked per-particle launches runs (``PARTICLES_PER_TASK``)."""
         self.search = NeighborSearch(model, cell_size=cell_size, capacity=neighbor_capacity or capacity,
                                      skin=neighbor_skin)
         self.alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=model.device)
@@ -415,12 +408,10 @@ class Solver:
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
-                cached=self.mesh_rows is not None, prefetch_rows=MESH_ROW_PREFETCH["cuda" if model.device.is_cuda else "cpu"],
-                particles_per_task=self.particles_per_task)
+                cached=self.mesh_rows is not None, prefetch_rows=MESH_ROW_PREFETCH["cuda" if model.device.is_cuda else "cpu"])
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
-                track_energy=False, report=True, rolling_model=rolling_model,
-                particles_per_task=self.particles_per_task)
+                track_energy=False, report=True, rolling_model=rolling_model)
 
     def _build_contact_kernels(self, capacity: int):
         """The stepping and report kernels for contact rows of ``capacity`` columns (a compile-time
@@ -590,8 +581,7 @@ class Solver:
         else empty ones. A report kernel writes ``report_rows`` and digests into ``summary`` instead."""
         m = self.model
         w = m.meshes
-        wp.launch(kernel, dim=task_count(self.search.span, self.particles_per_task), device=m.device,
-                  block_dim=MESH_BLOCK_DIM, inputs=[
+        wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
