@@ -3,23 +3,19 @@ contact row itself (until the new row, written in place, takes their column) and
 entry only where a contact formed before it gives the same state, ledger and rows, bit for bit, as
 copying the whole old row first (``warpdem.solver.LAZY_HISTORY``)."""
 
-import warnings
-
 import numpy as np
 import pytest
 
-import warpdem as wd
 import warpdem.solver as solver_module
 
-from test_plane_masks import STATE, box_scene
+import test_plane_masks
+from test_plane_masks import STATE
 
 
-def build(monkeypatch, lazy, *, rolling_friction, track_energy, half_pairs, device):
+def build(monkeypatch, lazy, *, device, **options):
+    """test_plane_masks' box (plane masks as by default), the lazy history on or off."""
     monkeypatch.setitem(solver_module.LAZY_HISTORY, "cuda" if device != "cpu" else "cpu", lazy)
-    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return wd.Simulation(box_scene(rolling_friction), device=device, neighbor_skin=0.4, track_energy=track_energy)
+    return test_plane_masks.build(monkeypatch, solver_module.PLANE_MASKS, device=device, **options)
 
 
 @pytest.mark.parametrize("rolling_friction, track_energy, half_pairs", [
