@@ -41,13 +41,7 @@ def main(argv=None):
     parser.add_argument("--settle-steps", type=int, default=200)
     parser.add_argument("--replays", type=int, default=100, help="evaluations in the graph")
     parser.add_argument("--rounds", type=int, default=7)
-    parser.add_argument("--lazy-history", action="store_true",
-                        help="the contact kernel's lazy history (warpdem.solver.LAZY_HISTORY)")
     args = parser.parse_args(argv)
-    if args.lazy_history:
-        import warpdem.solver
-
-        warpdem.solver.LAZY_HISTORY["cpu"] = True
     wp.config.quiet = True
     wp.init()
     with warnings.catch_warnings():

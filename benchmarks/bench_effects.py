@@ -59,30 +59,19 @@ def main(argv=None):
                         help="CUDA: cap the contact kernel's registers a thread (warpdem.solver.CONTACT_CUDA_OPTIONS)")
     parser.add_argument("--smem-spilling", action="store_true",
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
-    parser.add_argument("--lazy-ab", action="store_true",
-                        help="each configuration also with the contact kernel's lazy history (warpdem.solver.LAZY_HISTORY)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     set_contact_cuda_options(args)
     wp.init()
     device = str(wp.get_device(args.device))
-    import warpdem.solver
-
-    chosen = dict(warpdem.solver.LAZY_HISTORY)
-    names = []
+    names = args.only or list(CONFIGURATIONS)
     sims = {}
-    for name in args.only or list(CONFIGURATIONS):
-        for lazy in ((False, True) if args.lazy_ab else (None,)):
-            label = name if lazy is None else f"{name}{', lazy' if lazy else ''}"
-            if lazy is not None:
-                warpdem.solver.LAZY_HISTORY.update(cpu=lazy, cuda=lazy)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
-            warpdem.solver.LAZY_HISTORY.update(chosen)
-            sim.step(args.settle_steps)
-            sims[label] = sim
-            names.append(label)
+    for name in names:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
+        sim.step(args.settle_steps)
+        sims[name] = sim
     samples = {name: [] for name in names}
     for _ in range(args.repeats):
         for name in names:
@@ -96,17 +85,16 @@ def main(argv=None):
     for name in names:
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
-        rows.append({"configuration": name, **CONFIGURATIONS[name.removesuffix(", lazy")],
-                     "lazy_history": name.endswith(", lazy"), "seconds_per_step": per_step,
+        rows.append({"configuration": name, **CONFIGURATIONS[name], "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})
     bare = rows[0]["seconds_per_step"] if names[0] == "bare" else None
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
-    print(f"{'configuration':<24} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    print(f"{'configuration':<18} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
     for r in rows:
         ratio = f"{r['seconds_per_step'] / bare:>8.2f}" if bare else f"{'-':>8}"
-        print(f"{r['configuration']:<24} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+        print(f"{r['configuration']:<18} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
     if args.json:
         with open(args.json, "w") as f:

@@ -14,11 +14,6 @@ longest thread's chain.
     python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --feed-rate 400
     python benchmarks/bench_mesh_kernel.py --device cpu --fill 1.0 --dump new.npz --compare old.npz
     python benchmarks/bench_mesh_kernel.py --device cuda --fill 1.0 --neighbor-skin 0 --block-dims 32
-    python benchmarks/bench_mesh_kernel.py --device cuda --fill 1.0 --ab-prefetch
-
-``--ab-prefetch`` also builds the kernel with the other candidate-row walk (``prefetch_rows``:
-software-pipelined, or not), checks from the same state that both give the same outputs to the
-bit, and times the two alternately (graph replay on CUDA; all active, and the lone particle).
 """
 
 from __future__ import annotations
@@ -55,41 +50,11 @@ def build(args):
     return sim
 
 
-MESH_HISTORY = ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap", "mesh_count")
-"""The contact history the mesh kernel rebuilds in place."""
-
-
-def restore_history(sim, saved: dict) -> None:
-    """Put back the mesh contact history saved (cloned) before a launch."""
-    for name, array in saved.items():
-        wp.copy(getattr(sim.contacts_history, name), array)
-
-
-def prefetch_variants(sim) -> dict:
-    """{prefetch_rows: kernel} for both candidate-row walks, the solver's own kernel among them."""
-    from warpdem.kernels.mesh import make_mesh_contact_kernel
-    import warpdem.solver as solver_module
-
-    m, solver = sim.model, sim.solver
-    chosen = solver_module.MESH_ROW_PREFETCH["cuda" if m.device.is_cuda else "cpu"]
-    variants = {}
-    for prefetch in (False, True):
-        if prefetch == chosen:
-            variants[prefetch] = solver._mesh_kernel
-        else:
-            variants[prefetch] = make_mesh_contact_kernel(
-                m.contact_model.normal_law, rolling=m.features.rolling_friction, moving=m.meshes.moving,
-                belts=m.meshes.belts, track_energy=solver.track_energy, report=False,
-                rolling_model=getattr(m.contact_model, "rolling_model", "constant"),
-                cached=solver.mesh_rows is not None, prefetch_rows=prefetch)
-    return variants
-
-
 def launch(sim, kernel):
     """One launch of the step's mesh kernel (``kernel`` is the solver's own, so the argument is
     kept for the callers' symmetry); the mesh rows are rebuilt in place."""
     solver = sim.solver
-    assert kernel is solver._mesh_kernel  # an A/B sets the solver's kernel first
+    assert kernel is solver._mesh_kernel
     solver.eval_mesh_contacts(sim.state, sim.contacts_history,
                               (solver.velocity_estimates, solver.angular_velocity_estimates), sim.dt)
 
@@ -141,7 +106,8 @@ def first_launch_outputs(sim) -> dict:
 
 def outputs(sim):
     contacts = sim.contacts_history
-    out = {name: getattr(contacts, name).numpy().copy() for name in MESH_HISTORY}
+    out = {name: getattr(contacts, name).numpy().copy() for name in
+           ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap", "mesh_count")}
     count = out["mesh_count"]
     slots = np.arange(out["mesh_wall"].shape[1])[None, :] < count[:, None]
     for name in ("mesh_wall", "mesh_normal", "mesh_spring", "mesh_rolling", "mesh_overlap"):
@@ -166,28 +132,12 @@ def main(argv=None):
                         help="the scene's neighbor_skin [R_min] (default: the scene's; 0: the BVHs walked every launch)")
     parser.add_argument("--dump")
     parser.add_argument("--compare")
-    parser.add_argument("--ab-prefetch", action="store_true",
-                        help="also the other candidate-row walk (warpdem.solver.MESH_ROW_PREFETCH): same outputs, and times")
     args = parser.parse_args(argv)
     wp.init()
     sim = build(args)
     kernel = sim.solver._mesh_kernel
     device = sim.model.device
-    history = {name: wp.clone(getattr(sim.contacts_history, name)) for name in MESH_HISTORY}
     out = first_launch_outputs(sim)
-    if args.ab_prefetch:
-        variants = prefetch_variants(sim)
-        for prefetch, other in variants.items():
-            if other is kernel:
-                continue
-            restore_history(sim, history)
-            sim.solver._mesh_kernel = other
-            other_out = first_launch_outputs(sim)
-            sim.solver._mesh_kernel = kernel
-            differ = [name for name in out if not np.array_equal(out[name], other_out[name])]
-            print(f"prefetch_rows={prefetch}: outputs " + ("identical" if not differ else f"DIFFER in {differ}"))
-        restore_history(sim, history)
-        out = first_launch_outputs(sim)
     times, cpu_times = time_launches(sim, kernel, args.launches, args.repeats)
     # the launch's own cost (Python argument packing, the thread loop): every particle inactive
     saved = sim.model.particle_active.numpy().copy()
@@ -219,20 +169,6 @@ def main(argv=None):
         sim.model.particle_active.zero_()
         rows.append((default_block, "none active", statistics.median(time_graph(sim, kernel, args.launches, args.repeats))))
         sim.model.particle_active.assign(saved)
-        if args.ab_prefetch:
-            # alternated, twice each: all active, then the lone particle
-            for _ in range(2):
-                for prefetch, variant in variants.items():
-                    sim.solver._mesh_kernel = variant
-                    rows.append((default_block, f"all active, prefetch_rows={prefetch}",
-                                 statistics.median(time_graph(sim, variant, args.launches, args.repeats))))
-                    sim.model.particle_active.zero_()
-                    wp.copy(sim.model.particle_active, wp.array(saved[one:one + 1], dtype=wp.int32, device=device),
-                            one, 0, 1)
-                    rows.append((default_block, f"only {one}, prefetch_rows={prefetch}",
-                                 statistics.median(time_graph(sim, variant, args.launches, args.repeats))))
-                    sim.model.particle_active.assign(saved)
-            sim.solver._mesh_kernel = kernel
         print(f"{'block':>6} {'particles':<32} {'us/launch (graph)':>18}")
         for block, what, seconds in rows:
             print(f"{block:>6} {what:<32} {seconds * 1e6:>18.1f}")

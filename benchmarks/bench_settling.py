@@ -262,13 +262,9 @@ def main(argv=None):
                              "SNAPSHOT_FREE_FRACTION = 0), for an A/B of where it is kept")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
-    parser.add_argument("--lazy-history", action="store_true",
-                        help="the contact kernel's lazy history (warpdem.solver.LAZY_HISTORY), for an A/B")
     args = parser.parse_args(argv)
     import warpdem.solver
 
-    if args.lazy_history:
-        warpdem.solver.LAZY_HISTORY.update(cpu=True, cuda=True)
     if args.block_dim is not None:
         warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
     if args.no_plane_masks:

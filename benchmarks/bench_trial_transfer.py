@@ -43,13 +43,7 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
-    parser.add_argument("--mesh-prefetch", action="store_true",
-                        help="walk the mesh candidate rows software-pipelined (warpdem.solver.MESH_ROW_PREFETCH)")
     args = parser.parse_args(argv)
-    if args.mesh_prefetch:
-        import warpdem.solver
-
-        warpdem.solver.MESH_ROW_PREFETCH.update(cpu=True, cuda=True)
     if args.block_dim is not None:
         import warpdem.solver
 

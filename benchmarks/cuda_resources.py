@@ -94,15 +94,11 @@ CONFIGURATIONS = {
 
 @contextlib.contextmanager
 def cuda_choices(unroll_planes: bool = False):
-    """Build on the CPU as CUDA builds: full rows, the CUDA entry of each per-device choice
-    (``LAZY_HISTORY``, ``MESH_ROW_PREFETCH``), the plane loop as ``unroll_planes``."""
+    """Build on the CPU as CUDA builds: full rows, the plane loop as ``unroll_planes``."""
     import warpdem.solver as solver_module
 
-    per_device = [solver_module.UNROLL_PLANES, solver_module.LAZY_HISTORY, solver_module.MESH_ROW_PREFETCH]
-    saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in per_device]
+    saved = solver_module.HALF_PAIRS_ON_CPU, dict(solver_module.UNROLL_PLANES)
     solver_module.HALF_PAIRS_ON_CPU = False
-    for choice in per_device:
-        choice["cpu"] = choice["cuda"]
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes
     try:
         with warnings.catch_warnings():
@@ -110,8 +106,7 @@ def cuda_choices(unroll_planes: bool = False):
             yield
     finally:
         solver_module.HALF_PAIRS_ON_CPU = saved[0]
-        for choice, before in zip(per_device, saved[1]):
-            choice.update(before)
+        solver_module.UNROLL_PLANES.update(saved[1])
 
 
 def dense_contact_kernel(*, unroll_planes: bool = False, **options) -> wp.Kernel:
@@ -127,16 +122,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--unroll-planes", action="store_true", help="the plane loop unrolled, as on the CPU")
     parser.add_argument("--trial", action="store_true", help="also the trial scene's mesh contact kernel")
-    parser.add_argument("--lazy-history", action="store_true", help="the contact kernel's lazy history (LAZY_HISTORY)")
     args = parser.parse_args(argv)
-    if args.lazy_history:
-        import warpdem.solver as solver_module
-
-        solver_module.LAZY_HISTORY["cuda"] = True
     wp.config.quiet = True
     wp.init()
-    print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}"
-          + ("; lazy history" if args.lazy_history else ""))
+    print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}")
     print(f"{'kernel':<40} {'registers':>9} {'frame B':>8} | occupancy at 256 / 128 / 64 threads a block")
     rows = [(f"dense contacts, {label}", dense_contact_kernel(unroll_planes=args.unroll_planes, **options))
             for label, options in CONFIGURATIONS.items()]
@@ -146,8 +135,7 @@ def main(argv=None):
         with cuda_choices(args.unroll_planes):
             trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
                                                                fill=0.05, cache=tempfile.mkdtemp()))
-        for prefetch, kernel in bench_mesh_kernel.prefetch_variants(trial).items():
-            rows.append((f"trial mesh contacts{', rows prefetched' if prefetch else ''}", kernel))
+        rows.append(("trial mesh contacts", trial.solver._mesh_kernel))
         rows.append(("trial particle contacts", trial.solver._contact_kernel))
     for label, kernel in rows:
         r = compile_resources(kernel)

@@ -285,7 +285,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, cuda_options: tuple = (), lazy_history: bool = False):
+                        unroll_planes: bool = True, cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -327,12 +327,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
             ``enable_cuda_smem_spilling`` (spills to shared memory; CUDA 13 toolkits). Ignored on
             the CPU.
-        lazy_history: copy only the old row's partners into thread-local storage, and read a
-            contact's old springs from the row itself while the new row has not written over
-            their column yet; an old entry still to come is copied only where a new entry is
-            about to take its column (a contact that formed before it). The same results; on a
-            GPU the thread-local copy of every old spring was a quarter of a KiB of local-memory
-            traffic a particle.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -359,12 +353,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 cuda_options=cuda_options, lazy_history=bool(lazy_history))
+                                 cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, cuda_options, lazy_history):
+                          half_pairs, plane_count, unroll_planes, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -470,19 +464,17 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         # written over it (in place)
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
         old_ids = row_ids()
-        old_springs = row_vectors()  # lazy history: only the entries the new row writes over early
+        old_springs = row_vectors()
         old_planes = old_count  # the old row's first plane entry (particles ascend first, then planes)
         for k in range(old_count):
             old_ids[k] = contact_other_in[i, k]
-            if wp.static(not lazy_history):
-                old_springs[k] = contact_spring_in[i, k]
+            old_springs[k] = contact_spring_in[i, k]
             if old_planes == old_count and old_ids[k] >= plane_id:
                 old_planes = k
         if wp.static(epsd):
             old_rolling = row_vectors()
-            if wp.static(not lazy_history):
-                for k in range(old_count):
-                    old_rolling[k] = contact_rolling_in[i, k]
+            for k in range(old_count):
+                old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
         overflow = int(0)  # contacts that did not fit the row
         if wp.static(books):
@@ -499,17 +491,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 dist = wp.length(d)
                 if not (ri + rj - dist > 0.0 and dist > 0.0):
                     overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
-                    # nothing of the row is written over yet
-                    spring_ended = contact_spring_in[i, k]
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
-                        rolling_old = contact_rolling_in[i, k]
-                    if wp.static(not lazy_history):
-                        spring_ended = wp.vec3(old_springs[k])
-                        if wp.static(epsd):
-                            rolling_old = wp.vec3(old_rolling[k])
+                        rolling_old = wp.vec3(old_rolling[k])
                     lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
-                                                    pair_properties[mat_i, material[j]], spring_ended,
+                                                    pair_properties[mat_i, material[j]], wp.vec3(old_springs[k]),
                                                     rolling_old, 2.0 * ri * rj / (ri + rj))
                     terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
@@ -548,15 +534,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
-                    if wp.static(lazy_history) and old >= count:
-                        # not written over yet: read where it is
-                        spring_old = contact_spring_in[i, old]
-                        if wp.static(epsd):
-                            rolling_old = contact_rolling_in[i, old]
-                    else:
-                        spring_old = wp.vec3(old_springs[old])
-                        if wp.static(epsd):
-                            rolling_old = wp.vec3(old_rolling[old])
+                    spring_old = wp.vec3(old_springs[old])
+                    if wp.static(epsd):
+                        rolling_old = wp.vec3(old_rolling[old])
                 overlap_before = overlap
                 if wp.static(track_energy and not report):
                     # the overlap of the previous step (positions moved by dt * velocities)
@@ -596,14 +576,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         if wp.static(track_energy):
                             losses[j] = add_reaction_loss_terms(losses[j], c, lever_j, 0.5)
                     deepest = wp.max(deepest, overlap / wp.min(ri, rj))
-                if wp.static(lazy_history):
-                    # the old entry this column held is still to come (a later partner, or a
-                    # plane): keep its history before the new row writes over it
-                    if count < old_count:
-                        if old_ids[count] > j:
-                            old_springs[count] = contact_spring_in[i, count]
-                            if wp.static(epsd):
-                                old_rolling[count] = contact_rolling_in[i, count]
                 contact_other_out[i, count] = j
                 if wp.static(not report):
                     contact_spring_out[i, count] = c.spring
@@ -632,15 +604,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:
-                    if wp.static(lazy_history) and old >= count:
-                        # not written over yet: read where it is
-                        spring_old = contact_spring_in[i, old]
-                        if wp.static(epsd):
-                            rolling_old = contact_rolling_in[i, old]
-                    else:
-                        spring_old = wp.vec3(old_springs[old])
-                        if wp.static(epsd):
-                            rolling_old = wp.vec3(old_rolling[old])
+                    spring_old = wp.vec3(old_springs[old])
+                    if wp.static(epsd):
+                        rolling_old = wp.vec3(old_rolling[old])
                 if overlap > 0.0:
                     n = -pn
                     props = pair_properties[mat_i, plane_material[p]]
@@ -659,12 +625,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     force = force + c.normal_force + c.tangential_force
                     torque = torque + c.torque
                     if count < capacity:
-                        if wp.static(lazy_history):
-                            if count < old_count:
-                                if old_ids[count] > plane_id + p:
-                                    old_springs[count] = contact_spring_in[i, count]
-                                    if wp.static(epsd):
-                                        old_rolling[count] = contact_rolling_in[i, count]
                         contact_other_out[i, count] = plane_id + p
                         if wp.static(report):
                             if report_overlap.shape[1] > 0:

@@ -311,11 +311,10 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-def make_collect_wall_contacts(rows: bool, moving: bool, prefetch: bool = False):
+def make_collect_wall_contacts(rows: bool, moving: bool):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
-    frame is the world's orientation and no vector is rotated. ``prefetch``: walk the row
-    software-pipelined (the next entry's loads issued before this one is tested; same results)."""
+    frame is the world's orientation and no vector is rotated."""
 
     @wp.func
     def collect_wall_contacts(
@@ -376,7 +375,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, prefetch: bool = False)
         hit_gap = HitFloats()
         hits = int(0)
         walk = bool(True)
-        if wp.static(rows and not prefetch):
+        if wp.static(rows):
             if row_last >= 0:
                 walk = False
                 for k in range(row_first, row_last):
@@ -393,49 +392,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, prefetch: bool = False)
                                 hits += 1
                             else:
                                 wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
-        if wp.static(rows and prefetch):
-            if row_last >= 0:
-                walk = False
-                # software-pipelined: the loads of entry k + 1 (its face number two entries ahead,
-                # its corners one ahead) are issued before entry k is tested, so that a GPU
-                # thread's chain does not wait for each triangle's loads in turn
-                g = int(0)
-                a = wp.vec3(0.0)
-                b = wp.vec3(0.0)
-                c = wp.vec3(0.0)
-                g_next = int(0)
-                if row_first < row_last:
-                    g = row[i, row_first]
-                    a = triangle_vertex(corners, g, 0)
-                    b = triangle_vertex(corners, g, 1)
-                    c = triangle_vertex(corners, g, 2)
-                    if row_first + 1 < row_last:
-                        g_next = row[i, row_first + 1]
-                for k in range(row_first, row_last):
-                    a_next = a
-                    b_next = b
-                    c_next = c
-                    g_after = g_next
-                    if k + 1 < row_last:
-                        a_next = triangle_vertex(corners, g_next, 0)
-                        b_next = triangle_vertex(corners, g_next, 1)
-                        c_next = triangle_vertex(corners, g_next, 2)
-                        if k + 2 < row_last:
-                            g_after = row[i, k + 2]
-                    if triangle_box_overlaps(a, b, c, lo, hi):
-                        cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
-                        if cand.hit != 0:
-                            if hits < wp.static(MAX_NEAR_FACES):
-                                hit_code[hits] = (g - base) * 4 + cand.feature
-                                hit_gap[hits] = cand.gap
-                                hits += 1
-                            else:
-                                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
-                    g = g_next
-                    g_next = g_after
-                    a = a_next
-                    b = b_next
-                    c = c_next
         if walk:
             query = wp.mesh_query_aabb(mesh, lo, hi)
             f = int(0)
@@ -606,8 +562,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
-                             report: bool, rolling_model: str = "constant", cached: bool = False,
-                             prefetch_rows: bool = False):
+                             report: bool, rolling_model: str = "constant", cached: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -628,9 +583,6 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             contacts). Where no wall moves (``moving`` off), a particle with a row visits only the walls
             it names. Moving walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
-        prefetch_rows: with ``cached``, walk a candidate row software-pipelined (the next entry's
-            face number and corners loaded before this entry is tested): the same contacts to
-            the bit, for a GPU thread whose chain otherwise waits on each triangle's loads.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
@@ -638,15 +590,13 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
     """
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
-                   rolling_model=rolling_model if rolling else None, cached=bool(cached),
-                   prefetch_rows=bool(prefetch_rows) and bool(cached))
+                   rolling_model=rolling_model if rolling else None, cached=bool(cached))
 
 
 @functools.cache
-def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
-                               prefetch_rows):
+def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached, moving, prefetch_rows)
+    collect_wall_contacts = make_collect_wall_contacts(cached, moving)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)

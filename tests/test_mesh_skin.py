@@ -97,11 +97,10 @@ def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
                          expected_impact_speed=speed)
 
 
-@pytest.mark.parametrize("moving_plate,prefetch_rows", [(False, False), (True, False), (False, True)])
-def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate, prefetch_rows, monkeypatch):
+@pytest.mark.parametrize("moving_plate", [False, True])
+def test_impacts_on_thin_walls_with_a_skin_equal_the_search_every_step(moving_plate):
     """Fast impacts on a thin wall, a resting sphere, a moving wall (always searched): 3000 steps
-    bit-identical to skin 0, every 25 steps; also with the rows walked software-pipelined."""
-    monkeypatch.setitem(wd.solver.MESH_ROW_PREFETCH, "cpu", prefetch_rows)
+    bit-identical to skin 0, every 25 steps."""
     runs = [impact_scene(20.0, skin=s, moving_plate=moving_plate) for s in (0.0, 0.5)]
     assert runs[1].solver.mesh_rows is not None
     touched = np.zeros(runs[0].model.particle_count, dtype=bool)

@@ -54,12 +54,6 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
 
-LAZY_HISTORY = {"cpu": False, "cuda": False}
-"""Whether the contact kernel reads the old springs from the contact rows themselves and copies
-only the old partners into thread-local storage (``lazy_history`` of
-:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind. The same results either
-way; benchmarks switch it (``--lazy-history``)."""
-
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -69,11 +63,6 @@ MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
 counts 64 still fills an SM: 32 blocks of 2 warps)."""
-
-MESH_ROW_PREFETCH = {"cpu": False, "cuda": False}
-"""Whether the mesh contact kernel walks its candidate rows software-pipelined (``prefetch_rows``
-of :func:`~warpdem.kernels.mesh.make_mesh_contact_kernel`), by device kind. Same contacts either
-way; benchmarks switch it (``--mesh-prefetch``)."""
 
 
 @dataclass
@@ -408,7 +397,7 @@ class Solver:
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
-                cached=self.mesh_rows is not None, prefetch_rows=MESH_ROW_PREFETCH["cuda" if model.device.is_cuda else "cpu"])
+                cached=self.mesh_rows is not None)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -426,13 +415,11 @@ class Solver:
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count,
             unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
-            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()),
-            lazy_history=LAZY_HISTORY["cuda" if m.device.is_cuda else "cpu"])
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
-            lazy_history=LAZY_HISTORY["cuda" if m.device.is_cuda else "cpu"])
+            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"])
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
