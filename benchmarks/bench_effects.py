@@ -59,8 +59,14 @@ def main(argv=None):
                         help="CUDA: cap the contact kernel's registers a thread (warpdem.solver.CONTACT_CUDA_OPTIONS)")
     parser.add_argument("--smem-spilling", action="store_true",
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
+    parser.add_argument("--block-dim", type=int, default=None,
+                        help="threads per block of the per-particle launches (warpdem.solver.PARTICLE_BLOCK_DIM)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
+    if args.block_dim is not None:
+        import warpdem.solver
+
+        warpdem.solver.PARTICLE_BLOCK_DIM = args.block_dim
     set_contact_cuda_options(args)
     wp.init()
     device = str(wp.get_device(args.device))

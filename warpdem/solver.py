@@ -45,8 +45,12 @@ still unpacks its kernel's arguments: 20 % of the trial scene's step at 1,224 ag
 slots). Clump factories fill their reserved clumps, and so those clumps' sphere slots, lowest
 first too. False launches over every slot (the tests compare both)."""
 
-PARTICLE_BLOCK_DIM = 256
-"""Threads per block of the other per-particle launches (Warp's default; benchmarks may set it)."""
+PARTICLE_BLOCK_DIM = 128
+"""Threads per block of the per-particle launches other than the mesh kernel's (benchmarks may set
+it). 128, not Warp's default of 256: the contact kernel with EPSD rolling and the ledger takes 156
+registers a thread, so an SM holds one block of 256 threads (8 warps) but three of 128 (12 warps).
+On an H200 the 1M dense block's step went from 1,127 to 918 us (benchmarks/RESULTS.md); the
+kernels with fewer registers, and the trial scene, are the same either way."""
 
 UNROLL_PLANES = {"cpu": True, "cuda": False}
 """Whether the contact kernel unrolls its plane loop, by device kind (``unroll_planes`` of
