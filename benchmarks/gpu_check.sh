@@ -7,8 +7,8 @@
 #   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
-#   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch of this session:
-#   --block-dim 128, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
+#   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch:
+#   --block-dim 256, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -20,11 +20,13 @@ on() { [ "${1:-0}" -gt 0 ]; }
 if on "${T_TESTS:-200}"; then
     workers=""
     if on "${XDIST:-0}"; then workers="-n $XDIST"; fi
-    # -rfExX lists failures, errors, expected failures and unexpected passes (an xpass of a CUDA
-    # known failure means it is fixed)
-    timeout "${T_TESTS:-200}" python3 -m pytest -q -rfExX -p no:cacheprovider $workers -k cuda tests/ 2>&1 \
-        | tail -30 > "$out/pytest_cuda.log"
-    tail -14 "$out/pytest_cuda.log"
+    # -v writes a line per test as it ends, into $OUT (it comes back even when the time limit cuts
+    # the run before pytest's summary: an eighth-session run lost the names of its 6 failures so);
+    # SIGINT at the limit makes pytest print the summary of what ran. -rfExX lists failures, errors,
+    # expected failures and unexpected passes (an xpass of a CUDA known failure means it is fixed)
+    timeout -s INT "${T_TESTS:-200}" python3 -m pytest -v -rfExX -p no:cacheprovider $workers -k cuda tests/ \
+        > "$out/pytest_cuda.log" 2>&1
+    grep -E "FAILED|ERROR|XPASS|passed|failed" "$out/pytest_cuda.log" | grep -v "PASSED" | tail -20
 fi
 if on "${T_PROFILE:-70}"; then
     timeout "${T_PROFILE:-70}" python3 benchmarks/profile_kernels.py --device cuda:0 --scene trial --fill 1.0 --steps 50 2>&1 \
@@ -41,7 +43,7 @@ fi
 if on "${T_AB:-0}"; then
     ab="benchmarks/bench_settling.py --device cuda:0 --sizes ${AB_N:-1000000} --skins 0.4 --settle-steps 50 --steps 100
         --repeats 3 --stage-steps 5 --no-baseline"
-    for flags in "" "--block-dim 128" "--max-registers 128" "--snapshot-host" "--no-plane-masks" ""; do
+    for flags in "" "--block-dim 256" "--max-registers 128" "--snapshot-host" "--no-plane-masks" ""; do
         echo "== dense ${AB_N:-1000000} $flags" | tee -a "$out/ab.log"
         timeout "$T_AB" python3 $ab $flags 2>&1 | grep -v "^Module\|^step took" | tail -1 | tee -a "$out/ab.log"
     done
