@@ -168,19 +168,22 @@ def integrate_kick(
     speed_limit: float,
     alarms: wp.array(dtype=wp.int32),
     cell_head: wp.array(dtype=wp.int32),
+    threads: int,
     losses: wp.array(dtype=LossTerms),
     dissipated: wp.array(dtype=wp.vec3d),
 ):
     """Second half kick with the new forces; flags the first particle that is non-finite or too fast.
 
     With ``cell_head`` not empty, also empties the neighbour cell list's buckets (filled by the
-    drift kernel of the same step, read by the neighbour rows since). With ``losses`` not empty,
+    drift kernel of the same step, read by the neighbour rows since), thread t of the launch's
+    ``threads`` the buckets t, t + threads, ... (the launch may cover fewer threads than there are
+    slots: ``NeighborSearch.span``). With ``losses`` not empty,
     also books the step's contact losses into ``dissipated`` [J] with the velocities the kick
     gives (as ``book_contact_losses`` does in a launch of its own; see :func:`step_losses`).
     """
     i = wp.tid()
     if cell_head.shape[0] > 0:
-        clear_cells_strided(i, active.shape[0], cell_head)
+        clear_cells_strided(i, threads, cell_head)
     if active[i] == 0:
         return
     v = velocities[i] + (0.5 * dt) * acceleration(forces[i], inv_mass[i], gravity)

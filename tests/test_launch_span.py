@@ -35,8 +35,15 @@ def feed_onto_a_floor(device, skin, clumps=False):
         return wd.Simulation(scene, device=device, neighbor_skin=skin, expected_impact_speed=2.0)
 
 
-@pytest.mark.parametrize("skin, clumps", [(0.0, False), (0.4, False), (0.4, True)])
-def test_launches_over_the_used_slots_equal_launches_over_all(device, skin, clumps, monkeypatch):
+@pytest.mark.parametrize("skin, clumps, kick_empties_cells", [
+    (0.0, False, False), (0.0, False, True), (0.4, False, False), (0.4, True, False)])
+def test_launches_over_the_used_slots_equal_launches_over_all(device, skin, clumps, kick_empties_cells, monkeypatch):
+    """Also where the kick empties the cell list that the drift filled (skin 0; CUDA's choice,
+    run on the CPU too): its threads share out the buckets, and over a span there are fewer of
+    them than slots (on CUDA, buckets left full broke the next step's lists: neighbour overflow)."""
+    if device != "cpu" and not kick_empties_cells and skin == 0.0:
+        pytest.skip("CUDA empties the cells in the kick: the case with kick_empties_cells")
+    monkeypatch.setitem(solver_module.KICK_EMPTIES_CELLS, "cpu", kick_empties_cells)
     runs = {}
     for spans in (False, True):
         monkeypatch.setattr(solver_module, "LAUNCH_SPAN", spans)

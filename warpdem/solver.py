@@ -45,6 +45,12 @@ still unpacks its kernel's arguments: 20 % of the trial scene's step at 1,224 ag
 slots). Clump factories fill their reserved clumps, and so those clumps' sphere slots, lowest
 first too. False launches over every slot (the tests compare both)."""
 
+KICK_EMPTIES_CELLS = {"cpu": False, "cuda": True}
+"""Where the drift fills the neighbour cell list (rows rebuilt every step), whether the second
+half kick empties it (its threads share the buckets out) or a memset after the rows does, by
+device kind: on the CPU a memset beats one thread's loop over the buckets. Tests run the CUDA
+choice on the CPU too."""
+
 PARTICLE_BLOCK_DIM = 128
 """Threads per block of the per-particle launches other than the mesh kernel's (benchmarks may set
 it). 128, not Warp's default of 256: the contact kernel with EPSD rolling and the ledger takes 156
@@ -388,9 +394,9 @@ class Solver:
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
-        self.kick_empties_cells = model.device.is_cuda
-        """Where the drift fills the cell list: the kick empties it (CUDA), else a memset after the
-        rows (the CPU, where a memset beats one thread's loop over the buckets)."""
+        self.kick_empties_cells = KICK_EMPTIES_CELLS["cuda" if model.device.is_cuda else "cpu"]
+        """Where the drift fills the cell list: the kick empties it, else a memset after the rows
+        (``KICK_EMPTIES_CELLS``)."""
         self.mesh_rows = None
         """Mesh candidate rows kept with the neighbour skin (:class:`MeshCandidateRows`), or None:
         no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
@@ -592,6 +598,7 @@ class Solver:
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
             self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int,
+            self.search.span,
             *((self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d))])
 
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
