@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +69,20 @@ CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
 empty: the compiler's choice. Benchmarks set it (``--max-registers``, ``--smem-spilling``)."""
+
+
+
+def make_cuda_choices_on_the_cpu() -> None:
+    """Make the CPU take CUDA's per-device choices: full contact rows (no half pairs), the plane
+    loop at run time, the kick emptying the cell list. CUDA's code paths then run where no GPU is
+    (``.ci/run`` runs the tests so too); results differ from the CPU's own choices only in float
+    rounding. Applied at import where the environment sets ``WARPDEM_CUDA_CHOICES=1``, so that
+    subprocesses (the CLI, a sweep's workers) follow."""
+    global HALF_PAIRS_ON_CPU
+    HALF_PAIRS_ON_CPU = False
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS):
+        choice["cpu"] = choice["cuda"]
+
 
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
@@ -780,3 +795,7 @@ def grid_query_cells(cell_size: float, max_radius: float) -> int:
     """Cells one query visits: (2 * ceil(2 r_max / cell) + 1)^3."""
     span = 2 * math.ceil(2.0 * max_radius / cell_size) + 1
     return span**3
+
+
+if os.environ.get("WARPDEM_CUDA_CHOICES") == "1":
+    make_cuda_choices_on_the_cpu()
