@@ -71,7 +71,6 @@ CONTACT_CUDA_OPTIONS: dict = {}
 empty: the compiler's choice. Benchmarks set it (``--max-registers``, ``--smem-spilling``)."""
 
 
-
 def make_cuda_choices_on_the_cpu() -> None:
     """Make the CPU take CUDA's per-device choices: full contact rows (no half pairs), the plane
     loop at run time, the kick emptying the cell list. CUDA's code paths then run where no GPU is
