@@ -202,6 +202,14 @@ class HDF5Writer:
                 ds.attrs["unit"] = unit
         f.flush()
         f.swmr_mode = True
+        # the datasets each frame appends to, looked up once (a group lookup per dataset and frame
+        # was a fifth of the writer's time)
+        self._particle_ds = [(name, particles[name]) for name in PARTICLE_FIELDS]
+        self._contact_ds = [(name, f["contacts"][name]) for name in CONTACT_FIELDS] if self.contacts else []
+        self._energy_ds = list(f["energy"].items()) if self.ledger else []
+        self._sensor_ds = {s.name: list(f["sensors"][s.name].items()) for s in self.sensors}
+        self._frame_ds = dict(frames.items())
+        self._rows = {"particles": 0, "contacts": 0}
         return self
 
     def _extendable(self, group, name, dtype, shape, chunk_rows, *, compress=True):
@@ -257,35 +265,35 @@ class HDF5Writer:
         f = self.file
         if f is None:
             raise RuntimeError("HDF5Writer.open() was not called")
-        parts = f["particles"]
+        if self.contacts and frame.contacts is None:
+            raise ValueError("this writer stores contacts: Frame.contacts must be given")
+        if self.ledger and frame.energy is None:
+            raise ValueError("this writer stores the energy ledger: Frame.energy must be given")
         count = len(frame.particles["position"])
-        offset = parts["position"].shape[0]
-        for name in PARTICLE_FIELDS:
-            self._append(parts[name], frame.particles[name])
+        offset = self._rows["particles"]
+        for name, ds in self._particle_ds:
+            self._append(ds, frame.particles[name])
+        self._rows["particles"] = offset + count
         if self.contacts:
-            if frame.contacts is None:
-                raise ValueError("this writer stores contacts: Frame.contacts must be given")
-            group = f["contacts"]
-            contact_offset = group["kind"].shape[0]
-            for name in CONTACT_FIELDS:
-                self._append(group[name], frame.contacts[name])
+            contact_offset = self._rows["contacts"]
+            for name, ds in self._contact_ds:
+                self._append(ds, frame.contacts[name])
             contact_count = len(frame.contacts["kind"])
+            self._rows["contacts"] = contact_offset + contact_count
         if self.ledger:
-            if frame.energy is None:
-                raise ValueError("this writer stores the energy ledger: Frame.energy must be given")
             values = frame.energy.as_dict()
-            for name, ds in f["energy"].items():
+            for name, ds in self._energy_ds:
                 self._append(ds, np.array([values[name]], dtype=np.float64))
         for sensor in self.sensors:
             values = frame.sensors[sensor.name]
-            for name, ds in f["sensors"][sensor.name].items():
+            for name, ds in self._sensor_ds[sensor.name]:
                 value = np.asarray(values[name], dtype=np.float64)
                 if value.shape != ds.shape[1:]:
                     raise ValueError(f"sensor {sensor.name!r} field {name!r} has shape {value.shape}, "
                                      f"declared {ds.shape[1:]}")
                 self._append(ds, value[None])
         # the index last: a reader sees a frame only once all its data is in
-        fr = f["frames"]
+        fr = self._frame_ds
         if self.contacts:
             self._append(fr["contact_offset"], np.array([contact_offset]))
             self._append(fr["contact_count"], np.array([contact_count]))
