@@ -255,10 +255,21 @@ class HDF5Writer:
     # -- frames ------------------------------------------------------------------------------
     @staticmethod
     def _append(ds, values):
-        start = ds.shape[0]
-        ds.resize(start + len(values), axis=0)
-        if len(values):
-            ds[start:] = values
+        """Append the rows ``values`` to the extendable dataset ``ds``; returns the first new row.
+        Through h5py's low-level calls: its slicing machinery cost more than the write itself
+        for the small appends every frame makes."""
+        values = np.ascontiguousarray(np.atleast_1d(values))
+        space = ds.id.get_space()
+        shape = space.shape
+        start = shape[0]
+        rows = values.shape[0]
+        if values.shape[1:] != shape[1:]:
+            raise ValueError(f"dataset {ds.name} takes rows of shape {shape[1:]}, got {values.shape[1:]}")
+        ds.id.set_extent((start + rows, *shape[1:]))
+        if rows:
+            space = ds.id.get_space()
+            space.select_hyperslab((start, *(0 for _ in shape[1:])), (rows, *shape[1:]))
+            ds.id.write(h5py.h5s.create_simple(values.shape), space, values)
         return start
 
     def write_frame(self, frame: Frame):
