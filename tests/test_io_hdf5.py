@@ -197,3 +197,36 @@ def test_writer_input_errors(tmp_path):
     rec = Recorder(sim, frame_interval=0.01, hdf5=tmp_path / "nowhere" / "run.h5")
     with pytest.raises(ValueError, match="does not exist"):
         rec.run(0.01)
+
+
+def test_a_bad_frame_writes_nothing(tmp_path):
+    """A frame without the ledger (or the contacts) the writer stores is refused before any row is
+    written: the file keeps whole frames only, and the next good frame follows the last one."""
+    from warpdem.output.fields import particle_frame
+    from warpdem.output.hdf5 import Frame, HDF5Writer
+
+    sim = pile_simulation((2, 2, 1))
+    path = tmp_path / "run.h5"
+    rec = Recorder(sim, frame_interval=0.01, hdf5=path, contacts=True)
+    rec.run(0.02)
+    writer = next(w for w in rec.writers if isinstance(w, HDF5Writer))
+    rows = {name: ds.shape[0] for name, ds in writer.file["particles"].items()}
+    frames = writer.file["frames"]["time"].shape[0]
+    bad = Frame(time=float(sim.time), step=int(sim.step_count), wall_time=0.0,
+                particles=particle_frame(sim.model, sim.state), contacts={}, energy=None)
+    with pytest.raises(ValueError, match="energy ledger"):
+        writer.write_frame(bad)
+    bad.contacts = None
+    with pytest.raises(ValueError, match="contacts"):
+        writer.write_frame(bad)
+    assert {name: ds.shape[0] for name, ds in writer.file["particles"].items()} == rows
+    assert writer.file["frames"]["time"].shape[0] == frames
+    rec.run(0.01)
+    rec.close()
+    with RunFile(path) as run:
+        assert run.frame_count > frames
+        offsets = run.file["frames"]["particle_offset"][()]
+        counts = run.file["frames"]["particle_count"][()]
+        assert np.array_equal(offsets[1:], offsets[:-1] + counts[:-1]), "frames follow each other"
+        assert offsets[-1] + counts[-1] == run.file["particles"]["position"].shape[0]
+        assert np.array_equal(run.frame(run.frame_count - 1)["position"], sim.positions().astype(np.float32))

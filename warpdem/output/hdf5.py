@@ -263,13 +263,14 @@ class HDF5Writer:
         shape = space.shape
         start = shape[0]
         rows = values.shape[0]
+        if rows == 0:  # e.g. no contact this frame (an empty list has no row shape to check)
+            return start
         if values.shape[1:] != shape[1:]:
             raise ValueError(f"dataset {ds.name} takes rows of shape {shape[1:]}, got {values.shape[1:]}")
         ds.id.set_extent((start + rows, *shape[1:]))
-        if rows:
-            space = ds.id.get_space()
-            space.select_hyperslab((start, *(0 for _ in shape[1:])), (rows, *shape[1:]))
-            ds.id.write(h5py.h5s.create_simple(values.shape), space, values)
+        space = ds.id.get_space()
+        space.select_hyperslab((start, *(0 for _ in shape[1:])), (rows, *shape[1:]))
+        ds.id.write(h5py.h5s.create_simple(values.shape), space, values)
         return start
 
     def write_frame(self, frame: Frame):
@@ -280,6 +281,12 @@ class HDF5Writer:
             raise ValueError("this writer stores contacts: Frame.contacts must be given")
         if self.ledger and frame.energy is None:
             raise ValueError("this writer stores the energy ledger: Frame.energy must be given")
+        for sensor in self.sensors:
+            for name, ds in self._sensor_ds[sensor.name]:
+                shape = np.shape(frame.sensors[sensor.name][name])
+                if shape != ds.shape[1:]:
+                    raise ValueError(f"sensor {sensor.name!r} field {name!r} has shape {shape}, "
+                                     f"declared {ds.shape[1:]}")
         count = len(frame.particles["position"])
         offset = self._rows["particles"]
         for name, ds in self._particle_ds:
@@ -298,11 +305,7 @@ class HDF5Writer:
         for sensor in self.sensors:
             values = frame.sensors[sensor.name]
             for name, ds in self._sensor_ds[sensor.name]:
-                value = np.asarray(values[name], dtype=np.float64)
-                if value.shape != ds.shape[1:]:
-                    raise ValueError(f"sensor {sensor.name!r} field {name!r} has shape {value.shape}, "
-                                     f"declared {ds.shape[1:]}")
-                self._append(ds, value[None])
+                self._append(ds, np.asarray(values[name], dtype=np.float64)[None])
         # the index last: a reader sees a frame only once all its data is in
         fr = self._frame_ds
         if self.contacts:
