@@ -83,6 +83,11 @@ def make_cuda_choices_on_the_cpu() -> None:
         choice["cpu"] = choice["cuda"]
 
 
+def device_kind(device) -> str:
+    """The key of the per-device settings above: ``"cuda"`` or ``"cpu"``."""
+    return "cuda" if device.is_cuda else "cpu"
+
+
 MESH_BLOCK_DIM = 64
 """Threads per block of the mesh contact launch. Each thread walks BVHs alone, a long serial chain;
 with Warp's default of 256 the ~400 threads of a small scene sit on 2 SMs, with 64 on 7 (at large
@@ -408,7 +413,7 @@ class Solver:
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
-        self.kick_empties_cells = KICK_EMPTIES_CELLS["cuda" if model.device.is_cuda else "cpu"]
+        self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
         (``KICK_EMPTIES_CELLS``)."""
         self.mesh_rows = None
@@ -432,18 +437,18 @@ class Solver:
         m, f = self.model, self.model.features
         law = m.contact_model.normal_law
         rolling_model = getattr(m.contact_model, "rolling_model", "constant")
+        unroll_planes = UNROLL_PLANES[device_kind(m.device)]
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
-            half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"],
+            half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
             cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=UNROLL_PLANES["cuda" if m.device.is_cuda else "cpu"])
+            unroll_planes=unroll_planes)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of

@@ -209,7 +209,6 @@ class HDF5Writer:
         self._energy_ds = list(f["energy"].items()) if self.ledger else []
         self._sensor_ds = {s.name: list(f["sensors"][s.name].items()) for s in self.sensors}
         self._frame_ds = dict(frames.items())
-        self._rows = {"particles": 0, "contacts": 0}
         return self
 
     def _extendable(self, group, name, dtype, shape, chunk_rows, *, compress=True):
@@ -288,16 +287,14 @@ class HDF5Writer:
                     raise ValueError(f"sensor {sensor.name!r} field {name!r} has shape {shape}, "
                                      f"declared {ds.shape[1:]}")
         count = len(frame.particles["position"])
-        offset = self._rows["particles"]
+        offset = self._particle_ds[0][1].shape[0]
         for name, ds in self._particle_ds:
             self._append(ds, frame.particles[name])
-        self._rows["particles"] = offset + count
         if self.contacts:
-            contact_offset = self._rows["contacts"]
+            contact_offset = self._contact_ds[0][1].shape[0]
             for name, ds in self._contact_ds:
                 self._append(ds, frame.contacts[name])
             contact_count = len(frame.contacts["kind"])
-            self._rows["contacts"] = contact_offset + contact_count
         if self.ledger:
             values = frame.energy.as_dict()
             for name, ds in self._energy_ds:
