@@ -311,10 +311,12 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-def make_collect_wall_contacts(rows: bool, moving: bool):
+def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
-    frame is the world's orientation and no vector is rotated."""
+    frame is the world's orientation and no vector is rotated; ``evaluated`` (with ``rows``,
+    without ``moving``): each row entry's candidate was computed before, one thread an entry
+    (:func:`evaluate_row_candidates`), and is read instead of computed."""
 
     @wp.func
     def collect_wall_contacts(
@@ -335,6 +337,10 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
         old_count: int,
         alarms: wp.array(dtype=wp.int32),
         row: wp.array2d(dtype=wp.int32),
+        row_feature: wp.array2d(dtype=wp.int8),
+        row_gap: wp.array2d(dtype=float),
+        row_point: wp.array2d(dtype=wp.vec3),
+        row_normal: wp.array2d(dtype=wp.vec3),
         i: int,
         row_first: int,
         row_last: int,
@@ -353,11 +359,16 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
         lists below are set up only for the walls whose box the sphere's box overlaps.
 
         With ``rows`` compiled in and ``row_last >= 0``, the triangles come from particle i's
-        candidate row, entries ``row_first`` to ``row_last`` (this wall's, global face numbers in
-        the order the BVH returned them for a box holding lo..hi: :func:`build_mesh_candidate_rows`),
-        kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
+        candidate row, entries ``row_first`` to ``row_last`` (this wall's global face numbers,
+        ascending, of the triangles the BVH returned for a box holding lo..hi:
+        :func:`build_mesh_candidate_rows`), kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
         walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
-        the same to the last bit. Else (a moving wall, an overflowed row) the BVH is walked.
+        the same to the last bit. With ``evaluated`` compiled in, entry k's candidate is read from
+        ``row_feature[i, k]`` (-1: no contact), ``row_gap``, ``row_point`` and ``row_normal``
+        (:func:`evaluate_row_candidates`, the same test and function on the same inputs, launched
+        just before): a thread's serial chain then holds no candidate computation of its row. Its
+        hits are coded by entry, not face (the same order, the row ascending in face).
+        Else (a moving wall, an overflowed row) the BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
         old_nb = SlotVectors()
@@ -371,7 +382,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
         # pass 1: the candidate of every triangle near the sphere, kept if it touches
         # only what rule 1 compares is kept (8 bytes a triangle, not 40: a thread's local memory is
         # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
-        hit_code = HitInts()  # face * 4 + feature
+        hit_code = HitInts()  # face * 4 + feature (evaluated row entries: entry * 4 + feature)
         hit_gap = HitFloats()
         hits = int(0)
         walk = bool(True)
@@ -380,18 +391,29 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
                 walk = False
                 for k in range(row_first, row_last):
                     g = row[i, k]
-                    a = triangle_vertex(corners, g, 0)
-                    b = triangle_vertex(corners, g, 1)
-                    c = triangle_vertex(corners, g, 2)
-                    if triangle_box_overlaps(a, b, c, lo, hi):
-                        cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
-                        if cand.hit != 0:
+                    if wp.static(evaluated):
+                        feature = int(row_feature[i, k])
+                        if feature >= 0:
                             if hits < wp.static(MAX_NEAR_FACES):
-                                hit_code[hits] = (g - base) * 4 + cand.feature
-                                hit_gap[hits] = cand.gap
+                                # the row ascends in face: entries order the hits as faces do
+                                hit_code[hits] = k * 4 + feature
+                                hit_gap[hits] = row_gap[i, k]
                                 hits += 1
                             else:
                                 wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+                    else:
+                        a = triangle_vertex(corners, g, 0)
+                        b = triangle_vertex(corners, g, 1)
+                        c = triangle_vertex(corners, g, 2)
+                        if triangle_box_overlaps(a, b, c, lo, hi):
+                            cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
+                            if cand.hit != 0:
+                                if hits < wp.static(MAX_NEAR_FACES):
+                                    hit_code[hits] = (g - base) * 4 + cand.feature
+                                    hit_gap[hits] = cand.gap
+                                    hits += 1
+                                else:
+                                    wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
         if walk:
             query = wp.mesh_query_aabb(mesh, lo, hi)
             f = int(0)
@@ -431,10 +453,24 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
             feature = hit_code[h] & 3
             gap = hit_gap[h]
             g = base + f
-            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
-                                  triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
-                                  old_nb, old_pb, old_count)
-            p = cand.point
+            p = wp.vec3(0.0)
+            n_hit = wp.vec3(0.0)
+            overlap_h = float(0.0)
+            computed = bool(True)
+            if wp.static(evaluated):
+                if not walk:  # f is the row entry
+                    g = row[i, f]
+                    computed = False
+                    p = row_point[i, f]
+                    n_hit = row_normal[i, f]
+                    overlap_h = r - gap  # as mesh_candidate's overlap (r - gap, also behind the wall)
+            if computed:
+                cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
+                                      triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
+                                      old_nb, old_pb, old_count)
+                p = cand.point
+                n_hit = cand.normal
+                overlap_h = cand.overlap
             # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
             # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
             genuine = bool(True)
@@ -446,6 +482,9 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
                     if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
                             feature2 == feature and f2 < f))):
                         g2 = base + f2
+                        if wp.static(evaluated):
+                            if not walk:
+                                g2 = row[i, f2]
                         q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
                                                       triangle_vertex(corners, g2, 1),
                                                       triangle_vertex(corners, g2, 2)).point
@@ -453,10 +492,9 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
                             genuine = False
             if genuine:
                 # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-                n_world = cand.normal
+                n_world = n_hit
                 if wp.static(moving):
                     n_world = wp.quat_rotate(rot, n_world)
-                overlap_h = cand.overlap
                 merged = bool(False)
                 for k in range(count):
                     if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
@@ -499,8 +537,8 @@ def build_mesh_candidate_rows(
 ):
     """Fill each particle's candidate row: the global face number of every triangle of a static
     wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
-    the frame's origin, r the radius, ``skin`` [m]), wall by wall in ascending order and, within
-    a wall, in the order its BVH returns them; ``row_count`` gets how many (-1 for an empty slot).
+    the frame's origin, r the radius, ``skin`` [m]), ascending in face number (so wall by wall);
+    ``row_count`` gets how many (-1 for an empty slot).
     A row that cannot hold them all gets -1 (the contact kernel then walks the BVHs for that
     particle) and ``alarms[ALARM_MESH_CANDIDATE_OVERFLOW]`` the count. Launched where the
     neighbour rows are rebuilt (with the same skin), from the positions that become the skin's
@@ -515,8 +553,9 @@ def build_mesh_candidate_rows(
     spacings of the wall's extent; rows are kept only where skin / 2 dwarfs them, see
     ``Simulation``). A triangle whose box overlaps the query box overlaps B, so the row holds it,
     and the contact kernel keeps exactly the row's triangles whose box overlaps the query box: the
-    set a walk returns. The order does not matter: the kernel sorts a wall's hits by face before
-    rules 1 and 2 (Warp's traversal order differs between its CPU and CUDA BVH walks).
+    set a walk returns. The kernel sorts a wall's hits by face before rules 1 and 2 (Warp's
+    traversal order differs between its CPU and CUDA BVH walks); the row's own ascending order lets
+    an ``evaluated`` kernel order its hits by row entry instead.
     """
     i = wp.tid()
     if active[i] == 0:
@@ -536,13 +575,94 @@ def build_mesh_candidate_rows(
                 query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
                 f = int(0)
                 while wp.mesh_query_next(query, f):
-                    if count < capacity:
-                        rows[i, count] = base + f
+                    if count < capacity:  # insertion keeps the row ascending in face
+                        g = base + f
+                        k = count
+                        while k > 0 and rows[i, k - 1] > g:
+                            rows[i, k] = rows[i, k - 1]
+                            k -= 1
+                        rows[i, k] = g
                     count += 1
     if count > capacity:
         wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)
         count = -1
     row_count[i] = count
+
+
+@wp.kernel(enable_backward=False)
+def evaluate_row_candidates(
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    corners: wp.array(dtype=wp.vec3),
+    face_wall: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3),
+    origin_residuals: wp.array(dtype=wp.vec3),
+    candidate_faces: wp.array2d(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32),
+    normal_in: wp.array2d(dtype=wp.vec3),
+    overlap_in: wp.array2d(dtype=float),
+    count_in: wp.array(dtype=wp.int32),
+    dt: float,
+    lanes: int,
+    candidate_feature: wp.array2d(dtype=wp.int8),
+    candidate_gap: wp.array2d(dtype=float),
+    candidate_point: wp.array2d(dtype=wp.vec3),
+    candidate_normal: wp.array2d(dtype=wp.vec3),
+):
+    """The candidate of each entry k of particle i's candidate row (walls that never move), as the
+    mesh contact kernel's row walk computes it: the triangle's box against the sphere's swept box,
+    then :func:`mesh_candidate` with the old contacts of ``normal_in``/``overlap_in`` (the rows of
+    the last step, before the contact kernel rewrites them). ``candidate_feature[i, k]`` gets the
+    contact's feature (2 face, 1 edge, 0 vertex) or -1 (no contact); ``candidate_gap`` [m],
+    ``candidate_point`` [m] and ``candidate_normal`` the rest, in the world's orientation relative
+    to the wall's origin. Launched over (lanes, slots), the slot index fastest: lane l takes the
+    entries l, l + lanes, ..., so a row's triangles are computed side by side and the contact kernel
+    that follows (``evaluated``) only reads them. Every entry below the row's count is written."""
+    lane, i = wp.tid()
+    if active[i] == 0:
+        return
+    count = candidate_count[i]
+    if lane >= count:  # also no row (-1)
+        return
+    xi = positions[i]
+    xi_low = position_residuals[i]
+    ri = radius[i]
+    x_prev = xi - velocities[i] * dt  # as the contact kernel's
+    # the old contacts as the row walk sees them (static walls: the world's orientation)
+    old_count = wp.min(count_in[i], wp.static(MESH_SLOTS))
+    old_n = SlotVectors()
+    old_o = SlotFloats()
+    for m in range(old_count):
+        old_n[m] = normal_in[i, m]
+        old_o[m] = overlap_in[i, m]
+    for k in range(lane, count, lanes):
+        g = candidate_faces[i, k]
+        w = face_wall[g]
+        xb = xi - origin[w]
+        xb_prev = x_prev - origin[w]
+        lo = wp.min(xb, xb_prev) - wp.vec3(ri)
+        hi = wp.max(xb, xb_prev) + wp.vec3(ri)
+        old_nb = SlotVectors()
+        old_pb = SlotVectors()
+        for m in range(old_count):
+            n_old = old_n[m]
+            old_nb[m] = n_old
+            old_pb[m] = xb_prev + n_old * (ri - old_o[m])
+        a = triangle_vertex(corners, g, 0)
+        b = triangle_vertex(corners, g, 1)
+        c = triangle_vertex(corners, g, 2)
+        feature = int(-1)
+        if triangle_box_overlaps(a, b, c, lo, hi):
+            cand = mesh_candidate(xb, xi_low - origin_residuals[w], xb_prev, ri, a, b, c, old_nb, old_pb, old_count)
+            if cand.hit != 0:
+                feature = cand.feature
+                candidate_gap[i, k] = cand.gap
+                candidate_point[i, k] = cand.point
+                candidate_normal[i, k] = cand.normal
+        candidate_feature[i, k] = wp.int8(feature)
 
 
 @wp.func
@@ -562,7 +682,8 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
-                             report: bool, rolling_model: str = "constant", cached: bool = False):
+                             report: bool, rolling_model: str = "constant", cached: bool = False,
+                             evaluated: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -583,20 +704,28 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             contacts). Where no wall moves (``moving`` off), a particle with a row visits only the walls
             it names. Moving walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
+        evaluated: with ``cached`` and without ``moving``: each row entry's candidate (feature, gap,
+            point, normal) was computed just before on the same state, one thread an entry
+            (:func:`evaluate_row_candidates`), and is read, not computed: the same contacts, while a
+            thread's serial chain shrinks from its row's candidates to reading them. Else the
+            ``candidate_*`` arrays are not read.
 
     The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
     particle contact kernel, which overwrites them), and books the work of belts and moving
     walls on each particle (force times the wall's surface velocity, times dt) in ``wall_work``.
     """
+    if evaluated and (moving or not cached):
+        raise ValueError("evaluated candidates need cached candidate rows and no moving wall")
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
-                   rolling_model=rolling_model if rolling else None, cached=bool(cached))
+                   rolling_model=rolling_model if rolling else None, cached=bool(cached), evaluated=bool(evaluated))
 
 
 @functools.cache
-def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached):
+def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
+                               evaluated):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached, moving)
+    collect_wall_contacts = make_collect_wall_contacts(cached, moving, evaluated)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -636,6 +765,10 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         candidate_count: wp.array(dtype=wp.int32),
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
+        candidate_feature: wp.array2d(dtype=wp.int8),
+        candidate_gap: wp.array2d(dtype=float),
+        candidate_point: wp.array2d(dtype=wp.vec3),
+        candidate_normal: wp.array2d(dtype=wp.vec3),
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -726,7 +859,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
                                                             xi_low - origin_residuals[w], xb_prev, ri,
                                                             wp.quat_identity(), old_n, old_o, old_count, alarms,
-                                                            candidate_faces, i, row_first, k)
+                                                            candidate_faces, candidate_feature, candidate_gap,
+                                                            candidate_point, candidate_normal, i, row_first, k)
         for w in range(walls_walked):
             rot = wp.quat_identity()
             rot_prev = rot
@@ -770,7 +904,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     row_last = row_next
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
-                                                    candidate_faces, i, row_first, row_last)
+                                                    candidate_faces, candidate_feature, candidate_gap,
+                                                    candidate_point, candidate_normal, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

@@ -69,6 +69,36 @@ def test_trial_transfer_with_a_skin_equals_the_search_every_step(device):
     assert runs[1].solver.search.rebuild_count < runs[1].step_count / 10
 
 
+@pytest.mark.parametrize("scene_name", ["trial", "impacts"])
+def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, monkeypatch):
+    """Each row entry's candidate computed first, in a launch of its own (CUDA's choice,
+    ``ROW_CANDIDATES_FIRST``), against the contact kernel computing them itself: state and mesh
+    contact rows bit-identical over 3000 steps (the trial transfer with its factory, belts and
+    chute; the fast impacts on thin walls, whose remembered sides and swept crossings are in the
+    candidates too), on the CPU and, where present, on CUDA."""
+    if scene_name == "impacts" and device != "cpu":
+        pytest.skip("the impact scene is built on the CPU")
+    from warpdem import solver
+    kind = "cuda" if device != "cpu" else "cpu"
+    runs = []
+    for first in (False, True):
+        monkeypatch.setitem(solver.ROW_CANDIDATES_FIRST, kind, first)
+        if scene_name == "trial":
+            runs.append(trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5,
+                                            neighbor_skin=0.4))
+        else:
+            runs.append(impact_scene(20.0, skin=0.5))
+        assert runs[-1].solver.mesh_rows.evaluated_first == first
+    touched = np.zeros(runs[1].model.particle_count, dtype=bool)
+    every = 250 if scene_name == "trial" else 25  # the impacts are brief
+    for _ in range(3000 // every):
+        for sim in runs:
+            sim.step(every)
+        assert_identical(*runs)
+        touched |= runs[1].contacts_history.mesh_count.numpy() > 0
+    assert touched.sum() >= (20 if scene_name == "trial" else 6), "too few mesh contacts to compare"
+
+
 def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
     """Spheres thrown at 0.5 ... 20 m/s at a thin jittered tessellated wall, one sphere resting on a
     tessellated floor, one sliding on it into the corner with a side wall (a mesh of its own),

@@ -14,7 +14,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, make_mesh_contact_kernel
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
@@ -52,6 +52,18 @@ half kick empties it (its threads share the buckets out) or a memset after the r
 device kind: on the CPU a memset beats one thread's loop over the buckets. Tests run the CUDA
 choice on the CPU too."""
 
+ROW_CANDIDATES_FIRST = {"cpu": False, "cuda": True}
+"""Where the mesh candidate rows are in use and no wall moves, whether each step first computes
+every row entry's candidate in a launch of its own (``MESH_CANDIDATE_LANES`` threads a particle,
+:func:`~warpdem.kernels.mesh.evaluate_row_candidates`) for the mesh contact kernel to read, by
+device kind. On CUDA a small scene's mesh stage is one thread's serial chain per particle, and
+the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
+only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
+
+MESH_CANDIDATE_LANES = 16
+"""Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
+16th entry of the row): the trial scene's rows hold at most 12 triangles."""
+
 PARTICLE_BLOCK_DIM = 128
 """Threads per block of the per-particle launches other than the mesh kernel's (benchmarks may set
 it). 128, not Warp's default of 256: the contact kernel with EPSD rolling and the ledger takes 156
@@ -79,7 +91,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST):
         choice["cpu"] = choice["cuda"]
 
 
@@ -307,6 +319,10 @@ class MeshCandidateRows:
         self.count = wp.full(n, -1, dtype=wp.int32, device=model.device)
         """Entries of each row, int32 (particle_count,); -1: no row (never built, empty slot, or
         overflowed), the contact kernel walks the BVHs for that particle."""
+        self.evaluated_first = not model.meshes.moving and ROW_CANDIDATES_FIRST[device_kind(model.device)]
+        """Each step computes every entry's candidate first, a launch of its own (:meth:`evaluate`,
+        ``ROW_CANDIDATES_FIRST``), and the mesh contact kernel reads them (no wall moves)."""
+        self._allocate_candidates()
         self._kernel = build_mesh_candidate_rows
         search.rebuild_stages.append(self.build)
 
@@ -318,7 +334,30 @@ class MeshCandidateRows:
         """Rows of ``capacity`` triangles, empty until the next rebuild (graphs captured before
         hold the old array: capture them again)."""
         self.faces = wp.zeros((self.model.particle_count, capacity), dtype=wp.int32, device=self.model.device)
+        self._allocate_candidates()
         self.count.fill_(-1)
+
+    def _allocate_candidates(self):
+        """The arrays :meth:`evaluate` writes, shaped as :attr:`faces` (empty without ``evaluated_first``):
+        each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal."""
+        shape = self.faces.shape if self.evaluated_first else (0, 0)
+        device = self.model.device
+        self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
+        self.candidate_gap = wp.zeros(shape, dtype=float, device=device)
+        self.candidate_point = wp.zeros(shape, dtype=wp.vec3, device=device)
+        self.candidate_normal = wp.zeros(shape, dtype=wp.vec3, device=device)
+
+    def evaluate(self, state: State, contacts: ContactHistory, dt: float):
+        """Each row entry's candidate at ``state`` (one launch, ``MESH_CANDIDATE_LANES`` threads a
+        particle; with :attr:`evaluated_first` only), just before the mesh contact kernel reads them."""
+        m = self.model
+        w = m.meshes
+        wp.launch(evaluate_row_candidates, dim=(MESH_CANDIDATE_LANES, self.search.span), device=m.device,
+                  block_dim=MESH_BLOCK_DIM, inputs=[
+            state.positions, state.position_residuals, state.velocities, m.particle_radius, m.particle_active,
+            w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
+            contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES, self.candidate_feature,
+            self.candidate_gap, self.candidate_point, self.candidate_normal])
 
     def build(self, state: State, alarms: wp.array):
         """Rebuild every row from the current positions (one launch, no host synchronisation)."""
@@ -330,7 +369,8 @@ class MeshCandidateRows:
 
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
-        return self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared
+        return (self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared,
+                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal)
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -411,7 +451,8 @@ class Solver:
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
-                                   self._empty_vec, 0.0)
+                                   self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device),
+                                   self._empty_float2, self._empty_vec2, self._empty_vec2)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
@@ -426,7 +467,8 @@ class Solver:
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
-                cached=self.mesh_rows is not None)
+                cached=self.mesh_rows is not None,
+                evaluated=self.mesh_rows is not None and self.mesh_rows.evaluated_first)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -640,6 +682,8 @@ class Solver:
 
     def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
         """The step's mesh-wall contacts: forces added, the mesh rows rebuilt in place."""
+        if self.mesh_rows is not None and self.mesh_rows.evaluated_first:
+            self.mesh_rows.evaluate(state, contacts, dt)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,

@@ -72,8 +72,9 @@ MESH_EDITS = [
      "    ):\n        i = wp.tid()\n" + mark(0, "        ")),
     ("        kept = KeptContacts()\n        kept.count = 0\n",
      "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ")),
-    ("candidate_faces, i, row_first, row_last)", "candidate_faces, i, row_first, row_last, stage_clock)"),
-    ("candidate_faces, i, row_first, k)", "candidate_faces, i, row_first, k, stage_clock)"),
+    ("candidate_point, candidate_normal, i, row_first, row_last)",
+     "candidate_point, candidate_normal, i, row_first, row_last, stage_clock)"),
+    ("candidate_point, candidate_normal, i, row_first, k)", "candidate_point, candidate_normal, i, row_first, k, stage_clock)"),
     ("        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n        kept_o = kept.overlap\n"
      "        for k in range(count):\n            wall_out",
      mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n"
