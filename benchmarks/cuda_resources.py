@@ -31,22 +31,29 @@ EIATTR_FRAME_SIZE = 0x11
 EIFMT_SVAL = 0x04
 
 
-def kernel_resources(cubin: str) -> list[dict]:
-    """[{"registers": n, "frame": bytes}] of each kernel of a cubin (ELF64), from the records of its
-    ``.nv.info`` section (EIATTR_REGCOUNT and EIATTR_FRAME_SIZE, keyed by the kernel's symbol)."""
+def kernel_resources(cubin: str) -> dict[str, dict]:
+    """{kernel symbol: {"registers": n, "frame": bytes, "code": bytes}} of a cubin (ELF64), from the
+    records of its ``.nv.info`` section (EIATTR_REGCOUNT and EIATTR_FRAME_SIZE, keyed by the
+    kernel's symbol) and the size of the kernel's ``.text.<symbol>`` section (its machine code)."""
     data = open(cubin, "rb").read()
     (section_offset,) = struct.unpack_from("<Q", data, 0x28)
     entry_size, entries, names_index = struct.unpack_from("<HHH", data, 0x3A)
     sections = [struct.unpack_from("<IIQQQQIIQQ", data, section_offset + k * entry_size) for k in range(entries)]
-    names_offset = sections[names_index][4]
 
-    def name(offset):
-        end = data.index(b"\0", names_offset + offset)
-        return data[names_offset + offset:end].decode()
+    def string(table: int, offset: int) -> str:
+        start = sections[table][4] + offset
+        return data[start:data.index(b"\0", start)].decode()
 
-    found: dict[int, dict] = {}
-    for section in sections:
-        if name(section[0]) != ".nv.info":
+    section_names = [string(names_index, section[0]) for section in sections]
+    symtab = section_names.index(".symtab")
+    symbol_count = sections[symtab][5] // 24
+    symbol_names = [string(sections[symtab][6], struct.unpack_from("<I", data, sections[symtab][4] + 24 * k)[0])
+                    for k in range(symbol_count)]
+    code = {section_name[len(".text."):]: section[5] for section_name, section in zip(section_names, sections)
+            if section_name.startswith(".text.")}
+    found: dict[str, dict] = {}
+    for section_name, section in zip(section_names, sections):
+        if section_name != ".nv.info":
             continue
         p, end = section[4], section[4] + section[5]
         while p < end:
@@ -57,9 +64,10 @@ def kernel_resources(cubin: str) -> list[dict]:
             (size,) = struct.unpack_from("<H", data, p + 2)
             if attribute in (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE) and size == 8:
                 symbol, value = struct.unpack_from("<II", data, p + 4)
-                found.setdefault(symbol, {})["registers" if attribute == EIATTR_REGCOUNT else "frame"] = value
+                found.setdefault(symbol_names[symbol], {})[
+                    "registers" if attribute == EIATTR_REGCOUNT else "frame"] = value
             p += 4 + size
-    return [value for value in found.values() if "registers" in value]
+    return {symbol: dict(value, code=code.get(symbol, 0)) for symbol, value in found.items() if "registers" in value}
 
 
 def occupancy(registers: int, block_dim: int) -> float:
@@ -75,9 +83,10 @@ def compile_resources(kernel: wp.Kernel) -> dict:
     """The resources of ``kernel`` compiled alone for sm_90 (its module, to a cubin)."""
     folder = tempfile.mkdtemp(prefix="warpdem_cubin_")
     paths = wp.compile_aot_module(kernel.module, arch=90, module_dir=folder, use_ptx=False)
-    found = [r for path in paths for r in kernel_resources(str(path))]
+    found = [r for path in paths for symbol, r in kernel_resources(str(path)).items()
+             if symbol.startswith(kernel.get_mangled_name())]
     if len(found) != 1:
-        raise RuntimeError(f"expected one kernel in {paths}, found {found}")
+        raise RuntimeError(f"expected one kernel {kernel.get_mangled_name()} in {paths}, found {found}")
     return found[0]
 
 
@@ -97,8 +106,9 @@ def cuda_choices(unroll_planes: bool = False):
     """Build on the CPU as CUDA builds: full rows, the plane loop as ``unroll_planes``."""
     import warpdem.solver as solver_module
 
-    saved = solver_module.HALF_PAIRS_ON_CPU, dict(solver_module.UNROLL_PLANES)
-    solver_module.HALF_PAIRS_ON_CPU = False
+    choices = (solver_module.UNROLL_PLANES, solver_module.KICK_EMPTIES_CELLS, solver_module.ROW_CANDIDATES_FIRST)
+    saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in choices]
+    solver_module.make_cuda_choices_on_the_cpu()
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes
     try:
         with warnings.catch_warnings():
@@ -106,7 +116,8 @@ def cuda_choices(unroll_planes: bool = False):
             yield
     finally:
         solver_module.HALF_PAIRS_ON_CPU = saved[0]
-        solver_module.UNROLL_PLANES.update(saved[1])
+        for choice, before in zip(choices, saved[1]):
+            choice.update(before)
 
 
 def dense_contact_kernel(*, unroll_planes: bool = False, **options) -> wp.Kernel:
@@ -126,20 +137,24 @@ def main(argv=None):
     wp.config.quiet = True
     wp.init()
     print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}")
-    print(f"{'kernel':<40} {'registers':>9} {'frame B':>8} | occupancy at 256 / 128 / 64 threads a block")
+    print(f"{'kernel':<40} {'registers':>9} {'frame B':>8} {'code KB':>8} | occupancy at 256 / 128 / 64 threads a block")
     rows = [(f"dense contacts, {label}", dense_contact_kernel(unroll_planes=args.unroll_planes, **options))
             for label, options in CONFIGURATIONS.items()]
     if args.trial:
         import bench_mesh_kernel
 
+        from warpdem.kernels.mesh import evaluate_row_candidates
+
         with cuda_choices(args.unroll_planes):
             trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
                                                                fill=0.05, cache=tempfile.mkdtemp()))
         rows.append(("trial mesh contacts", trial.solver._mesh_kernel))
+        if trial.solver.mesh_rows.evaluated_first:
+            rows.append(("trial mesh row candidates", evaluate_row_candidates))
         rows.append(("trial particle contacts", trial.solver._contact_kernel))
     for label, kernel in rows:
         r = compile_resources(kernel)
-        print(f"{label:<40} {r['registers']:>9} {r.get('frame', 0):>8} | "
+        print(f"{label:<40} {r['registers']:>9} {r.get('frame', 0):>8} {r['code'] / 1024:>8.1f} | "
               + " / ".join(f"{occupancy(r['registers'], b) * 100:.1f} %" for b in (256, 128, 64)), flush=True)
 
 
