@@ -838,30 +838,28 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
 
         # -- collect the genuine contacts of every wall ---------------------------------------
         # no wall moves and the particle has its row: only the walls the row names, one segment
-        # each (a wall it does not name has no triangle near the sphere); else every wall in turn
-        walls_walked = mesh_ids.shape[0]
+        # each (a wall it does not name has no triangle near the sphere), no box test; else every
+        # wall in turn. One loop, so one call site of collect_wall_contacts: its code is most of
+        # the kernel's machine code, and a GPU thread runs the kernel's code from cache
+        by_row = bool(False)
         if wp.static(cached and not moving):
-            if row_count >= 0:
-                walls_walked = 0
-                k = int(0)
-                while k < row_count:
-                    w = face_wall[candidate_faces[i, k]]
-                    row_first = k
-                    end_face = wall_face_end(face_offset, face_wall, w)
+            by_row = row_count >= 0
+        wall_total = mesh_ids.shape[0]
+        k = int(0)  # by_row: the row's next entry
+        w = int(-1)  # else: the wall visited last
+        while (by_row and k < row_count) or (not by_row and w + 1 < wall_total):
+            row_first = int(0)
+            row_last = int(-1)
+            if by_row:
+                w = face_wall[candidate_faces[i, k]]
+                row_first = k
+                end_face = wall_face_end(face_offset, face_wall, w)
+                k += 1
+                while k < row_count and candidate_faces[i, k] < end_face:
                     k += 1
-                    while k < row_count and candidate_faces[i, k] < end_face:
-                        k += 1
-                    # as below, in the world's orientation
-                    xb = xi - origin[w]
-                    xb_prev = x_prev - origin[w]
-                    lo = wp.min(xb, xb_prev) - wp.vec3(ri)
-                    hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-                    kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi, xb,
-                                                            xi_low - origin_residuals[w], xb_prev, ri,
-                                                            wp.quat_identity(), old_n, old_o, old_count, alarms,
-                                                            candidate_faces, candidate_feature, candidate_gap,
-                                                            candidate_point, candidate_normal, i, row_first, k)
-        for w in range(walls_walked):
+                row_last = k
+            else:
+                w += 1
             rot = wp.quat_identity()
             rot_prev = rot
             # the centre relative to the frame's origin first: both are large far from the world's
@@ -887,10 +885,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                 xb_prev = wp.quat_rotate_inv(rot_prev, xb_prev)
             lo = wp.min(xb, xb_prev) - wp.vec3(ri)
             hi = wp.max(xb, xb_prev) + wp.vec3(ri)
-            if not boxes_overlap(lo, hi, lower[w], upper[w]):
+            if not by_row and not boxes_overlap(lo, hi, lower[w], upper[w]):
                 continue
-            row_first = int(0)
-            row_last = int(-1)
             if wp.static(cached and moving):
                 if row_count >= 0 and wall_is_static(linear_velocity, angular_velocity, w):
                     # this wall's entries (the row is sorted by wall, walls ascending)
