@@ -132,7 +132,15 @@ def main(argv=None):
                         help="the scene's neighbor_skin [R_min] (default: the scene's; 0: the BVHs walked every launch)")
     parser.add_argument("--dump")
     parser.add_argument("--compare")
+    parser.add_argument("--row-candidates-first", choices=("yes", "no"), default=None,
+                        help="mesh row candidates computed in a launch of their own first, or in the mesh "
+                             "kernel (warpdem.solver.ROW_CANDIDATES_FIRST; default: the device's choice)")
     args = parser.parse_args(argv)
+    if args.row_candidates_first is not None:
+        import warpdem.solver
+
+        for kind in ("cpu", "cuda"):
+            warpdem.solver.ROW_CANDIDATES_FIRST[kind] = args.row_candidates_first == "yes"
     wp.init()
     sim = build(args)
     kernel = sim.solver._mesh_kernel

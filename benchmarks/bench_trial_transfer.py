@@ -43,7 +43,15 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
+    parser.add_argument("--row-candidates-first", choices=("yes", "no"), default=None,
+                        help="mesh row candidates computed in a launch of their own first, or in the mesh "
+                             "kernel (warpdem.solver.ROW_CANDIDATES_FIRST; default: the device's choice)")
     args = parser.parse_args(argv)
+    if args.row_candidates_first is not None:
+        import warpdem.solver
+
+        for kind in ("cpu", "cuda"):
+            warpdem.solver.ROW_CANDIDATES_FIRST[kind] = args.row_candidates_first == "yes"
     if args.block_dim is not None:
         import warpdem.solver
 
