@@ -7,6 +7,7 @@
 #   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
+#   T_ROWS: mesh kernel and trial step with the row candidates computed first or in the mesh kernel
 #   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch:
 #   --block-dim 256, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
@@ -46,6 +47,17 @@ if on "${T_AB:-0}"; then
     for flags in "" "--block-dim 256" "--max-registers 128" "--snapshot-host" "--no-plane-masks" ""; do
         echo "== dense ${AB_N:-1000000} $flags" | tee -a "$out/ab.log"
         timeout "$T_AB" python3 $ab $flags 2>&1 | grep -v "^Module\|^step took" | tail -1 | tee -a "$out/ab.log"
+    done
+fi
+if on "${T_ROWS:-0}"; then
+    # the mesh row candidates computed first, in a launch of their own (ROW_CANDIDATES_FIRST), or in
+    # the mesh kernel: the mesh kernel alone and the trial step, alternated, T_ROWS seconds a run
+    for v in no yes no yes; do
+        echo "== row candidates first: $v" | tee -a "$out/rows_ab.log"
+        timeout "$T_ROWS" python3 benchmarks/bench_mesh_kernel.py --device cuda:0 --fill 1.0 --feed-rate 400 \
+            --cache /tmp/mesh_cache --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -4 | tee -a "$out/rows_ab.log"
+        timeout "$T_ROWS" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
+            --steps 2000 --repeats 3 --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -2 | tee -a "$out/rows_ab.log"
     done
 fi
 if on "${T_MESH:-60}"; then
