@@ -339,7 +339,8 @@ class MeshCandidateRows:
 
     def _allocate_candidates(self):
         """The arrays :meth:`evaluate` writes, shaped as :attr:`faces` (empty without ``evaluated_first``):
-        each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal."""
+        each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal: 29 B a
+        row entry, 1.4 KB a slot at the default 48 entries (mesh scenes only)."""
         shape = self.faces.shape if self.evaluated_first else (0, 0)
         device = self.model.device
         self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
