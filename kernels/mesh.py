@@ -77,6 +77,13 @@ ON_TRIANGLE_TOLERANCE = wp.constant(1.0e-3)
 """A point lies on a triangle if within this fraction of the sphere radius."""
 GAP_TIE = wp.constant(1.0e-6)
 """Gaps closer than this fraction of the radius are equal (float32 rounding)."""
+ROW_BUILD_LOCAL = 16
+"""Entries of a candidate row that :func:`build_mesh_candidate_rows` sorts in the thread's own
+(local) memory before one write each to the global row; only a longer row is sorted in the global
+row itself, whose every shift is a store then a load through L2 on a GPU (the trial scene's rows hold
+at most 12)."""
+RowBuildInts = wp.types.vector(length=ROW_BUILD_LOCAL, dtype=wp.int32)
+
 MAX_NEAR_FACES = 48
 """Triangles of one wall touching one sphere that a step considers (more raises the face-overflow alarm)."""
 HitInts = wp.types.vector(length=MAX_NEAR_FACES, dtype=wp.int32)
@@ -565,6 +572,7 @@ def build_mesh_candidate_rows(
     reach = wp.vec3(radius[i] + skin)
     capacity = rows.shape[1]
     count = int(0)
+    head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory
     for w in range(mesh_ids.shape[0]):
         if wall_is_static(linear_velocity, angular_velocity, w):
             xb = xi - origin[w]
@@ -578,14 +586,30 @@ def build_mesh_candidate_rows(
                     if count < capacity:  # insertion keeps the row ascending in face
                         g = base + f
                         k = count
-                        while k > 0 and rows[i, k - 1] > g:
-                            rows[i, k] = rows[i, k - 1]
-                            k -= 1
-                        rows[i, k] = g
+                        if count < wp.static(ROW_BUILD_LOCAL):
+                            while k > 0:
+                                if head[k - 1] < g:
+                                    break
+                                head[k] = head[k - 1]
+                                k -= 1
+                            head[k] = g
+                        else:
+                            if count == wp.static(ROW_BUILD_LOCAL):  # the head spills to the global row
+                                for s in range(wp.static(ROW_BUILD_LOCAL)):
+                                    rows[i, s] = head[s]
+                            while k > 0:
+                                if rows[i, k - 1] < g:
+                                    break
+                                rows[i, k] = rows[i, k - 1]
+                                k -= 1
+                            rows[i, k] = g
                     count += 1
     if count > capacity:
         wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)
         count = -1
+    if count <= wp.static(ROW_BUILD_LOCAL):  # a row the head holds whole (none at -1)
+        for s in range(count):
+            rows[i, s] = head[s]
     row_count[i] = count
 
 

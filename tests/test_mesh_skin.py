@@ -305,6 +305,46 @@ def falling_scene(*, skin, capacity=None):
     return wd.Simulation(scene, device="cpu", neighbor_skin=skin, mesh_candidate_capacity=capacity)
 
 
+def test_rows_hold_the_triangles_near_each_sphere_ascending_in_face(device):
+    """A rebuilt row holds the floor triangles whose box overlaps the sphere's box enlarged by the
+    skin, each once, ascending in face: rows of none, a few, and more than ``ROW_BUILD_LOCAL``
+    triangles (sorted in the thread's own memory, then in the global row past it), against numpy's
+    test of every triangle (boxes within 1e-6 m of touching may go either way)."""
+    from warpdem.kernels.mesh import ROW_BUILD_LOCAL
+
+    mat = rock()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    floor, faces = tessellated_square(40, half=0.1, jitter=0.3, seed=7)  # 3,200 triangles, edges ~5 mm
+    scene.add_mesh((floor, faces), mat, origin=(0.01, -0.02, 0.0))
+    radii = [0.001, 0.0015, 0.002, 0.003, 0.004, 0.0042, 0.0044, 0.0046, 0.0048, 0.005, 0.006, 0.01]
+    for k, r in enumerate(radii):
+        scene.add_sphere((-0.08 + 0.014 * k, 0.01 * (k % 3), r + 1e-4), r, mat)
+    scene.add_sphere((0.0, 0.0, 0.05), 0.002, mat)  # far above the floor: an empty row
+    sim = wd.Simulation(scene, device=device, neighbor_skin=0.5, mesh_candidate_capacity=400)
+    sim.step(1)
+    rows = sim.solver.mesh_rows
+    reference = sim.solver.search.reference_positions.numpy().astype(np.float32)
+    walls = sim.model.meshes
+    corners = walls.corners.numpy().reshape(-1, 3, 3)
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    origin = walls.host["origin"][0].astype(np.float32)
+    count, table = rows.count.numpy(), rows.faces.numpy()
+    seen = []
+    for i, r in enumerate(radii + [0.002]):
+        centre = reference[i] - origin
+        reach = np.float32(r) + np.float32(rows.skin)
+        row = table[i, :count[i]]
+        assert np.all(np.diff(row) > 0), f"row {i} ascends in face: {row}"
+
+        def near(pad):
+            return set(np.flatnonzero(np.all((low <= centre + reach + pad) & (high >= centre - reach - pad), axis=1)))
+
+        assert near(-1e-6) <= set(row) <= near(1e-6), f"row {i}"
+        seen.append(count[i])
+    assert seen[-1] == 0 and min(seen[:-1]) > 0
+    assert min(seen[:-1]) < ROW_BUILD_LOCAL < max(seen) and ROW_BUILD_LOCAL in seen, seen  # a full head too
+
+
 def test_candidate_row_overflow_names_the_setting():
     """A row too small for the triangles near a sphere stops the run with a CapacityError naming
     mesh_candidate_capacity and the count needed."""
