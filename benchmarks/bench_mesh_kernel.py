@@ -75,13 +75,16 @@ def time_launches(sim, kernel, launches: int, repeats: int) -> tuple[list[float]
     return wall, cpu
 
 
-def time_graph(sim, kernel, launches: int, repeats: int) -> list[float]:
-    """CUDA: seconds per launch of ``kernel`` replayed from a graph of ``launches`` launches (no
-    Python launch cost: close to the kernel's device time)."""
+def time_graph(sim, kernel, launches: int, repeats: int, stage=None) -> list[float]:
+    """CUDA: seconds per launch of ``kernel`` (or of ``stage()``) replayed from a graph of
+    ``launches`` launches (no Python launch cost: close to the kernel's device time)."""
     device = sim.model.device
     with wp.ScopedCapture(device=device) as capture:
         for _ in range(launches):
-            launch(sim, kernel)
+            if stage is None:
+                launch(sim, kernel)
+            else:
+                stage()
     per_launch = []
     for _ in range(repeats):
         wp.synchronize_device(device)
@@ -177,6 +180,11 @@ def main(argv=None):
         sim.model.particle_active.zero_()
         rows.append((default_block, "none active", statistics.median(time_graph(sim, kernel, args.launches, args.repeats))))
         sim.model.particle_active.assign(saved)
+        mesh_rows = sim.solver.mesh_rows
+        if mesh_rows is not None:  # the candidate rows' rebuild (at every neighbour rebuild)
+            rows.append((solver_module.MESH_BLOCK_DIM, "candidate rows' build",
+                         statistics.median(time_graph(sim, kernel, args.launches, args.repeats,
+                                                      lambda: mesh_rows.build(sim.state, sim.solver.alarms)))))
         print(f"{'block':>6} {'particles':<32} {'us/launch (graph)':>18}")
         for block, what, seconds in rows:
             print(f"{block:>6} {what:<32} {seconds * 1e6:>18.1f}")
