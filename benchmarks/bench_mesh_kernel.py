@@ -102,8 +102,10 @@ def first_launch_outputs(sim) -> dict:
     launch(sim, sim.solver._mesh_kernel)
     wp.synchronize_device(sim.model.device)
     out = outputs(sim)
-    out["forces"] = sim.state.forces.numpy().copy()  # on the CPU numpy() is a view
-    out["torques"] = sim.state.torques.numpy().copy()
+    # on the CPU numpy() is a view; a kernel built apart (MESH_BESIDE_PAIRS) writes rows of its own
+    apart = getattr(sim.solver, "mesh_apart", False)
+    out["forces"] = (sim.solver.wall_forces if apart else sim.state.forces).numpy().copy()
+    out["torques"] = (sim.solver.wall_torques if apart else sim.state.torques).numpy().copy()
     return out
 
 

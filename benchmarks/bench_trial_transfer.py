@@ -46,7 +46,15 @@ def main(argv=None):
     parser.add_argument("--row-candidates-first", choices=("yes", "no"), default=None,
                         help="mesh row candidates computed in a launch of their own first, or in the mesh "
                              "kernel (warpdem.solver.ROW_CANDIDATES_FIRST; default: the device's choice)")
+    parser.add_argument("--beside-pairs", choices=("yes", "no"), default=None,
+                        help="the mesh stage into rows of its own, on a CUDA stream of its own beside the particle "
+                             "contacts (warpdem.solver.MESH_BESIDE_PAIRS; default: the device's choice)")
     args = parser.parse_args(argv)
+    if args.beside_pairs is not None:
+        import warpdem.solver
+
+        for kind in ("cpu", "cuda"):
+            warpdem.solver.MESH_BESIDE_PAIRS[kind] = args.beside_pairs == "yes"
     if args.row_candidates_first is not None:
         import warpdem.solver
 

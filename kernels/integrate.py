@@ -153,6 +153,42 @@ def step_losses(t: LossTerms, v: wp.vec3, w: wp.vec3, dt: float) -> wp.vec3d:
     return wp.vec3d(wp.float64(normal), wp.float64(sliding), wp.float64(rolling))
 
 
+@wp.func
+def loss_terms_sum(a: LossTerms, b: LossTerms) -> LossTerms:
+    """The loss terms of two sets of contacts of one particle (field by field)."""
+    t = LossTerms()
+    t.normal_force = a.normal_force + b.normal_force
+    t.tangential_force = a.tangential_force + b.tangential_force
+    t.tangential_torque = a.tangential_torque + b.tangential_torque
+    t.rolling_torque = a.rolling_torque + b.rolling_torque
+    t.wall_power = a.wall_power + b.wall_power
+    t.stored_tangential = a.stored_tangential + b.stored_tangential
+    t.stored_rolling = a.stored_rolling + b.stored_rolling
+    return t
+
+
+@wp.kernel(enable_backward=False)
+def add_wall_loads(
+    forces: wp.array(dtype=wp.vec3),
+    torques: wp.array(dtype=wp.vec3),
+    losses: wp.array(dtype=LossTerms),
+    active: wp.array(dtype=wp.int32),
+    wall_forces: wp.array(dtype=wp.vec3),
+    wall_torques: wp.array(dtype=wp.vec3),
+    wall_losses: wp.array(dtype=LossTerms),
+):
+    """Add the mesh contacts' rows of their own (a mesh kernel built ``apart``) to the particle
+    contacts' forces [N], torques [N m] and loss terms, where no kick follows to do it (the first
+    evaluation)."""
+    i = wp.tid()
+    if active[i] == 0:
+        return
+    forces[i] = forces[i] + wall_forces[i]
+    torques[i] = torques[i] + wall_torques[i]
+    if wall_losses.shape[0] > 0:
+        losses[i] = loss_terms_sum(losses[i], wall_losses[i])
+
+
 @wp.kernel(enable_backward=False)
 def integrate_kick(
     positions: wp.array(dtype=wp.vec3),
@@ -171,6 +207,9 @@ def integrate_kick(
     threads: int,
     losses: wp.array(dtype=LossTerms),
     dissipated: wp.array(dtype=wp.vec3d),
+    wall_forces: wp.array(dtype=wp.vec3),
+    wall_torques: wp.array(dtype=wp.vec3),
+    wall_losses: wp.array(dtype=LossTerms),
 ):
     """Second half kick with the new forces; flags the first particle that is non-finite or too fast.
 
@@ -180,17 +219,30 @@ def integrate_kick(
     slots: ``NeighborSearch.span``). With ``losses`` not empty,
     also books the step's contact losses into ``dissipated`` [J] with the velocities the kick
     gives (as ``book_contact_losses`` does in a launch of its own; see :func:`step_losses`).
+    With ``wall_forces`` not empty (a mesh kernel built ``apart`` wrote the mesh contacts' rows
+    of their own), first adds them, ``wall_torques`` and ``wall_losses`` (if not empty) to the
+    particle contacts', and stores the sums: the state's forces and torques hold every contact's.
     """
     i = wp.tid()
     if cell_head.shape[0] > 0:
         clear_cells_strided(i, threads, cell_head)
     if active[i] == 0:
         return
-    v = velocities[i] + (0.5 * dt) * acceleration(forces[i], inv_mass[i], gravity)
-    w = angular_velocities[i] + (0.5 * dt) * (torques[i] * inv_inertia[i])
+    f = forces[i]
+    tau = torques[i]
+    if wall_forces.shape[0] > 0:
+        f = f + wall_forces[i]
+        tau = tau + wall_torques[i]
+        forces[i] = f
+        torques[i] = tau
+    v = velocities[i] + (0.5 * dt) * acceleration(f, inv_mass[i], gravity)
+    w = angular_velocities[i] + (0.5 * dt) * (tau * inv_inertia[i])
     velocities[i] = v
     angular_velocities[i] = w
     if losses.shape[0] > 0:
-        dissipated[i] = dissipated[i] + step_losses(losses[i], v, w, dt)
+        terms = losses[i]
+        if wall_losses.shape[0] > 0:
+            terms = loss_terms_sum(terms, wall_losses[i])
+        dissipated[i] = dissipated[i] + step_losses(terms, v, w, dt)
     if runaway(positions[i], v, w, speed_limit):
         wp.atomic_min(alarms, ALARM_UNSTABLE, i)

@@ -707,7 +707,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
                              report: bool, rolling_model: str = "constant", cached: bool = False,
-                             evaluated: bool = False):
+                             evaluated: bool = False, apart: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -733,21 +733,26 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             (:func:`evaluate_row_candidates`), and is read, not computed: the same contacts, while a
             thread's serial chain shrinks from its row's candidates to reading them. Else the
             ``candidate_*`` arrays are not read.
+        apart: write the particle's mesh forces, torques and loss terms to ``forces``/``torques``/
+            ``losses`` rows of their own (overwritten: the second half kick adds them to the
+            particle contacts'), so that the kernel may run beside the particle contact kernel.
 
-    The kernel adds its forces and torques to ``forces``/``torques`` (launch it after the
-    particle contact kernel, which overwrites them), and books the work of belts and moving
-    walls on each particle (force times the wall's surface velocity, times dt) in ``wall_work``.
+    Without ``apart``, the kernel adds its forces and torques to ``forces``/``torques`` and its
+    loss terms to ``losses`` (launch it after the particle contact kernel, which overwrites them).
+    Either way it books the work of belts and moving walls on each particle (force times the
+    wall's surface velocity, times dt) in ``wall_work``.
     """
     if evaluated and (moving or not cached):
         raise ValueError("evaluated candidates need cached candidate rows and no moving wall")
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
-                   rolling_model=rolling_model if rolling else None, cached=bool(cached), evaluated=bool(evaluated))
+                   rolling_model=rolling_model if rolling else None, cached=bool(cached), evaluated=bool(evaluated),
+                   apart=bool(apart) and not report)
 
 
 @functools.cache
 def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
-                               evaluated):
+                               evaluated, apart):
     """The cached build (arguments normalised by the public factory)."""
     collect_wall_contacts = make_collect_wall_contacts(cached, moving, evaluated)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
@@ -946,7 +951,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
-        if wp.static(track_energy and not report):
+        if wp.static(track_energy and not report and not apart):
             terms = losses[i]  # the particle contact kernel wrote this step's terms of the other contacts
         work = float(0.0)
         deepest = float(0.0)
@@ -1031,8 +1036,12 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     terms.stored_rolling = terms.stored_rolling - lost[1]
 
         if wp.static(not report):
-            forces[i] = forces[i] + force
-            torques[i] = torques[i] + torque
+            if wp.static(apart):  # rows of the mesh contacts' own, added by the second half kick
+                forces[i] = force
+                torques[i] = torque
+            else:
+                forces[i] = forces[i] + force
+                torques[i] = torques[i] + torque
             if wp.static(track_energy):
                 if wp.static(moving or belts):
                     wall_work[i] = wall_work[i] + wp.float64(work)

@@ -99,6 +99,48 @@ def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, mo
     assert touched.sum() >= (20 if scene_name == "trial" else 6), "too few mesh contacts to compare"
 
 
+@pytest.mark.parametrize("scene_name", ["trial", "impacts", "resting"])
+def test_mesh_stage_beside_the_pair_contacts_changes_no_force(device, scene_name, monkeypatch):
+    """The mesh stage writing rows of its own, which the second half kick adds (CUDA's choice,
+    ``MESH_BESIDE_PAIRS``: on CUDA it then runs on a stream of its own beside the particle
+    contacts), against the mesh kernel adding its forces in place: positions, velocities, spins,
+    orientations, forces, torques, wall work and mesh contact rows bit-identical over 3000 steps;
+    the dissipated energy within 1e-6 (its loss terms are summed in another order). The trial
+    transfer (belts, factory); the impacts with a moving plate; spheres that start resting on
+    mesh floors (the first evaluation's forces, added without a kick)."""
+    if scene_name != "trial" and device != "cpu":
+        pytest.skip("the scene is built on the CPU")
+    from warpdem import solver
+    kind = "cuda" if device != "cpu" else "cpu"
+    runs = []
+    for apart in (False, True):
+        monkeypatch.setitem(solver.MESH_BESIDE_PAIRS, kind, apart)
+        if scene_name == "trial":
+            runs.append(trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5,
+                                            neighbor_skin=0.4))
+        elif scene_name == "impacts":
+            runs.append(impact_scene(20.0, skin=0.5, moving_plate=True))
+        else:
+            runs.append(resting_scene())
+        assert runs[-1].solver.mesh_apart == apart
+    every = 250 if scene_name == "trial" else 25
+    touched = np.zeros(runs[1].model.particle_count, dtype=bool)
+    for _ in range(3000 // every):
+        for sim in runs:
+            sim.step(every)
+        for name in STATE + ("wall_work",):
+            a, b = (getattr(sim.state, name).numpy() for sim in runs)
+            if name == "dissipated":
+                np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-12, err_msg=name)
+            else:
+                np.testing.assert_array_equal(b, a, err_msg=name)
+        for got, want in zip(mesh_rows(runs[1]), mesh_rows(runs[0])):
+            np.testing.assert_array_equal(got, want)
+        touched |= runs[1].contacts_history.mesh_count.numpy() > 0
+    assert touched.sum() >= {"trial": 20, "impacts": 6, "resting": 2}[scene_name], "too few mesh contacts"
+    assert np.abs(runs[1].state.dissipated.numpy()).sum() > 0.0
+
+
 def impact_scene(speed, *, skin, capacity=None, moving_plate=False):
     """Spheres thrown at 0.5 ... 20 m/s at a thin jittered tessellated wall, one sphere resting on a
     tessellated floor, one sliding on it into the corner with a side wall (a mesh of its own),

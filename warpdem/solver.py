@@ -13,7 +13,7 @@ from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
-from .kernels.integrate import integrate_kick, make_kick_drift_kernel
+from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
@@ -60,6 +60,16 @@ device kind. On CUDA a small scene's mesh stage is one thread's serial chain per
 the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
 only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
 
+MESH_BESIDE_PAIRS = {"cpu": False, "cuda": True}
+"""Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
+and loss terms to rows of their own (the mesh kernel built ``apart``), which the second half kick
+adds to the particle contacts', so that the mesh stage (row candidates, mesh contact kernel) runs on
+a CUDA stream of its own beside the particle contacts: a small scene's step then waits for the
+longer of the two, not their sum (a CUDA graph holds the fork). By device kind; the CPU runs the
+stages in turn either way. The forces are the same to the bit (one sum either way); the loss
+terms of a particle with several mesh contacts are summed in another order. Tests run the CUDA
+choice on the CPU too."""
+
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
 16th entry of the row): the trial scene's rows hold at most 12 triangles."""
@@ -91,7 +101,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
         choice["cpu"] = choice["cuda"]
 
 
@@ -463,13 +473,25 @@ class Solver:
         no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
         if f.meshes and self.search.skin > 0.0 and mesh_candidate_capacity > 0:
             self.mesh_rows = MeshCandidateRows(model, self.search, capacity=mesh_candidate_capacity)
+        self.mesh_apart = f.meshes and model.bodies is None and MESH_BESIDE_PAIRS[device_kind(model.device)]
+        """The mesh contacts write rows of their own, which the second half kick adds
+        (``MESH_BESIDE_PAIRS``): :attr:`wall_forces`, :attr:`wall_torques`, :attr:`wall_losses`."""
+        rows = n if self.mesh_apart else 0
+        self.wall_forces = wp.zeros(rows, dtype=wp.vec3, device=model.device)
+        """With :attr:`mesh_apart`: each particle's mesh contact force this step [N] (else empty)."""
+        self.wall_torques = wp.zeros(rows, dtype=wp.vec3, device=model.device)
+        """With :attr:`mesh_apart`: their torque about the centre [N m] (else empty)."""
+        self.wall_losses = wp.zeros(rows if track_energy else 0, dtype=LossTerms, device=model.device)
+        """With :attr:`mesh_apart` and energy tracking: their loss terms (else empty)."""
+        self._mesh_stream = wp.Stream(model.device) if self.mesh_apart and model.device.is_cuda else None
+        """The CUDA stream of the mesh stage, beside the particle contacts (with :attr:`mesh_apart`)."""
         if f.meshes:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
                 cached=self.mesh_rows is not None,
-                evaluated=self.mesh_rows is not None and self.mesh_rows.evaluated_first)
+                evaluated=self.mesh_rows is not None and self.mesh_rows.evaluated_first, apart=self.mesh_apart)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -521,8 +543,8 @@ class Solver:
                     self.search.clear()
             else:
                 self.search.update(state, self.alarms)
-            self.eval_contact_forces(state, contacts, dt)
-            self.integrate_kick(state, dt, empty_cells=kick_empties)
+            self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
+            self.integrate_kick(state, dt, empty_cells=kick_empties, add_walls=self.mesh_apart)
             self.integrate_clumps_kick(state, dt)
             self.book_contact_losses(state, dt)
         except BaseException:
@@ -635,11 +657,16 @@ class Solver:
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
                          dt: float, report_rows, candidate_rows: tuple, summary: ContactSummary | None = None):
-        """Add the forces of mesh-wall contacts (launched after the particle contact kernel);
+        """Add the forces of mesh-wall contacts (launched after the particle contact kernel; the
+        step's kernel with :attr:`mesh_apart` writes them to :attr:`wall_forces` and the rows beside);
         ``candidate_rows``: the row arguments of a ``cached`` kernel (``MeshCandidateRows.kernel_args``),
         else empty ones. A report kernel writes ``report_rows`` and digests into ``summary`` instead."""
         m = self.model
         w = m.meshes
+        if self.mesh_apart and kernel is self._mesh_kernel:
+            loads = (self.wall_forces, self.wall_torques, self.wall_losses)
+        else:
+            loads = (state.forces, state.torques, self._losses)
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
@@ -650,27 +677,45 @@ class Solver:
             w.belt_pulley_radius, state.time, *candidate_rows,
             contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
             contacts.mesh_overlap, contacts.mesh_count, *out_rows,
-            dt, self.overlap_limit, state.forces, state.torques, self._losses, state.wall_work, self.alarms,
+            dt, self.overlap_limit, *loads, state.wall_work, self.alarms,
             *report_rows, self._no_summary if summary is None else summary])
 
-    def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False):
-        """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``)."""
+    def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False, add_walls: bool = False):
+        """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``);
+        ``add_walls``: first add the mesh contacts' rows of their own (:attr:`mesh_apart`, after
+        ``eval_contact_forces(..., kick_adds_walls=True)``)."""
         m = self.model
+        walls = (self.wall_forces, self.wall_torques, self.wall_losses) if add_walls else (
+            self._empty_vec, self._empty_vec, self._no_losses)
         wp.launch(integrate_kick, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
             self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int,
             self.search.span,
-            *((self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d))])
+            *((self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d)),
+            *walls])
 
-    def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float):
+    def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float, *,
+                            kick_adds_walls: bool = False):
         """Contact forces and torques at the current positions; advances the contact history by dt.
 
         With dt = 0 (the first evaluation) the dashpots see the state's own velocities. The
-        rows are rebuilt in place.
+        rows are rebuilt in place. With :attr:`mesh_apart` the mesh stage runs beside the particle
+        contacts (a stream of its own on CUDA) into rows of its own, which are then added to the
+        state's forces, torques and loss terms, or left for the kick to add (``kick_adds_walls``:
+        ``Solver.step``, whose kick is passed ``add_walls``).
         """
+        m = self.model
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
             state.velocities, state.angular_velocities)
+        side = self._mesh_stream
+        if side is not None:  # fork: the mesh stage starts once the drift and the rebuild are done
+            main = wp.get_stream(m.device)
+            side.wait_stream(main)
+            with wp.ScopedStream(side, sync_enter=False):
+                self.eval_mesh_contacts(state, contacts, estimates, dt)
+        elif self.mesh_apart:
+            self.eval_mesh_contacts(state, contacts, estimates, dt)
         if self.half_pairs:  # the kernel adds the reactions to particles whose threads run later
             state.forces.zero_()
             state.torques.zero_()
@@ -678,11 +723,19 @@ class Solver:
         self._launch_contacts(self._contact_kernel, state, estimates, contacts,
                               (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
                               self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
-        if self.model.features.meshes:
+        if side is not None:
+            main.wait_stream(side)  # join
+        if m.features.meshes and not self.mesh_apart:
             self.eval_mesh_contacts(state, contacts, estimates, dt)
+        if self.mesh_apart and not kick_adds_walls:
+            wp.launch(add_wall_loads, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+                state.forces, state.torques, self._losses, m.particle_active, self.wall_forces, self.wall_torques,
+                self.wall_losses if self._losses.shape[0] > 0 else self._no_losses])
 
     def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
-        """The step's mesh-wall contacts: forces added, the mesh rows rebuilt in place."""
+        """The step's mesh-wall contacts: forces added (or, with :attr:`mesh_apart`, written to
+        rows of their own), the mesh rows rebuilt in place; the row candidates first where
+        :attr:`MeshCandidateRows.evaluated_first`."""
         if self.mesh_rows is not None and self.mesh_rows.evaluated_first:
             self.mesh_rows.evaluate(state, contacts, dt)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
