@@ -8,6 +8,8 @@
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
 #   T_ROWS: mesh kernel and trial step with the row candidates computed first or in the mesh kernel
+#   T_BESIDE: trial step with the mesh stage beside the particle contacts (MESH_BESIDE_PAIRS) or
+#   after them, alternated, and the CUDA test of both ways (test_mesh_skin -k beside)
 #   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch:
 #   --block-dim 256, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
@@ -58,6 +60,16 @@ if on "${T_ROWS:-0}"; then
             --cache /tmp/mesh_cache --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -4 | tee -a "$out/rows_ab.log"
         timeout "$T_ROWS" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
             --steps 2000 --repeats 3 --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -2 | tee -a "$out/rows_ab.log"
+    done
+fi
+if on "${T_BESIDE:-0}"; then
+    timeout -s INT "$T_BESIDE" python3 -m pytest -v -rfExX -p no:cacheprovider -k "cuda and beside" \
+        tests/test_mesh_skin.py > "$out/pytest_beside.log" 2>&1
+    grep -E "FAILED|ERROR|passed|failed" "$out/pytest_beside.log" | grep -v PASSED | tail -5
+    for v in no yes no yes; do
+        echo "== mesh stage beside the pair contacts: $v" | tee -a "$out/beside_ab.log"
+        timeout "$T_BESIDE" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
+            --steps 2000 --repeats 3 --beside-pairs $v 2>&1 | grep -v "^Module" | tail -2 | tee -a "$out/beside_ab.log"
     done
 fi
 if on "${T_MESH:-60}"; then

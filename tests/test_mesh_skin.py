@@ -101,8 +101,8 @@ def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, mo
 
 @pytest.mark.parametrize("scene_name", ["trial", "impacts", "resting"])
 def test_mesh_stage_beside_the_pair_contacts_changes_no_force(device, scene_name, monkeypatch):
-    """The mesh stage writing rows of its own, which the second half kick adds (CUDA's choice,
-    ``MESH_BESIDE_PAIRS``: on CUDA it then runs on a stream of its own beside the particle
+    """The mesh stage writing rows of its own, which the second half kick adds
+    (``MESH_BESIDE_PAIRS``: on CUDA it then runs on a stream of its own beside the particle
     contacts), against the mesh kernel adding its forces in place: positions, velocities, spins,
     orientations, forces, torques, wall work and mesh contact rows bit-identical over 3000 steps;
     the dissipated energy within 1e-6 (its loss terms are summed in another order). The trial

@@ -60,13 +60,14 @@ device kind. On CUDA a small scene's mesh stage is one thread's serial chain per
 the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
 only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
 
-MESH_BESIDE_PAIRS = {"cpu": False, "cuda": True}
+MESH_BESIDE_PAIRS = {"cpu": False, "cuda": False}
 """Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
 and loss terms to rows of their own (the mesh kernel built ``apart``), which the second half kick
 adds to the particle contacts', so that the mesh stage (row candidates, mesh contact kernel) runs on
 a CUDA stream of its own beside the particle contacts: a small scene's step then waits for the
 longer of the two, not their sum (a CUDA graph holds the fork). By device kind; the CPU runs the
-stages in turn either way. The forces are the same to the bit (one sum either way); the loss
+stages in turn either way. Off on CUDA too until a GPU has timed it and run its CUDA test
+(``bench_trial_transfer.py --beside-pairs yes``, ``gpu_check.sh`` part T_BESIDE). The forces are the same to the bit (one sum either way); the loss
 terms of a particle with several mesh contacts are summed in another order. Tests run the CUDA
 choice on the CPU too."""
 
