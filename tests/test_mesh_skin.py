@@ -69,6 +69,27 @@ def test_trial_transfer_with_a_skin_equals_the_search_every_step(device):
     assert runs[1].solver.search.rebuild_count < runs[1].step_count / 10
 
 
+def runs_off_and_on(choice: dict, device, scene_name, monkeypatch, *, moving_plate=False):
+    """Two runs of a scene, the solver's per-device ``choice`` off then on for ``device``: the
+    trial transfer (on ``device``, feed from the start, 0.4 R_min skin), or on the CPU the fast
+    impacts on thin walls (``"impacts"``, optionally with a moving plate) or spheres resting on
+    mesh floors (``"resting"``)."""
+    if scene_name != "trial" and device != "cpu":
+        pytest.skip("the scene is built on the CPU")
+    kind = "cuda" if device != "cpu" else "cpu"
+    runs = []
+    for on in (False, True):
+        monkeypatch.setitem(choice, kind, on)
+        if scene_name == "trial":
+            runs.append(trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5,
+                                            neighbor_skin=0.4))
+        elif scene_name == "impacts":
+            runs.append(impact_scene(20.0, skin=0.5, moving_plate=moving_plate))
+        else:
+            runs.append(resting_scene())
+    return runs
+
+
 @pytest.mark.parametrize("scene_name", ["trial", "impacts"])
 def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, monkeypatch):
     """Each row entry's candidate computed first, in a launch of its own (CUDA's choice,
@@ -76,19 +97,9 @@ def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, mo
     contact rows bit-identical over 3000 steps (the trial transfer with its factory, belts and
     chute; the fast impacts on thin walls, whose remembered sides and swept crossings are in the
     candidates too), on the CPU and, where present, on CUDA."""
-    if scene_name == "impacts" and device != "cpu":
-        pytest.skip("the impact scene is built on the CPU")
     from warpdem import solver
-    kind = "cuda" if device != "cpu" else "cpu"
-    runs = []
-    for first in (False, True):
-        monkeypatch.setitem(solver.ROW_CANDIDATES_FIRST, kind, first)
-        if scene_name == "trial":
-            runs.append(trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5,
-                                            neighbor_skin=0.4))
-        else:
-            runs.append(impact_scene(20.0, skin=0.5))
-        assert runs[-1].solver.mesh_rows.evaluated_first == first
+    runs = runs_off_and_on(solver.ROW_CANDIDATES_FIRST, device, scene_name, monkeypatch)
+    assert [sim.solver.mesh_rows.evaluated_first for sim in runs] == [False, True]
     touched = np.zeros(runs[1].model.particle_count, dtype=bool)
     every = 250 if scene_name == "trial" else 25  # the impacts are brief
     for _ in range(3000 // every):
@@ -108,21 +119,9 @@ def test_mesh_stage_beside_the_pair_contacts_changes_no_force(device, scene_name
     the dissipated energy within 1e-6 (its loss terms are summed in another order). The trial
     transfer (belts, factory); the impacts with a moving plate; spheres that start resting on
     mesh floors (the first evaluation's forces, added without a kick)."""
-    if scene_name != "trial" and device != "cpu":
-        pytest.skip("the scene is built on the CPU")
     from warpdem import solver
-    kind = "cuda" if device != "cpu" else "cpu"
-    runs = []
-    for apart in (False, True):
-        monkeypatch.setitem(solver.MESH_BESIDE_PAIRS, kind, apart)
-        if scene_name == "trial":
-            runs.append(trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5,
-                                            neighbor_skin=0.4))
-        elif scene_name == "impacts":
-            runs.append(impact_scene(20.0, skin=0.5, moving_plate=True))
-        else:
-            runs.append(resting_scene())
-        assert runs[-1].solver.mesh_apart == apart
+    runs = runs_off_and_on(solver.MESH_BESIDE_PAIRS, device, scene_name, monkeypatch, moving_plate=True)
+    assert [sim.solver.mesh_apart for sim in runs] == [False, True]
     every = 250 if scene_name == "trial" else 25
     touched = np.zeros(runs[1].model.particle_count, dtype=bool)
     for _ in range(3000 // every):
