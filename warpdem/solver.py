@@ -67,9 +67,9 @@ adds to the particle contacts', so that the mesh stage (row candidates, mesh con
 a CUDA stream of its own beside the particle contacts: a small scene's step then waits for the
 longer of the two, not their sum (a CUDA graph holds the fork). By device kind; the CPU runs the
 stages in turn either way. Off on CUDA too until a GPU has timed it and run its CUDA test
-(``bench_trial_transfer.py --beside-pairs yes``, ``gpu_check.sh`` part T_BESIDE). The forces are the same to the bit (one sum either way); the loss
-terms of a particle with several mesh contacts are summed in another order. Tests run the CUDA
-choice on the CPU too."""
+(``bench_trial_transfer.py --beside-pairs yes``, ``gpu_check.sh`` part T_BESIDE). The forces are
+the same to the bit (one sum either way); the loss terms of a particle with several mesh contacts
+are summed in another order. Tests run the CUDA choice on the CPU too."""
 
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
