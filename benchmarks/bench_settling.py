@@ -52,11 +52,13 @@ max_contacts_per_particle). Without a skin the neighbour rows take as many colum
 
 def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
           rolling_model: str = "epsd", track_energy: bool = True,
-          max_contacts: int | None = MAX_CONTACTS) -> wd.Simulation:
+          max_contacts: int | None = MAX_CONTACTS, shuffle: bool = False) -> wd.Simulation:
     """A block of ``count`` spheres on a jittered lattice above the floor of a box; ``rolling_friction``
     mu_r [-] (0: no rolling friction compiled in), ``rolling_model`` "epsd" or "constant",
     ``track_energy`` False drops the loss ledger, ``max_contacts`` columns of the contact rows
-    (None: the library's default, 8 for equal spheres, growing on overflow)."""
+    (None: the library's default, 8 for equal spheres, growing on overflow); ``shuffle``: the spheres
+    in a random slot order (as after a flow has mixed them), not the lattice's, which keeps
+    neighbours in nearby slots."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
@@ -65,6 +67,8 @@ def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float
     idx = np.arange(count)
     centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * SPACING
     centers = centers + RADIUS + rng.uniform(-5e-4, 5e-4, centers.shape) * RADIUS
+    if shuffle:
+        centers = centers[np.random.default_rng(2).permutation(count)]
     scene = wd.Scene()
     width = side * SPACING + 0.5 * RADIUS
     scene.add_box((0.0, 0.0, 0.0), (width, width, layers * SPACING * 3.0), rock)
@@ -193,7 +197,7 @@ def run_size(count: int, device: str, skin: float, args) -> dict:
         wp.synchronize_device(d)
         base = wp.get_mempool_used_mem_current(d)
     started = time.perf_counter()
-    sim = build(count, device, skin)
+    sim = build(count, device, skin, shuffle=args.shuffle)
     built = time.perf_counter() - started
     sim.step(args.settle_steps)
     per_step = time_steps(sim, args.steps, args.repeats)
@@ -260,6 +264,8 @@ def main(argv=None):
     parser.add_argument("--snapshot-host", action="store_true",
                         help="keep the watchdog's last good state in host memory (warpdem.watchdog."
                              "SNAPSHOT_FREE_FRACTION = 0), for an A/B of where it is kept")
+    parser.add_argument("--shuffle", action="store_true",
+                        help="spheres in a random slot order (as a mixed flow leaves them), not the lattice's")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
     args = parser.parse_args(argv)
