@@ -200,6 +200,9 @@ def run_size(count: int, device: str, skin: float, args) -> dict:
     sim = build(count, device, skin, shuffle=args.shuffle)
     built = time.perf_counter() - started
     sim.step(args.settle_steps)
+    if args.sort:
+        sim.sort_particles()  # by cell (warpdem.reorder), after the settling, before the timing
+        sim.step(2)  # the graphs captured again
     per_step = time_steps(sim, args.steps, args.repeats)
     stages = time_stages(sim, args.stage_steps)
     held = sum(b for _, b, _ in array_bytes(sim))
@@ -266,6 +269,9 @@ def main(argv=None):
                              "SNAPSHOT_FREE_FRACTION = 0), for an A/B of where it is kept")
     parser.add_argument("--shuffle", action="store_true",
                         help="spheres in a random slot order (as a mixed flow leaves them), not the lattice's")
+    parser.add_argument("--sort", action="store_true",
+                        help="sort the particles' slots by cell once before the timing (with --shuffle: what the "
+                             "sort wins back)")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
     args = parser.parse_args(argv)

@@ -81,6 +81,12 @@ def positive_int(field: str, value) -> int:
     return int(value)
 
 
+def non_negative_int(field: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{field} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 def _unit(unit: str) -> str:
     return f" [{unit}]" if unit else ""
 

@@ -195,6 +195,12 @@ class EnergyLedger:
             removed=ext["removed"], initial=self.initial, residual=float(residual), energy_in=self._energy_in,
             residual_percent=float(percent))
 
+    def permute_slots(self, order: np.ndarray) -> None:
+        """Follow a sort of the slots (slot s now holds old slot ``order[s]``: warpdem.reorder)."""
+        if self._slots is not None and len(self._slots["active"]) == len(order):
+            self._slots = {k: (v[order] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(order) else v)
+                           for k, v in self._slots.items()}
+
     # -- checkpoint protocol -------------------------------------------------------------------
     def checkpoint_state(self) -> dict:
         out = {"initial": self.initial, "energy_in": self._energy_in,

@@ -160,6 +160,14 @@ class MassFlowSensor(Sensor):
         return {"mass_flow_kg_s": rate, "mass_flow_t_h": rate * TONNES_PER_HOUR_PER_KG_PER_S,
                 "mass_total_kg": self.total_mass, "particles_total": float(self.total_count)}
 
+    def permute_slots(self, order: np.ndarray) -> None:
+        """Follow a sort of the slots (slot s now holds old slot ``order[s]``: warpdem.reorder)."""
+        if self._side is not None:
+            self._side, self._x, self._active, self._speed = (a[order] for a in (self._side, self._x, self._active,
+                                                                                 self._speed))
+            if self._ids is not None:
+                self._ids = self._ids[order]
+
     def checkpoint_state(self):
         out = {"total_mass": self.total_mass, "total_count": self.total_count, "window_mass": self._window_mass,
                "window_start": self._window_start}
@@ -248,6 +256,9 @@ class VelocityGridSensor(Sensor):
         count = self._count / self._samples
         self._reset()
         return {"velocity": velocity, "speed": speed, "particle_count": count}
+
+    def permute_slots(self, order: np.ndarray) -> None:
+        """Nothing to follow in a sort of the slots (the sums are per grid box, not per slot)."""
 
     def checkpoint_state(self):
         return {"mass": self._mass, "momentum": self._momentum, "speed": self._speed, "count": self._count,
@@ -420,6 +431,14 @@ class WallLoadSensor(Sensor):
                "impact_energy": self._impact.copy()}
         self._reset()
         return out
+
+    def permute_slots(self, order: np.ndarray) -> None:
+        """Follow a sort of the slots (slot s now holds old slot ``order[s]``: warpdem.reorder)."""
+        new_slot = np.empty(len(order), dtype=np.int64)
+        new_slot[order] = np.arange(len(order))
+        self._touching = {(int(new_slot[p]), e) for p, e in self._touching}
+        if self._v_prev is not None:
+            self._v_prev = self._v_prev[order]
 
     def checkpoint_state(self):
         pairs = np.array(sorted(self._touching), dtype=np.int64).reshape(-1, 2)

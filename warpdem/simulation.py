@@ -89,6 +89,9 @@ class Simulation:
             watchdog stops the run; ``None`` keeps it in memory only (``last_good``).
         initial_overlap_speed: particles created overlapping are released at no more than this
             speed [m/s] (> 0) until they separate; a warning says how many.
+        sort_interval: steps between sorts of the particles' slots by cell (integer >= 0; 0, the
+            default: never), which keep neighbours in nearby memory as a flow mixes them (see
+            :meth:`sort_particles`; not with clumps).
     """
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
@@ -97,7 +100,8 @@ class Simulation:
                  neighbor_skin: float = 0.0, mesh_candidate_capacity: int | None = None,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
-                 watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1):
+                 watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1,
+                 sort_interval: int = 0):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a warpdem.Scene, got {type(scene).__name__}")
         rayleigh_fraction = check.in_range("rayleigh_fraction", rayleigh_fraction, 0.0, 1.0,
@@ -106,6 +110,7 @@ class Simulation:
             dt = check.positive("dt", dt, "s")
         overlap_limit = check.in_range("overlap_limit", overlap_limit, 0.0, 1.0, low_open=True, high_open=False)
         self.watchdog_interval = check.positive_int("watchdog_interval", watchdog_interval)
+        self.sort_interval = check.non_negative_int("sort_interval", sort_interval)
         initial_overlap_speed = check.positive("initial_overlap_speed", initial_overlap_speed, "m/s")
         if failure_checkpoint is not None and not isinstance(failure_checkpoint, (str, os.PathLike)):
             raise ValueError(f"failure_checkpoint must be a path or None, got {failure_checkpoint!r}")
@@ -184,6 +189,13 @@ class Simulation:
         """Host side of the scene's factories (insertion between chunks of steps), or None."""
         self.components: dict[str, object] = {}
         """Named parts with state of their own (factories, belts, sensors): see register_component."""
+        self._slot_followers: list = []
+        """Parts outside ``components`` whose per-slot state follows a sort (a Recorder's sensors
+        and ledger): see :meth:`follow_slots`."""
+        self._last_sort = 0
+        if self.sort_interval and m.bodies is not None:
+            raise ValueError("sort_interval must be 0 for a scene with clumps (their bodies name their spheres' "
+                             f"slots), got {self.sort_interval}")
         self.last_good = LastGoodState()
         """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`); before
         the first, the initial state (rows that overflow at once grow and start again from it)."""
@@ -338,12 +350,32 @@ class Simulation:
             return {}
         return self.model.removal.totals()
 
+    def sort_particles(self) -> bool:
+        """Reorder the particles' slots by hash-grid cell (Morton order), moving every per-slot
+        array, so that neighbours sit in nearby slots: see :mod:`warpdem.reorder`. The physics
+        stays that of the unsorted run up to the order in which a particle's contact forces are
+        summed. Returns False, changing nothing, where the slots are in cell order already.
+        ``sort_interval`` runs it every so many steps (at the start of a watchdog chunk)."""
+        from .reorder import sort_particles
+
+        return sort_particles(self)
+
+    def follow_slots(self, component) -> None:
+        """Have ``component`` follow sorts of the slots (its ``permute_slots(order)``: slot s then
+        holds old slot ``order[s]``); components registered with :meth:`register_component` do."""
+        if not any(component is c for c in self._slot_followers):
+            self._slot_followers.append(component)
+
     def _step_chunk(self, count: int):
-        """``count`` steps in watchdog chunks: copy the last good state, step, check the alarms."""
+        """``count`` steps in watchdog chunks: sort the slots when due, copy the last good state,
+        step, check the alarms."""
         while count > 0:
             chunk = min(count, self.watchdog_interval)
             if self.relaxation.active:
                 chunk = min(chunk, 100)
+            if self.sort_interval and self.step_count - self._last_sort >= self.sort_interval:
+                self._last_sort = self.step_count
+                self.sort_particles()
             self.last_good.capture(self)
             self._steps(chunk)
             alarms = self.solver.read_alarms()

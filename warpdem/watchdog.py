@@ -238,6 +238,15 @@ class InitialOverlapRelaxation:
             return
         self.speed_caps.assign(np.where(self.held, self.caps, 0.0).astype(np.float32))
 
+    def permute_slots(self, order: np.ndarray) -> None:
+        """Follow a sort of the slots (slot s now holds old slot ``order[s]``: warpdem.reorder)."""
+        if getattr(self, "held", None) is not None:
+            self.held = self.held[order]
+        if isinstance(getattr(self, "caps", None), np.ndarray):
+            self.caps = self.caps[order]
+        if self.active:
+            self.speed_caps.assign(np.where(self.held, self.caps, 0.0).astype(np.float32))
+
     def _release(self):
         """Let every particle go and give the caps' device memory back."""
         self.active = False

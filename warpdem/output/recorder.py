@@ -76,6 +76,8 @@ class Recorder:
         if len(set(names)) != len(names):
             raise ValueError(f"sensor names must be unique, got {names}")
         self.ledger = EnergyLedger(sim) if ledger else None
+        for component in self.sensors + ([self.ledger] if self.ledger is not None else []):
+            sim.follow_slots(component)  # their per-slot state follows sorts of the slots
         self.contacts = bool(contacts)
         self.checkpoint_path = None if checkpoint is None else os.fspath(checkpoint)
         self.checkpoint_steps = None

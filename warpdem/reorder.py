@@ -1,0 +1,152 @@
+"""Particles sorted by cell: every per-slot array reordered so that neighbours sit in nearby slots.
+
+A flow mixes its particles, and factories refill the slots that sinks empty, so after a while a
+particle's neighbours sit in scattered slots and a contact evaluation reads their data from
+scattered addresses. On this project's CPU a dense block in random slot order runs 2.4x slower
+than in lattice order at 125,000 spheres and 3.2x at 343,000 (benchmarks/RESULTS.md,
+``bench_settling.py --shuffle``). :func:`sort_particles` moves the data itself, not only an index:
+the active particles in Morton order of their hash-grid cell, then the free slots (so the
+per-particle launches, which cover the slots up to the last active one, shrink to the active
+count).
+
+What moves: every array a checkpoint holds per slot (the state, the contact history, the
+``particle_*`` arrays of the model and their host copies, the persistent ids), the contact rows'
+partners (renumbered, each row again ascending in partner, in the solver's layout), and the
+per-slot state of the components that follow the slots (``permute_slots(order)``: the mass-flow
+and wall-load sensors, the energy ledger and the start-up overlap relaxation). What is rebuilt: the neighbour rows, the mesh
+candidate rows and plane masks (the next step rebuilds them), and the step graphs. The physics is
+that of the unsorted run, up to the order in which each particle's contact forces are summed.
+
+Not sorted: scenes with clumps (their bodies name their spheres' slots).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MORTON_BITS = 21
+"""Bits of each cell coordinate in the 63-bit Morton key (2^21 cells an axis)."""
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """The low 21 bits of each uint64 of ``v`` spread to every third bit (bit k to bit 3k)."""
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return v
+
+
+def morton_keys(cells: np.ndarray) -> np.ndarray:
+    """Morton (Z-order) key of each integer cell (k, 3) >= 0, uint64: nearby cells, nearby keys."""
+    c = cells.astype(np.uint64)
+    return _spread_bits(c[:, 0]) | (_spread_bits(c[:, 1]) << np.uint64(1)) | (_spread_bits(c[:, 2]) << np.uint64(2))
+
+
+def cell_order(positions: np.ndarray, active: np.ndarray, cell_size: float) -> np.ndarray:
+    """``order`` (int64, (n,)) with slot s of the sorted arrays holding old slot ``order[s]``: the
+    active particles ascending in the Morton key of their cell (``cell_size`` [m]; ties keep their
+    slot order), then the free slots in their slot order."""
+    slots = np.flatnonzero(active)
+    if slots.size == 0:
+        return np.arange(len(active))
+    x = np.asarray(positions, dtype=np.float64)[slots]
+    cells = np.floor((x - x.min(axis=0)) / cell_size)
+    cells = np.minimum(cells, 2**MORTON_BITS - 1)
+    keys = morton_keys(cells)
+    sorted_active = slots[np.argsort(keys, kind="stable")]
+    return np.concatenate([sorted_active, np.flatnonzero(~np.asarray(active, dtype=bool))])
+
+
+def renumbered_contact_rows(rows: dict, order: np.ndarray, where: str) -> dict:
+    """Particle contact rows (numpy ``other``, ``spring``, ``rolling``, ``count``; the full
+    layout) with their rows moved (row s is old row ``order[s]``) and their particle partners
+    renumbered to the new slots, each row again ascending in partner, the planes (listed as
+    ``particle_count + p``) after the particles as before."""
+    from .checkpoint import _filled, _packed_rows
+
+    n = len(order)
+    moved = {name: value[order] for name, value in rows.items()}
+    new_slot = np.empty(n, dtype=np.int64)
+    new_slot[order] = np.arange(n)
+    other, count = moved["other"], moved["count"]
+    row, column = _filled(count, other.shape[1])
+    partner = other[row, column].astype(np.int64)
+    partner = np.where(partner < n, new_slot[np.minimum(partner, n - 1)], partner)
+    entries = np.lexsort((partner, row))
+    values = {"other": partner[entries].astype(other.dtype)}
+    for name in ("spring", "rolling"):
+        if moved[name].shape[1] > 0:
+            values[name] = moved[name][row, column][entries]
+    return _packed_rows(moved, row[entries], values, n, where)
+
+
+def slot_followers(sim) -> list:
+    """The components whose state is kept per slot and must follow a sort (see :func:`sort_particles`)."""
+    from .checkpoint import _components
+
+    found = list(_components(sim, None).values())
+    for extra in getattr(sim, "_slot_followers", []):
+        if not any(extra is f for f in found):
+            found.append(extra)
+    return found
+
+
+def _holds_slot_arrays(component, n: int) -> bool:
+    """Whether ``component``'s checkpoint state holds an array of one entry per slot."""
+    state = component.checkpoint_state()
+    return any(isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n for v in state.values())
+
+
+def sort_particles(sim) -> bool:
+    """Reorder every per-slot array of ``sim`` by cell (see the module docstring). Returns False,
+    changing nothing, where the slots are in cell order already. Raises ValueError for scenes with clumps, and for a component that keeps
+    per-slot state without a ``permute_slots(order)`` method (it would be scrambled)."""
+    import warp as wp
+
+    from .checkpoint import _arrays_of, _assign, _host_arrays, _model_arrays, contact_rows_layout, convert_contact_rows
+
+    model = sim.model
+    n = model.particle_count
+    if model.bodies is not None:
+        raise ValueError("sort_particles: scenes with clumps are not sorted (their bodies name their spheres' "
+                         "slots); set sort_interval=0")
+    followers = slot_followers(sim)
+    for component in followers:
+        if hasattr(component, "permute_slots"):
+            continue
+        if _holds_slot_arrays(component, n):
+            raise ValueError(f"sort_particles: component {type(component).__name__} keeps state per particle "
+                             f"slot and has no permute_slots(order) method, so a sort would scramble it; "
+                             f"give it one, or set sort_interval=0")
+    active = model.particle_active.numpy() != 0
+    order = cell_order(sim.state.positions.numpy(), active, sim.solver.search.cell_size)
+    if np.array_equal(order, np.arange(n)):
+        return False
+    where = "sort_particles"
+    per_slot = [(name, a) for name, a in _arrays_of(sim.state) if a.ndim >= 1 and a.shape[0] == n and name != "time"]
+    per_slot += [(name, a) for name, a in _model_arrays(model) if name.startswith("particle_")]
+    for name, array in per_slot:
+        _assign(array, np.ascontiguousarray(array.numpy()[order]), f"{where} {name}")
+    history = dict(_arrays_of(sim.contacts_history))
+    layout = contact_rows_layout(sim)
+    particle_rows = {name: history[name].numpy() for name in ("other", "spring", "rolling", "count")}
+    rows = convert_contact_rows(particle_rows, n, layout, "full", where)
+    rows = convert_contact_rows(renumbered_contact_rows(rows, order, where), n, "full", layout, where)
+    for name, array in history.items():
+        values = rows[name] if name in rows else array.numpy()[order]
+        _assign(array, np.ascontiguousarray(values), f"{where} contacts.{name}")
+    for _, array in _host_arrays(model):
+        array[...] = array[order]
+    for component in followers:
+        if hasattr(component, "permute_slots"):
+            component.permute_slots(order)
+    search = sim.solver.search
+    search.cover_active()
+    sim._graphs.clear()
+    search.invalidate()
+    sim.solver.update_neighbors(sim.state)  # rows for reports before the next step (it rebuilds them too)
+    wp.synchronize_device(model.device)
+    return True
