@@ -224,3 +224,22 @@ def test_scenes_with_clumps_are_not_sorted():
     sim = wd.Simulation(scene, device="cpu")
     with pytest.raises(ValueError, match="scenes with clumps are not sorted"):
         sim.sort_particles()
+
+
+def test_a_restart_of_a_sorted_run_sorts_when_the_uninterrupted_run_does(tmp_path):
+    """The checkpoint keeps the step of the last sort: a run sorted every 150 steps, restarted
+    from a checkpoint written between two sorts, equals the uninterrupted run to the bit."""
+    from warpdem.checkpoint import load_checkpoint, save_checkpoint
+
+    reference = feed_scene(150)
+    reference.run(0.2)
+    path = save_checkpoint(reference, tmp_path / "sorted.h5")
+    assert 0 < reference.step_count - reference._last_sort < 150
+    reference.run(0.15)
+    restarted = feed_scene(150)
+    load_checkpoint(restarted, path)
+    restarted.run(0.15)
+    assert restarted.step_count == reference.step_count and restarted._last_sort == reference._last_sort
+    for name in ("positions", "velocities", "angular_velocities", "dissipated"):
+        np.testing.assert_array_equal(getattr(restarted.state, name).numpy(), getattr(reference.state, name).numpy())
+    np.testing.assert_array_equal(restarted.model.host["particle_id"], reference.model.host["particle_id"])

@@ -202,6 +202,7 @@ def save_checkpoint(sim, path, *, extra: dict | None = None, metadata: dict | No
         f.attrs["warpdem_version"] = warpdem.__version__
         f.attrs["time"] = float(sim.time)
         f.attrs["step_count"] = int(sim.step_count)
+        f.attrs["last_sort_step"] = int(getattr(sim, "_last_sort", 0))  # sort_interval counts from it
         f.attrs["dt"] = float(sim.dt)
         f.attrs["particle_count"] = int(model.particle_count)
         f.attrs["plane_count"] = int(model.plane_count)
@@ -376,6 +377,7 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
             if name in f["model_host"]:
                 array[...] = f["model_host"][name][()]
         sim.step_count = int(f.attrs["step_count"])
+        sim._last_sort = int(f.attrs.get("last_sort_step", 0))
         sim.time = float(f.attrs["time"])
         sim.solver.search.cover_active()  # the restored particles' slots
         sim._graphs.clear()
