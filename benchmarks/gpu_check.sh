@@ -8,6 +8,8 @@
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
 #   T_ROWS: mesh kernel and trial step with the row candidates computed first or in the mesh kernel
+#   T_SORT: the dense block (SORT_N spheres, default 1M) in lattice order, in random slot order
+#   (--shuffle) and shuffled then sorted by cell (--shuffle --sort), alternated
 #   T_BESIDE: trial step with the mesh stage beside the particle contacts (MESH_BESIDE_PAIRS) or
 #   after them, alternated, and the CUDA test of both ways (test_mesh_skin -k beside)
 #   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch:
@@ -60,6 +62,14 @@ if on "${T_ROWS:-0}"; then
             --cache /tmp/mesh_cache --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -4 | tee -a "$out/rows_ab.log"
         timeout "$T_ROWS" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
             --steps 2000 --repeats 3 --row-candidates-first $v 2>&1 | grep -v "^Module" | tail -2 | tee -a "$out/rows_ab.log"
+    done
+fi
+if on "${T_SORT:-0}"; then
+    for flags in "" "--shuffle" "--shuffle --sort" "" "--shuffle" "--shuffle --sort"; do
+        echo "== dense ${SORT_N:-1000000} $flags" | tee -a "$out/sort.log"
+        timeout "$T_SORT" python3 benchmarks/bench_settling.py --device cuda:0 --sizes ${SORT_N:-1000000} --skins 0.4 \
+            --settle-steps 50 --steps 100 --repeats 3 --stage-steps 5 --no-baseline $flags 2>&1 \
+            | grep -v "^Module\|^step took" | tail -1 | tee -a "$out/sort.log"
     done
 fi
 if on "${T_BESIDE:-0}"; then
