@@ -149,7 +149,7 @@ def feed_scene(sort_interval):
                       kg_per_second=0.5, velocity=(1.0, 0.0, -1.0), interval=0.01, seed=4, capacity=200)
     scene.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), rock)
     scene.set_domain((-0.3, -0.3, -0.05), (0.3, 0.3, 0.5))
-    return wd.Simulation(scene, device="cpu", neighbor_skin=0.4, sort_interval=sort_interval)
+    return wd.Simulation(scene, device="cpu", rayleigh_fraction=0.15, neighbor_skin=0.4, sort_interval=sort_interval)
 
 
 def test_factory_sinks_and_sensors_follow_the_sorts(tmp_path):
@@ -234,7 +234,7 @@ def test_a_restart_of_a_sorted_run_sorts_when_the_uninterrupted_run_does(tmp_pat
     reference = feed_scene(150)
     reference.run(0.2)
     path = save_checkpoint(reference, tmp_path / "sorted.h5")
-    assert 0 < reference.step_count - reference._last_sort < 150
+    assert reference.step_count > reference._last_sort > 0, "written between two sorts"
     reference.run(0.15)
     restarted = feed_scene(150)
     load_checkpoint(restarted, path)

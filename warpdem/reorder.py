@@ -14,7 +14,13 @@ What moves: every array a checkpoint holds per slot (the state, the contact hist
 partners (renumbered, each row again ascending in partner, in the solver's layout), and the
 per-slot state of the components that follow the slots (``permute_slots(order)``: the mass-flow
 and wall-load sensors, the energy ledger and the start-up overlap relaxation). What is rebuilt: the neighbour rows, the mesh
-candidate rows and plane masks (the next step rebuilds them), and the step graphs. The physics is
+candidate rows and plane masks (the next step rebuilds them), and the step graphs.
+
+Where the contact rows hold each pair twice (the full layout: CUDA), the sort runs on the device:
+Morton keys, a radix sort, a gather of each array (copied back in place) and the rows renumbered
+in a kernel; only the order (4 bytes a slot) comes to the host, for the host copies and the
+components. Where they hold each pair once (the CPU's half layout), the host converts them to the
+full layout and back, with numpy, as checkpoints do. The physics is
 that of the unsorted run, up to the order in which each particle's contact forces are summed.
 
 Not sorted: scenes with clumps (their bodies name their spheres' slots).
@@ -23,6 +29,8 @@ Not sorted: scenes with clumps (their bodies name their spheres' slots).
 from __future__ import annotations
 
 import numpy as np
+
+from .kernels.reorder import MORTON_OFFSET
 
 MORTON_BITS = 21
 """Bits of each cell coordinate in the 63-bit Morton key (2^21 cells an axis)."""
@@ -47,14 +55,15 @@ def morton_keys(cells: np.ndarray) -> np.ndarray:
 
 def cell_order(positions: np.ndarray, active: np.ndarray, cell_size: float) -> np.ndarray:
     """``order`` (int64, (n,)) with slot s of the sorted arrays holding old slot ``order[s]``: the
-    active particles ascending in the Morton key of their cell (``cell_size`` [m]; ties keep their
-    slot order), then the free slots in their slot order."""
+    active particles ascending in the Morton key of their cell (floor(x / ``cell_size`` [m]) in
+    float32, offset by MORTON_OFFSET, as :func:`warpdem.kernels.reorder.morton_cell_keys` computes
+    it; ties keep their slot order), then the free slots in their slot order."""
     slots = np.flatnonzero(active)
     if slots.size == 0:
         return np.arange(len(active))
-    x = np.asarray(positions, dtype=np.float64)[slots]
-    cells = np.floor((x - x.min(axis=0)) / cell_size)
-    cells = np.minimum(cells, 2**MORTON_BITS - 1)
+    x = np.asarray(positions, dtype=np.float32)[slots]
+    cells = np.floor(x * np.float32(1.0 / cell_size)) + np.float32(MORTON_OFFSET)
+    cells = np.clip(cells, 0, 2**MORTON_BITS - 1)
     keys = morton_keys(cells)
     sorted_active = slots[np.argsort(keys, kind="stable")]
     return np.concatenate([sorted_active, np.flatnonzero(~np.asarray(active, dtype=bool))])
@@ -121,23 +130,28 @@ def sort_particles(sim) -> bool:
             raise ValueError(f"sort_particles: component {type(component).__name__} keeps state per particle "
                              f"slot and has no permute_slots(order) method, so a sort would scramble it; "
                              f"give it one, or set sort_interval=0")
-    active = model.particle_active.numpy() != 0
-    order = cell_order(sim.state.positions.numpy(), active, sim.solver.search.cell_size)
-    if np.array_equal(order, np.arange(n)):
-        return False
-    where = "sort_particles"
     per_slot = [(name, a) for name, a in _arrays_of(sim.state) if a.ndim >= 1 and a.shape[0] == n and name != "time"]
     per_slot += [(name, a) for name, a in _model_arrays(model) if name.startswith("particle_")]
-    for name, array in per_slot:
-        _assign(array, np.ascontiguousarray(array.numpy()[order]), f"{where} {name}")
     history = dict(_arrays_of(sim.contacts_history))
     layout = contact_rows_layout(sim)
-    particle_rows = {name: history[name].numpy() for name in ("other", "spring", "rolling", "count")}
-    rows = convert_contact_rows(particle_rows, n, layout, "full", where)
-    rows = convert_contact_rows(renumbered_contact_rows(rows, order, where), n, "full", layout, where)
-    for name, array in history.items():
-        values = rows[name] if name in rows else array.numpy()[order]
-        _assign(array, np.ascontiguousarray(values), f"{where} contacts.{name}")
+    if layout == "full":  # on the device: keys, a radix sort and gathers; only the order crosses
+        order = _sort_on_device(sim, per_slot, history)
+        if order is None:
+            return False
+    else:  # each pair held once (the CPU): the rows are converted on the host
+        active = model.particle_active.numpy() != 0
+        order = cell_order(sim.state.positions.numpy(), active, sim.solver.search.cell_size)
+        if np.array_equal(order, np.arange(n)):
+            return False
+        where = "sort_particles"
+        for name, array in per_slot:
+            _assign(array, np.ascontiguousarray(array.numpy()[order]), f"{where} {name}")
+        particle_rows = {name: history[name].numpy() for name in ("other", "spring", "rolling", "count")}
+        rows = convert_contact_rows(particle_rows, n, layout, "full", where)
+        rows = convert_contact_rows(renumbered_contact_rows(rows, order, where), n, "full", layout, where)
+        for name, array in history.items():
+            values = rows[name] if name in rows else array.numpy()[order]
+            _assign(array, np.ascontiguousarray(values), f"{where} contacts.{name}")
     for _, array in _host_arrays(model):
         array[...] = array[order]
     for component in followers:
@@ -150,3 +164,38 @@ def sort_particles(sim) -> bool:
     sim.solver.update_neighbors(sim.state)  # rows for reports before the next step (it rebuilds them too)
     wp.synchronize_device(model.device)
     return True
+
+
+def _sort_on_device(sim, per_slot: list, history: dict) -> np.ndarray | None:
+    """Sort the slots on the device (contact rows in the full layout): the order of
+    :func:`cell_order` from a radix sort of the cells' Morton keys, every per-slot array gathered
+    and copied back in place, the contact rows' partners renumbered and each row sorted again.
+    Returns the order (host int64), or None where it is the identity (nothing changed)."""
+    import warp as wp
+
+    from .kernels.reorder import gather_slot_rows, gather_slots, invert_order, morton_cell_keys, renumber_contact_rows
+
+    model = sim.model
+    device = model.device
+    n = model.particle_count
+    keys = wp.empty(2 * n, dtype=wp.uint64, device=device)
+    slots = wp.empty(2 * n, dtype=wp.int32, device=device)
+    wp.launch(morton_cell_keys, dim=n, device=device, inputs=[
+        sim.state.positions, model.particle_active, 1.0 / sim.solver.search.cell_size, keys, slots])
+    wp.utils.radix_sort_pairs(keys, slots, n)
+    order_device = slots[:n]
+    order = order_device.numpy().astype(np.int64)
+    if np.array_equal(order, np.arange(n)):
+        return None
+    for _, array in list(per_slot) + [(k, a) for k, a in history.items() if a.ndim >= 1 and a.shape[0] == n]:
+        if array.size == 0:
+            continue
+        moved = wp.empty_like(array)
+        kernel = gather_slots if array.ndim == 1 else gather_slot_rows
+        wp.launch(kernel, dim=array.shape if array.ndim == 2 else n, device=device, inputs=[array, order_device, moved])
+        wp.copy(array, moved)
+    new_slot = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(invert_order, dim=n, device=device, inputs=[order_device, new_slot])
+    wp.launch(renumber_contact_rows, dim=n, device=device, inputs=[
+        new_slot, history["count"], history["other"], history["spring"], history["rolling"]])
+    return order
