@@ -6,11 +6,13 @@ import sys
 
 import numpy as np
 import pytest
+import warp as wp
 
 import warpdem as wd
 from warpdem.checkpoint import contact_rows_layout, convert_contact_rows
+from warpdem.kernels.reorder import spread_bits
 from warpdem.output import Recorder, RunFile
-from warpdem.reorder import cell_order, morton_keys
+from warpdem.reorder import cell_order
 from warpdem.sensors import MassFlowSensor, WallLoadSensor
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
@@ -58,13 +60,20 @@ def by_id(sim) -> dict:
     return out
 
 
-def test_morton_keys_interleave_the_cell_coordinates():
-    """Bit k of x, y, z goes to bits 3k, 3k + 1, 3k + 2 of the key."""
-    cells = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [3, 0, 0], [2**20, 0, 0], [5, 6, 7]])
-    keys = morton_keys(cells).tolist()
-    assert keys[:5] == [0, 1, 2, 4, 9]
-    assert keys[5] == 2**60
-    assert keys[6] == sum(((c >> b) & 1) << (3 * b + axis) for axis, c in enumerate((5, 6, 7)) for b in range(3))
+@wp.kernel
+def spread(values: wp.array(dtype=wp.uint64), out: wp.array(dtype=wp.uint64)):
+    i = wp.tid()
+    out[i] = spread_bits(values[i])
+
+
+def test_morton_bits_are_spread_to_every_third_bit():
+    """Bit k of a cell coordinate goes to bit 3k (x, y and z then interleave in the key)."""
+    values = [0, 1, 2, 3, 5, 2**20, 2**21 - 1, 2**21]
+    out = wp.zeros(len(values), dtype=wp.uint64, device="cpu")
+    wp.launch(spread, dim=len(values), inputs=[wp.array(values, dtype=wp.uint64, device="cpu"), out], device="cpu")
+    expected = [sum(((v >> b) & 1) << (3 * b) for b in range(21)) for v in values]
+    assert out.numpy().tolist() == expected
+    assert expected[-1] == 0, "bits above the 21st are dropped"
 
 
 def test_cell_order_puts_the_active_particles_first_in_cell_order():

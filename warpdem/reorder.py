@@ -20,8 +20,9 @@ Where the contact rows hold each pair twice (the full layout: CUDA), the sort ru
 Morton keys, a radix sort, a gather of each array (copied back in place) and the rows renumbered
 in a kernel; only the order (4 bytes a slot) comes to the host, for the host copies and the
 components. Where they hold each pair once (the CPU's half layout), the host converts them to the
-full layout and back, with numpy, as checkpoints do. The physics is
-that of the unsorted run, up to the order in which each particle's contact forces are summed.
+full layout and back, with numpy, as checkpoints do. The order itself comes from the same kernels
+on either device. The physics is that of the unsorted run, up to the order in which each
+particle's contact forces are summed.
 
 Not sorted: scenes with clumps (their bodies name their spheres' slots).
 """
@@ -30,43 +31,32 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels.reorder import MORTON_OFFSET
 
-MORTON_BITS = 21
-"""Bits of each cell coordinate in the 63-bit Morton key (2^21 cells an axis)."""
+def device_cell_order(positions, active, cell_size: float):
+    """The sort's order on the device of ``positions`` (int32 warp array (n,): slot s of the sorted
+    arrays holds old slot ``order[s]``): the active particles ascending in the Morton key of their
+    cell (floor(x / ``cell_size`` [m]), :func:`warpdem.kernels.reorder.morton_cell_keys`; ties keep
+    their slot order, Warp's radix sort being stable), then the free slots in their slot order."""
+    import warp as wp
 
+    from .kernels.reorder import morton_cell_keys
 
-def _spread_bits(v: np.ndarray) -> np.ndarray:
-    """The low 21 bits of each uint64 of ``v`` spread to every third bit (bit k to bit 3k)."""
-    v = v & np.uint64(0x1FFFFF)
-    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
-    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
-    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
-    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
-    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
-    return v
-
-
-def morton_keys(cells: np.ndarray) -> np.ndarray:
-    """Morton (Z-order) key of each integer cell (k, 3) >= 0, uint64: nearby cells, nearby keys."""
-    c = cells.astype(np.uint64)
-    return _spread_bits(c[:, 0]) | (_spread_bits(c[:, 1]) << np.uint64(1)) | (_spread_bits(c[:, 2]) << np.uint64(2))
+    n = positions.shape[0]
+    keys = wp.empty(2 * n, dtype=wp.uint64, device=positions.device)
+    slots = wp.empty(2 * n, dtype=wp.int32, device=positions.device)
+    wp.launch(morton_cell_keys, dim=n, device=positions.device, inputs=[positions, active, 1.0 / cell_size, keys,
+                                                                        slots])
+    wp.utils.radix_sort_pairs(keys, slots, n)
+    return slots[:n]
 
 
 def cell_order(positions: np.ndarray, active: np.ndarray, cell_size: float) -> np.ndarray:
-    """``order`` (int64, (n,)) with slot s of the sorted arrays holding old slot ``order[s]``: the
-    active particles ascending in the Morton key of their cell (floor(x / ``cell_size`` [m]) in
-    float32, offset by MORTON_OFFSET, as :func:`warpdem.kernels.reorder.morton_cell_keys` computes
-    it; ties keep their slot order), then the free slots in their slot order."""
-    slots = np.flatnonzero(active)
-    if slots.size == 0:
-        return np.arange(len(active))
-    x = np.asarray(positions, dtype=np.float32)[slots]
-    cells = np.floor(x * np.float32(1.0 / cell_size)) + np.float32(MORTON_OFFSET)
-    cells = np.clip(cells, 0, 2**MORTON_BITS - 1)
-    keys = morton_keys(cells)
-    sorted_active = slots[np.argsort(keys, kind="stable")]
-    return np.concatenate([sorted_active, np.flatnonzero(~np.asarray(active, dtype=bool))])
+    """:func:`device_cell_order` of host arrays (positions [m] (n, 3), active flags (n,)), as int64."""
+    import warp as wp
+
+    x = wp.array(np.asarray(positions, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device="cpu")
+    flags = wp.array(np.asarray(active).astype(np.int32), dtype=wp.int32, device="cpu")
+    return device_cell_order(x, flags, cell_size).numpy().astype(np.int64)
 
 
 def renumbered_contact_rows(rows: dict, order: np.ndarray, where: str) -> dict:
@@ -139,8 +129,8 @@ def sort_particles(sim) -> bool:
         if order is None:
             return False
     else:  # each pair held once (the CPU): the rows are converted on the host
-        active = model.particle_active.numpy() != 0
-        order = cell_order(sim.state.positions.numpy(), active, sim.solver.search.cell_size)
+        order = device_cell_order(sim.state.positions, model.particle_active,
+                                  sim.solver.search.cell_size).numpy().astype(np.int64)
         if np.array_equal(order, np.arange(n)):
             return False
         where = "sort_particles"
@@ -173,17 +163,12 @@ def _sort_on_device(sim, per_slot: list, history: dict) -> np.ndarray | None:
     Returns the order (host int64), or None where it is the identity (nothing changed)."""
     import warp as wp
 
-    from .kernels.reorder import gather_slot_rows, gather_slots, invert_order, morton_cell_keys, renumber_contact_rows
+    from .kernels.reorder import gather_slot_rows, gather_slots, invert_order, renumber_contact_rows
 
     model = sim.model
     device = model.device
     n = model.particle_count
-    keys = wp.empty(2 * n, dtype=wp.uint64, device=device)
-    slots = wp.empty(2 * n, dtype=wp.int32, device=device)
-    wp.launch(morton_cell_keys, dim=n, device=device, inputs=[
-        sim.state.positions, model.particle_active, 1.0 / sim.solver.search.cell_size, keys, slots])
-    wp.utils.radix_sort_pairs(keys, slots, n)
-    order_device = slots[:n]
+    order_device = device_cell_order(sim.state.positions, model.particle_active, sim.solver.search.cell_size)
     order = order_device.numpy().astype(np.int64)
     if np.array_equal(order, np.arange(n)):
         return None
