@@ -164,8 +164,8 @@ def feed_scene(sort_interval):
 def test_factory_sinks_and_sensors_follow_the_sorts(tmp_path):
     """A feed whose particles cross a mass-flow plane, land and slide on a floor and leave the
     domain, recorded with a mass-flow and a floor-load sensor and the energy ledger, sorted every
-    150 steps (about 13 sorts), against the same run unsorted, over 0.4 s: every particle (by id)
-    within 1 mm of its twin, the same particles inserted and removed, the same mass through the
+    150 steps (about 13 sorts), against the same run unsorted, over 0.4 s: the file's ids follow
+    the particles from frame to frame, every particle (by id) within 1 mm of its twin, the same particles inserted and removed, the same mass through the
     plane to 1 %, floor loads and impact energies within 5 %, and a ledger residual as small.
     (The runs agree to the bit until the first landings, then the collisions amplify the rounding
     of forces summed in another order, about tenfold each 0.05 s: a longer run diverges.)"""
@@ -184,6 +184,14 @@ def test_factory_sinks_and_sensors_follow_the_sorts(tmp_path):
         with RunFile(path) as run:
             sensors = run.sensors()
             energy = run.energy()
+            frames = [run.frame(k) for k in range(run.frame_count)]
+        # the files' ids follow the particles: between frames 0.05 s apart, an id moves at most
+        # what 3 m/s allows (slot numbers would jump, as factories refill slots and sorts move them)
+        for before, after in zip(frames, frames[1:]):
+            assert len(np.unique(after["id"])) == len(after["id"])
+            x0 = dict(zip(before["id"].tolist(), before["position"]))
+            jumps = [np.linalg.norm(x - x0[i]) for i, x in zip(after["id"].tolist(), after["position"]) if i in x0]
+            assert max(jumps, default=0.0) < 0.15
         results.append({"inserted": sim.factories.factories[0].inserted, "removed": sim.removed(),
                         "flow": sensors["flow"]["mass_total_kg"][-1], "floor": sensors["floor"],
                         "residual": np.abs(energy["residual_percent"]).max(), "sorts": sum(map(bool, sorts)),

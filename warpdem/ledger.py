@@ -144,7 +144,7 @@ class EnergyLedger:
         energy = _slot_energies(model, state)
         lost = state.dissipated.numpy().astype(np.float64).sum(axis=1)
         ids = getattr(model, "particle_id", None)
-        ids = None if ids is None else (ids.numpy() if hasattr(ids, "numpy") else np.asarray(ids))
+        ids = None if ids is None else (ids.numpy() if hasattr(ids, "numpy") else np.array(ids))  # a copy
         now = float(sim.time)
         prev = self._slots
         if prev is not None and len(prev["active"]) == len(active):

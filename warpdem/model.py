@@ -81,6 +81,14 @@ class Model:
     def max_radius(self) -> float:
         return float(self.host["radius"].max())
 
+    @property
+    def particle_id(self) -> np.ndarray | None:
+        """Persistent id of the particle in each slot (host int64 (particle_count,), -1 for a
+        free slot; ``Simulation`` numbers them), or None before a Simulation has: the outputs'
+        "id", and what sensors and the ledger use to tell a refilled slot from a moved particle.
+        A particle keeps its id when a factory refills other slots or a sort moves it."""
+        return self.host.get("particle_id")
+
 
 @dataclass
 class State:

@@ -54,7 +54,8 @@ def _particle_ids(sim) -> np.ndarray | None:
     ids = getattr(sim.model, "particle_id", None)
     if ids is None:
         return None
-    return ids.numpy() if hasattr(ids, "numpy") else np.asarray(ids)
+    # a copy: the model's host array changes in place (factories number refilled slots, sorts move them)
+    return ids.numpy() if hasattr(ids, "numpy") else np.array(ids)
 
 
 def _name(value, default):
