@@ -118,7 +118,7 @@ def test_python_scene_runs_like_warpdem_run(scene_file, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["missing", "syntax", "raises", "no_build", "bad_param", "unwritable", "bad_value",
-                                  "unstable"])
+                                  "bad_sort", "unstable"])
 def test_errors_are_one_line_and_leave_no_complete_file(tmp_path, case):
     out = tmp_path / "out"
     scene = tmp_path / "scene.py"
@@ -149,6 +149,10 @@ def test_errors_are_one_line_and_leave_no_complete_file(tmp_path, case):
         scene.write_text(SCENE)
         args = ["--duration", "-1"]
         expect = "--duration must be > 0"
+    elif case == "bad_sort":
+        scene.write_text(SCENE)
+        args = ["--sort-every", "-5"]
+        expect = "--sort-every must be an integer >= 0, got -5"
     elif case == "unstable":
         # a huge time step: the watchdog stops the run part-way
         scene.write_text(SCENE.replace("rayleigh_fraction=0.2)", "dt=2e-3)"))
@@ -164,6 +168,22 @@ def test_errors_are_one_line_and_leave_no_complete_file(tmp_path, case):
         if case == "unstable":
             with RunFile(out / "run.partial.h5") as run:
                 assert run.status.startswith("failed: SimulationUnstableError")
+
+
+def test_sort_every_sorts_the_run(scene_file, tmp_path):
+    """``--sort-every`` reaches the Simulation: the run completes with particles sorted by cell
+    (the scene's spheres start in reading order, not in Morton order), and every frame's ids
+    are the same spheres'."""
+    out = tmp_path / "sorted"
+    result = run_cli("run", scene_file, "--device", "cpu", "--out", out, "--quiet", "--sort-every", "10")
+    assert result.returncode == 0, result.stderr
+    with RunFile(out / "run.h5") as run:
+        assert run.status == "complete"
+        first, last = run.frame(0), run.frame(run.frame_count - 1)
+    assert sorted(first["id"].tolist()) == sorted(last["id"].tolist()) == list(range(6))
+    x0 = dict(zip(first["id"].tolist(), first["position"]))
+    assert max(np.linalg.norm(x - x0[i]) for i, x in zip(last["id"].tolist(), last["position"])) < 0.01
+    assert last["id"].tolist() != list(range(6)), "the slots were sorted"
 
 
 def test_info_errors(tmp_path):

@@ -129,6 +129,9 @@ def _run_parser(scene_params: dict | None, prog: str) -> argparse.ArgumentParser
     p.add_argument("--checkpoint-every", type=float, default=None, metavar="SECONDS",
                    help="write <name>.ckpt.h5 every this much simulated time (always at the end)")
     p.add_argument("--restart", default=None, metavar="CHECKPOINT", help="continue from a checkpoint")
+    p.add_argument("--sort-every", type=int, default=None, metavar="STEPS",
+                   help="sort the particles' slots by cell every STEPS steps (keeps neighbours in nearby memory "
+                        "as the flow mixes them; default: the scene's setting, off unless it sets one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     if scene_params:
         group = p.add_argument_group("scene parameters")
@@ -235,6 +238,11 @@ def run_command(argv: list[str], prog: str = "warpdem run", module=None) -> int:
         raise CLIError(f"scene {scene_path} failed in build(): {_where(error, scene_path)}") from None
     if not isinstance(sim, warpdem.Simulation):
         raise CLIError(f"scene {scene_path}: build() must return a warpdem.Simulation, got {type(sim).__name__}")
+    if args.sort_every is not None:
+        try:
+            sim.set_sort_interval(args.sort_every, "--sort-every")
+        except ValueError as error:
+            raise CLIError(str(error)) from None
     sensors = []
     if callable(getattr(module, "sensors", None)):
         try:

@@ -110,7 +110,6 @@ class Simulation:
             dt = check.positive("dt", dt, "s")
         overlap_limit = check.in_range("overlap_limit", overlap_limit, 0.0, 1.0, low_open=True, high_open=False)
         self.watchdog_interval = check.positive_int("watchdog_interval", watchdog_interval)
-        self.sort_interval = check.non_negative_int("sort_interval", sort_interval)
         initial_overlap_speed = check.positive("initial_overlap_speed", initial_overlap_speed, "m/s")
         if failure_checkpoint is not None and not isinstance(failure_checkpoint, (str, os.PathLike)):
             raise ValueError(f"failure_checkpoint must be a path or None, got {failure_checkpoint!r}")
@@ -193,9 +192,7 @@ class Simulation:
         """Parts outside ``components`` whose per-slot state follows a sort (a Recorder's sensors
         and ledger): see :meth:`follow_slots`."""
         self._last_sort = 0
-        if self.sort_interval and m.bodies is not None:
-            raise ValueError("sort_interval must be 0 for a scene with clumps (their bodies name their spheres' "
-                             f"slots), got {self.sort_interval}")
+        self.set_sort_interval(sort_interval)
         self.last_good = LastGoodState()
         """The state at the start of the latest watchdog chunk (see :mod:`warpdem.watchdog`); before
         the first, the initial state (rows that overflow at once grow and start again from it)."""
@@ -359,6 +356,16 @@ class Simulation:
         from .reorder import sort_particles
 
         return sort_particles(self)
+
+    def set_sort_interval(self, steps: int, field: str = "sort_interval") -> None:
+        """Sort the slots by cell every ``steps`` steps (integer >= 0; 0: never; not with clumps);
+        ``field`` names the setting in the error (``warpdem run --sort-every``)."""
+        steps = check.non_negative_int(field, steps)
+        if steps and self.model.bodies is not None:
+            raise ValueError(f"{field} must be 0 for a scene with clumps (their bodies name their spheres' slots), "
+                             f"got {steps}")
+        self.sort_interval = steps
+        """Steps between sorts of the slots by cell (0: never); see :meth:`sort_particles`."""
 
     def follow_slots(self, component) -> None:
         """Have ``component`` follow sorts of the slots (its ``permute_slots(order)``: slot s then
