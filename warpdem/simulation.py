@@ -115,6 +115,7 @@ class Simulation:
             raise ValueError(f"failure_checkpoint must be a path or None, got {failure_checkpoint!r}")
         self.failure_checkpoint = failure_checkpoint
         track_energy = check.boolean("track_energy", track_energy)
+        sort_interval = check.non_negative_int("sort_interval", sort_interval)  # before the scene's checks
         if not isinstance(contact_model, (str, ContactModel)):
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
         self.model, self.state = scene.finalize(contact_model, device=device)
