@@ -74,6 +74,16 @@ def test_default_rows_hold_at_most_500_bytes_per_sphere():
     assert default == inventory(1000, 0.0)[0]
 
 
+def test_default_rows_with_a_skin_hold_at_most_500_bytes_per_sphere():
+    """The block as the benchmarks run it on the GPU, with a neighbour skin of 0.4 R_min and the
+    default rows: 16 neighbour columns for equal spheres, and the reference positions the skin
+    needs (12 bytes), the count of touching neighbours (4) and the plane masks (4) on top."""
+    skinned, fixed = inventory(1000, 0.4, max_contacts=None)
+    assert sum(fixed.values()) < FIXED_LIMIT, f"arrays that do not scale with N grew: {fixed}"
+    assert skinned + BUCKET_BYTES <= BUDGET, f"{skinned:.0f} + {BUCKET_BYTES} bytes per sphere"
+    assert skinned == inventory(3000, 0.4, max_contacts=None)[0], "per-slot arrays must not depend on N"
+
+
 def test_half_pairs_add_the_reaction_terms_and_a_counter():
     """The CPU's half pairs: the loss terms of each particle (5 vec3 and 2 floats, 68 bytes) and its
     count of contacts with lower partners (4 bytes), nothing else."""

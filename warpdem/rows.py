@@ -16,8 +16,12 @@ DEFAULT_CONTACT_COLUMNS = 8
 """Contact columns per particle for equal spheres (times the size factor for mixed sizes): a dense
 packing of equal spheres holds about 6 contacts a sphere (12 at most, the kissing number), and
 rows left at their default grow where a particle needs more."""
-DEFAULT_SKIN_NEIGHBOR_COLUMNS = 16
-"""Neighbour columns per particle with a skin, for equal spheres (times the size factor)."""
+DEFAULT_SKIN_NEIGHBOR_COLUMNS = 8
+"""``max_neighbors_per_particle`` with a skin, for equal spheres (times the size factor): the rows
+then hold 8 + ``skin_margin(8)`` = 16 columns. Settled random piles of 5,880 equal spheres (skin
+0.4 R_min, CUDA's full rows) had at most 13 (friction 0.3) and 14 (frictionless) neighbours, a
+mean of 8.5 to 9.5; a face-centred crystal has 12 within a skin of 0.4 R. Rows left at their
+default grow where a particle needs more."""
 MAX_ROW_COLUMNS = 512
 """Largest row the defaults and the growth on overflow give (an explicit setting may be larger)."""
 ROW_GROWTH = 1.5

@@ -60,8 +60,9 @@ class Simulation:
         max_neighbors_per_particle: size of each particle's neighbour rows (4 bytes a column),
             >= max_contacts_per_particle. Left unset: as wide as the contact rows without a skin
             (the neighbours are then the pairs within r_i + r_j, the contacts), growing with them;
-            with a skin max(max_contacts_per_particle, 16 for equal spheres, times the size
-            factor for mixed sizes), growing on overflow as the contact rows do. Set, a full row
+            with a skin max(max_contacts_per_particle, 8 for equal spheres, times the size
+            factor for mixed sizes; the rows of equal spheres then hold 16 columns), growing on
+            overflow as the contact rows do. Set, a full row
             raises CapacityError.
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
