@@ -117,13 +117,8 @@ def remove_bodies(
 
 @wp.kernel(enable_backward=False)
 def insert_particles(
-    slots: wp.array(dtype=wp.int32),
-    new_positions: wp.array(dtype=wp.vec3),
-    new_residuals: wp.array(dtype=wp.vec3),
-    new_velocities: wp.array(dtype=wp.vec3),
-    new_angular_velocities: wp.array(dtype=wp.vec3),
-    new_radius: wp.array(dtype=float),
-    new_material: wp.array(dtype=wp.int32),
+    new_slots: wp.array2d(dtype=wp.int32),
+    new_values: wp.array2d(dtype=float),
     density: wp.array(dtype=float),
     positions: wp.array(dtype=wp.vec3),
     position_residuals: wp.array(dtype=wp.vec3),
@@ -140,16 +135,19 @@ def insert_particles(
     active: wp.array(dtype=wp.int32),
     contact_count: wp.array(dtype=wp.int32),
 ):
-    """Fill slot ``slots[k]`` with a new solid sphere: m = 4/3 pi r^3 rho, I = 2/5 m r^2."""
+    """Fill slot ``new_slots[k, 0]`` with a new solid sphere of material ``new_slots[k, 1]``:
+    m = 4/3 pi r^3 rho, I = 2/5 m r^2. Row k of ``new_values`` (one upload for every new sphere)
+    holds its centre [m] (0-2), the centre's float32 round-off [m] (3-5), velocity [m/s] (6-8),
+    angular velocity [rad/s] (9-11) and radius [m] (12)."""
     k = wp.tid()
-    i = slots[k]
-    r = new_radius[k]
-    mat = new_material[k]
+    i = new_slots[k, 0]
+    mat = new_slots[k, 1]
+    r = new_values[k, 12]
     m = (4.0 / 3.0) * wp.pi * r * r * r * density[mat]
-    positions[i] = new_positions[k]
-    position_residuals[i] = new_residuals[k]
-    velocities[i] = new_velocities[k]
-    angular_velocities[i] = new_angular_velocities[k]
+    positions[i] = wp.vec3(new_values[k, 0], new_values[k, 1], new_values[k, 2])
+    position_residuals[i] = wp.vec3(new_values[k, 3], new_values[k, 4], new_values[k, 5])
+    velocities[i] = wp.vec3(new_values[k, 6], new_values[k, 7], new_values[k, 8])
+    angular_velocities[i] = wp.vec3(new_values[k, 9], new_values[k, 10], new_values[k, 11])
     orientations[i] = wp.quat_identity()
     forces[i] = wp.vec3(0.0)
     torques[i] = wp.vec3(0.0)
@@ -279,18 +277,18 @@ def compact_flagged_slots(
     flags: wp.array(dtype=wp.int32),
     ranks: wp.array(dtype=wp.int32),
     out: wp.array(dtype=wp.int32),
-    total: wp.array(dtype=wp.int32),
 ):
-    """Flagged slots in ascending order of k (``ranks`` is the exclusive scan of ``flags``);
-    ``total[0]`` receives how many there are."""
+    """``out[0]``: how many slots are flagged; ``out[1:]``: the flagged slots in ascending order
+    of k (``ranks`` is the exclusive scan of ``flags``). The count and the first slots then come
+    to the host in one read."""
     k = wp.tid()
     i = k
     if slots.shape[0] > 0:
         i = slots[k]
     if flags[k] != 0:
-        out[ranks[k]] = i
+        out[1 + ranks[k]] = i
     if k == flags.shape[0] - 1:
-        total[0] = ranks[k] + flags[k]
+        out[0] = ranks[k] + flags[k]
 
 
 @wp.kernel(enable_backward=False)
@@ -301,12 +299,11 @@ def gather_near_particles(
     center: wp.vec3,
     reach: float,
     count: wp.array(dtype=wp.int32),
-    near_positions: wp.array(dtype=wp.vec3),
-    near_radius: wp.array(dtype=float),
+    near: wp.array(dtype=wp.vec4),
 ):
     """Active particles whose centre is within ``reach`` + r_i [m] of ``center`` (padded by
     0.1 % and 1e-6 |center| for round-off: the caller applies the exact test), appended in any
-    order; ``count[0]`` receives how many."""
+    order to ``near`` as (x, y, z, r) [m]; ``count[0]`` receives how many."""
     i = wp.tid()
     if active[i] == 0:
         return
@@ -316,5 +313,4 @@ def gather_near_particles(
     limit = (reach + radius[i]) * 1.001 + 1.0e-6 * scale
     if wp.dot(d, d) < limit * limit:
         k = wp.atomic_add(count, 0, 1)
-        near_positions[k] = x
-        near_radius[k] = radius[i]
+        near[k] = wp.vec4(x[0], x[1], x[2], radius[i])

@@ -435,15 +435,17 @@ class FreeSlots:
 
     ``pop()`` gives the next lowest free slot; ``bool(slots)`` says whether any is left. The
     flags and their scan run once (on the first use), on the device; the host reads the total
-    and then only the slots it takes, in batches.
+    with the first batch of slots (one transfer), and then only the slots it takes, in batches.
+    ``scratch`` (a :class:`SlotScratch`) lends the device arrays; without it they are allocated.
     """
 
     BATCH = 256
 
-    def __init__(self, active: wp.array, sphere_body: wp.array, slots: wp.array):
+    def __init__(self, active: wp.array, sphere_body: wp.array, slots: wp.array, scratch: SlotScratch | None = None):
         """Slots are ``slots[k]`` (or every index of ``active`` if ``slots`` is empty) where
         ``active`` is 0 and, with ``sphere_body`` not empty, ``sphere_body`` is negative."""
         self._active, self._sphere_body, self._slots = active, sphere_body, slots
+        self._scratch = scratch
         self._compact = None
         self._total = 0
         self._taken = 0
@@ -452,16 +454,17 @@ class FreeSlots:
     def _find(self):
         device = self._active.device
         n = self._slots.shape[0] if self._slots.shape[0] > 0 else self._active.shape[0]
-        flags = wp.empty(n, dtype=wp.int32, device=device)
-        ranks = wp.empty(n, dtype=wp.int32, device=device)
-        self._compact = wp.empty(n, dtype=wp.int32, device=device)
-        total = wp.zeros(1, dtype=wp.int32, device=device)
-        if n:
-            wp.launch(flag_free_slots, dim=n, device=device, inputs=[self._slots, self._active, self._sphere_body, flags])
-            wp.utils.array_scan(flags, ranks, inclusive=False)
-            wp.launch(compact_flagged_slots, dim=n, device=device, inputs=[self._slots, flags, ranks, self._compact,
-                                                                             total])
-        self._total = int(total.numpy()[0])
+        scratch = self._scratch if self._scratch is not None else SlotScratch(device)
+        flags, ranks, self._compact = scratch.arrays(n)
+        if n == 0:
+            self._total = 0
+            return
+        wp.launch(flag_free_slots, dim=n, device=device, inputs=[self._slots, self._active, self._sphere_body, flags])
+        wp.utils.array_scan(flags, ranks, inclusive=False)
+        wp.launch(compact_flagged_slots, dim=n, device=device, inputs=[self._slots, flags, ranks, self._compact])
+        head = self._compact[:1 + min(self.BATCH, n)].numpy().astype(np.int64)  # the count and the first batch
+        self._total = int(head[0])
+        self._batch = head[1:1 + min(self.BATCH, self._total)]
 
     def __bool__(self) -> bool:
         if self._compact is None:
@@ -472,11 +475,31 @@ class FreeSlots:
         if not self:
             raise IndexError("no free slot left")
         start = self._taken - (self._taken % self.BATCH)
-        if self._taken % self.BATCH == 0:
-            self._batch = self._compact[start:min(start + self.BATCH, self._total)].numpy().astype(np.int64)
+        if self._taken % self.BATCH == 0 and start > 0:
+            self._batch = self._compact[1 + start:1 + min(start + self.BATCH, self._total)].numpy().astype(np.int64)
         slot = int(self._batch[self._taken - start])
         self._taken += 1
         return slot
+
+
+class SlotScratch:
+    """Device arrays that :class:`FreeSlots` searches reuse (flags, their scan, the compacted
+    list with its count in front), grown to the largest slot count asked for."""
+
+    def __init__(self, device):
+        self.device = device
+        self._size = -1
+        self._arrays = None
+
+    def arrays(self, n: int) -> tuple[wp.array, wp.array, wp.array]:
+        """(flags, ranks, compacted) for ``n`` slots: views of length n, n and n + 1."""
+        if n > self._size:
+            self._size = n
+            self._arrays = (wp.empty(n, dtype=wp.int32, device=self.device),
+                            wp.empty(n, dtype=wp.int32, device=self.device),
+                            wp.empty(n + 1, dtype=wp.int32, device=self.device))
+        flags, ranks, compact = self._arrays
+        return flags[:n], ranks[:n], compact[:n + 1]
 
 
 class FactoryRunner:
@@ -491,6 +514,8 @@ class FactoryRunner:
         self._no_slots = wp.zeros(0, dtype=wp.int32, device=m.device)
         self._reserved: dict[int, wp.array] = {}
         self._near_count = wp.zeros(1, dtype=wp.int32, device=m.device)
+        self._near = None  # (x, y, z, r) of the particles near a region, one per slot at most
+        self._slot_scratch = SlotScratch(m.device)
 
     def _reserved_bodies(self, f: Factory) -> wp.array:
         """The clump slots reserved for factory ``f``, on the device (int32)."""
@@ -502,21 +527,22 @@ class FactoryRunner:
 
     def _near_particles(self, center: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
         """Centres [m] (k, 3) and radii [m] (k,) of the live particles with |x - center| < reach + r,
-        gathered on the device (only these k cross to the host), exact test in float64 here."""
+        gathered on the device (only these k cross to the host, in one read after their count),
+        exact test in float64 here."""
         sim = self.simulation
         m = sim.model
         n = m.particle_count
-        x = wp.empty(n, dtype=wp.vec3, device=m.device)
-        r = wp.empty(n, dtype=float, device=m.device)
+        if self._near is None or self._near.shape[0] != n:
+            self._near = wp.empty(n, dtype=wp.vec4, device=m.device)
         self._near_count.zero_()
         wp.launch(gather_near_particles, dim=n, device=m.device, inputs=[
             sim.state.positions, m.particle_radius, m.particle_active, wp.vec3(*np.asarray(center, dtype=np.float32)),
-            float(reach), self._near_count, x, r])
+            float(reach), self._near_count, self._near])
         k = int(self._near_count.numpy()[0])
         if k == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        x_near = x[:k].numpy().astype(np.float64)
-        r_near = r[:k].numpy().astype(np.float64)
+        near = self._near[:k].numpy().astype(np.float64)
+        x_near, r_near = near[:, :3], near[:, 3]
         keep = np.linalg.norm(x_near - center, axis=1) < reach + r_near
         return x_near[keep], r_near[keep]
 
@@ -540,7 +566,7 @@ class FactoryRunner:
         bodies = m.bodies
         # free sphere slots (clump factories keep their own reserved clumps and their spheres)
         sphere_body = bodies.sphere_body if bodies is not None else self._no_slots
-        free = FreeSlots(m.particle_active, sphere_body, self._no_slots)
+        free = FreeSlots(m.particle_active, sphere_body, self._no_slots, self._slot_scratch)
         new_slots, new_x, new_v, new_w, new_r, new_mat = [], [], [], [], [], []
         clumps = []  # (factory, body, centre, orientation quaternion (x, y, z, w) of the template, size)
         for f in due:
@@ -620,17 +646,19 @@ class FactoryRunner:
         m = sim.model
         device = m.device
 
-        def v3(rows):
-            return wp.array(np.asarray(rows, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
-
         slots = np.array(new_slots, dtype=np.int32)
         r_arr = np.array(new_r)
         mats = np.array(new_mat, dtype=np.int32)
+        x64 = np.asarray(new_x, dtype=np.float64).reshape(-1, 3)
+        values = np.empty((len(slots), 13), dtype=np.float32)  # one upload: see insert_particles
+        values[:, 0:3] = x64
+        values[:, 3:6] = x64 - values[:, 0:3]
+        values[:, 6:9] = np.asarray(new_v, dtype=np.float32).reshape(-1, 3)
+        values[:, 9:12] = np.asarray(new_w, dtype=np.float32).reshape(-1, 3)
+        values[:, 12] = r_arr
         wp.launch(insert_particles, dim=len(slots), device=device, inputs=[
-            wp.array(slots, dtype=wp.int32, device=device), v3(new_x),
-            v3(np.asarray(new_x, dtype=np.float64) - np.asarray(new_x, dtype=np.float32)), v3(new_v), v3(new_w),
-            wp.array(r_arr.astype(np.float32), dtype=float, device=device),
-            wp.array(mats, dtype=wp.int32, device=device), self.density,
+            wp.array(np.stack([slots, mats], axis=1), dtype=wp.int32, device=device),
+            wp.array(values, dtype=float, device=device), self.density,
             sim.state.positions, sim.state.position_residuals, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
             sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
             m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.count])
