@@ -154,10 +154,10 @@ def test_graph_steps_equal_eager_steps(device, skin):
     same positions, bit for bit, and the same number of rebuilds as the step launched eagerly."""
     graphed, eager = settling_box(device, skin), settling_box(device, skin)
     for _ in range(5):
-        graphed.step(397)  # 24 replays of the long graph, 6 of the two-step graph, 1 eager step
+        graphed.step(397)  # 24 replays of the long graph, 6 of the two-step graph, 1 of the one-step graph
         for _ in range(397):
             eager.solver.step(eager.state, eager.contacts_history, eager.dt)
-    assert set(graphed._graphs) == {2, 16}  # both graphs ran
+    assert set(graphed._graphs) == {1, 2, 16}  # the three graphs ran
     assert np.array_equal(graphed.state.positions.numpy(), eager.state.positions.numpy())
     assert np.array_equal(graphed.state.velocities.numpy(), eager.state.velocities.numpy())
     rebuilds = graphed.solver.search.rebuild_count

@@ -407,7 +407,7 @@ class Simulation:
         # neighbour skin the rebuild is a conditional node (wp.capture_if); the cell list allocates
         # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
         # Long runs replay a graph of GRAPH_STEPS steps (fewer graph launches: small scenes are
-        # bound by launch latency), the rest a graph of two, an odd last step runs eagerly.
+        # bound by launch latency), the rest a graph of two, an odd last step a graph of one.
         runs, rest = divmod(count, GRAPH_STEPS)
         if runs:
             graph = self._graph(GRAPH_STEPS)
@@ -418,8 +418,8 @@ class Simulation:
             graph = self._graph(2)
             for _ in range(pairs):
                 wp.capture_launch(graph)
-        for _ in range(rest):
-            self.solver.step(self.state, self.contacts_history, self.dt)
+        if rest:  # a graph too: chunks end at factory events and sensor samples, so half of them are odd
+            wp.capture_launch(self._graph(1))
         self.step_count += count
         self.time = self.step_count * self.dt
 
