@@ -70,6 +70,10 @@ class LastGoodState:
         self.time: float | None = None
         self.step_count: int | None = None
         self._device = None
+        self._copy_graph = None
+        """A graph of the copies (one launch, where 28 ``wp.copy`` calls of a mesh scene took
+        0.49 ms of Python on the CPU), for the arrays of ``_copy_graph_key``."""
+        self._copy_graph_key = None
 
     def _arrays(self, sim):
         yield from _state_arrays(sim.state, "state.")
@@ -101,8 +105,14 @@ class LastGoodState:
             target, pinned = snapshot_device(device, sum(array.capacity for _, array in arrays))
             for name, array in arrays:
                 self._copies[name] = wp.empty(array.shape, dtype=array.dtype, device=target, pinned=pinned)
-        for name, array in arrays:
-            wp.copy(self._copies[name], array)
+        # the graph copies from the arrays it was captured with: capture again where one moved
+        key = tuple((name, array.ptr, self._copies[name].ptr) for name, array in arrays)
+        if key != self._copy_graph_key:
+            with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+                for name, array in arrays:
+                    wp.copy(self._copies[name], array)
+            self._copy_graph, self._copy_graph_key = capture.graph, key
+        wp.capture_launch(self._copy_graph)
         self.time, self.step_count = sim.time, sim.step_count
 
     @property
