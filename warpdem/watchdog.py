@@ -105,8 +105,8 @@ class LastGoodState:
             target, pinned = snapshot_device(device, sum(array.capacity for _, array in arrays))
             for name, array in arrays:
                 self._copies[name] = wp.empty(array.shape, dtype=array.dtype, device=target, pinned=pinned)
-        # the graph copies from the arrays it was captured with: capture again where one moved
-        key = tuple((name, array.ptr, self._copies[name].ptr) for name, array in arrays)
+        # the graph copies the addresses and sizes it was captured with: capture again where one changed
+        key = tuple((name, array.ptr, self._copies[name].ptr, array.shape, array.dtype) for name, array in arrays)
         if key != self._copy_graph_key:
             with wp.ScopedCapture(device=device, force_module_load=False) as capture:
                 for name, array in arrays:
