@@ -50,15 +50,29 @@ def park_slot(i: int, spacing: float, positions: wp.array(dtype=wp.vec3), veloci
 
 
 @wp.func
+def mechanical_energy(mass: float, inertia: float, v: wp.vec3, w: wp.vec3, x: wp.vec3d, gravity: wp.vec3) -> wp.float64:
+    """1/2 m |v|^2 + 1/2 I |w|^2 - m g . x [J] of a sphere (mass [kg], moment of inertia [kg m^2],
+    velocity [m/s], spin [rad/s], centre [m] in float64), summed in float64 as the ledger sums it."""
+    m = wp.float64(mass)
+    vd = wp.vec3d(v)
+    wd = wp.vec3d(w)
+    return (wp.float64(0.5) * m * wp.dot(vd, vd) + wp.float64(0.5) * wp.float64(inertia) * wp.dot(wd, wd)
+            - m * wp.dot(wp.vec3d(gravity), x))
+
+
+@wp.func
 def remove_particle(i: int, where: int, positions: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3),
                     angular_velocities: wp.array(dtype=wp.vec3), forces: wp.array(dtype=wp.vec3),
                     torques: wp.array(dtype=wp.vec3), mass: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
                     park_spacing: float, removed_count: wp.array(dtype=wp.int32),
-                    removed_mass: wp.array(dtype=wp.float64)):
-    """Deactivate and park particle i, adding it and its mass [kg] to removal bin ``where``."""
+                    removed_mass: wp.array(dtype=wp.float64), energy: wp.float64,
+                    removed_energy: wp.array(dtype=wp.float64)):
+    """Deactivate and park particle i, adding it, its mass [kg] and its mechanical ``energy`` [J]
+    (that of the step it was last part of the books) to removal bin ``where``."""
     active[i] = 0
     wp.atomic_add(removed_count, where, 1)
     wp.atomic_add(removed_mass, where, wp.float64(mass[i]))
+    wp.atomic_add(removed_energy, where, energy)
     park_slot(i, park_spacing, positions, velocities, angular_velocities, forces, torques)
 
 
@@ -69,6 +83,7 @@ def remove_bodies(
     body_velocities: wp.array(dtype=wp.vec3),
     body_angular_momenta: wp.array(dtype=wp.vec3),
     body_angular_velocities: wp.array(dtype=wp.vec3),
+    body_orientations: wp.array(dtype=wp.quat),
     body_forces: wp.array(dtype=wp.vec3),
     body_torques: wp.array(dtype=wp.vec3),
     body_mass: wp.array(dtype=float),
@@ -89,9 +104,16 @@ def remove_bodies(
     park_spacing: float,
     removed_count: wp.array(dtype=wp.int32),
     removed_mass: wp.array(dtype=wp.float64),
+    gravity: wp.vec3,
+    dt: float,
+    removed_energy: wp.array(dtype=wp.float64),
 ):
     """Remove whole clumps whose centre of mass left the domain or entered a sink: the clump and
-    all its spheres become inactive and parked, and the bin counts one particle of the clump's mass."""
+    all its spheres become inactive and parked, and the bin counts one particle of the clump's
+    mass and its mechanical energy [J] as the ledger last counted it, at the start of the step: the
+    drift and the half kick of the centre undone (the step's first half kick used ``body_forces``
+    and gravity over ``dt`` [s]), 1/2 M |v|^2 - M g . x, plus 1/2 L . w with the mid-step angular
+    momentum L (body frame) and spin w turned into the body frame (exact where no torque acts)."""
     b = wp.tid()
     if body_active[b] == 0:
         return
@@ -101,6 +123,15 @@ def remove_bodies(
     body_active[b] = 0
     wp.atomic_add(removed_count, where, 1)
     wp.atomic_add(removed_mass, where, wp.float64(body_mass[b]))
+    m = wp.float64(body_mass[b])
+    v_mid = body_velocities[b]
+    vb = wp.vec3d(v_mid - (0.5 * dt) * (body_forces[b] / body_mass[b] + gravity))
+    xb = wp.vec3d(body_positions[b]) + wp.vec3d(body_position_residuals[b]) - wp.float64(dt) * wp.vec3d(v_mid)
+    energy = (wp.float64(0.5) * m * wp.dot(vb, vb)
+              + wp.float64(0.5) * wp.dot(wp.vec3d(body_angular_momenta[b]),
+                                         wp.vec3d(wp.quat_rotate_inv(body_orientations[b], body_angular_velocities[b])))
+              - m * wp.dot(wp.vec3d(gravity), xb))
+    wp.atomic_add(removed_energy, where, energy)
     first = first_sphere[b]
     body_positions[b] = park_position(first, park_spacing)
     body_position_residuals[b] = wp.vec3(0.0)

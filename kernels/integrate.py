@@ -8,7 +8,7 @@ import functools
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
-from .insertion import remove_particle, removal_bin
+from .insertion import mechanical_energy, remove_particle, removal_bin
 from .neighbors import clear_cells_strided, insert_into_cell
 from .types import LossTerms
 
@@ -84,6 +84,7 @@ def make_kick_drift_kernel(removal: bool):
         park_spacing: float,
         removed_count: wp.array(dtype=wp.int32),
         removed_mass: wp.array(dtype=wp.float64),
+        removed_energy: wp.array(dtype=wp.float64),
         cell_head: wp.array(dtype=wp.int32),
         cell_next: wp.array(dtype=wp.int32),
         inv_cell: float,
@@ -98,7 +99,8 @@ def make_kick_drift_kernel(removal: bool):
         ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere
         (``sphere_body[i] < 0`` or the array empty) whose drifted centre left the domain box (bin
         0) or entered sink k (bin k + 1) is deactivated, parked, and counted with its mass [kg] in
-        that bin (:func:`warpdem.kernels.insertion.remove_particle`);
+        that bin, with the energy it had at the start of the step in ``removed_energy`` [J]
+        (:func:`warpdem.kernels.insertion.remove_particle`);
         with ``reference_positions`` not empty, ``rebuild_flag[0]`` is set when a particle
         moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build;
         with ``cell_head`` not empty, each particle still active is pushed onto the neighbour
@@ -111,8 +113,10 @@ def make_kick_drift_kernel(removal: bool):
             return
         a = acceleration(forces[i], inv_mass[i], gravity)
         alpha = torques[i] * inv_inertia[i]
-        v = velocities[i] + (0.5 * dt) * a
-        w = angular_velocities[i] + (0.5 * dt) * alpha
+        v_start = velocities[i]
+        w_start = angular_velocities[i]
+        v = v_start + (0.5 * dt) * a
+        w = w_start + (0.5 * dt) * alpha
         velocities[i] = v
         angular_velocities[i] = w
         velocity_estimates[i] = v + (0.5 * dt) * a
@@ -128,8 +132,13 @@ def make_kick_drift_kernel(removal: bool):
             if free:
                 where = removal_bin(t, domain_lower, domain_upper, sink_lower, sink_upper)
                 if where >= 0:
+                    # its energy as the ledger last counted it: at the start of the step (the drift
+                    # undone in float64: the centre to float32 round-off of dt v)
+                    x_start = wp.vec3d(t) + wp.vec3d(position_residuals[i]) - wp.float64(dt) * wp.vec3d(v)
+                    inertia = wp.where(inv_inertia[i] > 0.0, 1.0 / inv_inertia[i], 0.0)
+                    energy = mechanical_energy(mass[i], inertia, v_start, w_start, x_start, gravity)
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
-                                    active, park_spacing, removed_count, removed_mass)
+                                    active, park_spacing, removed_count, removed_mass, energy, removed_energy)
                     return
         if cell_head.shape[0] > 0:
             insert_into_cell(i, t, inv_cell, cell_head, cell_next)

@@ -100,8 +100,8 @@ def test_bad_energy_term_key_is_refused():
 
 @pytest.mark.slow
 def test_balance_with_a_factory_and_a_sink():
-    """Particles inserted and removed (the factory books no energy_terms): their energy is booked per
-    slot at each sample. Half the floor is a sink, the other half collects a pile: the residual
+    """Particles inserted and removed: the factory books each particle's energy as it writes it, the
+    sink as it takes it (their energy_terms). Half the floor is a sink, the other half collects a pile: the residual
     stays within 1 % of the energy put in every frame and of the energy dissipated at the end
     (measured: 0.12 % and 0.54 %)."""
     if not hasattr(wd, "Region"):
@@ -127,7 +127,7 @@ def test_balance_with_a_factory_and_a_sink():
     assert entry.inserted > 0.0 and entry.removed > 0.0 and entry.dissipated > 0.0
     assert worst < 1.0, f"residual reached {worst:.3f} % of the energy put in"
     assert abs(entry.residual) < 0.01 * entry.dissipated
-    # without the slot bookkeeping the books would be off by the energy the particles brought and took
+    # without these books the balance would be off by the energy the particles brought and took
     assert abs(entry.inserted - entry.removed) > 100 * abs(entry.residual)
 
 
@@ -182,8 +182,7 @@ def test_wall_power_integral_matches_the_kernels_wall_work():
 
 
 def test_balance_with_a_clump_factory_and_a_sink():
-    """Three-sphere rocks from a factory fall into a sink (the factory books no energy_terms): each
-    clump enters and leaves the books once, with its energy at its centre of mass (each of its
+    """Three-sphere rocks from a factory fall into a sink: each clump enters and leaves the books once, with its energy at its centre of mass (each of its
     spheres carries 1/3; a clump sphere's Model mass is the whole clump's, so booking spheres as
     free spheres counted each clump three times). The residual stays within 0.1 % of the energy
     put in, every frame."""
@@ -231,3 +230,46 @@ def test_heavily_damped_pile_balance_closes(contact_model):
     print(f"ledger.restitution_0.01.{contact_model}.worst_residual_percent {worst:.3g}")
     assert entry.dissipated_normal > 0.3 * entry.energy_in
     assert worst < 1.0, f"residual reached {worst:.3f} % of the energy put in"
+
+
+@pytest.mark.parametrize("clumps", [False, True])
+def test_factories_and_sinks_book_the_energy_each_particle_brings_and_takes(clumps):
+    """In free flight (no contacts) the mechanical energy changes only where a particle comes or
+    goes: across each step that inserts or removes, the change equals what the factory booked
+    minus what the sink booked, to 1e-5 of it (float32 state, float64 sums; measured about 1e-6
+    for spheres, 1e-5 for clumps). The ledger then reads these books and tracks no slots, so a
+    sample reads no per-slot array for them."""
+    from warpdem.energy import mechanical_energy
+
+    rock = wd.Material(density=2500.0, shear_modulus=1.0e6, poisson_ratio=0.25, restitution=0.5, static_friction=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    region = wd.Region.box((-0.15, -0.15, 0.0), (0.15, 0.15, 0.1))
+    spin = dict(velocity=(0.3, 0.0, -0.5), angular_velocity=(0.0, 5.0, 0.0))
+    if clumps:
+        scene.add_factory(region, rock, None, template=wd.shapes.rock3(0.01), particles_per_second=100.0, stop=0.1,
+                          seed=5, interval=0.02, **spin)
+    else:
+        scene.add_factory(region, rock, wd.Uniform(0.004, 0.006), particles_per_second=100.0, stop=0.1, seed=5,
+                          interval=0.02, **spin)
+    scene.add_sink((-1.0, -1.0, -1.0), (1.0, 1.0, -0.3), name="bin")
+    scene.set_domain((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
+    sim = wd.Simulation(scene, device="cpu", expected_impact_speed=3.0)
+    removal, runner = sim.model.removal, sim.factories
+    events = {"inserted": 0, "removed": 0}
+    while sim.time < 0.45:
+        before = sum(mechanical_energy(sim.model, sim.state))
+        booked_before = runner.inserted_energy - removal.energy_terms()["removed"]
+        count_before = int(removal.removed_count.numpy().sum())
+        sim.step(1)
+        change = sum(mechanical_energy(sim.model, sim.state)) - before
+        booked = runner.inserted_energy - removal.energy_terms()["removed"] - booked_before
+        if booked != 0.0:
+            events["inserted" if booked > 0.0 else "removed"] += 1
+            assert abs(change - booked) <= 1e-5 * abs(booked), (sim.step_count, change, booked)
+        elif int(removal.removed_count.numpy().sum()) == count_before:  # nothing came or went
+            assert abs(change) <= 1e-9 + 1e-6 * abs(before)
+    assert events["inserted"] >= 4 and events["removed"] >= 3, events
+    ledger = EnergyLedger(sim)
+    assert not ledger._tracks_slots()
+    terms = ledger.external_terms()
+    assert terms["inserted"] == runner.inserted_energy and terms["removed"] == removal.energy_terms()["removed"]

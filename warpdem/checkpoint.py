@@ -360,6 +360,10 @@ def load_checkpoint(sim, path, *, extra: dict | None = None) -> dict:
             stored = {name: f[group_name][name] for name in f[group_name]}
             if group_name == "model":
                 stored = _current_mesh_arrays(stored)
+                if "removal.removed_energy" in arrays and "removal.removed_energy" not in stored:
+                    # written before the sinks booked the energy they remove: the ledger's own slot
+                    # books (restored with it) hold what was removed until then
+                    stored["removal.removed_energy"] = np.zeros(arrays["removal.removed_energy"].shape)
             if set(arrays) != set(stored):
                 raise ValueError(f"checkpoint {path}: {group_name} arrays {sorted(stored)} do not match this "
                                  f"simulation's {sorted(arrays)}")

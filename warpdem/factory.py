@@ -404,8 +404,9 @@ def make_factory(name, region, material_index, density, sizes, *, particles_per_
 
 @dataclass
 class Removal:
-    """Domain box and sink boxes on the device, with the count and mass removed in each bin
-    (bin 0: left the domain; bin k + 1: sink k)."""
+    """Domain box and sink boxes on the device, with the count, mass [kg] and mechanical energy [J]
+    removed in each bin (bin 0: left the domain; bin k + 1: sink k). The removal kernels book each
+    particle's kinetic + gravitational energy as it goes (:meth:`energy_terms`, for the ledger)."""
 
     domain_lower: wp.vec3
     domain_upper: wp.vec3
@@ -414,7 +415,12 @@ class Removal:
     names: list[str]
     removed_count: wp.array
     removed_mass: wp.array
+    removed_energy: wp.array
     park_spacing: float = 1.0
+
+    def energy_terms(self) -> dict[str, float]:
+        """{"removed": kinetic + gravitational energy [J] of every particle removed so far}."""
+        return {"removed": float(self.removed_energy.numpy().sum())}
 
     def totals(self) -> dict[str, tuple[int, float]]:
         """{bin name: (particles removed, mass removed [kg])}."""
@@ -516,6 +522,9 @@ class FactoryRunner:
         self._near_count = wp.zeros(1, dtype=wp.int32, device=m.device)
         self._near = None  # (x, y, z, r) of the particles near a region, one per slot at most
         self._slot_scratch = SlotScratch(m.device)
+        self.inserted_energy = 0.0
+        """Kinetic + gravitational energy [J] of every particle inserted so far, booked as each is
+        written (float64, from the values the device holds): see :meth:`energy_terms`."""
 
     def _reserved_bodies(self, f: Factory) -> wp.array:
         """The clump slots reserved for factory ``f``, on the device (int32)."""
@@ -545,6 +554,19 @@ class FactoryRunner:
         x_near, r_near = near[:, :3], near[:, 3]
         keep = np.linalg.norm(x_near - center, axis=1) < reach + r_near
         return x_near[keep], r_near[keep]
+
+    def energy_terms(self) -> dict[str, float]:
+        """{"inserted": kinetic + gravitational energy [J] of the particles inserted so far}, for the
+        energy ledger (each particle booked once, at the values it was written with)."""
+        return {"inserted": self.inserted_energy}
+
+    def _book(self, mass, inertia_energy, v, x) -> None:
+        """Add 1/2 m |v|^2 + the rotational ``inertia_energy`` [J] - m g . x of new particles."""
+        g = np.asarray(self.simulation.model.gravity, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        mass = np.asarray(mass, dtype=np.float64)
+        self.inserted_energy += float(np.sum(0.5 * mass * np.sum(v * v, axis=1) + inertia_energy - mass * (x @ g)))
 
     def next_time(self) -> float:
         times = [f.next_time() for f in self.factories if not f.finished()]
@@ -672,6 +694,8 @@ class FactoryRunner:
         m.host["mass"][slots] = mass
         m.host["inertia"][slots] = 0.4 * mass * r32**2
         m.host["material"][slots] = mats
+        spin = values[:, 9:12].astype(np.float64)
+        self._book(mass, 0.5 * m.host["inertia"][slots] * np.sum(spin * spin, axis=1), values[:, 6:9], x64)
         self._number(slots)
 
     def _insert_clumps(self, clumps):
@@ -684,7 +708,7 @@ class FactoryRunner:
         m = sim.model
         bodies, bs = m.bodies, sim.state.bodies
         device = m.device
-        b_slot, b_x, b_v, b_l, b_w, b_q, b_m, b_i = [], [], [], [], [], [], [], []
+        b_slot, b_x, b_v, b_l, b_w, b_q, b_m, b_i, b_rot = [], [], [], [], [], [], [], [], []
         s_slot, s_x, s_v, s_w, s_q, s_off, s_r, s_m, s_ii, s_mat = [], [], [], [], [], [], [], [], [], []
         for f, b, centre, q_turn, size in clumps:
             c = f._clump
@@ -702,6 +726,7 @@ class FactoryRunner:
             b_l.append(moments * (rot.T @ w))
             b_w.append(w)
             b_q.append(q)
+            b_rot.append(rot)
             b_m.append(mass)
             b_i.append(moments)
             k = len(offsets)
@@ -756,19 +781,25 @@ class FactoryRunner:
         m.host["material"][slots] = mats
         bodies.host["mass"][b_slot] = b_m
         bodies.host["inertia"][b_slot] = np.array(b_i)
+        body_spin = np.array([r.T @ np.asarray(w, dtype=np.float32) for r, w in zip(b_rot, b_w)])  # body frame
+        self._book(np.asarray(b_m, dtype=np.float64), 0.5 * np.sum(np.array(b_i) * body_spin * body_spin, axis=1),
+                   np.asarray(b_v, dtype=np.float32), b_x)
         self._number(slots)
 
     # -- checkpoints (warpdem.checkpoint) ----------------------------------------------------
     def checkpoint_state(self) -> dict:
-        """Each factory's running totals, pending draw and random state."""
+        """Each factory's running totals, pending draw and random state; the energy inserted."""
         from .checkpoint import FactoriesState
 
-        return FactoriesState(self).checkpoint_state()
+        return {**FactoriesState(self).checkpoint_state(), "inserted_energy": self.inserted_energy}
 
     def restore_state(self, data: dict) -> None:
         from .checkpoint import FactoriesState
 
         FactoriesState(self).restore_state(data)
+        # a checkpoint written before the factories booked their energy: the ledger's own slot
+        # books (restored with it) hold what was inserted until then
+        self.inserted_energy = float(data.get("inserted_energy", 0.0))
         # the device arrays (restored by the checkpoint) hold the inserted clumps' mass and inertia
         bodies = self.simulation.model.bodies
         for f in self.factories:

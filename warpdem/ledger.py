@@ -23,6 +23,11 @@ returning a dict with any of the cumulative values [J], counted since t = 0:
 ``"removed"``   kinetic + gravitational energy of the particles a sink or the domain box removed,
                 plus the dissipation booked on their slots in ``State.dissipated`` if the
                 component clears those slots for re-use.
+
+The built-in factories and sinks book these themselves, each particle once, at the values it was
+written with and at those of the last step it was on the books
+(:meth:`warpdem.factory.FactoryRunner.energy_terms`, :meth:`warpdem.factory.Removal.energy_terms`):
+the ledger reads two numbers for them, not every slot.
 """
 
 from __future__ import annotations
@@ -89,7 +94,13 @@ class EnergyLedger:
     # -- energy sources (belts, factories, sinks) ---------------------------------------------
     def external_terms(self) -> dict[str, float]:
         totals = dict.fromkeys(ENERGY_TERM_KEYS, 0.0)
-        for name, component in getattr(self.sim, "components", {}).items():
+        sources = dict(getattr(self.sim, "components", {}))
+        # the built-in factories and sinks book what they insert and remove
+        for name, builtin in (("factories", getattr(self.sim, "factories", None)),
+                              ("removal", getattr(self.sim.model, "removal", None))):
+            if builtin is not None and not any(builtin is c for c in sources.values()):
+                sources[f"builtin {name}"] = builtin
+        for name, component in sources.items():
             terms = getattr(component, "energy_terms", None)
             if terms is None:
                 continue

@@ -570,4 +570,5 @@ class Scene:
             names=["domain"] + [s.name for s in sinks],
             removed_count=wp.zeros(len(sinks) + 1, dtype=wp.int32, device=device),
             removed_mass=wp.zeros(len(sinks) + 1, dtype=wp.float64, device=device),
+            removed_energy=wp.zeros(len(sinks) + 1, dtype=wp.float64, device=device),
             park_spacing=park_spacing)

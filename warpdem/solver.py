@@ -537,7 +537,7 @@ class Solver:
         try:
             self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
             self.integrate_clumps_kick_drift(state, dt)
-            self.remove_clumps(state)
+            self.remove_clumps(state, dt)
             if fused:
                 self.search.list_inserted(state, self.alarms)
                 if not kick_empties:
@@ -569,10 +569,10 @@ class Solver:
         r = m.removal
         if r is not None:
             removal = (m.particle_mass, search._sphere_body, r.domain_lower, r.domain_upper, r.sink_lower,
-                       r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass)
+                       r.sink_upper, r.park_spacing, r.removed_count, r.removed_mass, r.removed_energy)
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
-                       self._empty_vec, 1.0, self._empty_int, self._empty_time)
+                       self._empty_vec, 1.0, self._empty_int, self._empty_time, self._empty_time)
         wp.launch(self._kick_drift_kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
                   inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
@@ -631,9 +631,10 @@ class Solver:
             bodies.inv_mass, bodies.inertia, bodies.active, self._gravity, dt, self.speed_limit, self.alarms])
         self.place_clump_spheres(state, with_estimates=False)
 
-    def remove_clumps(self, state: State):
+    def remove_clumps(self, state: State, dt: float):
         """Deactivate clumps whose centre of mass left the domain box or entered a sink, as a whole
-        (mass counted on the device); free spheres are removed by the drift kernel."""
+        (mass and energy counted on the device; ``dt`` [s] the step just drifted); free spheres are
+        removed by the drift kernel."""
         m = self.model
         bodies = m.bodies
         if not m.features.removal or bodies is None:
@@ -641,11 +642,11 @@ class Solver:
         r = m.removal
         b = state.bodies
         wp.launch(remove_bodies, dim=bodies.count, device=m.device, inputs=[
-            b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.forces,
-            b.torques, bodies.mass, bodies.active, bodies.first_sphere, bodies.sphere_count, state.positions,
+            b.positions, b.position_residuals, b.velocities, b.angular_momenta, b.angular_velocities, b.orientations,
+            b.forces, b.torques, bodies.mass, bodies.active, bodies.first_sphere, bodies.sphere_count, state.positions,
             state.position_residuals, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_active, r.domain_lower, r.domain_upper, r.sink_lower, r.sink_upper, r.park_spacing,
-            r.removed_count, r.removed_mass])
+            r.removed_count, r.removed_mass, self._gravity, dt, r.removed_energy])
 
     def book_contact_losses(self, state: State, dt: float):
         """Book this step's contact losses with the velocities the particles end it with (the

@@ -91,6 +91,7 @@ class LastGoodState:
         if m.removal is not None:  # the counts and masses removed (a rerun of the chunk counts them again)
             yield "model.removal.removed_count", m.removal.removed_count
             yield "model.removal.removed_mass", m.removal.removed_mass
+            yield "model.removal.removed_energy", m.removal.removed_energy
 
     def capture(self, sim):
         """Copy the state (asynchronously on CUDA: into pinned host memory, in stream order)."""
