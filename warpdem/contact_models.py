@@ -41,48 +41,32 @@ from .materials import Interaction, Material, effective_shear_modulus, effective
 from .timestep import hertz_contact_time, hertz_peak_overlap, linear_contact_time
 
 
-def _hertz_terms(y):
-    root = np.sqrt(y)
-    return y * root, np.sqrt(root)  # y^(3/2), y^(1/4)
-
-
-def _linear_terms(y):
-    return y, 1.0  # y, y^0
-
-
-_LAW_TERMS = {"hertz": _hertz_terms, "linear": _linear_terms}
+RESTITUTION_TABLE_DAMPING = np.concatenate([np.linspace(0.0, 1.0, 81)[:-1], np.geomspace(1.0, 25.0, 120)])
+"""Dimensionless damping values c [-] of the restitution tables (e from 1 down to about 0.01)."""
+RESTITUTION_TABLE_STEP = 4.0e-3
+"""RK4 step of the tables' integration, in the impact's scaled time [-]."""
+_RESTITUTION_TABLE_MAX_STEPS = 200_000
 
 
 @functools.cache
 def _restitution_table(law: str) -> tuple[np.ndarray, np.ndarray]:
-    """(c, e): rebound speed of y'' = -max(0, f(y) + c g(y) y') from y = 0, y' = 1 (RK4, h = 4e-3)."""
-    terms = _LAW_TERMS[law]
-    c = np.concatenate([np.linspace(0.0, 1.0, 81)[:-1], np.geomspace(1.0, 25.0, 120)])
-    y = np.zeros_like(c)
-    v = np.ones_like(c)
-    e = np.full_like(c, np.nan)
-    h = 4.0e-3
+    """(c, e): rebound speed of y'' = -max(0, f(y) + c g(y) y') from y = 0, y' = 1, one Warp
+    thread per c on the CPU (``kernels/restitution.py``; a vectorised numpy loop over the same
+    RK4 took 1.3 s, most of a short run's start-up)."""
+    import warp as wp
 
-    def accel(y, v):
-        force, damping = terms(np.maximum(y, 0.0))
-        return -np.maximum(force + c * damping * v, 0.0)
+    from .kernels.restitution import clipped_impact_rebound
 
-    for _ in range(200_000):
-        k1y, k1v = v, accel(y, v)
-        k2y, k2v = v + 0.5 * h * k1v, accel(y + 0.5 * h * k1y, v + 0.5 * h * k1v)
-        k3y, k3v = v + 0.5 * h * k2v, accel(y + 0.5 * h * k2y, v + 0.5 * h * k2v)
-        k4y, k4v = v + h * k3v, accel(y + h * k3y, v + h * k3v)
-        y_new = y + h / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
-        v_new = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        crossed = np.isnan(e) & (y_new <= 0.0) & (y > 0.0)
-        # rebound speed at y = 0, interpolated within the step
-        frac = y[crossed] / np.maximum(y[crossed] - y_new[crossed], 1e-300)
-        e[crossed] = -(v[crossed] + frac * (v_new[crossed] - v[crossed]))
-        y, v = y_new, v_new
-        if not np.isnan(e).any():
-            break
-    done = ~np.isnan(e)
-    return c[done], e[done]
+    if law not in ("hertz", "linear"):
+        raise ValueError(f"restitution table law must be 'hertz' or 'linear', got {law!r}")
+    device = wp.get_device("cpu")
+    c = wp.array(RESTITUTION_TABLE_DAMPING, dtype=wp.float64, device=device)
+    rebound = wp.empty(len(RESTITUTION_TABLE_DAMPING), dtype=wp.float64, device=device)
+    wp.launch(clipped_impact_rebound, dim=len(RESTITUTION_TABLE_DAMPING), device=device,
+              inputs=[c, int(law == "hertz"), RESTITUTION_TABLE_STEP, _RESTITUTION_TABLE_MAX_STEPS, rebound])
+    e = rebound.numpy()
+    done = e >= 0.0
+    return RESTITUTION_TABLE_DAMPING[done], e[done]
 
 
 def calibrated_damping(restitution: float, law: str) -> float:
