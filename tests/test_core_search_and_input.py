@@ -140,13 +140,13 @@ def test_plane_contacts_share_the_contact_rows():
 def test_default_rows_of_equal_spheres():
     """Equal spheres: contact rows of 8 (a dense packing holds about 6 contacts a sphere; the rows
     grow where one needs more, see test_rows.py); neighbour rows as many without a skin (the
-    neighbours are then the contacts), 16 + 8 with one."""
+    neighbours are then the contacts), 8 + skin_margin(8) = 16 with one (rows.DEFAULT_SKIN_NEIGHBOR_COLUMNS)."""
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
     sim = wd.Simulation(scene, device="cpu")
     assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 8
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
-    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 24
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 16
 
 
 def test_rayleigh_time_step_formula():
