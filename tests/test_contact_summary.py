@@ -127,3 +127,35 @@ def test_the_elastic_energy_is_the_reports_sum(device, monkeypatch):
         assert expected > 0.0
         assert sim.elastic_energy() == pytest.approx(expected, rel=1e-6)
         assert sim.energy().elastic == pytest.approx(expected, rel=1e-6)
+
+
+def test_a_reading_scope_evaluates_the_contacts_once(device, monkeypatch):
+    """Inside Simulation.reading() the report and the elastic energy come from one evaluation,
+    equal to what each says outside the scope; a step inside the scope evaluates again."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(overlapping_scene(7), device=device, initial_overlap_speed=0.1)
+    sim.step(40)
+    outside = sim.contacts()
+    elastic = sim.elastic_energy()
+    evaluations = []
+    original = solver_module.Solver.report_and_summarize_contacts
+
+    def counted(self, *args, **kwargs):
+        evaluations.append(sim.step_count)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(solver_module.Solver, "report_and_summarize_contacts", counted)
+    with sim.reading():
+        assert sim.elastic_energy() == elastic  # the same kernels wrote the same digest
+        report = sim.contacts()
+        assert sim.contacts() is report and evaluations == [40]
+        for field in ("kind", "first", "second", "overlap", "normal_force", "tangential_force", "elastic_energy"):
+            np.testing.assert_array_equal(getattr(report, field), getattr(outside, field), err_msg=field)
+        with sim.reading():  # nested: the outer scope's evaluation
+            assert sim.contacts() is report
+        sim.step(5)
+        moved = sim.contacts()
+        assert moved is not report and evaluations == [40, 45]
+        assert not np.array_equal(moved.overlap, report.overlap)
+    assert sim.contacts() is not moved and evaluations == [40, 45]  # outside: no sharing

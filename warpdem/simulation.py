@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import warnings
@@ -183,6 +184,7 @@ class Simulation:
         """Mesh candidate rows left at their default size widen where a particle needs more."""
         self.time = 0.0
         self.step_count = 0
+        self._contact_reads: dict | None = None  # one evaluation of the contacts, inside reading()
         self._graphs: dict[int, object] = {}
         from .factory import FactoryRunner
 
@@ -316,6 +318,8 @@ class Simulation:
         factories insert what fell due (on the host).
         """
         count = check.positive_int("step(count)", count) if count != 0 else 0
+        if self._contact_reads:
+            self._contact_reads.clear()  # a step inside reading() moves the state on
         if self.factories is None:
             self._step_chunk(count)
             return
@@ -619,15 +623,42 @@ class Simulation:
             return np.zeros((0, width))
         return getattr(self.state.bodies, name).numpy().astype(np.float64)
 
+    @contextlib.contextmanager
+    def reading(self):
+        """A scope in which the state is read and not changed (a frame's writers, sensors and
+        energy ledger): :meth:`contacts` and :meth:`elastic_energy` then share one evaluation of
+        the contacts, made at the first call. A step inside the scope starts a new one."""
+        if self._contact_reads is not None:  # nested: the outer scope's evaluation holds
+            yield self
+            return
+        self._contact_reads = {}
+        try:
+            yield self
+        finally:
+            self._contact_reads = None
+
+    def _read_contacts(self) -> tuple[ContactReport, dict]:
+        reads = self._contact_reads
+        if "report" not in reads:
+            reads["report"], reads["digest"] = self.solver.report_and_summarize_contacts(
+                self.state, self.contacts_history, 0.0)
+        return reads["report"], reads["digest"]
+
     def contacts(self) -> ContactReport:
         """The current contacts, each once, with overlap and forces on the first body."""
+        if self._contact_reads is not None:
+            return self._read_contacts()[0]
         return self.solver.report_contacts(self.state, self.contacts_history)
 
     def elastic_energy(self) -> float:
         """Energy [J] held by the contacts' springs now: the sum of each particle's share from the
         contact digest (a few bytes per particle on the device, where a contact report holds a
-        record per contact), summed in float64 on the host."""
-        digest = self.solver.summarize_contacts(self.state, self.contacts_history, 0.0)
+        record per contact), summed in float64 on the host. Inside :meth:`reading`, the digest
+        comes with the scope's contact report."""
+        if self._contact_reads is not None:
+            digest = self._read_contacts()[1]
+        else:
+            digest = self.solver.summarize_contacts(self.state, self.contacts_history, 0.0)
         return float(digest["elastic"].sum())
 
     def energy(self) -> EnergyReport:

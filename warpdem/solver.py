@@ -773,6 +773,17 @@ class Solver:
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
         """Every current contact once, with its forces, without changing the history."""
+        return self._report_contacts(state, contacts, None)
+
+    def report_and_summarize_contacts(self, state: State, contacts: ContactHistory,
+                                      tolerance: float) -> tuple[ContactReport, dict]:
+        """:meth:`report_contacts` and :meth:`summarize_contacts` from one evaluation of the
+        contacts (the same kernels write the report's rows and the digest)."""
+        summary = self._contact_summary(self.model.particle_count, tolerance)
+        return self._report_contacts(state, contacts, summary), self._digest(summary)
+
+    def _report_contacts(self, state: State, contacts: ContactHistory,
+                         summary: ContactSummary | None) -> ContactReport:
         m = self.model
         n = m.particle_count
         capacity = contacts.capacity
@@ -786,7 +797,8 @@ class Solver:
         no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
         self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
-                              (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, plane_masks=False)
+                              (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, summary,
+                              plane_masks=False)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
         other_h, count_h = other.numpy(), count.numpy()
         rows, cols = np.nonzero(np.arange(capacity)[None, :] < count_h[:, None])
@@ -805,7 +817,7 @@ class Solver:
             elastic_energy=np.concatenate([energy_h[rows, cols], energy_h[prow, pslot]]).astype(np.float64),
         )
         if m.features.meshes:
-            report = self._append_mesh_contacts(report, state, contacts)
+            report = self._append_mesh_contacts(report, state, contacts, summary)
         return report
 
     def _contact_summary(self, n: int, tolerance: float) -> ContactSummary:
@@ -840,6 +852,11 @@ class Solver:
         del other
         if m.features.meshes:
             self._launch_mesh_report(state, contacts, (no_rows_vec, no_rows_vec, no_rows_float), summary)
+        return self._digest(summary)
+
+    @staticmethod
+    def _digest(summary: ContactSummary) -> dict:
+        """The digest's arrays on the host (float64 and int64)."""
         return {"deepest": summary.deepest.numpy().astype(np.float64),
                 "deepest_partner": summary.deepest_partner.numpy().astype(np.int64),
                 "deep_overlap": summary.deep_overlap.numpy().astype(np.float64),
@@ -865,11 +882,13 @@ class Solver:
                               self._no_candidate_rows, summary)
         return wall, overlap, count
 
-    def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory) -> ContactReport:
-        """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing history."""
+    def _append_mesh_contacts(self, report: ContactReport, state: State, contacts: ContactHistory,
+                              summary: ContactSummary | None = None) -> ContactReport:
+        """Mesh contacts (kind "mesh", ``second`` the wall index) evaluated without advancing
+        history (and digested into ``summary`` where one is given)."""
         n, device = self.model.particle_count, self.model.device
         fn, ft, energy = (wp.zeros((n, MESH_SLOTS), dtype=dtype, device=device) for dtype in (wp.vec3, wp.vec3, float))
-        wall, overlap, count = self._launch_mesh_report(state, contacts, (fn, ft, energy))
+        wall, overlap, count = self._launch_mesh_report(state, contacts, (fn, ft, energy), summary)
         r, c = np.nonzero(np.arange(MESH_SLOTS)[None, :] < count.numpy()[:, None])
         return ContactReport(
             kind=np.concatenate([report.kind, np.array(["mesh"] * len(r))]),

@@ -141,6 +141,10 @@ class Recorder:
         self._write_frame()
 
     def _write_frame(self):
+        with self.sim.reading():  # the contacts evaluated once for the report, sensors and ledger
+            return self._read_frame()
+
+    def _read_frame(self):
         sim = self.sim
         frame = Frame(time=float(sim.time), step=int(sim.step_count), wall_time=time.time() - self._started,
                       particles=particle_frame(sim.model, sim.state))
@@ -180,10 +184,11 @@ class Recorder:
                     stop = sim.step_count + math.ceil((target - sim.step_count) / (self.samples_per_frame - k + 1))
                     if stop > sim.step_count:
                         sim.step(stop - sim.step_count)
-                        for sensor in self.sensors:
-                            sensor.update(sim)
-                        if self.ledger is not None:
-                            self.ledger.track()
+                        with sim.reading():
+                            for sensor in self.sensors:
+                                sensor.update(sim)
+                            if self.ledger is not None:
+                                self.ledger.track()
                 if sim.step_count % self.steps_per_frame == 0 or sim.step_count == end_step:
                     self._write_frame()
                 if (self.checkpoint_steps is not None
