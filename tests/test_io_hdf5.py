@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+import warpdem.sensors
 from warpdem.output import PARTICLE_FIELDS, Recorder, RunFile, partial_path
 
 from test_io_scenes import pile_simulation
@@ -230,3 +231,43 @@ def test_a_bad_frame_writes_nothing(tmp_path):
         assert np.array_equal(offsets[1:], offsets[:-1] + counts[:-1]), "frames follow each other"
         assert offsets[-1] + counts[-1] == run.file["particles"]["position"].shape[0]
         assert np.array_equal(run.frame(run.frame_count - 1)["position"], sim.positions().astype(np.float32))
+
+
+def _datasets(path) -> dict:
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_small_rows_wait_for_the_flush_and_the_file_is_the_same(tmp_path):
+    """With a long flush_interval the energy, sensor and index rows stay on the host until a flush
+    (a checkpoint or the close makes one); the finished file equals one flushed after every frame."""
+    paths = {}
+    for interval in (0.0, 1.0e9):
+        sim = pile_simulation((3, 3, 2))
+        path = tmp_path / f"run_{interval:g}.h5"
+        sensor = wd.sensors.ContactForceSensor()
+        rec = Recorder(sim, frame_interval=0.01, hdf5=path, contacts=True, sensors=[sensor], flush_interval=interval,
+                       checkpoint=tmp_path / f"state_{interval:g}.npz")
+        rec.run(0.03)
+        f = rec.writers[0].file
+        index = f["frames/time"].shape[0]
+        if interval == 0.0:
+            assert index == 4 and f["energy/residual"].shape[0] == 4
+        else:  # the particle rows are in, the index and the small rows not yet
+            assert index == 0 and f["energy/residual"].shape[0] == 0
+            assert f["particles/position"].shape[0] == 4 * sim.model.particle_count
+            rec.save_checkpoint()
+            assert f["frames/time"].shape[0] == 4 and f["sensors/contact_forces/particle_geometry_count"].shape[0] == 4
+        rec.run(0.02)
+        rec.close()
+        paths[interval] = path
+    flushed, held = _datasets(paths[0.0]), _datasets(paths[1.0e9])
+    assert set(flushed) == set(held)
+    for name in flushed:
+        if name != "frames/wall_time":
+            np.testing.assert_array_equal(held[name], flushed[name], err_msg=name)
+    assert len(held["frames/time"]) == 7  # 4 + 2 frames, and one at the end of the first run
+    with pytest.raises(ValueError, match=r"HDF5Writer.flush_interval must be >= 0"):
+        Recorder(pile_simulation((2, 2, 1)), frame_interval=0.01, hdf5=tmp_path / "bad.h5", flush_interval=-1.0)

@@ -23,9 +23,12 @@ Layout (documented for users in docs/results.md)::
 Particle rows of all frames are concatenated (the particle count may change between frames as
 factories insert and sinks remove particles); frame k is rows offset[k] : offset[k] + count[k].
 
-Crash safety: the file is written in HDF5's single-writer/multiple-reader (SWMR) mode and flushed
-after each frame; a frame's index entries (/frames/*) are appended after its data, so a reader sees
-only whole frames, also of a run killed with SIGKILL. A run in progress (or killed) is named
+Crash safety: the file is written in HDF5's single-writer/multiple-reader (SWMR) mode. Particle
+and contact rows are appended as each frame comes; the small per-frame rows (energy, sensors and
+the frame index) are held on the host and appended, the index last, at the first frame that comes
+``flush_interval`` seconds of wall time after the last flush (1 s by default; 0: every frame), and
+then the file is flushed. A reader therefore sees only whole frames, at most about a second behind
+the run, also of a run killed with SIGKILL (which loses the frames of that last second). A run in progress (or killed) is named
 ``<name>.partial.h5`` with ``status = "running"``; a finished run is renamed to ``<name>.h5`` with
 ``status = "complete"``; a run that raised keeps the partial name with ``status = "failed: ..."``.
 """
@@ -121,10 +124,16 @@ class HDF5Writer:
         metadata: attributes of the run (see :func:`run_metadata`); extra keys are kept.
         compression: ``"gzip"``, ``"lzf"`` or None for the particle and contact datasets.
         xdmf: write ``<name>.xdmf`` beside the finished file for ParaView.
+        flush_interval: wall-clock seconds [s] between flushes of the file (>= 0; 0: after every
+            frame). Each flush appended about 50 small rows and flushed the file: 9 ms a frame of
+            README's main job on a laptop-class CPU.
     """
 
     def __init__(self, path, sim, *, sensors=(), ledger: bool = True, contacts: bool = False,
-                 metadata: dict | None = None, compression: str | None = "gzip", xdmf: bool = True):
+                 metadata: dict | None = None, compression: str | None = "gzip", xdmf: bool = True,
+                 flush_interval: float = 1.0):
+        from .. import _validate as check
+
         path = os.fspath(path)
         if not path.endswith(".h5"):
             raise ValueError(f"HDF5Writer.path must end in .h5, got {path!r}")
@@ -139,9 +148,12 @@ class HDF5Writer:
         self.metadata = dict(metadata) if metadata is not None else run_metadata(sim)
         self.compression = compression
         self.xdmf = xdmf
+        self.flush_interval = check.non_negative("HDF5Writer.flush_interval", flush_interval, "s")
         self.file: h5py.File | None = None
         self.frame_count = 0
         self._started = time.time()
+        self._pending: dict[int, tuple] = {}  # id of a dataset -> (dataset, rows held since the last flush)
+        self._last_flush = self._started
 
     # -- setup -------------------------------------------------------------------------------
     def open(self):
@@ -298,29 +310,51 @@ class HDF5Writer:
         if self.ledger:
             values = frame.energy.as_dict()
             for name, ds in self._energy_ds:
-                self._append(ds, np.array([values[name]], dtype=np.float64))
+                self._hold(ds, np.array([values[name]], dtype=np.float64))
         for sensor in self.sensors:
             values = frame.sensors[sensor.name]
             for name, ds in self._sensor_ds[sensor.name]:
-                self._append(ds, np.asarray(values[name], dtype=np.float64)[None])
+                self._hold(ds, np.asarray(values[name], dtype=np.float64)[None])
         # the index last: a reader sees a frame only once all its data is in
         fr = self._frame_ds
         if self.contacts:
-            self._append(fr["contact_offset"], np.array([contact_offset]))
-            self._append(fr["contact_count"], np.array([contact_count]))
-        self._append(fr["particle_offset"], np.array([offset]))
-        self._append(fr["particle_count"], np.array([count]))
-        self._append(fr["step"], np.array([frame.step]))
-        self._append(fr["wall_time"], np.array([frame.wall_time]))
-        self._append(fr["time"], np.array([frame.time]))
-        f.flush()
+            self._hold(fr["contact_offset"], np.array([contact_offset], dtype=np.int64))
+            self._hold(fr["contact_count"], np.array([contact_count], dtype=np.int64))
+        self._hold(fr["particle_offset"], np.array([offset], dtype=np.int64))
+        self._hold(fr["particle_count"], np.array([count], dtype=np.int64))
+        self._hold(fr["step"], np.array([frame.step], dtype=np.int64))
+        self._hold(fr["wall_time"], np.array([frame.wall_time], dtype=np.float64))
+        self._hold(fr["time"], np.array([frame.time], dtype=np.float64))
         self.frame_count += 1
+        if time.time() - self._last_flush >= self.flush_interval:
+            self.flush()
+
+    def _hold(self, ds, row):
+        """Keep one frame's row of a small dataset until the next :meth:`flush` (the datasets
+        keep the order of the first frame's calls: the index last)."""
+        entry = self._pending.get(id(ds))  # the datasets are the ones looked up at open()
+        if entry is None:
+            self._pending[id(ds)] = (ds, [row])
+        else:
+            entry[1].append(row)
+
+    def flush(self):
+        """Append the rows held since the last flush (the frame index last) and flush the file:
+        a reader then sees every frame written so far."""
+        if self.file is None:
+            return
+        for ds, rows in self._pending.values():
+            self._append(ds, np.concatenate(rows))
+        self._pending.clear()
+        self.file.flush()
+        self._last_flush = time.time()
 
     # -- finish ------------------------------------------------------------------------------
     def close(self, status: str = "complete"):
         """Close the file. ``status="complete"`` renames it to its final name and writes the XDMF."""
         if self.file is None:
             return
+        self.flush()
         self.file.close()
         self.file = None
         with h5py.File(self.partial, "r+", libver="latest") as f:

@@ -57,12 +57,15 @@ class Recorder:
             :func:`warpdem.output.hdf5.run_metadata`.
         parameters, scene_file: the scene's parameters and file, stored in the run's metadata.
         progress: callable receiving a :class:`Progress` after each frame.
+        flush_interval: wall-clock seconds [s] between flushes of the run file (see
+            :class:`warpdem.output.hdf5.HDF5Writer`; 0: after every frame).
     """
 
     def __init__(self, sim, *, frame_interval: float, hdf5=None, usd=None, fps: float | None = None, sensors=(),
                  ledger: bool = True, contacts: bool = False, samples_per_frame: int = 4, checkpoint=None,
                  checkpoint_interval: float | None = None, parameters: dict | None = None,
-                 scene_file: str | None = None, metadata: dict | None = None, progress=None):
+                 scene_file: str | None = None, metadata: dict | None = None, progress=None,
+                 flush_interval: float = 1.0):
         from .. import _validate as check
 
         self.sim = sim
@@ -95,7 +98,7 @@ class Recorder:
         self.writers = []
         if hdf5 is not None:
             self.writers.append(HDF5Writer(hdf5, sim, sensors=self.sensors, ledger=ledger, contacts=contacts,
-                                           metadata=info))
+                                           metadata=info, flush_interval=flush_interval))
         if usd is not None:
             from .usd import USDWriter
 
@@ -118,6 +121,9 @@ class Recorder:
         path = path if path is not None else self.checkpoint_path
         if path is None:
             raise ValueError("no checkpoint path: pass Recorder(checkpoint=...) or a path")
+        for writer in self.writers:  # the run file holds every frame up to the checkpoint
+            if hasattr(writer, "flush"):
+                writer.flush()
         return save_checkpoint(self.sim, path, extra=self.checkpoint_components(),
                                metadata={"parameters_json": self.metadata.get("parameters_json", "{}")})
 
