@@ -73,10 +73,12 @@ def main(argv=None):
     active = int(sim.active().sum())
     # whole loop, insertion included
     wp.synchronize_device(device)
+    rebuilds = sim.solver.search.rebuild_count
     t0 = time.perf_counter()
     sim.step(args.steps)
     wp.synchronize_device(device)
     loop = (time.perf_counter() - t0) / args.steps
+    rebuilds = sim.solver.search.rebuild_count - rebuilds  # neighbour rows rebuilt in the loop
     # steps alone (no factory stop): replay the long step graph, as Simulation.step does
     from warpdem.simulation import GRAPH_STEPS
 
@@ -94,7 +96,8 @@ def main(argv=None):
     name = device.name if device.is_cuda else "CPU (1 thread)"
     print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s, "
           f"neighbor_skin {sim.solver.search.skin / sim.model.min_radius:g} R_min"
-          f"{' (mesh candidate rows)' if sim.solver.mesh_rows is not None else ''}")
+          f"{' (mesh candidate rows)' if sim.solver.mesh_rows is not None else ''}, "
+          f"rows rebuilt every {args.steps / max(rebuilds, 1):.1f} steps in the loop")
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
     print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
@@ -102,7 +105,8 @@ def main(argv=None):
         with open(args.json, "w") as f:
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
                        "neighbor_skin": sim.solver.search.skin / sim.model.min_radius,
-                       "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6}, f, indent=2)
+                       "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6,
+                       "loop_rebuilds": rebuilds, "loop_steps": args.steps}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,8 @@
 #   after them, alternated, and the CUDA test of both ways (test_mesh_skin -k beside)
 #   T_AB: the 1M dense block (AB_N spheres) with the defaults against each switch:
 #   --block-dim 256, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
+#   T_SKIN: trial step and loop at each neighbour skin of SKIN_VALUES [R_min] (default "0.4 0.8 1.2 0.4
+#   0.8 1.2"), with how often the rows were rebuilt (every 5.8 steps at the scene's 0.4 R_min)
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -80,6 +82,13 @@ if on "${T_BESIDE:-0}"; then
         echo "== mesh stage beside the pair contacts: $v" | tee -a "$out/beside_ab.log"
         timeout "$T_BESIDE" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
             --steps 2000 --repeats 3 --beside-pairs $v 2>&1 | grep -v "^Module" | tail -2 | tee -a "$out/beside_ab.log"
+    done
+fi
+if on "${T_SKIN:-0}"; then
+    for skin in ${SKIN_VALUES:-0.4 0.8 1.2 0.4 0.8 1.2}; do
+        echo "== trial, neighbor_skin $skin R_min" | tee -a "$out/skin.log"
+        timeout "$T_SKIN" python3 benchmarks/bench_trial_transfer.py --device cuda:0 --feed-rate 400 --fill 1.0 \
+            --steps 2000 --repeats 3 --neighbor-skin "$skin" 2>&1 | grep -v "^Module" | tail -4 | tee -a "$out/skin.log"
     done
 fi
 if on "${T_MESH:-60}"; then
