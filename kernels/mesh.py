@@ -532,6 +532,7 @@ def build_mesh_candidate_rows(
     active: wp.array(dtype=wp.int32),
     skin: float,
     mesh_ids: wp.array(dtype=wp.uint64),
+    corners: wp.array(dtype=wp.vec3),
     face_offset: wp.array(dtype=wp.int32),
     lower: wp.array(dtype=wp.vec3),
     upper: wp.array(dtype=wp.vec3),
@@ -544,8 +545,9 @@ def build_mesh_candidate_rows(
 ):
     """Fill each particle's candidate row: the global face number of every triangle of a static
     wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
-    the frame's origin, r the radius, ``skin`` [m]), ascending in face number (so wall by wall);
-    ``row_count`` gets how many (-1 for an empty slot).
+    the frame's origin, r the radius, ``skin`` [m]) and which lies within max(r, skin) + skin of
+    x, ascending in face number (so wall by wall); ``row_count`` gets how many (-1 for an empty
+    slot).
     A row that cannot hold them all gets -1 (the contact kernel then walks the BVHs for that
     particle) and ``alarms[ALARM_MESH_CANDIDATE_OVERFLOW]`` the count. Launched where the
     neighbour rows are rebuilt (with the same skin), from the positions that become the skin's
@@ -560,16 +562,29 @@ def build_mesh_candidate_rows(
     spacings of the wall's extent; rows are kept only where skin / 2 dwarfs them, see
     ``Simulation``). A triangle whose box overlaps the query box overlaps B, so the row holds it,
     and the contact kernel keeps exactly the row's triangles whose box overlaps the query box: the
-    set a walk returns. The kernel sorts a wall's hits by face before rules 1 and 2 (Warp's
-    traversal order differs between its CPU and CUDA BVH walks); the row's own ascending order lets
-    an ``evaluated`` kernel order its hits by row entry instead.
+    set a walk returns, less triangles that cannot touch. The kernel sorts a wall's hits by face
+    before rules 1 and 2 (Warp's traversal order differs between its CPU and CUDA BVH walks); the
+    row's own ascending order lets an ``evaluated`` kernel order its hits by row entry instead.
+
+    Why a triangle farther than max(r, skin) + skin from x can be left out: only the triangles a
+    step counts as hits enter rules 1 and 2, so leaving out one that cannot be a hit changes no
+    contact. While the row is used the centre is within skin / 2 of x. A hit either touches (gap
+    < r: the triangle within r + skin / 2 of x) or is a crossing (the centre went through the
+    triangle in this step, or since a contact of the last step on the triangle's plane: it is
+    then at most one step's travel, skin, behind the face, so within 1.5 skin of x). Skin / 2 is
+    left for rounding, as for the box. Beyond these, a centre deeper behind a face than one step
+    carried it is an overlap above the radius, which the watchdog stops (``overlap_limit`` <= 1).
+    About half of the trial scene's box hits were the other triangle of a quad, out of reach.
     """
     i = wp.tid()
     if active[i] == 0:
         row_count[i] = -1  # no row: a slot filled later is inserted, which rebuilds the rows
         return
     xi = positions[i]
-    reach = wp.vec3(radius[i] + skin)
+    ri = radius[i]
+    reach = wp.vec3(ri + skin)
+    near = wp.max(ri, skin) + skin  # farther triangles cannot be a hit while the row is used
+    near_squared = near * near
     capacity = rows.shape[1]
     count = int(0)
     head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory
@@ -583,8 +598,13 @@ def build_mesh_candidate_rows(
                 query = wp.mesh_query_aabb(mesh_ids[w], lo, hi)
                 f = int(0)
                 while wp.mesh_query_next(query, f):
+                    g = base + f
+                    closest = closest_point_on_triangle(xb, triangle_vertex(corners, g, 0),
+                                                        triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2))
+                    offset = closest.point - xb
+                    if wp.dot(offset, offset) > near_squared:
+                        continue
                     if count < capacity:  # insertion keeps the row ascending in face
-                        g = base + f
                         k = count
                         if count < wp.static(ROW_BUILD_LOCAL):
                             while k > 0:

@@ -348,9 +348,12 @@ def falling_scene(*, skin, capacity=None):
 
 def test_rows_hold_the_triangles_near_each_sphere_ascending_in_face(device):
     """A rebuilt row holds the floor triangles whose box overlaps the sphere's box enlarged by the
-    skin, each once, ascending in face: rows of none, a few, and more than ``ROW_BUILD_LOCAL``
-    triangles (sorted in the thread's own memory, then in the global row past it), against numpy's
-    test of every triangle (boxes within 1e-6 m of touching may go either way)."""
+    skin and which lie within max(r, skin) + skin of the centre, each once, ascending in face:
+    rows of none, a few, and more than ``ROW_BUILD_LOCAL`` triangles (sorted in the thread's own
+    memory, then in the global row past it), against numpy's test of every triangle (boxes and
+    distances within 1e-6 m of the limit may go either way)."""
+    import trimesh
+
     from warpdem.kernels.mesh import ROW_BUILD_LOCAL
 
     mat = rock()
@@ -361,7 +364,7 @@ def test_rows_hold_the_triangles_near_each_sphere_ascending_in_face(device):
     for k, r in enumerate(radii):
         scene.add_sphere((-0.08 + 0.014 * k, 0.01 * (k % 3), r + 1e-4), r, mat)
     scene.add_sphere((0.0, 0.0, 0.05), 0.002, mat)  # far above the floor: an empty row
-    sim = wd.Simulation(scene, device=device, neighbor_skin=0.5, mesh_candidate_capacity=400)
+    sim = wd.Simulation(scene, device=device, neighbor_skin=3.0, mesh_candidate_capacity=400)
     sim.step(1)
     rows = sim.solver.mesh_rows
     reference = sim.solver.search.reference_positions.numpy().astype(np.float32)
@@ -370,18 +373,26 @@ def test_rows_hold_the_triangles_near_each_sphere_ascending_in_face(device):
     low, high = corners.min(axis=1), corners.max(axis=1)
     origin = walls.host["origin"][0].astype(np.float32)
     count, table = rows.count.numpy(), rows.faces.numpy()
-    seen = []
+    seen, boxed = [], 0
     for i, r in enumerate(radii + [0.002]):
         centre = reference[i] - origin
         reach = np.float32(r) + np.float32(rows.skin)
         row = table[i, :count[i]]
         assert np.all(np.diff(row) > 0), f"row {i} ascends in face: {row}"
 
+        triangles = corners.astype(np.float64)
+        distance = np.linalg.norm(trimesh.triangles.closest_point(triangles, np.repeat(
+            centre.astype(np.float64)[None], len(triangles), axis=0)) - centre, axis=1)
+        within = max(r, rows.skin) + rows.skin
+
         def near(pad):
-            return set(np.flatnonzero(np.all((low <= centre + reach + pad) & (high >= centre - reach - pad), axis=1)))
+            box = np.all((low <= centre + reach + pad) & (high >= centre - reach - pad), axis=1)
+            return set(np.flatnonzero(box & (distance <= within + pad)))
 
         assert near(-1e-6) <= set(row) <= near(1e-6), f"row {i}"
+        boxed += int(np.count_nonzero(np.all((low <= centre + reach) & (high >= centre - reach), axis=1)))
         seen.append(count[i])
+    assert sum(seen) < 0.8 * boxed, (sum(seen), boxed)  # the distance leaves out the box's far triangles
     assert seen[-1] == 0 and min(seen[:-1]) > 0
     assert min(seen[:-1]) < ROW_BUILD_LOCAL < max(seen) and ROW_BUILD_LOCAL in seen, seen  # a full head too
 

@@ -376,8 +376,8 @@ class MeshCandidateRows:
         m = self.model
         w = m.meshes
         wp.launch(self._kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
-            state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.face_offset, w.lower,
-            w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
+            state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.corners, w.face_offset,
+            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
 
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
