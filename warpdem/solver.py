@@ -311,7 +311,8 @@ class MeshCandidateRows:
     rows of a skin.
 
     Each row holds the triangles whose box overlaps the particle's box enlarged by ``skin`` [m]
-    (the neighbour skin), ascending in face number (so wall by wall). The rows are built by
+    (the neighbour skin) and which lie within max(r, skin) + skin of its centre, ascending in
+    face number (so wall by wall). The rows are built by
     :meth:`build`, a stage of the neighbour search's rebuild (so in its conditional graph node:
     exactly when the neighbour rows are rebuilt, which ``NeighborSearch.invalidate`` forces at the
     start, after a restore and after an insertion), and read by the mesh contact kernel, which then
