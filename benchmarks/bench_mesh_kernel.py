@@ -38,15 +38,21 @@ from warpdem.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 def build(args):
     scene = load_trial_scene()
     skin = {} if args.neighbor_skin is None else {"neighbor_skin": args.neighbor_skin}
-    sim = scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0, **skin)
+
+    def fresh():
+        return scene.build(device=args.device, feed_rate=args.feed_rate, duration_hint=args.fill + 1.0, **skin)
+
     # the skin changes no result: runs with and without one share the cached state
     path = os.path.join(args.cache, f"trial_{args.feed_rate:g}_{args.fill:g}.h5")
-    if os.path.exists(path):
-        load_checkpoint(sim, path)
-    else:
-        sim.run(args.fill)
+    if not os.path.exists(path):
+        filled = fresh()
+        filled.run(args.fill)
         os.makedirs(args.cache, exist_ok=True)
-        save_checkpoint(sim, path)
+        save_checkpoint(filled, path)
+    # every run loads the cache, the one that wrote it too: the solver's velocity estimates (which
+    # a checkpoint does not hold) are then the same in each, and so are --dump and --compare's outputs
+    sim = fresh()
+    load_checkpoint(sim, path)
     return sim
 
 
