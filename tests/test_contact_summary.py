@@ -159,3 +159,28 @@ def test_a_reading_scope_evaluates_the_contacts_once(device, monkeypatch):
         assert moved is not report and evaluations == [40, 45]
         assert not np.array_equal(moved.overlap, report.overlap)
     assert sim.contacts() is not moved and evaluations == [40, 45]  # outside: no sharing
+
+
+def test_read_once_shares_a_host_copy_inside_a_reading_scope():
+    """Simulation.read_once: one read per key and scope (what the sensors share each sample), a
+    fresh one after a step inside the scope, and every call its own read outside a scope."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(overlapping_scene(8), device="cpu", initial_overlap_speed=0.1)
+    reads = []
+
+    def read():
+        reads.append(sim.step_count)
+        return sim.state.positions.numpy().astype(np.float64)
+
+    with sim.reading():
+        first = sim.read_once("x", read)
+        assert sim.read_once("x", read) is first and reads == [0]
+        sim.read_once("y", read)
+        assert reads == [0, 0]  # another key, another read
+        sim.step(3)
+        moved = sim.read_once("x", read)
+        assert moved is not first and reads == [0, 0, 3] and not np.array_equal(moved, first)
+    sim.read_once("x", read)
+    sim.read_once("x", read)
+    assert reads == [0, 0, 3, 3, 3]

@@ -46,7 +46,17 @@ class Sensor:
 
 
 def _active(sim) -> np.ndarray:
-    return sim.model.particle_active.numpy() != 0
+    return sim.read_once("active", lambda: sim.model.particle_active.numpy() != 0)
+
+
+def _positions(sim) -> np.ndarray:
+    """Sphere centres [m], float64 (one host copy per reading scope: do not change it in place)."""
+    return sim.read_once("positions64", lambda: sim.state.positions.numpy().astype(np.float64))
+
+
+def _velocities(sim) -> np.ndarray:
+    """Sphere velocities [m/s], float64 (one host copy per reading scope)."""
+    return sim.read_once("velocities64", lambda: sim.state.velocities.numpy().astype(np.float64))
 
 
 def _particle_ids(sim) -> np.ndarray | None:
@@ -120,8 +130,8 @@ class MassFlowSensor(Sensor):
         return out
 
     def update(self, sim):
-        x = sim.state.positions.numpy().astype(np.float64)
-        v = sim.state.velocities.numpy().astype(np.float64)
+        x = _positions(sim)
+        v = _velocities(sim)
         active = _active(sim)
         side = (x - self.point) @ self.normal >= 0.0
         ids = _particle_ids(sim)
@@ -233,8 +243,8 @@ class VelocityGridSensor(Sensor):
 
     def update(self, sim):
         active = _active(sim)
-        x = sim.state.positions.numpy().astype(np.float64)[active]
-        v = sim.state.velocities.numpy().astype(np.float64)[active]
+        x = _positions(sim)[active]
+        v = _velocities(sim)[active]
         m = sphere_shares(sim)[0][active]
         cells = np.asarray(self.cells)
         index = np.floor((x - self.lower) / (self.upper - self.lower) * cells).astype(np.int64)
@@ -411,7 +421,7 @@ class WallLoadSensor(Sensor):
         self._force_peak = np.maximum(self._force_peak, per_element)
         now = set(zip(first.tolist(), element.tolist()))
         new = [k for k, key in enumerate(zip(first.tolist(), element.tolist())) if key not in self._touching]
-        velocities = sim.state.velocities.numpy().astype(np.float64)
+        velocities = _velocities(sim)  # kept as the next sample's "before": never changed in place
         if new:
             new = np.asarray(new)
             # the speed of approach: the velocity at the last sample before the contact was seen
@@ -491,7 +501,12 @@ def _contact_triangles(sim, first, wall, normal_force, overlap) -> np.ndarray:
 def sphere_shares(sim) -> tuple[np.ndarray, np.ndarray]:
     """(mass [kg], particle count) that each sphere slot stands for: a free sphere its own mass and
     1; each of a clump's n spheres 1/n of the clump's mass and of one particle, so that sums over
-    spheres (crossings of a plane, mass in a box) count a clump once."""
+    spheres (crossings of a plane, mass in a box) count a clump once (one host copy per reading
+    scope)."""
+    return sim.read_once("sphere_shares", lambda: _sphere_shares(sim))
+
+
+def _sphere_shares(sim) -> tuple[np.ndarray, np.ndarray]:
     mass = sim.model.particle_mass.numpy().astype(np.float64)
     share = np.ones_like(mass)
     bodies = sim.model.bodies

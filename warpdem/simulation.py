@@ -184,7 +184,7 @@ class Simulation:
         """Mesh candidate rows left at their default size widen where a particle needs more."""
         self.time = 0.0
         self.step_count = 0
-        self._contact_reads: dict | None = None  # one evaluation of the contacts, inside reading()
+        self._reads: dict | None = None  # inside reading(): one contact evaluation, one host copy of each array read
         self._graphs: dict[int, object] = {}
         from .factory import FactoryRunner
 
@@ -318,8 +318,8 @@ class Simulation:
         factories insert what fell due (on the host).
         """
         count = check.positive_int("step(count)", count) if count != 0 else 0
-        if self._contact_reads:
-            self._contact_reads.clear()  # a step inside reading() moves the state on
+        if self._reads:
+            self._reads.clear()  # a step inside reading() moves the state on
         if self.factories is None:
             self._step_chunk(count)
             return
@@ -627,18 +627,32 @@ class Simulation:
     def reading(self):
         """A scope in which the state is read and not changed (a frame's writers, sensors and
         energy ledger): :meth:`contacts` and :meth:`elastic_energy` then share one evaluation of
-        the contacts, made at the first call. A step inside the scope starts a new one."""
-        if self._contact_reads is not None:  # nested: the outer scope's evaluation holds
+        the contacts, made at the first call, and :meth:`read_once` one host copy of each array.
+        A step inside the scope starts anew."""
+        if self._reads is not None:  # nested: the outer scope's reads hold
             yield self
             return
-        self._contact_reads = {}
+        self._reads = {}
         try:
             yield self
         finally:
-            self._contact_reads = None
+            self._reads = None
+
+    def read_once(self, key: str, read):
+        """``read()`` (a host copy of some device array, say), made once per :meth:`reading`
+        scope and shared by every caller that asks for ``key`` there (do not change it in place);
+        outside a scope, ``read()`` itself. Sensors read positions and velocities so: on a GPU
+        each read is a device-to-host copy and a synchronisation."""
+        reads = self._reads
+        if reads is None:
+            return read()
+        key = "host:" + key
+        if key not in reads:
+            reads[key] = read()
+        return reads[key]
 
     def _read_contacts(self) -> tuple[ContactReport, dict]:
-        reads = self._contact_reads
+        reads = self._reads
         if "report" not in reads:
             reads["report"], reads["digest"] = self.solver.report_and_summarize_contacts(
                 self.state, self.contacts_history, 0.0)
@@ -646,7 +660,7 @@ class Simulation:
 
     def contacts(self) -> ContactReport:
         """The current contacts, each once, with overlap and forces on the first body."""
-        if self._contact_reads is not None:
+        if self._reads is not None:
             return self._read_contacts()[0]
         return self.solver.report_contacts(self.state, self.contacts_history)
 
@@ -655,7 +669,7 @@ class Simulation:
         contact digest (a few bytes per particle on the device, where a contact report holds a
         record per contact), summed in float64 on the host. Inside :meth:`reading`, the digest
         comes with the scope's contact report."""
-        if self._contact_reads is not None:
+        if self._reads is not None:
             digest = self._read_contacts()[1]
         else:
             digest = self.solver.summarize_contacts(self.state, self.contacts_history, 0.0)
