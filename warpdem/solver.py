@@ -73,7 +73,8 @@ are summed in another order. Tests run the CUDA choice on the CPU too."""
 
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
-16th entry of the row): the trial scene's rows hold at most 12 triangles."""
+16th entry of the row): the trial scene's rows hold at most 10 triangles (12 before the rows'
+distance test, d7f237b)."""
 
 PARTICLE_BLOCK_DIM = 128
 """Threads per block of the per-particle launches other than the mesh kernel's (benchmarks may set
