@@ -50,14 +50,19 @@ def park_slot(i: int, spacing: float, positions: wp.array(dtype=wp.vec3), veloci
 
 
 @wp.func
-def mechanical_energy(mass: float, inertia: float, v: wp.vec3, w: wp.vec3, x: wp.vec3d, gravity: wp.vec3) -> wp.float64:
-    """1/2 m |v|^2 + 1/2 I |w|^2 - m g . x [J] of a sphere (mass [kg], moment of inertia [kg m^2],
-    velocity [m/s], spin [rad/s], centre [m] in float64), summed in float64 as the ledger sums it."""
+def mechanical_energy(mass: float, rotational: wp.float64, v: wp.vec3, x: wp.vec3d, gravity: wp.vec3) -> wp.float64:
+    """1/2 m |v|^2 + ``rotational`` - m g . x [J] of a body (mass [kg], its rotational energy [J],
+    velocity [m/s], centre [m] in float64), summed in float64 as the ledger sums it."""
     m = wp.float64(mass)
     vd = wp.vec3d(v)
+    return wp.float64(0.5) * m * wp.dot(vd, vd) + rotational - m * wp.dot(wp.vec3d(gravity), x)
+
+
+@wp.func
+def sphere_rotational_energy(inertia: float, w: wp.vec3) -> wp.float64:
+    """1/2 I |w|^2 [J] in float64 (moment of inertia [kg m^2], spin [rad/s])."""
     wd = wp.vec3d(w)
-    return (wp.float64(0.5) * m * wp.dot(vd, vd) + wp.float64(0.5) * wp.float64(inertia) * wp.dot(wd, wd)
-            - m * wp.dot(wp.vec3d(gravity), x))
+    return wp.float64(0.5) * wp.float64(inertia) * wp.dot(wd, wd)
 
 
 @wp.func
@@ -123,15 +128,12 @@ def remove_bodies(
     body_active[b] = 0
     wp.atomic_add(removed_count, where, 1)
     wp.atomic_add(removed_mass, where, wp.float64(body_mass[b]))
-    m = wp.float64(body_mass[b])
     v_mid = body_velocities[b]
-    vb = wp.vec3d(v_mid - (0.5 * dt) * (body_forces[b] / body_mass[b] + gravity))
+    vb = v_mid - (0.5 * dt) * (body_forces[b] / body_mass[b] + gravity)
     xb = wp.vec3d(body_positions[b]) + wp.vec3d(body_position_residuals[b]) - wp.float64(dt) * wp.vec3d(v_mid)
-    energy = (wp.float64(0.5) * m * wp.dot(vb, vb)
-              + wp.float64(0.5) * wp.dot(wp.vec3d(body_angular_momenta[b]),
-                                         wp.vec3d(wp.quat_rotate_inv(body_orientations[b], body_angular_velocities[b])))
-              - m * wp.dot(wp.vec3d(gravity), xb))
-    wp.atomic_add(removed_energy, where, energy)
+    rotational = wp.float64(0.5) * wp.dot(wp.vec3d(body_angular_momenta[b]),
+                                          wp.vec3d(wp.quat_rotate_inv(body_orientations[b], body_angular_velocities[b])))
+    wp.atomic_add(removed_energy, where, mechanical_energy(body_mass[b], rotational, vb, xb, gravity))
     first = first_sphere[b]
     body_positions[b] = park_position(first, park_spacing)
     body_position_residuals[b] = wp.vec3(0.0)

@@ -8,7 +8,7 @@ import functools
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
-from .insertion import mechanical_energy, remove_particle, removal_bin
+from .insertion import mechanical_energy, remove_particle, removal_bin, sphere_rotational_energy
 from .neighbors import clear_cells_strided, insert_into_cell
 from .types import LossTerms
 
@@ -136,7 +136,8 @@ def make_kick_drift_kernel(removal: bool):
                     # undone in float64: the centre to float32 round-off of dt v)
                     x_start = wp.vec3d(t) + wp.vec3d(position_residuals[i]) - wp.float64(dt) * wp.vec3d(v)
                     inertia = wp.where(inv_inertia[i] > 0.0, 1.0 / inv_inertia[i], 0.0)
-                    energy = mechanical_energy(mass[i], inertia, v_start, w_start, x_start, gravity)
+                    energy = mechanical_energy(mass[i], sphere_rotational_energy(inertia, w_start), v_start, x_start,
+                                               gravity)
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
                                     active, park_spacing, removed_count, removed_mass, energy, removed_energy)
                     return

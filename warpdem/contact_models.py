@@ -34,9 +34,11 @@ import functools
 import math
 
 import numpy as np
+import warp as wp
 
 from . import _validate as check
 from .kernels import normal as normal_laws
+from .kernels.restitution import clipped_impact_rebound
 from .materials import Interaction, Material, effective_shear_modulus, effective_youngs_modulus
 from .timestep import hertz_contact_time, hertz_peak_overlap, linear_contact_time
 
@@ -53,10 +55,6 @@ def _restitution_table(law: str) -> tuple[np.ndarray, np.ndarray]:
     """(c, e): rebound speed of y'' = -max(0, f(y) + c g(y) y') from y = 0, y' = 1, one Warp
     thread per c on the CPU (``kernels/restitution.py``; a vectorised numpy loop over the same
     RK4 took 1.3 s, most of a short run's start-up)."""
-    import warp as wp
-
-    from .kernels.restitution import clipped_impact_rebound
-
     if law not in ("hertz", "linear"):
         raise ValueError(f"restitution table law must be 'hertz' or 'linear', got {law!r}")
     device = wp.get_device("cpu")

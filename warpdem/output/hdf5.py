@@ -28,9 +28,10 @@ and contact rows are appended as each frame comes; the small per-frame rows (ene
 the frame index) are held on the host and appended, the index last, at the first frame that comes
 ``flush_interval`` seconds of wall time after the last flush (1 s by default; 0: every frame), and
 then the file is flushed. A reader therefore sees only whole frames, at most about a second behind
-the run, also of a run killed with SIGKILL (which loses the frames of that last second). A run in progress (or killed) is named
-``<name>.partial.h5`` with ``status = "running"``; a finished run is renamed to ``<name>.h5`` with
-``status = "complete"``; a run that raised keeps the partial name with ``status = "failed: ..."``.
+the run, also of a run killed with SIGKILL (which loses the frames of that last second). A run in
+progress (or killed) is named ``<name>.partial.h5`` with ``status = "running"``; a finished run is
+renamed to ``<name>.h5`` with ``status = "complete"``; a run that raised keeps the partial name
+with ``status = "failed: ..."``.
 """
 
 from __future__ import annotations
