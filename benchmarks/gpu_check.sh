@@ -3,7 +3,7 @@
 # kernel alone, the settling block (with Warp's example as the baseline) and the effect costs,
 # each under its own time limit (T_<PART> seconds; 0 skips the part). Logs go to $OUT.
 # Assumes PYTHONPATH holds warp and trimesh (../shared/gpu/README.md); XDIST=N runs the tests in
-# N processes (needs pytest-xdist staged, e.g. from .gpu/xdist).
+# N processes (needs pytest-xdist staged, e.g. from .gpu/xdist); TESTS_K="cuda and ..." picks a subset.
 #   T_TESTS=200 T_PROFILE=70 T_TRIAL=60 T_MESH=60 T_PROBE=0 T_LAUNCH=0 T_SETTLE=160 T_EFFECTS=0 (defaults)
 #   T_PROBE: the mesh kernel's stage clocks (mesh_stage_clocks, with the scene's skin);
 #   T_LAUNCH: a trivial kernel's graph launch against its parameter count (bench_launch_params.py)
@@ -31,7 +31,7 @@ if on "${T_TESTS:-200}"; then
     # the run before pytest's summary: an eighth-session run lost the names of its 6 failures so);
     # SIGINT at the limit makes pytest print the summary of what ran. -rfExX lists failures, errors,
     # expected failures and unexpected passes (an xpass of a CUDA known failure means it is fixed)
-    timeout -s INT "${T_TESTS:-200}" python3 -m pytest -v -rfExX -p no:cacheprovider $workers -k cuda tests/ \
+    timeout -s INT "${T_TESTS:-200}" python3 -m pytest -v -rfExX -p no:cacheprovider $workers -k "${TESTS_K:-cuda}" tests/ \
         > "$out/pytest_cuda.log" 2>&1
     grep -E "FAILED|ERROR|XPASS|passed|failed" "$out/pytest_cuda.log" | grep -v "PASSED" | tail -20
 fi
