@@ -16,6 +16,8 @@
 #   --block-dim 256, --max-registers 128, --snapshot-host (last good state over PCIe), --no-plane-masks
 #   T_SKIN: trial step and loop at each neighbour skin of SKIN_VALUES [R_min] (default "0.4 0.8 1.2 0.4
 #   0.8 1.2"), with how often the rows were rebuilt (every 5.8 steps at the scene's 0.4 R_min)
+#   T_EFFECTS: bench_effects.py on the dense block (EFFECTS_N spheres); EFFECTS_ONLY="bare;default" picks
+#   configurations (names as bench_effects.py --only spells them, separated by ';')
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -111,8 +113,10 @@ if on "${T_SETTLE:-160}"; then
         --json "$out/bench_settling_cuda.json" 2>&1 | grep -v "^Module\|^step took" | tee "$out/bench_settling_cuda.log" | tail -12
 fi
 if on "${T_EFFECTS:-0}"; then
+    only=()
+    if [ -n "${EFFECTS_ONLY:-}" ]; then IFS=';' read -ra names <<< "$EFFECTS_ONLY"; only=(--only "${names[@]}"); fi
     timeout "$T_EFFECTS" python3 benchmarks/bench_effects.py --device cuda:0 --count ${EFFECTS_N:-1000000} --skin 0.4 \
-        --settle-steps 50 --steps 100 --repeats 5 --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" \
+        --settle-steps 50 --steps 100 --repeats 5 "${only[@]}" --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" \
         | tail -7 | tee "$out/bench_effects_cuda.log"
 fi
 if on "${T_NCU:-0}"; then
