@@ -29,6 +29,51 @@ def load_scene():
     return load_scene_file(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
 
 
+class HostParts:
+    """Times (host clock) the parts of ``Simulation.step`` that run on the host between chunks of
+    graph replays, while in its ``with`` block: the factories' insertion, the last good state's
+    copy, the alarms' read, and the capture of new step graphs (after the launch span grew)."""
+
+    def __init__(self, sim):
+        self.parts = {"insertion": (sim.factories, "insert_due"), "last good state": (sim.last_good, "capture"),
+                      "alarms": (sim.solver, "read_alarms"), "graph capture": (sim, "_capture_graph")}
+        self.seconds = {name: 0.0 for name in self.parts}
+        self.calls = {name: 0 for name in self.parts}
+        self._sim = sim
+
+    def __enter__(self):
+        sim = self._sim
+        graphs = sim._graphs
+        original_graph = sim._graph
+
+        def capture_graph(steps=2):  # a new capture where the graph is not cached
+            if steps in graphs:
+                return original_graph(steps)
+            return self._timed("graph capture", original_graph)(steps)
+
+        for name, (owner, attribute) in self.parts.items():
+            if name != "graph capture":
+                setattr(owner, attribute, self._timed(name, getattr(owner, attribute)))
+        sim._graph = capture_graph
+        return self
+
+    def __exit__(self, *exc):
+        for owner, attribute in self.parts.values():
+            if attribute == "_capture_graph":
+                attribute = "_graph"
+            owner.__dict__.pop(attribute, None)  # back to the class's method
+
+    def _timed(self, name, function):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.seconds[name] += time.perf_counter() - t0
+                self.calls[name] += 1
+        return timed
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None)
@@ -71,12 +116,15 @@ def main(argv=None):
     device = sim.model.device
     sim.run(args.fill)
     active = int(sim.active().sum())
-    # whole loop, insertion included
+    # whole loop, insertion included; the host's share of it timed by part (each part's own
+    # waits for the device included: the insertion's reads, the alarms' read)
+    host = HostParts(sim)
     wp.synchronize_device(device)
     rebuilds = sim.solver.search.rebuild_count
     t0 = time.perf_counter()
-    sim.step(args.steps)
-    wp.synchronize_device(device)
+    with host:
+        sim.step(args.steps)
+        wp.synchronize_device(device)
     loop = (time.perf_counter() - t0) / args.steps
     rebuilds = sim.solver.search.rebuild_count - rebuilds  # neighbour rows rebuilt in the loop
     # steps alone (no factory stop): replay the long step graph, as Simulation.step does
@@ -101,12 +149,17 @@ def main(argv=None):
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
     print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
+    print("loop's host parts [us/step]: " + ", ".join(
+        f"{name} {seconds / args.steps * 1e6:.1f} ({host.calls[name]} calls)" for name, seconds in host.seconds.items()))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
                        "neighbor_skin": sim.solver.search.skin / sim.model.min_radius,
                        "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6,
-                       "loop_rebuilds": rebuilds, "loop_steps": args.steps}, f, indent=2)
+                       "loop_rebuilds": rebuilds, "loop_steps": args.steps,
+                       "loop_host_us_per_step": {name: seconds / args.steps * 1e6
+                                                 for name, seconds in host.seconds.items()},
+                       "loop_host_calls": host.calls}, f, indent=2)
 
 
 if __name__ == "__main__":
