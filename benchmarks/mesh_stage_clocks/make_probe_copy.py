@@ -74,7 +74,6 @@ MESH_EDITS = [
      "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ")),
     ("candidate_point, candidate_normal, i, row_first, row_last)",
      "candidate_point, candidate_normal, i, row_first, row_last, stage_clock)"),
-    ("candidate_point, candidate_normal, i, row_first, k)", "candidate_point, candidate_normal, i, row_first, k, stage_clock)"),
     ("        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n        kept_o = kept.overlap\n"
      "        for k in range(count):\n            wall_out",
      mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n"
@@ -83,8 +82,8 @@ MESH_EDITS = [
     ("        if wp.static(track_energy and not report):\n            # old contacts no new one continues",
      mark(4, "        ") + "        if wp.static(track_energy and not report):\n"
      "            # old contacts no new one continues"),
-    ("        if wp.static(not report):\n            forces[i] = forces[i] + force\n",
-     mark(5, "        ") + "        if wp.static(not report):\n            forces[i] = forces[i] + force\n"),
+    ("        if wp.static(not report):\n            if wp.static(apart):",
+     mark(5, "        ") + "        if wp.static(not report):\n            if wp.static(apart):"),
     ("                wp.atomic_min(alarms, ALARM_OVERLAP, i)\n\n    return mesh_contact_kernel",
      "                wp.atomic_min(alarms, ALARM_OVERLAP, i)\n" + mark(6, "        ")
      + "\n    return mesh_contact_kernel"),
