@@ -3,8 +3,9 @@
 Fills the chute for ``--fill`` simulated seconds, then times ``--steps`` steps two ways: the
 whole loop as a run does it (factory insertion on the host every insertion interval included),
 and the steps alone between insertions (replays of the captured graph of
-``warpdem.simulation.GRAPH_STEPS`` steps). Prints device, particles, steps, microseconds per
-step and particle-steps per second.
+``warpdem.simulation.GRAPH_STEPS`` steps, or on a CPU of two cores the step on two host threads,
+``warpdem.solver.CPU_MESH_LANE``). Prints device, particles, steps, microseconds per step and
+particle-steps per second, and the loop's host parts.
 
     python benchmarks/bench_trial_transfer.py --device cuda --feed-rate 400 --fill 2.0
 """
@@ -127,20 +128,21 @@ def main(argv=None):
         wp.synchronize_device(device)
     loop = (time.perf_counter() - t0) / args.steps
     rebuilds = sim.solver.search.rebuild_count - rebuilds  # neighbour rows rebuilt in the loop
-    # steps alone (no factory stop): replay the long step graph, as Simulation.step does
+    # steps alone (no factory stop), as Simulation.step runs them between its stops: replays of the
+    # long step graph (or, on a CPU of two cores or more, the step on two host threads)
     from warpdem.simulation import GRAPH_STEPS
 
-    graph = sim._graph(GRAPH_STEPS)
+    sim._steps(GRAPH_STEPS)  # captured before the timing
     replays = max(1, args.steps // GRAPH_STEPS)
     per_step = []
     for _ in range(args.repeats):
         wp.synchronize_device(device)
         t0 = time.perf_counter()
-        for _ in range(replays):
-            wp.capture_launch(graph)
+        sim._steps(GRAPH_STEPS * replays)
         wp.synchronize_device(device)
         per_step.append((time.perf_counter() - t0) / (GRAPH_STEPS * replays))
     steps_only = statistics.median(per_step)
+    lanes = "lanes" in sim._graphs
     name = device.name if device.is_cuda else "CPU (1 thread)"
     print(f"trial transfer, {args.feed_rate:g} particles/s, device {name}: {active} particles after {args.fill:g} s, "
           f"neighbor_skin {sim.solver.search.skin / sim.model.min_radius:g} R_min"
@@ -148,7 +150,8 @@ def main(argv=None):
           f"rows rebuilt every {args.steps / max(rebuilds, 1):.1f} steps in the loop")
     print(f"{'mode':>22} {'us/step':>9} {'p-steps/s':>10}")
     print(f"{'loop with insertion':>22} {loop * 1e6:>9.1f} {active / loop:>10.3g}")
-    print(f"{f'steps (graph of {GRAPH_STEPS})':>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
+    label = "steps (two threads)" if lanes else f"steps (graph of {GRAPH_STEPS})"
+    print(f"{label:>22} {steps_only * 1e6:>9.1f} {active / steps_only:>10.3g}")
     print("loop's host parts [us/step]: " + ", ".join(
         f"{name} {seconds / args.steps * 1e6:.1f} ({host.calls[name]} calls)" for name, seconds in host.seconds.items()))
     if args.json:
@@ -156,6 +159,7 @@ def main(argv=None):
             json.dump({"device": name, "feed_rate": args.feed_rate, "particles": active, "dt": sim.dt,
                        "neighbor_skin": sim.solver.search.skin / sim.model.min_radius,
                        "loop_us_per_step": loop * 1e6, "graph_us_per_step": steps_only * 1e6,
+                       "two_host_threads": lanes,
                        "loop_rebuilds": rebuilds, "loop_steps": args.steps,
                        "loop_host_us_per_step": {name: seconds / args.steps * 1e6
                                                  for name, seconds in host.seconds.items()},

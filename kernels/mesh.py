@@ -841,8 +841,9 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         report_tangential_force: wp.array2d(dtype=wp.vec3),
         report_elastic_energy: wp.array2d(dtype=float),
         summary: ContactSummary,
+        first_slot: int,
     ):
-        i = wp.tid()
+        i = first_slot + wp.tid()  # a launch covers slots first_slot, first_slot + 1, ...
         if active[i] == 0:
             count_out[i] = 0
             return

@@ -20,6 +20,8 @@ from .kernels.mesh import MESH_SLOTS
 from .model import ContactHistory
 from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
 from .scene import Scene
+from .lanes import host_lane
+from . import solver as solver_settings
 from .solver import MAX_MESH_CANDIDATES, ContactReport, MeshCandidateRows, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
@@ -185,7 +187,7 @@ class Simulation:
         self.time = 0.0
         self.step_count = 0
         self._reads: dict | None = None  # inside reading(): one contact evaluation, one host copy of each array read
-        self._graphs: dict[int, object] = {}
+        self._graphs: dict = {}  # step graphs by step count; "lanes": the two-thread step's stages
         from .factory import FactoryRunner
 
         self.factories = FactoryRunner(self, list(scene._factories)) if scene._factories else None
@@ -412,6 +414,21 @@ class Simulation:
         # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
         # Long runs replay a graph of GRAPH_STEPS steps (fewer graph launches: small scenes are
         # bound by launch latency), the rest a graph of two, an odd last step a graph of one.
+        if self.solver.mesh_lane and self.solver.search.span >= solver_settings.CPU_MESH_LANE_MIN_SPAN:
+            # two host threads a step (Solver.lane_stages): the same results to the bit
+            start, main_lane, second_lane, end = self._lane_graphs()
+            lane = host_lane()
+            for _ in range(count):
+                wp.capture_launch(start)
+                lane.start(second_lane)
+                try:
+                    wp.capture_launch(main_lane)
+                finally:
+                    lane.join()
+                wp.capture_launch(end)
+            self.step_count += count
+            self.time = self.step_count * self.dt
+            return
         runs, rest = divmod(count, GRAPH_STEPS)
         if runs:
             graph = self._graph(GRAPH_STEPS)
@@ -445,6 +462,19 @@ class Simulation:
                 for _ in range(steps):
                     self.solver.step(self.state, self.contacts_history, self.dt)
             self._graphs[key] = capture.graph
+        return self._graphs[key]
+
+    def _lane_graphs(self) -> tuple:
+        """One step's four graphs for two host threads (``Solver.lane_stages``), kept with the step
+        graphs (captured again when those are)."""
+        key = "lanes"
+        if key not in self._graphs:
+            graphs = []
+            for stage in self.solver.lane_stages(self.state, self.contacts_history, self.dt):
+                with wp.ScopedCapture(device=self.model.device) as capture:
+                    stage()
+                graphs.append(capture.graph)
+            self._graphs[key] = tuple(graphs)
         return self._graphs[key]
 
     # -- rows that grow ----------------------------------------------------------------------

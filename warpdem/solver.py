@@ -60,16 +60,34 @@ device kind. On CUDA a small scene's mesh stage is one thread's serial chain per
 the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
 only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
 
-MESH_BESIDE_PAIRS = {"cpu": False, "cuda": False}
+MESH_BESIDE_PAIRS = {"cpu": True, "cuda": False}
 """Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
 and loss terms to rows of their own (the mesh kernel built ``apart``), which the second half kick
 adds to the particle contacts', so that the mesh stage (row candidates, mesh contact kernel) runs on
 a CUDA stream of its own beside the particle contacts: a small scene's step then waits for the
-longer of the two, not their sum (a CUDA graph holds the fork). By device kind; the CPU runs the
-stages in turn either way. Off on CUDA too until a GPU has timed it and run its CUDA test
+longer of the two, not their sum (a CUDA graph holds the fork). By device kind; on the CPU the
+rows of their own let the mesh stage run on a second host thread (``CPU_MESH_LANE``). Off on
+CUDA until a GPU has timed it and run its CUDA test
 (``bench_trial_transfer.py --beside-pairs yes``, ``gpu_check.sh`` part T_BESIDE). The forces are
 the same to the bit (one sum either way); the loss terms of a particle with several mesh contacts
 are summed in another order. Tests run the CUDA choice on the CPU too."""
+
+CPU_MESH_LANE = True
+"""On the CPU, with the mesh stage beside the pair contacts (``MESH_BESIDE_PAIRS``) and at least
+two cores, whether the step runs on two host threads: a second thread runs the mesh contact kernel
+over the lower ``CPU_MESH_LANE_SHARE`` of the slots while the main thread runs the particle
+contacts, then the mesh kernel over the rest (Warp's CPU backend runs a launch on one thread; the
+lanes write disjoint rows, and alarms of their own). The results are the same to the bit as on one
+thread (``Simulation`` steps so from ``CPU_MESH_LANE_MIN_SPAN`` slots up; below, the graph of
+``GRAPH_STEPS`` steps costs less than the threads' hand-over each step)."""
+
+CPU_MESH_LANE_SHARE = 0.7
+"""Share of the launch span whose mesh contacts the second host thread evaluates (the main thread
+has the particle contacts as well: the trial scene's pair stage takes about a third of its mesh
+stage on the CPU)."""
+
+CPU_MESH_LANE_MIN_SPAN = 384
+"""Launch span [slots] from which ``Simulation`` steps on two host threads (``CPU_MESH_LANE``)."""
 
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
@@ -105,6 +123,14 @@ def make_cuda_choices_on_the_cpu() -> None:
     HALF_PAIRS_ON_CPU = False
     for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
         choice["cpu"] = choice["cuda"]
+
+
+def host_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def device_kind(device) -> str:
@@ -488,6 +514,15 @@ class Solver:
         """With :attr:`mesh_apart` and energy tracking: their loss terms (else empty)."""
         self._mesh_stream = wp.Stream(model.device) if self.mesh_apart and model.device.is_cuda else None
         """The CUDA stream of the mesh stage, beside the particle contacts (with :attr:`mesh_apart`)."""
+        self.mesh_lane = (self.mesh_apart and not model.device.is_cuda and CPU_MESH_LANE and host_cores() >= 2
+                          and not (self.mesh_rows is not None and self.mesh_rows.evaluated_first))
+        """On the CPU, with :attr:`mesh_apart`: the step can run on two host threads
+        (:meth:`lane_stages`, ``CPU_MESH_LANE``)."""
+        self.lane_alarms = wp.zeros(ALARM_COUNT if self.mesh_lane else 0, dtype=wp.int32, device=model.device)
+        """The second host thread's alarms (the CPU's atomics are plain read-modify-writes), read
+        with :attr:`alarms` by :meth:`read_alarms`."""
+        if self.mesh_lane:
+            self.reset_alarms()
         if f.meshes:
             walls = model.meshes
             self._mesh_kernel = make_mesh_contact_kernel(
@@ -534,26 +569,56 @@ class Solver:
         the cell list and the kick empties it (on CUDA; a memset after the rows on the CPU), so
         the neighbour stage is the rows alone.
         """
-        fused = self.search.drift_inserts
-        kick_empties = fused and self.kick_empties_cells
         try:
-            self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
-            self.integrate_clumps_kick_drift(state, dt)
-            self.remove_clumps(state, dt)
-            if fused:
-                self.search.list_inserted(state, self.alarms)
-                if not kick_empties:
-                    self.search.clear()
-            else:
-                self.search.update(state, self.alarms)
+            self.step_start(state, dt)
             self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
-            self.integrate_kick(state, dt, empty_cells=kick_empties, add_walls=self.mesh_apart)
-            self.integrate_clumps_kick(state, dt)
-            self.book_contact_losses(state, dt)
+            self.step_end(state, dt)
         except BaseException:
-            if fused:  # interrupted between the drift and the kick: the buckets must be empty again
+            if self.search.drift_inserts:  # interrupted between the drift and the kick: the buckets must be empty again
                 self.search.clear()
             raise
+
+    def step_start(self, state: State, dt: float):
+        """The step's stages before the contact forces: kick and drift, the neighbour search."""
+        fused = self.search.drift_inserts
+        self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
+        self.integrate_clumps_kick_drift(state, dt)
+        self.remove_clumps(state, dt)
+        if fused:
+            self.search.list_inserted(state, self.alarms)
+            if not self.kick_empties_cells:
+                self.search.clear()
+        else:
+            self.search.update(state, self.alarms)
+
+    def step_end(self, state: State, dt: float):
+        """The step's stages after the contact forces: the second half kick, the losses' books."""
+        self.integrate_kick(state, dt, empty_cells=self.search.drift_inserts and self.kick_empties_cells,
+                            add_walls=self.mesh_apart)
+        self.integrate_clumps_kick(state, dt)
+        self.book_contact_losses(state, dt)
+
+    def lane_stages(self, state: State, contacts: ContactHistory, dt: float) -> tuple:
+        """One step (with :attr:`mesh_lane`) as four stages, each to be captured in a graph of its
+        own: (start, main lane, second lane, end). The lanes run at once, on two host threads: the
+        second evaluates the mesh contacts of the slots below ``CPU_MESH_LANE_SHARE`` of the span,
+        the main one the particle contacts, then the mesh contacts of the other slots. They write
+        disjoint rows (mesh contacts into rows of their own, :attr:`mesh_apart`) and alarms of their
+        own, so the step is the same to the bit as :meth:`step`."""
+        if not self.mesh_lane:
+            raise RuntimeError("lane_stages needs mesh_lane (a CPU scene of mesh walls, MESH_BESIDE_PAIRS)")
+        span = self.search.span
+        split = min(span, max(0, int(round(CPU_MESH_LANE_SHARE * span))))
+        estimates = (self.velocity_estimates, self.angular_velocity_estimates)
+
+        def main_lane():
+            self.eval_pair_contacts(state, contacts, estimates, dt)
+            self.eval_mesh_contacts(state, contacts, estimates, dt, slots=(split, span))
+
+        def second_lane():
+            self.eval_mesh_contacts(state, contacts, estimates, dt, slots=(0, split), alarms=self.lane_alarms)
+
+        return (lambda: self.step_start(state, dt), main_lane, second_lane, lambda: self.step_end(state, dt))
 
     def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
@@ -660,18 +725,24 @@ class Solver:
             self._losses, state.velocities, state.angular_velocities, m.particle_active, dt, state.dissipated])
 
     def eval_mesh_forces(self, kernel, state: State, estimates, contacts: ContactHistory, out_rows,
-                         dt: float, report_rows, candidate_rows: tuple, summary: ContactSummary | None = None):
+                         dt: float, report_rows, candidate_rows: tuple, summary: ContactSummary | None = None,
+                         slots: tuple[int, int] | None = None, alarms: wp.array | None = None):
         """Add the forces of mesh-wall contacts (launched after the particle contact kernel; the
         step's kernel with :attr:`mesh_apart` writes them to :attr:`wall_forces` and the rows beside);
         ``candidate_rows``: the row arguments of a ``cached`` kernel (``MeshCandidateRows.kernel_args``),
-        else empty ones. A report kernel writes ``report_rows`` and digests into ``summary`` instead."""
+        else empty ones. A report kernel writes ``report_rows`` and digests into ``summary`` instead.
+        ``slots``: (first, end) of the slots to evaluate (default: the launch span); ``alarms``: the
+        array the kernel raises its alarms in (default: :attr:`alarms`)."""
         m = self.model
         w = m.meshes
         if self.mesh_apart and kernel is self._mesh_kernel:
             loads = (self.wall_forces, self.wall_torques, self.wall_losses)
         else:
             loads = (state.forces, state.torques, self._losses)
-        wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
+        first, end = (0, self.search.span) if slots is None else slots
+        if end <= first:
+            return
+        wp.launch(kernel, dim=end - first, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius,
             m.particle_mass, m.particle_inv_inertia, m.particle_material, m.particle_active, m.pair_properties,
@@ -681,8 +752,8 @@ class Solver:
             w.belt_pulley_radius, state.time, *candidate_rows,
             contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring, contacts.mesh_rolling,
             contacts.mesh_overlap, contacts.mesh_count, *out_rows,
-            dt, self.overlap_limit, *loads, state.wall_work, self.alarms,
-            *report_rows, self._no_summary if summary is None else summary])
+            dt, self.overlap_limit, *loads, state.wall_work, self.alarms if alarms is None else alarms,
+            *report_rows, self._no_summary if summary is None else summary, first])
 
     def integrate_kick(self, state: State, dt: float, *, empty_cells: bool = False, add_walls: bool = False):
         """Second half kick; ``empty_cells``: also empty the neighbour cell list (see ``step``);
@@ -720,13 +791,7 @@ class Solver:
                 self.eval_mesh_contacts(state, contacts, estimates, dt)
         elif self.mesh_apart:
             self.eval_mesh_contacts(state, contacts, estimates, dt)
-        if self.half_pairs:  # the kernel adds the reactions to particles whose threads run later
-            state.forces.zero_()
-            state.torques.zero_()
-            self._losses.zero_()
-        self._launch_contacts(self._contact_kernel, state, estimates, contacts,
-                              (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
-                              self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
+        self.eval_pair_contacts(state, contacts, estimates, dt)
         if side is not None:
             main.wait_stream(side)  # join
         if m.features.meshes and not self.mesh_apart:
@@ -736,17 +801,30 @@ class Solver:
                 state.forces, state.torques, self._losses, m.particle_active, self.wall_forces, self.wall_torques,
                 self.wall_losses if self._losses.shape[0] > 0 else self._no_losses])
 
-    def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
+    def eval_pair_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
+        """The step's particle and plane contacts (the contact rows rebuilt in place)."""
+        if self.half_pairs:  # the kernel adds the reactions to particles whose threads run later
+            state.forces.zero_()
+            state.torques.zero_()
+            self._losses.zero_()
+        self._launch_contacts(self._contact_kernel, state, estimates, contacts,
+                              (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
+                              self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
+
+    def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float, *,
+                           slots: tuple[int, int] | None = None, alarms: wp.array | None = None):
         """The step's mesh-wall contacts: forces added (or, with :attr:`mesh_apart`, written to
         rows of their own), the mesh rows rebuilt in place; the row candidates first where
-        :attr:`MeshCandidateRows.evaluated_first`."""
+        :attr:`MeshCandidateRows.evaluated_first`. ``slots`` and ``alarms``: see
+        :meth:`eval_mesh_forces` (the row candidates are evaluated for every slot)."""
         if self.mesh_rows is not None and self.mesh_rows.evaluated_first:
             self.mesh_rows.evaluate(state, contacts, dt)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
                               (self._empty_vec2, self._empty_vec2, self._empty_float2),
-                              self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows)
+                              self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows,
+                              slots=slots, alarms=alarms)
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
@@ -904,16 +982,27 @@ class Solver:
         )
 
     def reset_alarms(self):
-        self.alarms.assign(np.array([NO_PARTICLE, NO_PARTICLE] + [0] * (ALARM_COUNT - 2), dtype=np.int32))
+        clear = np.array([NO_PARTICLE, NO_PARTICLE] + [0] * (ALARM_COUNT - 2), dtype=np.int32)
+        self.alarms.assign(clear)
+        lane = getattr(self, "lane_alarms", None)  # made after the first reset
+        if lane is not None and lane.shape[0]:
+            lane.assign(clear)
 
     def read_alarms(self) -> np.ndarray:
-        return self.alarms.numpy()
+        """The alarm slots (see :mod:`warpdem.kernels.alarms`), the second host thread's merged in."""
+        values = self.alarms.numpy()
+        if self.lane_alarms.shape[0]:
+            lane = self.lane_alarms.numpy()
+            values = np.concatenate([np.minimum(values[:2], lane[:2]), np.maximum(values[2:], lane[2:])])
+        return values
 
     def clear_alarm(self, slot: int):
         """Put one alarm slot back to zero (an overflow counter that has been dealt with)."""
-        values = self.alarms.numpy().copy()
-        values[slot] = 0
-        self.alarms.assign(values)
+        for alarms in (self.alarms, self.lane_alarms):
+            if alarms.shape[0]:
+                values = alarms.numpy().copy()
+                values[slot] = 0
+                alarms.assign(values)
 
 
 def grid_query_cells(cell_size: float, max_radius: float) -> int:

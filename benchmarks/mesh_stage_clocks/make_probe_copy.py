@@ -67,9 +67,12 @@ MESH_EDITS = [
     ("        out = KeptContacts()\n        out.count = count\n",
      "        if wp.static(PROBE):\n            stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
      "        out = KeptContacts()\n        out.count = count\n"),
-    ("        summary: ContactSummary,\n    ):\n        i = wp.tid()\n",
-     "        summary: ContactSummary,\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
-     "    ):\n        i = wp.tid()\n" + mark(0, "        ")),
+    ("        summary: ContactSummary,\n        first_slot: int,\n    ):\n        i = first_slot + wp.tid()",
+     "        summary: ContactSummary,\n        first_slot: int,\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
+     "    ):\n        i = first_slot + wp.tid()"),
+    ("        if active[i] == 0:\n            count_out[i] = 0\n            return\n        xi = positions[i]\n",
+     mark(0, "        ") + "        if active[i] == 0:\n            count_out[i] = 0\n            return\n"
+     "        xi = positions[i]\n"),
     ("        kept = KeptContacts()\n        kept.count = 0\n",
      "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ")),
     ("candidate_point, candidate_normal, i, row_first, row_last)",
@@ -96,9 +99,8 @@ CONTACT_EDITS = [
 ]
 
 SOLVER_EDITS = [
-    ("            *report_rows, self._no_summary if summary is None else summary])\n\n    def integrate_kick(",
-     "            *report_rows, self._no_summary if summary is None else summary, probe_array(m)])\n\n"
-     "    def integrate_kick("),
+    ("            *report_rows, self._no_summary if summary is None else summary, first])\n",
+     "            *report_rows, self._no_summary if summary is None else summary, first, probe_array(m)])\n"),
     ("@dataclass\nclass ContactReport:", '''def probe_array(m):
     """Stage clocks of the mesh kernel (probe copy only): (particle_count, 10) int64."""
     global PROBE_CLOCKS

@@ -1,0 +1,99 @@
+"""The CPU step on two host threads (``warpdem.solver.CPU_MESH_LANE``): the mesh contacts of part
+of the slots beside the particle contacts. The results are the same to the bit as on one thread,
+and an alarm raised on the second thread stops the run as one raised on the first does."""
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpdem as wd
+import warpdem.solver as solver_settings
+from warpdem.cli import load_scene
+from warpdem.lanes import HostLane
+
+from test_mesh import RADIUS, rock, tessellated_square
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+STATE = ("positions", "position_residuals", "velocities", "angular_velocities", "forces", "torques",
+         "dissipated", "wall_work")
+MESH_ROWS = ("mesh_count", "mesh_wall", "mesh_normal", "mesh_spring", "mesh_overlap")
+
+
+def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
+    """The trial transfer (belts, CAD chute, factory) for 0.6 s, from two lanes at 64 slots of
+    launch span, against the same scene on one thread: every state array, the mesh contact rows,
+    the alarms and the energy books are equal after each 0.15 s, and the lanes did step."""
+    monkeypatch.setattr(solver_settings, "CPU_MESH_LANE_MIN_SPAN", 64)
+    scene = load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
+    runs = []
+    for lanes in (False, True):
+        monkeypatch.setattr(solver_settings, "CPU_MESH_LANE", lanes)
+        runs.append(scene.build(device="cpu", feed_rate=400.0, duration_hint=0.6))
+    one, two = runs
+    assert not one.solver.mesh_lane and two.solver.mesh_lane
+    assert one.solver.mesh_apart and two.solver.mesh_apart
+    for _ in range(4):
+        for sim in runs:
+            sim.run(0.15)
+        for name in STATE:
+            np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(two.state, name).numpy(),
+                                          err_msg=name)
+        for name in MESH_ROWS:
+            np.testing.assert_array_equal(getattr(one.contacts_history, name).numpy(),
+                                          getattr(two.contacts_history, name).numpy(), err_msg=name)
+        np.testing.assert_array_equal(one.solver.read_alarms(), two.solver.read_alarms())
+    assert "lanes" in two._graphs and "lanes" not in one._graphs
+    assert int(two.active().sum()) > 150 and int(two.contacts_history.mesh_count.numpy().sum()) > 20
+    assert one.energy() == two.energy()
+
+
+def impact_scene():
+    """Sphere 0 of a soft rock hitting a tessellated floor at 10 m/s (it sinks beyond the overlap
+    limit), spheres 1 to 9 falling from above the floor farther on (slot 0 is in the second lane's share
+    of the slots)."""
+    soft = wd.Material(density=2500.0, shear_modulus=1e5, poisson_ratio=0.25, restitution=0.5)
+    scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
+    floor, faces = tessellated_square(8, half=0.1, jitter=0.2, seed=4)
+    scene.add_mesh((floor, faces), soft, name="floor")
+    scene.add_sphere((0.003, 0.002, 1.05 * RADIUS), RADIUS, soft, velocity=(0.0, 0.0, -10.0))
+    for k in range(1, 10):
+        scene.add_sphere((-0.09 + 2.5 * RADIUS * k, 0.05, 0.05), RADIUS, soft)
+    return scene
+
+
+@pytest.mark.parametrize("lanes", [False, True])
+def test_an_overlap_on_the_second_thread_stops_the_run_and_names_the_particle(lanes, monkeypatch):
+    """The overlap alarm of a mesh contact that the second thread evaluates reaches the
+    watchdog (the lanes keep alarms of their own, merged when read): the run stops naming
+    particle 0, as on one thread."""
+    monkeypatch.setattr(solver_settings, "CPU_MESH_LANE", lanes)
+    monkeypatch.setattr(solver_settings, "CPU_MESH_LANE_MIN_SPAN", 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = wd.Simulation(impact_scene(), device="cpu", neighbor_skin=0.4, expected_impact_speed=0.1,
+                            overlap_limit=0.2)
+    assert sim.solver.mesh_lane == lanes
+    assert int(round(solver_settings.CPU_MESH_LANE_SHARE * sim.solver.search.span)) > 0
+    with pytest.raises(wd.SimulationUnstableError, match=r"particle 0\b"):
+        sim.step(20000)
+    if lanes:
+        assert "lanes" in sim._graphs
+
+
+def test_a_replay_that_raises_on_the_worker_raises_in_join():
+    """HostLane hands an exception of its replay to the caller's join, and can be used again."""
+    lane = HostLane()
+    lane.start(object())  # not a graph: capture_launch raises on the worker thread
+    with pytest.raises(Exception):
+        lane.join()
+    with wp.ScopedCapture(device="cpu") as capture:
+        wp.zeros(4, dtype=float, device="cpu").fill_(1.0)
+    lane.start(capture.graph)
+    lane.join()
+    with pytest.raises(RuntimeError, match="not joined"):
+        lane.start(capture.graph)
+        lane.start(capture.graph)
+    lane.join()
