@@ -38,13 +38,11 @@ def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
     for _ in range(4):
         for sim in runs:
             sim.run(0.15)
-        for name in STATE:
-            np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(two.state, name).numpy(),
-                                          err_msg=name)
-        for name in MESH_ROWS:
-            np.testing.assert_array_equal(getattr(one.contacts_history, name).numpy(),
-                                          getattr(two.contacts_history, name).numpy(), err_msg=name)
-        np.testing.assert_array_equal(one.solver.read_alarms(), two.solver.read_alarms())
+        arrays = [{**{name: getattr(sim.state, name).numpy() for name in STATE},
+                   **{name: getattr(sim.contacts_history, name).numpy() for name in MESH_ROWS},
+                   "alarms": sim.solver.read_alarms()} for sim in runs]
+        for name, value in arrays[0].items():
+            np.testing.assert_array_equal(value, arrays[1][name], err_msg=name)
     assert "lanes" in two._graphs and "lanes" not in one._graphs
     assert int(two.active().sum()) > 150 and int(two.contacts_history.mesh_count.numpy().sum()) > 20
     assert one.energy() == two.energy()
