@@ -22,6 +22,14 @@ STATE = ("positions", "position_residuals", "velocities", "angular_velocities", 
 MESH_ROWS = ("mesh_count", "mesh_wall", "mesh_normal", "mesh_spring", "mesh_overlap")
 
 
+@pytest.fixture(autouse=True)
+def lanes_possible(monkeypatch):
+    """The CPU's own choices that the lanes need (``WARPDEM_CUDA_CHOICES=1`` takes CUDA's): the mesh
+    stage into rows of its own, the row candidates in the mesh kernel."""
+    monkeypatch.setitem(solver_settings.MESH_BESIDE_PAIRS, "cpu", True)
+    monkeypatch.setitem(solver_settings.ROW_CANDIDATES_FIRST, "cpu", False)
+
+
 def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
     """The trial transfer (belts, CAD chute, factory) for 0.6 s, from two lanes at 64 slots of
     launch span, against the same scene on one thread: every state array, the mesh contact rows,
