@@ -12,16 +12,16 @@ import numpy as np
 import warp as wp
 
 from . import _validate as check
+from . import solver as solver_settings
 from .contact_models import ContactModel
 from .energy import EnergyReport, mechanical_energy
 from .errors import CapacityError, SimulationUnstableError
 from .kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW, NO_PARTICLE
 from .kernels.mesh import MESH_SLOTS
+from .lanes import host_lane
 from .model import ContactHistory
 from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
 from .scene import Scene
-from .lanes import host_lane
-from . import solver as solver_settings
 from .solver import MAX_MESH_CANDIDATES, ContactReport, MeshCandidateRows, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
