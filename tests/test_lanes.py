@@ -3,6 +3,7 @@ of the slots beside the particle contacts. The results are the same to the bit a
 and an alarm raised on the second thread stops the run as one raised on the first does."""
 
 import os
+import signal
 import warnings
 
 import numpy as np
@@ -12,7 +13,7 @@ import warp as wp
 import warpdem as wd
 import warpdem.solver as solver_settings
 from warpdem.cli import load_scene
-from warpdem.lanes import HostLane
+from warpdem.lanes import HostLane, host_lane
 
 from test_mesh import RADIUS, rock, tessellated_square
 
@@ -103,3 +104,27 @@ def test_a_replay_that_raises_on_the_worker_raises_in_join():
         lane.start(capture.graph)
         lane.start(capture.graph)
     lane.join()
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_forked_process_gets_a_worker_thread_of_its_own():
+    """A child forked after the lane's thread started (a process pool) has no copy of that thread:
+    host_lane() makes it a new one, whose replays finish."""
+    parent = host_lane()
+    with wp.ScopedCapture(device="cpu") as capture:
+        wp.zeros(4, dtype=float, device="cpu").fill_(1.0)
+    pid = os.fork()
+    if pid == 0:  # the child: exit 0 only if a replay on its lane finishes (SIGALRM ends a hang)
+        code = 1
+        signal.alarm(20)
+        try:
+            lane = host_lane()
+            if lane is not parent:
+                lane.start(capture.graph)
+                lane.join()
+                code = 0
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+    assert host_lane() is parent

@@ -8,6 +8,7 @@ the particle contacts (see :meth:`warpdem.solver.Solver.lane_stages`).
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 
@@ -23,6 +24,8 @@ class HostLane:
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._done: queue.SimpleQueue = queue.SimpleQueue()
         self._pending = False
+        self.pid = os.getpid()
+        """The process that made the thread (a forked child has no copy of it)."""
         self._thread = threading.Thread(target=self._run, name="warpdem-host-lane", daemon=True)
         self._thread.start()
 
@@ -57,10 +60,10 @@ _LANE_LOCK = threading.Lock()
 
 
 def host_lane() -> HostLane:
-    """The process's one worker thread (made at first use; simulations step one at a time on a
-    thread, so they share it)."""
+    """The process's one worker thread (made at first use, and again in a process forked after
+    that; simulations step one at a time on a thread, so they share it)."""
     global _LANE
     with _LANE_LOCK:
-        if _LANE is None:
+        if _LANE is None or _LANE.pid != os.getpid():
             _LANE = HostLane()
         return _LANE
