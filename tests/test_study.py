@@ -110,6 +110,28 @@ def test_gpu_workers_are_pinned_one_device_each():
         gpu_worker_specs(0, 1, object)
 
 
+def _cpu_lanes_setting():
+    import warpdem.solver
+
+    return os.environ.get("WARPDEM_CPU_LANES"), warpdem.solver.CPU_MESH_LANE
+
+
+def test_local_cpu_workers_step_on_one_thread_each():
+    """A local CPU cluster has a worker a core: its workers keep their steps to one thread
+    (WARPDEM_CPU_LANES=0, so warpdem.solver.CPU_MESH_LANE is off there), not so this process."""
+    pytest.importorskip("dask.distributed")
+    from warpdem.study.distribute import make_client
+
+    client, device = make_client(workers=1)
+    try:
+        assert device == "cpu"
+        assert list(client.run(_cpu_lanes_setting).values()) == [("0", False)]
+    finally:
+        client.close()
+        client.cluster.close()
+    assert _cpu_lanes_setting()[1] == (os.environ.get("WARPDEM_CPU_LANES", "1") != "0")
+
+
 def test_an_unstable_run_is_recorded_not_raised():
     spec = study_from_scene(cli.load_scene(SMALL_SCENE), SMALL_SCENE)
     case = spec.cases()[-1]
@@ -140,6 +162,7 @@ def test_sweep_through_dask_resumes_and_reports(tmp_path, capsys):
         assert m["kinetic_energy"] > 0.0 and m["pg_normal_force_mean"] > 0.0 and m["peak_overlap"] > 0.0
         assert r["particle_steps_per_s"] > 0.0 and r["steps"] == round(0.3 / r["dt"])
         assert r["key"] + ".json" in runs
+        assert r["host_threads"] == 1  # a scene of planes: nothing to run beside the pair contacts
     progress = capsys.readouterr().err
     assert progress.count("/10]") == 10
     # the same seed and settings give the same result in another process (the study is reproducible)

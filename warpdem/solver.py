@@ -72,14 +72,15 @@ CUDA until a GPU has timed it and run its CUDA test
 the same to the bit (one sum either way); the loss terms of a particle with several mesh contacts
 are summed in another order. Tests run the CUDA choice on the CPU too."""
 
-CPU_MESH_LANE = True
+CPU_MESH_LANE = os.environ.get("WARPDEM_CPU_LANES", "1") != "0"
 """On the CPU, with the mesh stage beside the pair contacts (``MESH_BESIDE_PAIRS``) and at least
 two cores, whether the step runs on two host threads: a second thread runs the mesh contact kernel
 over the lower ``CPU_MESH_LANE_SHARE`` of the slots while the main thread runs the particle
 contacts, then the mesh kernel over the rest (Warp's CPU backend runs a launch on one thread; the
 lanes write disjoint rows, and alarms of their own). The results are the same to the bit as on one
 thread (``Simulation`` steps so from ``CPU_MESH_LANE_MIN_SPAN`` slots up; below, the graph of
-``GRAPH_STEPS`` steps costs less than the threads' hand-over each step)."""
+``GRAPH_STEPS`` steps costs less than the threads' hand-over each step). The environment's
+``WARPDEM_CPU_LANES=0`` turns it off: a study's CPU workers, one a core, have no core to spare."""
 
 CPU_MESH_LANE_SHARE = 0.7
 """Share of the launch span whose mesh contacts the second host thread evaluates (the main thread

@@ -58,8 +58,8 @@ def make_client(*, scheduler: str | None = None, workers: int | None = None, gpu
     ``scheduler``: address of a running scheduler (its workers decide their devices: tasks pass
     no device, so Warp's default applies). ``gpus``: a local cluster of ``workers_per_gpu``
     workers per GPU, each with ``CUDA_VISIBLE_DEVICES`` set to its GPU, tasks on "cuda:0".
-    Otherwise: ``workers`` single-threaded CPU worker processes (default: one per core), tasks
-    on "cpu".
+    Otherwise: ``workers`` single-threaded CPU worker processes (default: one per core, each
+    stepping on its one thread: ``WARPDEM_CPU_LANES=0``), tasks on "cpu".
     """
     from dask.distributed import Client, LocalCluster, Nanny, Scheduler, SpecCluster
 
@@ -75,8 +75,10 @@ def make_client(*, scheduler: str | None = None, workers: int | None = None, gpu
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    # one worker a core: a case's step keeps to its worker's thread (no second host thread, see
+    # warpdem.solver.CPU_MESH_LANE), so cases do not crowd each other's cores and their times compare
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=40)
+                           silence_logs=40, env={"WARPDEM_CPU_LANES": "0"})
     return Client(cluster), "cpu"
 
 

@@ -180,6 +180,7 @@ def run_case(case: Case | dict, device: str | None = None) -> dict:
         device_obj = sim.model.device
         record["device"] = device_obj.name if device_obj.is_cuda else f"CPU ({platform.processor() or platform.machine()})"
         record["dt"] = sim.dt
+        record["host_threads"] = 2 if sim.solver.mesh_lane else 1  # CPU steps on one or two threads
         record["rayleigh_percent"] = sim.rayleigh_percent
         record["steps_per_contact"] = sim.contact_time / sim.dt  # at the expected impact speed
         measurement = WindowMeasurement(sim, sensors)
