@@ -32,40 +32,30 @@ def load_scene():
 
 class HostParts:
     """Times (host clock) the parts of ``Simulation.step`` that run on the host between chunks of
-    graph replays, while in its ``with`` block: the factories' insertion, the last good state's
-    copy, the alarms' read, and the capture of new step graphs (after the launch span grew)."""
+    steps, while in its ``with`` block: the factories' insertion, the last good state's copy, the
+    alarms' read, and the capture of new step graphs (after the launch span grew). Each part is a
+    method wrapped on its instance; leaving the block removes the wrappers."""
 
     def __init__(self, sim):
         self.parts = {"insertion": (sim.factories, "insert_due"), "last good state": (sim.last_good, "capture"),
-                      "alarms": (sim.solver, "read_alarms"), "graph capture": (sim, "_capture_graph")}
+                      "alarms": (sim.solver, "read_alarms"), "graph capture": (sim, "_graph")}
         self.seconds = {name: 0.0 for name in self.parts}
         self.calls = {name: 0 for name in self.parts}
-        self._sim = sim
+        self._graphs = sim._graphs
 
     def __enter__(self):
-        sim = self._sim
-        graphs = sim._graphs
-        original_graph = sim._graph
-
-        def capture_graph(steps=2):  # a new capture where the graph is not cached
-            if steps in graphs:
-                return original_graph(steps)
-            return self._timed("graph capture", original_graph)(steps)
-
         for name, (owner, attribute) in self.parts.items():
-            if name != "graph capture":
-                setattr(owner, attribute, self._timed(name, getattr(owner, attribute)))
-        sim._graph = capture_graph
+            setattr(owner, attribute, self._timed(name, getattr(owner, attribute)))
         return self
 
     def __exit__(self, *exc):
         for owner, attribute in self.parts.values():
-            if attribute == "_capture_graph":
-                attribute = "_graph"
             owner.__dict__.pop(attribute, None)  # back to the class's method
 
     def _timed(self, name, function):
         def timed(*args, **kwargs):
+            if name == "graph capture" and (args[0] if args else kwargs.get("steps", 2)) in self._graphs:
+                return function(*args, **kwargs)  # a cached graph: no capture to time
             t0 = time.perf_counter()
             try:
                 return function(*args, **kwargs)

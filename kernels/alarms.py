@@ -18,5 +18,7 @@ ALARM_MESH_FACE_OVERFLOW = wp.constant(4)
 ALARM_MESH_CANDIDATE_OVERFLOW = wp.constant(5)
 """atomic_max: candidate triangles of a particle that did not fit its mesh candidate row (kernels/mesh.py)."""
 ALARM_COUNT = 6
+ALARM_MIN_SLOTS = 2
+"""Slots 0 .. ALARM_MIN_SLOTS - 1 take atomic_min (a particle index), the others atomic_max."""
 NO_PARTICLE = 2147483647
 """Initial value of the atomic_min slots."""

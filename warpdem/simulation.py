@@ -406,29 +406,19 @@ class Simulation:
             for _ in range(count):
                 self.solver.step(self.state, self.contacts_history, self.dt)
                 self.relaxation.apply()
-            self.step_count += count
-            self.time = self.step_count * self.dt
-            return
+        elif self.solver.mesh_lane and self.solver.search.span >= solver_settings.CPU_MESH_LANE_MIN_SPAN:
+            self._lane_steps(count)
+        else:
+            self._graph_steps(count)
+        self.step_count += count
+        self.time = self.step_count * self.dt
+
+    def _graph_steps(self, count: int):
         # CUDA graphs, and Warp's CPU graphs (3x fewer microseconds per step at 1,000 spheres). With a
         # neighbour skin the rebuild is a conditional node (wp.capture_if); the cell list allocates
         # nothing, so the node can be instantiated and no step reads the rebuild test on the host.
         # Long runs replay a graph of GRAPH_STEPS steps (fewer graph launches: small scenes are
         # bound by launch latency), the rest a graph of two, an odd last step a graph of one.
-        if self.solver.mesh_lane and self.solver.search.span >= solver_settings.CPU_MESH_LANE_MIN_SPAN:
-            # two host threads a step (Solver.lane_stages): the same results to the bit
-            start, main_lane, second_lane, end = self._lane_graphs()
-            lane = host_lane()
-            for _ in range(count):
-                wp.capture_launch(start)
-                lane.start(second_lane)
-                try:
-                    wp.capture_launch(main_lane)
-                finally:
-                    lane.join()
-                wp.capture_launch(end)
-            self.step_count += count
-            self.time = self.step_count * self.dt
-            return
         runs, rest = divmod(count, GRAPH_STEPS)
         if runs:
             graph = self._graph(GRAPH_STEPS)
@@ -441,8 +431,19 @@ class Simulation:
                 wp.capture_launch(graph)
         if rest:  # a graph too: chunks end at factory events and sensor samples, so half of them are odd
             wp.capture_launch(self._graph(1))
-        self.step_count += count
-        self.time = self.step_count * self.dt
+
+    def _lane_steps(self, count: int):
+        """Steps on two host threads (``Solver.lane_stages``): the same results to the bit."""
+        start, main_lane, second_lane, end = self._lane_graphs()
+        lane = host_lane()
+        for _ in range(count):
+            wp.capture_launch(start)
+            lane.start(second_lane)
+            try:
+                wp.capture_launch(main_lane)
+            finally:
+                lane.join()
+            wp.capture_launch(end)
 
     def run(self, duration: float):
         """Advance by ``duration`` [s] (rounded to whole steps)."""
@@ -676,17 +677,14 @@ class Simulation:
         reads = self._reads
         if reads is None:
             return read()
-        key = "host:" + key
         if key not in reads:
             reads[key] = read()
         return reads[key]
 
     def _read_contacts(self) -> tuple[ContactReport, dict]:
-        reads = self._reads
-        if "report" not in reads:
-            reads["report"], reads["digest"] = self.solver.report_and_summarize_contacts(
-                self.state, self.contacts_history, 0.0)
-        return reads["report"], reads["digest"]
+        """The scope's contact report and digest (one evaluation: see :meth:`reading`)."""
+        return self.read_once("contacts", lambda: self.solver.report_and_summarize_contacts(
+            self.state, self.contacts_history, 0.0))
 
     def contacts(self) -> ContactReport:
         """The current contacts, each once, with overlap and forces on the first body."""

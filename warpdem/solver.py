@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels.alarms import ALARM_COUNT, NO_PARTICLE
+from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
@@ -452,6 +452,9 @@ class Solver:
         self.search = NeighborSearch(model, cell_size=cell_size, capacity=neighbor_capacity or capacity,
                                      skin=neighbor_skin)
         self.alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=model.device)
+        self.lane_alarms = wp.zeros(0, dtype=wp.int32, device=model.device)
+        """The second host thread's alarms (with :attr:`mesh_lane`; the CPU's atomics are plain
+        read-modify-writes), read with :attr:`alarms` by :meth:`read_alarms`."""
         self.reset_alarms()
         f = model.features
         law = model.contact_model.normal_law
@@ -519,10 +522,8 @@ class Solver:
                           and not (self.mesh_rows is not None and self.mesh_rows.evaluated_first))
         """On the CPU, with :attr:`mesh_apart`: the step can run on two host threads
         (:meth:`lane_stages`, ``CPU_MESH_LANE``)."""
-        self.lane_alarms = wp.zeros(ALARM_COUNT if self.mesh_lane else 0, dtype=wp.int32, device=model.device)
-        """The second host thread's alarms (the CPU's atomics are plain read-modify-writes), read
-        with :attr:`alarms` by :meth:`read_alarms`."""
         if self.mesh_lane:
+            self.lane_alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=model.device)
             self.reset_alarms()
         if f.meshes:
             walls = model.meshes
@@ -983,18 +984,18 @@ class Solver:
         )
 
     def reset_alarms(self):
-        clear = np.array([NO_PARTICLE, NO_PARTICLE] + [0] * (ALARM_COUNT - 2), dtype=np.int32)
+        clear = np.array([NO_PARTICLE] * ALARM_MIN_SLOTS + [0] * (ALARM_COUNT - ALARM_MIN_SLOTS), dtype=np.int32)
         self.alarms.assign(clear)
-        lane = getattr(self, "lane_alarms", None)  # made after the first reset
-        if lane is not None and lane.shape[0]:
-            lane.assign(clear)
+        if self.lane_alarms.shape[0]:
+            self.lane_alarms.assign(clear)
 
     def read_alarms(self) -> np.ndarray:
         """The alarm slots (see :mod:`warpdem.kernels.alarms`), the second host thread's merged in."""
         values = self.alarms.numpy()
         if self.lane_alarms.shape[0]:
             lane = self.lane_alarms.numpy()
-            values = np.concatenate([np.minimum(values[:2], lane[:2]), np.maximum(values[2:], lane[2:])])
+            k = ALARM_MIN_SLOTS
+            values = np.concatenate([np.minimum(values[:k], lane[:k]), np.maximum(values[k:], lane[k:])])
         return values
 
     def clear_alarm(self, slot: int):
