@@ -542,8 +542,9 @@ def build_mesh_candidate_rows(
     rows: wp.array2d(dtype=wp.int32),
     row_count: wp.array(dtype=wp.int32),
     alarms: wp.array(dtype=wp.int32),
+    first_slot: int,
 ):
-    """Fill each particle's candidate row: the global face number of every triangle of a static
+    """Fill each particle's candidate row (a launch covers slots ``first_slot``, ``first_slot`` + 1, ...): the global face number of every triangle of a static
     wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
     the frame's origin, r the radius, ``skin`` [m]) and which lies within max(r, skin) + skin of
     x, ascending in face number (so wall by wall); ``row_count`` gets how many (-1 for an empty
@@ -576,7 +577,7 @@ def build_mesh_candidate_rows(
     carried it is an overlap above the radius, which the watchdog stops (``overlap_limit`` <= 1).
     About half of the trial scene's box hits were the other triangle of a quad, out of reach.
     """
-    i = wp.tid()
+    i = first_slot + wp.tid()
     if active[i] == 0:
         row_count[i] = -1  # no row: a slot filled later is inserted, which rebuilds the rows
         return

@@ -34,7 +34,8 @@ def lanes_possible(monkeypatch):
 def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
     """The trial transfer (belts, CAD chute, factory) for 0.6 s, from two lanes at 64 slots of
     launch span, against the same scene on one thread: every state array, the mesh contact rows,
-    the alarms and the energy books are equal after each 0.15 s, and the lanes did step."""
+    the neighbour and mesh candidate rows (rebuilt on both lanes), the alarms and the energy books
+    are equal after each 0.15 s, and the lanes did step and rebuild."""
     monkeypatch.setattr(solver_settings, "CPU_MESH_LANE_MIN_SPAN", 64)
     scene = load_scene(os.path.join(HERE, "..", "scenes", "trial_transfer.py"))
     runs = []
@@ -49,10 +50,15 @@ def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
             sim.run(0.15)
         arrays = [{**{name: getattr(sim.state, name).numpy() for name in STATE},
                    **{name: getattr(sim.contacts_history, name).numpy() for name in MESH_ROWS},
-                   "alarms": sim.solver.read_alarms()} for sim in runs]
+                   "alarms": sim.solver.read_alarms(), "rebuilds": sim.solver.search.rebuild_count,
+                   "neighbor_count": sim.solver.search.neighbor_count.numpy(),
+                   "neighbors": sim.solver.search.neighbors.numpy(),
+                   "mesh_candidate_count": sim.solver.mesh_rows.count.numpy(),
+                   "mesh_candidates": sim.solver.mesh_rows.faces.numpy()} for sim in runs]
         for name, value in arrays[0].items():
             np.testing.assert_array_equal(value, arrays[1][name], err_msg=name)
     assert "lanes" in two._graphs and "lanes" not in one._graphs
+    assert two._graphs["lanes"].rebuild_second is not None and two.solver.search.rebuild_count > 20
     assert int(two.active().sum()) > 150 and int(two.contacts_history.mesh_count.numpy().sum()) > 20
     assert one.energy() == two.energy()
 

@@ -22,7 +22,7 @@ from .lanes import host_lane
 from .model import ContactHistory
 from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
 from .scene import Scene
-from .solver import MAX_MESH_CANDIDATES, ContactReport, MeshCandidateRows, Solver, grid_query_cells
+from .solver import MAX_MESH_CANDIDATES, ContactReport, LaneStages, MeshCandidateRows, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
 from .watchdog import InitialOverlapRelaxation, LastGoodState, diagnose
 
@@ -433,17 +433,27 @@ class Simulation:
             wp.capture_launch(self._graph(1))
 
     def _lane_steps(self, count: int):
-        """Steps on two host threads (``Solver.lane_stages``): the same results to the bit."""
-        start, main_lane, second_lane, end = self._lane_graphs()
+        """Steps on two host threads (``Solver.lane_stages``): the same results to the bit. Where
+        the rows are rebuilt on both threads, the host reads the rebuild flag after each drift (a
+        CPU array: no copy, no wait)."""
+        graphs = self._lane_graphs()
         lane = host_lane()
+        rebuild_flag = self.solver.search.rebuild_flag.numpy() if graphs.rebuild_main is not None else None
         for _ in range(count):
-            wp.capture_launch(start)
-            lane.start(second_lane)
-            try:
-                wp.capture_launch(main_lane)
-            finally:
-                lane.join()
-            wp.capture_launch(end)
+            wp.capture_launch(graphs.start)
+            if rebuild_flag is not None and rebuild_flag[0]:
+                self._on_two_lanes(lane, graphs.rebuild_main, graphs.rebuild_second)
+            self._on_two_lanes(lane, graphs.main, graphs.second)
+            wp.capture_launch(graphs.end)
+
+    @staticmethod
+    def _on_two_lanes(lane, main, second):
+        """Replay graph ``second`` on the host lane while this thread replays ``main``."""
+        lane.start(second)
+        try:
+            wp.capture_launch(main)
+        finally:
+            lane.join()
 
     def run(self, duration: float):
         """Advance by ``duration`` [s] (rounded to whole steps)."""
@@ -465,17 +475,20 @@ class Simulation:
             self._graphs[key] = capture.graph
         return self._graphs[key]
 
-    def _lane_graphs(self) -> tuple:
-        """One step's four graphs for two host threads (``Solver.lane_stages``), kept with the step
-        graphs (captured again when those are)."""
+    def _lane_graphs(self) -> LaneStages:
+        """One step's graphs for two host threads (``Solver.lane_stages``, a graph a stage), kept
+        with the step graphs (captured again when those are)."""
         key = "lanes"
         if key not in self._graphs:
             graphs = []
             for stage in self.solver.lane_stages(self.state, self.contacts_history, self.dt):
+                if stage is None:
+                    graphs.append(None)
+                    continue
                 with wp.ScopedCapture(device=self.model.device) as capture:
                     stage()
                 graphs.append(capture.graph)
-            self._graphs[key] = tuple(graphs)
+            self._graphs[key] = LaneStages(*graphs)
         return self._graphs[key]
 
     # -- rows that grow ----------------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import numpy as np
 import warp as wp
@@ -90,6 +91,12 @@ stage on the CPU)."""
 CPU_MESH_LANE_MIN_SPAN = 384
 """Launch span [slots] from which ``Simulation`` steps on two host threads (``CPU_MESH_LANE``)."""
 
+CPU_REBUILD_LANE_SHARE = 0.85
+"""Share of the launch span whose mesh candidate rows the second host thread builds in a rebuild
+of the rows on two threads (``CPU_MESH_LANE``, :meth:`Solver.lane_stages`): the main thread lists
+the neighbour rows as well, which the trial scene's rebuild spends about 0.7 of its candidate rows'
+time on (360 against 490 us at 800 particles, eager, on this project's CPU)."""
+
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
 16th entry of the row): the trial scene's rows hold at most 10 triangles (12 before the rows'
@@ -132,6 +139,28 @@ def host_cores() -> int:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
+
+
+def lane_split(share: float, span: int) -> int:
+    """The first slot of the main host thread's part of a launch over ``span`` slots, the second
+    thread taking the lower ``share`` of them (``CPU_MESH_LANE_SHARE``, ``CPU_REBUILD_LANE_SHARE``)."""
+    return min(span, max(0, int(round(share * span))))
+
+
+class LaneStages(NamedTuple):
+    """One step on two host threads (:meth:`Solver.lane_stages`), each stage a callable to capture
+    in a graph of its own. ``start`` (kick, drift, the rebuild test), then where ``rebuild_main``
+    is not None and the rebuild flag is set, ``rebuild_main`` and ``rebuild_second`` at once (the
+    rows rebuilt), then ``main`` and ``second`` at once (the contacts), then ``end`` (the kick).
+    Without rows kept for a skin beside the neighbour rows, ``start`` holds the neighbour search
+    and the rebuild pair is None."""
+
+    start: Callable[[], None]
+    rebuild_main: Callable[[], None] | None
+    rebuild_second: Callable[[], None] | None
+    main: Callable[[], None]
+    second: Callable[[], None]
+    end: Callable[[], None]
 
 
 def device_kind(device) -> str:
@@ -294,19 +323,29 @@ class NeighborSearch:
         if self.skin <= 0.0:
             self.rebuild(state, alarms)
             return
+        self.flag_moves(state)
+        wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
+
+    def flag_moves(self, state: State):
+        """With a skin, where the drift does not: set ``rebuild_flag`` if a particle moved more than
+        half the skin since the last build (one launch; nothing where the drift checks)."""
         m = self.model
-        if not self.drift_checks_displacement:
+        if self.skin > 0.0 and not self.drift_checks_displacement:
             wp.launch(flag_moved_particles, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
                       inputs=[state.positions, self.reference_positions, m.particle_active,
                               self.max_displacement_squared, self.rebuild_flag])
-        wp.capture_if(self.rebuild_flag, on_true=self.rebuild, state=state, alarms=alarms)
 
     def rebuild(self, state: State, alarms: wp.array):
-        """Run the ``rebuild_stages``, insert the active particles, list the neighbours, empty the
-        buckets (three launches or, on the CPU, two and a memset)."""
-        m = self.model
+        """Run the ``rebuild_stages``, then :meth:`rebuild_rows`."""
         for stage in self.rebuild_stages:
             stage(state, alarms)
+        self.rebuild_rows(state, alarms)
+
+    def rebuild_rows(self, state: State, alarms: wp.array):
+        """Insert the active particles, list the neighbours, empty the buckets (three launches or,
+        on the CPU, two and a memset); with a skin, the positions become the reference ones and
+        ``rebuild_flag`` is cleared."""
+        m = self.model
         wp.launch(insert_cells, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_active, 1.0 / self.cell_size, self.cell_head, self.cell_next,
             self.reference_positions, self.rebuild_flag])
@@ -400,13 +439,17 @@ class MeshCandidateRows:
             contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES, self.candidate_feature,
             self.candidate_gap, self.candidate_point, self.candidate_normal])
 
-    def build(self, state: State, alarms: wp.array):
-        """Rebuild every row from the current positions (one launch, no host synchronisation)."""
+    def build(self, state: State, alarms: wp.array, *, slots: tuple[int, int] | None = None):
+        """Rebuild every row from the current positions (one launch, no host synchronisation);
+        ``slots`` (first, end): only those slots' rows (the CPU's rebuild on two host threads)."""
         m = self.model
         w = m.meshes
-        wp.launch(self._kernel, dim=self.search.span, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
+        first, end = (0, self.search.span) if slots is None else slots
+        if end <= first:
+            return
+        wp.launch(self._kernel, dim=end - first, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self.skin, w.ids, w.corners, w.face_offset,
-            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms])
+            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms, first])
 
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
@@ -580,8 +623,10 @@ class Solver:
                 self.search.clear()
             raise
 
-    def step_start(self, state: State, dt: float):
-        """The step's stages before the contact forces: kick and drift, the neighbour search."""
+    def step_start(self, state: State, dt: float, *, rebuild: bool = True):
+        """The step's stages before the contact forces: kick and drift, the neighbour search.
+        ``rebuild`` False (with a skin): the rebuild test only, the rebuild left to the caller
+        (:meth:`lane_stages`)."""
         fused = self.search.drift_inserts
         self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
         self.integrate_clumps_kick_drift(state, dt)
@@ -590,8 +635,10 @@ class Solver:
             self.search.list_inserted(state, self.alarms)
             if not self.kick_empties_cells:
                 self.search.clear()
-        else:
+        elif rebuild:
             self.search.update(state, self.alarms)
+        else:
+            self.search.flag_moves(state)
 
     def step_end(self, state: State, dt: float):
         """The step's stages after the contact forces: the second half kick, the losses' books."""
@@ -600,18 +647,22 @@ class Solver:
         self.integrate_clumps_kick(state, dt)
         self.book_contact_losses(state, dt)
 
-    def lane_stages(self, state: State, contacts: ContactHistory, dt: float) -> tuple:
-        """One step (with :attr:`mesh_lane`) as four stages, each to be captured in a graph of its
-        own: (start, main lane, second lane, end). The lanes run at once, on two host threads: the
-        second evaluates the mesh contacts of the slots below ``CPU_MESH_LANE_SHARE`` of the span,
-        the main one the particle contacts, then the mesh contacts of the other slots. They write
-        disjoint rows (mesh contacts into rows of their own, :attr:`mesh_apart`) and alarms of their
-        own, so the step is the same to the bit as :meth:`step`."""
+    def lane_stages(self, state: State, contacts: ContactHistory, dt: float) -> "LaneStages":
+        """One step (with :attr:`mesh_lane`) as stages, each to be captured in a graph of its own
+        (:class:`LaneStages`). The pairs of lanes run at once, on two host threads: in the step's
+        contacts, the second evaluates the mesh contacts of the slots below ``CPU_MESH_LANE_SHARE``
+        of the span, the main one the particle contacts, then the mesh contacts of the other slots;
+        in a rebuild of the rows (with the mesh candidate rows), the second builds the candidate rows
+        of the slots below ``CPU_REBUILD_LANE_SHARE``, the main one the neighbour rows, then the
+        other candidate rows. They write disjoint rows (mesh contacts into rows of their own,
+        :attr:`mesh_apart`) and alarms of their own, so the step is the same to the bit as
+        :meth:`step`."""
         if not self.mesh_lane:
             raise RuntimeError("lane_stages needs mesh_lane (a CPU scene of mesh walls, MESH_BESIDE_PAIRS)")
-        span = self.search.span
-        split = min(span, max(0, int(round(CPU_MESH_LANE_SHARE * span))))
+        search = self.search
+        span = search.span
         estimates = (self.velocity_estimates, self.angular_velocity_estimates)
+        split = lane_split(CPU_MESH_LANE_SHARE, span)
 
         def main_lane():
             self.eval_pair_contacts(state, contacts, estimates, dt)
@@ -620,7 +671,23 @@ class Solver:
         def second_lane():
             self.eval_mesh_contacts(state, contacts, estimates, dt, slots=(0, split), alarms=self.lane_alarms)
 
-        return (lambda: self.step_start(state, dt), main_lane, second_lane, lambda: self.step_end(state, dt))
+        rebuild_main = rebuild_second = None
+        rows = self.mesh_rows
+        if rows is not None:  # rows kept for a skin: the rebuild is the caller's, on both lanes
+            rows_split = lane_split(CPU_REBUILD_LANE_SHARE, span)
+            stages = [stage for stage in search.rebuild_stages if stage != rows.build]
+
+            def rebuild_main():
+                for stage in stages:
+                    stage(state, self.alarms)
+                search.rebuild_rows(state, self.alarms)
+                rows.build(state, self.alarms, slots=(rows_split, span))
+
+            def rebuild_second():
+                rows.build(state, self.lane_alarms, slots=(0, rows_split))
+
+        return LaneStages(lambda: self.step_start(state, dt, rebuild=rows is None), rebuild_main, rebuild_second,
+                          main_lane, second_lane, lambda: self.step_end(state, dt))
 
     def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
