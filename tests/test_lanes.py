@@ -14,6 +14,7 @@ import warpdem as wd
 import warpdem.solver as solver_settings
 from warpdem.cli import load_scene
 from warpdem.lanes import HostLane, host_lane
+from warpdem.solver import MeshCandidateRows
 
 from test_mesh import RADIUS, rock, tessellated_square
 
@@ -63,18 +64,53 @@ def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
     assert one.energy() == two.energy()
 
 
-def impact_scene():
+def impact_scene(impact: bool = True):
     """Sphere 0 of a soft rock hitting a tessellated floor at 10 m/s (it sinks beyond the overlap
     limit), spheres 1 to 9 falling from above the floor farther on (slot 0 is in the second lane's share
-    of the slots)."""
+    of the slots); ``impact`` False: the falling spheres only."""
     soft = wd.Material(density=2500.0, shear_modulus=1e5, poisson_ratio=0.25, restitution=0.5)
     scene = wd.Scene(gravity=(0.0, 0.0, -9.81))
     floor, faces = tessellated_square(8, half=0.1, jitter=0.2, seed=4)
     scene.add_mesh((floor, faces), soft, name="floor")
-    scene.add_sphere((0.003, 0.002, 1.05 * RADIUS), RADIUS, soft, velocity=(0.0, 0.0, -10.0))
+    if impact:
+        scene.add_sphere((0.003, 0.002, 1.05 * RADIUS), RADIUS, soft, velocity=(0.0, 0.0, -10.0))
     for k in range(1, 10):
         scene.add_sphere((-0.09 + 2.5 * RADIUS * k, 0.05, 0.05), RADIUS, soft)
     return scene
+
+
+def test_candidate_rows_that_overflow_on_the_second_thread_grow_as_on_one(monkeypatch):
+    """Spheres falling onto a tessellated floor with candidate rows of 2 triangles: the rebuilds on
+    two threads (the second builds these slots' rows, and raises the overflow in alarms of its
+    own) widen the rows with the same warning, and the run is the same to the bit as on one
+    thread."""
+    monkeypatch.setattr(solver_settings, "CPU_MESH_LANE_MIN_SPAN", 0)
+    monkeypatch.setattr(MeshCandidateRows, "default_capacity", staticmethod(lambda model, skin: 2))
+    pairs_of_lanes = []  # each call's second-lane graph: a step's contacts, or a rebuild
+    on_two_lanes = wd.Simulation._on_two_lanes
+    monkeypatch.setattr(wd.Simulation, "_on_two_lanes",
+                        staticmethod(lambda lane, main, second: (pairs_of_lanes.append(second),
+                                                                 on_two_lanes(lane, main, second))))
+    runs = []
+    for lanes in (False, True):
+        monkeypatch.setattr(solver_settings, "CPU_MESH_LANE", lanes)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim = wd.Simulation(impact_scene(impact=False), device="cpu", neighbor_skin=0.4,
+                                expected_impact_speed=1.0)
+        assert sim.solver.mesh_lane == lanes and sim.solver.mesh_rows.capacity == 2
+        # the second thread builds the rows of slots 0 to 7 of 9
+        assert solver_settings.lane_split(solver_settings.CPU_REBUILD_LANE_SHARE, sim.solver.search.span) == 8
+        with pytest.warns(UserWarning, match=r"mesh candidate rows grew from 2 to \d+ triangles"):
+            sim.run(0.3)
+        runs.append(sim)
+    one, two = runs
+    assert two.solver.mesh_rows.capacity == one.solver.mesh_rows.capacity > 2
+    assert len(pairs_of_lanes) > two.step_count + 5, "rebuilds ran on two threads"
+    assert int(two.contacts_history.mesh_count.numpy().sum()) > 0, "they landed"
+    for name in STATE:
+        np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(two.state, name).numpy(), err_msg=name)
+    np.testing.assert_array_equal(one.solver.mesh_rows.count.numpy(), two.solver.mesh_rows.count.numpy())
 
 
 @pytest.mark.parametrize("lanes", [False, True])
