@@ -182,9 +182,9 @@ class USDWriter:
         if self.instancer:
             inst = self.prim
             inst.GetPositionsAttr().Set(positions, code)
-            q = np.asarray(p["orientation"], dtype=np.float32)  # (x, y, z, w) -> Quath (w, x, y, z)
-            inst.GetOrientationsAttr().Set(
-                Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in q.tolist()]), code)
+            # (x, y, z, w), as GfQuath holds its parts (imaginary, then real), in half precision
+            q = np.ascontiguousarray(p["orientation"], dtype=np.float32).astype(np.float16)
+            inst.GetOrientationsAttr().Set(Vt.QuathArray.FromNumpy(q.reshape(-1, 4)), code)
             # spheres (template 0) scale the unit sphere by their radius; clump prototypes are in metres,
             # scaled by the clump's bounding radius over the prototype's (1 unless a factory scaled it)
             template = np.asarray(p["template"], dtype=np.int64)
