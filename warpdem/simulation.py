@@ -476,8 +476,8 @@ class Simulation:
         return self._graphs[key]
 
     def _lane_graphs(self) -> LaneStages:
-        """One step's graphs for two host threads (``Solver.lane_stages``, a graph a stage), kept
-        with the step graphs (captured again when those are)."""
+        """One step's graphs for two host threads: ``Solver.lane_stages`` with each stage captured
+        in a graph (None stays None), kept with the step graphs (captured again when those are)."""
         key = "lanes"
         if key not in self._graphs:
             graphs = []
