@@ -61,15 +61,15 @@ device kind. On CUDA a small scene's mesh stage is one thread's serial chain per
 the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
 only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
 
-MESH_BESIDE_PAIRS = {"cpu": True, "cuda": False}
+MESH_BESIDE_PAIRS = {"cpu": True, "cuda": True}
 """Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
 and loss terms to rows of their own (the mesh kernel built ``apart``), which the second half kick
 adds to the particle contacts', so that the mesh stage (row candidates, mesh contact kernel) runs on
 a CUDA stream of its own beside the particle contacts: a small scene's step then waits for the
 longer of the two, not their sum (a CUDA graph holds the fork). By device kind; on the CPU the
-rows of their own let the mesh stage run on a second host thread (``CPU_MESH_LANE``). Off on
-CUDA until a GPU has timed it and run its CUDA test
-(``bench_trial_transfer.py --beside-pairs yes``, ``gpu_check.sh`` part T_BESIDE). The forces are
+rows of their own let the mesh stage run on a second host thread (``CPU_MESH_LANE``). On an H200
+the trial transfer's graph step went from 84.1 to 68.1 us at 400 particles and from 93.5 to 70.4 us
+at 1,050 (benchmarks/RESULTS.md, 2026-12-24), and the CUDA test of both ways passes. The forces are
 the same to the bit (one sum either way); the loss terms of a particle with several mesh contacts
 are summed in another order. Tests run the CUDA choice on the CPU too."""
 
