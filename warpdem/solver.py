@@ -141,6 +141,11 @@ def host_cores() -> int:
         return os.cpu_count() or 1
 
 
+def slot_range(slots: tuple[int, int] | None, span: int) -> tuple[int, int]:
+    """(first, end) of a per-particle launch: ``slots``, or every slot of the launch span."""
+    return (0, span) if slots is None else slots
+
+
 def lane_split(share: float, span: int) -> int:
     """The first slot of the main host thread's part of a launch over ``span`` slots, the second
     thread taking the lower ``share`` of them (``CPU_MESH_LANE_SHARE``, ``CPU_REBUILD_LANE_SHARE``)."""
@@ -335,9 +340,9 @@ class NeighborSearch:
                       inputs=[state.positions, self.reference_positions, m.particle_active,
                               self.max_displacement_squared, self.rebuild_flag])
 
-    def rebuild(self, state: State, alarms: wp.array):
-        """Run the ``rebuild_stages``, then :meth:`rebuild_rows`."""
-        for stage in self.rebuild_stages:
+    def rebuild(self, state: State, alarms: wp.array, *, stages: list | None = None):
+        """Run the ``rebuild_stages`` (or ``stages`` in their place), then :meth:`rebuild_rows`."""
+        for stage in self.rebuild_stages if stages is None else stages:
             stage(state, alarms)
         self.rebuild_rows(state, alarms)
 
@@ -444,7 +449,7 @@ class MeshCandidateRows:
         ``slots`` (first, end): only those slots' rows (the CPU's rebuild on two host threads)."""
         m = self.model
         w = m.meshes
-        first, end = (0, self.search.span) if slots is None else slots
+        first, end = slot_range(slots, self.search.span)
         if end <= first:
             return
         wp.launch(self._kernel, dim=end - first, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
@@ -675,13 +680,12 @@ class Solver:
         rows = self.mesh_rows
         if rows is not None:  # rows kept for a skin: the rebuild is the caller's, on both lanes
             rows_split = lane_split(CPU_REBUILD_LANE_SHARE, span)
-            stages = [stage for stage in search.rebuild_stages if stage != rows.build]
+            # the search's own rebuild, with the candidate rows' stage narrowed to the main lane's slots
+            stages = [(lambda st, al: rows.build(st, al, slots=(rows_split, span))) if stage == rows.build else stage
+                      for stage in search.rebuild_stages]
 
             def rebuild_main():
-                for stage in stages:
-                    stage(state, self.alarms)
-                search.rebuild_rows(state, self.alarms)
-                rows.build(state, self.alarms, slots=(rows_split, span))
+                search.rebuild(state, self.alarms, stages=stages)
 
             def rebuild_second():
                 rows.build(state, self.lane_alarms, slots=(0, rows_split))
@@ -808,7 +812,7 @@ class Solver:
             loads = (self.wall_forces, self.wall_torques, self.wall_losses)
         else:
             loads = (state.forces, state.torques, self._losses)
-        first, end = (0, self.search.span) if slots is None else slots
+        first, end = slot_range(slots, self.search.span)
         if end <= first:
             return
         wp.launch(kernel, dim=end - first, device=m.device, block_dim=MESH_BLOCK_DIM, inputs=[
