@@ -274,15 +274,7 @@ def main(argv=None):
                              "sort wins back)")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
-    parser.add_argument("--touching-first", choices=("yes", "no"), default=None,
-                        help="the contact kernel marks the neighbour-row columns that may touch first "
-                             "(warpdem.solver.TOUCHING_FIRST; default: the device's choice)")
     args = parser.parse_args(argv)
-    if args.touching_first is not None:
-        import warpdem.solver
-
-        for kind in ("cpu", "cuda"):
-            warpdem.solver.TOUCHING_FIRST[kind] = args.touching_first == "yes"
     import warpdem.solver
 
     if args.block_dim is not None:

@@ -85,15 +85,7 @@ def main(argv=None):
     parser.add_argument("--beside-pairs", choices=("yes", "no"), default=None,
                         help="the mesh stage into rows of its own, on a CUDA stream of its own beside the particle "
                              "contacts (warpdem.solver.MESH_BESIDE_PAIRS; default: the device's choice)")
-    parser.add_argument("--touching-first", choices=("yes", "no"), default=None,
-                        help="the contact kernel marks the neighbour-row columns that may touch first "
-                             "(warpdem.solver.TOUCHING_FIRST; default: the device's choice)")
     args = parser.parse_args(argv)
-    if args.touching_first is not None:
-        import warpdem.solver
-
-        for kind in ("cpu", "cuda"):
-            warpdem.solver.TOUCHING_FIRST[kind] = args.touching_first == "yes"
     if args.beside_pairs is not None:
         import warpdem.solver
 
