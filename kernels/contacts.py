@@ -43,37 +43,11 @@ from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 from .integrate import acceleration, step_losses
-from .neighbors import coordinate_scale, plane_gap, within_reach
+from .neighbors import plane_gap
 
 
 ROLLING_MODELS = ("constant", "epsd")
 """Rolling-resistance laws the kernels know (see :mod:`.rolling`)."""
-
-TOUCH_COLUMNS = 31
-"""Most neighbour-row columns a ``touching_first`` contact kernel reads (it marks them by one bit
-each of a non-negative int32)."""
-
-
-@wp.func
-def bit_index(bit: int) -> int:
-    """k for ``bit`` = 2^k, 0 <= k <= 30."""
-    k = int(0)
-    v = bit
-    if v > 0xFFFF:
-        k += 16
-        v = v >> 16
-    if v > 0xFF:
-        k += 8
-        v = v >> 8
-    if v > 0xF:
-        k += 4
-        v = v >> 4
-    if v > 0x3:
-        k += 2
-        v = v >> 2
-    if v > 0x1:
-        k += 1
-    return k
 
 
 @wp.func
@@ -311,7 +285,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, touching_first: bool = False, cuda_options: tuple = ()):
+                        unroll_planes: bool = True, cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -348,14 +322,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             array at run time. For CPU kernels: on CUDA the unrolled copies raise the kernel's
             registers (NVRTC, sm_90, dense block in a box: 255 with 160 B of spills against 222 and
             none with the EPSD law and the ledger; 184 against 119 with neither).
-        touching_first: mark the neighbour-row columns whose partners may touch first
-            (:func:`.neighbors.within_reach`, padded: a superset of the contacts), then evaluate
-            those alone, the k-th of each thread together; for rows of at most ``TOUCH_COLUMNS``
-            columns (the caller's to ensure). For CUDA: a
-            warp runs a column's contact response wherever one of its 32 threads touches that
-            column's partner, so in a dense block, where about half a row touches, a warp ran the
-            response for nearly every column. The same contacts in the same order and the same
-            arithmetic: the results do not change.
         cuda_options: CUDA-only options of ``wp.kernel``, as ``(name, value)`` pairs:
             ``cuda_max_registers`` (16-255: the most registers a thread may use, ``__maxnreg__``;
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
@@ -387,12 +353,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 touching_first=bool(touching_first), cuda_options=cuda_options)
+                                 cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, touching_first, cuda_options):
+                          half_pairs, plane_count, unroll_planes, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -540,22 +506,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
                         losses[j] = terms_j
 
-        row_count = neighbor_count[i]
-        pending = int(0)  # touching_first: a bit a column whose partner may touch
-        if wp.static(touching_first):
-            scale = coordinate_scale(xi)
-            for s in range(row_count):
-                j = neighbors[i, s]
-                if within_reach(positions[j] - xi, ri + radius[j], scale):
-                    pending = pending | (1 << s)
-        for t in range(row_count):
-            s = t
-            if wp.static(touching_first):
-                if pending == 0:
-                    break
-                lowest = pending & (-pending)
-                pending = pending ^ lowest
-                s = bit_index(lowest)
+        for s in range(neighbor_count[i]):
             j = neighbors[i, s]
             if wp.static(half_pairs):
                 if j < i:

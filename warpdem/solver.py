@@ -12,7 +12,7 @@ import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
-from .kernels.contacts import TOUCH_COLUMNS, book_contact_losses, make_contact_kernel
+from .kernels.contacts import book_contact_losses, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
@@ -115,14 +115,6 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
 
-TOUCHING_FIRST = {"cpu": False, "cuda": True}
-"""Whether the particle contact kernel first marks the neighbour-row columns whose partners may
-touch and then evaluates those alone (``touching_first`` of
-:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind: on CUDA a warp otherwise
-runs the contact response for every column where any of its threads touches. The same contacts
-and forces either way; on the CPU the marking pass only adds work. Tests run the CUDA choice on
-the CPU too."""
-
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -137,7 +129,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, TOUCHING_FIRST):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
         choice["cpu"] = choice["cuda"]
 
 
@@ -527,7 +519,7 @@ class Solver:
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
         particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
-        self._build_contact_kernels(capacity, self.search.neighbors.shape[1])
+        self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
         self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
@@ -592,37 +584,31 @@ class Solver:
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
 
-    def _build_contact_kernels(self, capacity: int, neighbor_capacity: int):
+    def _build_contact_kernels(self, capacity: int):
         """The stepping and report kernels for contact rows of ``capacity`` columns (a compile-time
-        size: the thread-local copy of a row) and neighbour rows of ``neighbor_capacity`` columns
-        (``TOUCHING_FIRST`` marks at most ``TOUCH_COLUMNS`` of them)."""
+        size: the thread-local copy of a row)."""
         m, f = self.model, self.model.features
         law = m.contact_model.normal_law
         rolling_model = getattr(m.contact_model, "rolling_model", "constant")
         unroll_planes = UNROLL_PLANES[device_kind(m.device)]
-        touching_first = TOUCHING_FIRST[device_kind(m.device)] and neighbor_capacity <= TOUCH_COLUMNS
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
-        self.touching_first = touching_first
-        """Whether the particle contact kernel marks the columns that may touch first
-        (``TOUCHING_FIRST``, neighbour rows of at most ``TOUCH_COLUMNS`` columns)."""
         self._contact_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
-            touching_first=touching_first, cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=unroll_planes, touching_first=touching_first)
+            unroll_planes=unroll_planes)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
         ``neighbor_capacity`` columns (reallocated empty; rebuilt at the next update). Graphs
         captured before hold the old kernels and arrays: capture them again."""
-        touching_first = TOUCHING_FIRST[device_kind(self.model.device)] and neighbor_capacity <= TOUCH_COLUMNS
-        if capacity != self.capacity or touching_first != self.touching_first:
-            self._build_contact_kernels(capacity, neighbor_capacity)
+        if capacity != self.capacity:
+            self._build_contact_kernels(capacity)
         self.search.resize(neighbor_capacity)
 
     # -- stages ------------------------------------------------------------------------------
