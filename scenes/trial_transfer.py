@@ -23,6 +23,7 @@ import os
 import time
 
 import numpy as np
+import warp as wp
 
 import warpdem as wd
 import warpdem.sensors  # noqa: F401  (wd.sensors)
@@ -48,7 +49,9 @@ CONTACT_MODEL = "hertz_mindlin"  # or "linear"
 SEED = 1
 SHAPE = "sphere"  # "sphere", or "rock3": the seed's 3-sphere rock (warpdem.shapes.rock3)
 ROCK_SPACING = 1.2  # rock3: centre distance of its spheres in sphere radii [-] (overlapping)
-NEIGHBOR_SKIN = 0.4  # neighbour and mesh candidate rows kept across steps [R_min]; 0: rebuilt every step
+NEIGHBOR_SKIN = {"cpu": 0.4, "cuda": 0.8}  # neighbour and mesh candidate rows kept across steps [R_min], by device
+# kind (0: rebuilt every step); on an H100 the graph step at 400 particles took 70.0 us at 0.4 and 64.1 at 0.8
+# (benchmarks/RESULTS.md, 2026-12-24); 1.2 was faster still, but rock3 rows then outgrow their columns
 
 ROCK = dict(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.5, static_friction=0.55,
             rolling_friction=0.1)  # [kg/m^3], [Pa], [-] ...: soft for a practical time step, as EDEM users do
@@ -69,7 +72,8 @@ PARAMETERS = {
     "seed": (SEED, "factory seed (positions, sizes, orientations)"),
     "feed_start": (0.1, "start of the feed zone along the feed belt, from its tail [m]"),
     "feed_length": (0.8, "length of the feed zone along the feed belt [m]"),
-    "neighbor_skin": (NEIGHBOR_SKIN, "neighbour skin in R_min (a speed setting: results are the same)"),
+    "neighbor_skin": (None, "neighbour skin in R_min (a speed setting: results are the same); "
+                            "default 0.4 on the CPU, 0.8 on CUDA"),
 }
 
 
@@ -117,7 +121,7 @@ def contact_model_for(name: str, belt_speed: float = BELT_SPEED):
 
 def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_radius=PARTICLE_RADIUS,
           shape=SHAPE, contact_model=CONTACT_MODEL, rayleigh_fraction=RAYLEIGH_FRACTION, grid_cell=0.0, seed=SEED,
-          feed_start=0.1, feed_length=0.8, neighbor_skin=NEIGHBOR_SKIN, duration_hint=10.0) -> wd.Simulation:
+          feed_start=0.1, feed_length=0.8, neighbor_skin=None, duration_hint=10.0) -> wd.Simulation:
     """The trial transfer as a :class:`warpdem.Simulation` (not yet run).
 
     ``shape`` is "sphere" or "rock3" (rocks of the same volume as a sphere of ``particle_radius``,
@@ -127,9 +131,12 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     the feed zone runs along the feed belt from ``feed_start`` [m] (from the tail) for ``feed_length``
     [m], within the belt's 2 m (a later start brings the first particles to the chute sooner).
     ``neighbor_skin`` [R_min] keeps neighbour rows and the chute's and belts' candidate triangles
-    across steps (see ``warpdem.Simulation``; the results are the same with 0, only slower).
+    across steps (see ``warpdem.Simulation``; the results are the same with 0, only slower); None
+    takes the device's (``NEIGHBOR_SKIN``).
     ``duration_hint`` [s] sizes the particle slots (removed particles' slots are reused).
     """
+    if neighbor_skin is None:
+        neighbor_skin = NEIGHBOR_SKIN["cuda" if wp.get_device(device).is_cuda else "cpu"]
     if shape not in ("sphere", "rock3"):
         raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
     model = contact_model_for(contact_model, belt_speed)

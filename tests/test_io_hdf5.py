@@ -41,6 +41,7 @@ def test_frames_match_the_simulation_arrays(tmp_path):
         assert attrs["device"] == "cpu"
         assert attrs["dt"] == sim.dt and attrs["rayleigh_percent"] == pytest.approx(10.0)
         assert attrs["grid_cell_rmin"] == sim.grid_cell and attrs["wall_time_s"] > 0.0
+        assert attrs["neighbor_skin_rmin"] == sim.solver.search.skin / sim.model.min_radius
         assert attrs["simulated_time_s"] == pytest.approx(sim.time)
         materials = json.loads(attrs["materials_json"]) if "materials_json" in attrs else json.loads(
             run.file["scene"].attrs["materials_json"])

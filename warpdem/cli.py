@@ -317,7 +317,8 @@ def summarise(path: str) -> str:
         lines.append(f"  warpdem {a.get('warpdem_version')}, warp {a.get('warp_version')}, device {a.get('device')} "
                      f"({a.get('device_name')})")
         lines.append(f"  contact model  {a.get('contact_model')}; dt = {a.get('dt'):.4g} s "
-                     f"({a.get('rayleigh_percent'):.1f} % of Rayleigh); grid cell {a.get('grid_cell_rmin'):.3g} R_min")
+                     f"({a.get('rayleigh_percent'):.1f} % of Rayleigh); grid cell {a.get('grid_cell_rmin'):.3g} R_min"
+                     + (f", skin {a['neighbor_skin_rmin']:.3g} R_min" if "neighbor_skin_rmin" in a else ""))
         if n:
             times = run.times
             counts = run.file["frames/particle_count"][:n]

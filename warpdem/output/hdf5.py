@@ -3,7 +3,7 @@
 Layout (documented for users in docs/results.md)::
 
     /                       attrs: format="warpdem-run", format_version, status, versions, device,
-                            dt, rayleigh_percent, grid_cell_rmin, parameters_json, wall_time_s ...
+                            dt, rayleigh_percent, grid_cell_rmin, neighbor_skin_rmin, parameters_json, wall_time_s ...
     /frames/time            (F,) float64 [s]       simulated time of each frame
     /frames/step            (F,) int64             step count
     /frames/wall_time       (F,) float64 [s]       wall-clock seconds since the run started
@@ -94,6 +94,7 @@ def run_metadata(sim, *, parameters: dict | None = None, scene_file: str | None 
         "rayleigh_time": float(sim.rayleigh_time),
         "rayleigh_percent": float(sim.rayleigh_percent),
         "grid_cell_rmin": float(sim.grid_cell),
+        "neighbor_skin_rmin": float(sim.solver.search.skin / m.min_radius),
         "gravity": np.asarray(m.gravity, dtype=np.float64),
         "particle_capacity": int(m.particle_count),
         "plane_count": int(m.plane_count),
