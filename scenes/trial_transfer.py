@@ -49,9 +49,9 @@ CONTACT_MODEL = "hertz_mindlin"  # or "linear"
 SEED = 1
 SHAPE = "sphere"  # "sphere", or "rock3": the seed's 3-sphere rock (warpdem.shapes.rock3)
 ROCK_SPACING = 1.2  # rock3: centre distance of its spheres in sphere radii [-] (overlapping)
-NEIGHBOR_SKIN = {"cpu": 0.4, "cuda": 0.8}  # neighbour and mesh candidate rows kept across steps [R_min], by device
-# kind (0: rebuilt every step); on an H100 the graph step at 400 particles took 70.0 us at 0.4 and 64.1 at 0.8
-# (benchmarks/RESULTS.md, 2026-12-24); 1.2 was faster still, but rock3 rows then outgrow their columns
+NEIGHBOR_SKIN = {"cpu": 0.4, "cuda": 1.2}  # neighbour and mesh candidate rows kept across steps [R_min], by device
+# kind (0: rebuilt every step); on an H100 the graph step at 400 particles took 70.0 us at 0.4, 64.1 at 0.8 and
+# 59.5 at 1.2 (benchmarks/RESULTS.md, 2026-12-24); the CPU, bound by work, keeps the smaller rows
 
 ROCK = dict(density=2500.0, shear_modulus=1.0e7, poisson_ratio=0.25, restitution=0.5, static_friction=0.55,
             rolling_friction=0.1)  # [kg/m^3], [Pa], [-] ...: soft for a practical time step, as EDEM users do
@@ -73,7 +73,7 @@ PARAMETERS = {
     "feed_start": (0.1, "start of the feed zone along the feed belt, from its tail [m]"),
     "feed_length": (0.8, "length of the feed zone along the feed belt [m]"),
     "neighbor_skin": (None, "neighbour skin in R_min (a speed setting: results are the same); "
-                            "default 0.4 on the CPU, 0.8 on CUDA"),
+                            "default 0.4 on the CPU, 1.2 on CUDA"),
 }
 
 

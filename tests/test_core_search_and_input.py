@@ -140,13 +140,17 @@ def test_plane_contacts_share_the_contact_rows():
 def test_default_rows_of_equal_spheres():
     """Equal spheres: contact rows of 8 (a dense packing holds about 6 contacts a sphere; the rows
     grow where one needs more, see test_rows.py); neighbour rows as many without a skin (the
-    neighbours are then the contacts), 8 + skin_margin(8) = 16 with one (rows.DEFAULT_SKIN_NEIGHBOR_COLUMNS)."""
+    neighbours are then the contacts), 8 + skin_margin(8) = 16 with one (rows.DEFAULT_SKIN_NEIGHBOR_COLUMNS),
+    more for a skin above 0.4 R_min (rows.skin_volume_factor)."""
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
     sim = wd.Simulation(scene, device="cpu")
     assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 8
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
     assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 16
+    # a larger skin reaches more neighbours: 8 x ((2 + 1.2) / 2.4)^3 = 18.96, so 19 + max(8, 9)
+    sim = wd.Simulation(scene, device="cpu", neighbor_skin=1.2)
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 19 + 9
 
 
 def test_rayleigh_time_step_formula():

@@ -121,18 +121,19 @@ def test_rows_that_overflow_mid_run_grow_and_the_rerun_equals_wide_rows_from_the
 
 def test_rows_that_overflow_at_the_start_grow_from_the_initial_state():
     """Every contact exists at t = 0: the rows grow while the simulation is built, from the initial
-    state; with a skin the neighbour rows (8 + 8) grow too, each apart."""
+    state; with a skin the neighbour rows grow too, each apart."""
     grown, messages = fcc_block(vertical=0.9998)
     assert len(messages) == 1 and "contact rows grew from 8 to 12" in messages[0] and went_back_to(messages[0]) == 0.0
     wide, quiet = fcc_block(vertical=0.9998, max_contacts_per_particle=12)
     assert not quiet
     assert not stepped(grown, 40) and not stepped(wide, 40)
     assert_same_run(grown, wide)
-    # a skin of 1.5 R holds the first three shells of neighbours: 42 a sphere, more than 16
+    # a skin of 1.5 R holds the first three shells of neighbours of the crystal: 42 a sphere, more
+    # than the 25 + 12 columns the default gives that skin (8 x (3.5 / 2.4)^3, sized for random packings)
     grown, messages = fcc_block(vertical=0.9998, neighbor_skin=1.5)
-    assert messages[0].startswith("contact rows grew from 8 to 12 and neighbour rows from 16 to 42 columns")
-    assert "Pass max_contacts_per_particle=12 and max_neighbors_per_particle=28 to Simulation" in messages[0]
-    assert grown.solver.search.neighbors.shape[1] == 42 and grown.contacts_history.capacity == 12
+    assert messages[0].startswith("contact rows grew from 8 to 12 and neighbour rows from 37 to 57 columns")
+    assert "Pass max_contacts_per_particle=12 and max_neighbors_per_particle=38 to Simulation" in messages[0]
+    assert grown.solver.search.neighbors.shape[1] == 57 and grown.contacts_history.capacity == 12
     wide, quiet = fcc_block(vertical=0.9998, neighbor_skin=1.5, max_contacts_per_particle=12,
                             max_neighbors_per_particle=60)
     assert not quiet
@@ -207,8 +208,8 @@ def test_a_row_size_that_is_set_is_kept():
         fcc_block(vertical=0.9998, neighbor_skin=1.5, max_neighbors_per_particle=16)
     # set contact rows, unset neighbour rows with a skin: the neighbour rows grow alone
     sim, messages = fcc_block(vertical=0.9998, neighbor_skin=1.5, max_contacts_per_particle=12)
-    assert messages[0].startswith("neighbour rows grew from 20 to 42 columns") and sim.contacts_history.capacity == 12
-    assert "Pass max_neighbors_per_particle=28 to Simulation" in messages[0]
+    assert messages[0].startswith("neighbour rows grew from 37 to 57 columns") and sim.contacts_history.capacity == 12
+    assert "Pass max_neighbors_per_particle=38 to Simulation" in messages[0]
 
 
 def test_energy_ledger_after_growth_books_each_step_once():

@@ -20,8 +20,22 @@ DEFAULT_SKIN_NEIGHBOR_COLUMNS = 8
 """``max_neighbors_per_particle`` with a skin, for equal spheres (times the size factor): the rows
 then hold 8 + ``skin_margin(8)`` = 16 columns. Settled random piles of 5,880 equal spheres (skin
 0.4 R_min, CUDA's full rows) had at most 13 (friction 0.3) and 14 (frictionless) neighbours, a
-mean of 8.5 to 9.5; a face-centred crystal has 12 within a skin of 0.4 R. Rows left at their
-default grow where a particle needs more."""
+mean of 8.5 to 9.5; a face-centred crystal has 12 within a skin of 0.4 R. A larger skin scales
+it by :func:`skin_volume_factor` (the trial transfer's rocks at 800 a second had 19 neighbours
+with a skin of 1.2 R_min, 13 with 0.8 and 9 with 0.4). Rows left at their default grow where a
+particle needs more."""
+REFERENCE_SKIN = 0.4
+"""Skin [R_min] that ``DEFAULT_SKIN_NEIGHBOR_COLUMNS`` is sized for; larger skins scale it by
+:func:`skin_volume_factor`."""
+
+
+def skin_volume_factor(skin_in_r_min: float) -> float:
+    """How many more neighbours a skin of ``skin_in_r_min`` [R_min] finds than ``REFERENCE_SKIN``
+    does, for equal spheres: the volume of the reach 2 R + skin against 2 R + 0.4 R, at least 1
+    (0.8 R_min: 1.59; 1.2 R_min: 2.37)."""
+    return max(1.0, ((2.0 + float(skin_in_r_min)) / (2.0 + REFERENCE_SKIN)) ** 3)
+
+
 MAX_ROW_COLUMNS = 512
 """Largest row the defaults and the growth on overflow give (an explicit setting may be larger)."""
 ROW_GROWTH = 1.5

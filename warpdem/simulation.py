@@ -20,7 +20,7 @@ from .kernels.alarms import ALARM_MESH_CANDIDATE_OVERFLOW, NO_PARTICLE
 from .kernels.mesh import MESH_SLOTS
 from .lanes import host_lane
 from .model import ContactHistory
-from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes
+from .rows import DEFAULT_CONTACT_COLUMNS, DEFAULT_SKIN_NEIGHBOR_COLUMNS, MAX_ROW_COLUMNS, RowSizes, skin_volume_factor
 from .scene import Scene
 from .solver import MAX_MESH_CANDIDATES, ContactReport, LaneStages, MeshCandidateRows, Solver, grid_query_cells
 from .timestep import rayleigh_time_step
@@ -64,8 +64,9 @@ class Simulation:
             >= max_contacts_per_particle. Left unset: as wide as the contact rows without a skin
             (the neighbours are then the pairs within r_i + r_j, the contacts), growing with them;
             with a skin max(max_contacts_per_particle, 8 for equal spheres, times the size
-            factor for mixed sizes; the rows of equal spheres then hold 16 columns), growing on
-            overflow as the contact rows do. Set, a full row
+            factor for mixed sizes, and for skins above 0.4 R_min the volume of the larger reach,
+            ((2 + skin) / 2.4)^3; the rows of equal spheres then hold 16 columns up to a skin of
+            0.4 R_min), growing on overflow as the contact rows do. Set, a full row
             raises CapacityError.
         neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
             neighbour rows every step; a skin rebuilds them only when a particle has moved half
@@ -151,8 +152,8 @@ class Simulation:
             if skin == 0.0:
                 max_neighbors_per_particle = capacity
             else:
-                max_neighbors_per_particle = max(capacity, int(min(
-                    MAX_ROW_COLUMNS, math.ceil(DEFAULT_SKIN_NEIGHBOR_COLUMNS * size_factor))))
+                max_neighbors_per_particle = max(capacity, int(min(MAX_ROW_COLUMNS, math.ceil(
+                    DEFAULT_SKIN_NEIGHBOR_COLUMNS * size_factor * skin_volume_factor(skin / r_min)))))
         neighbor_capacity = check.positive_int("max_neighbors_per_particle", max_neighbors_per_particle)
         if neighbor_capacity < capacity:
             raise ValueError(f"max_neighbors_per_particle ({neighbor_capacity}) must be >= max_contacts_per_particle "
