@@ -61,9 +61,6 @@ def main(argv=None):
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches (warpdem.solver.PARTICLE_BLOCK_DIM)")
-    parser.add_argument("--neighbor-rows", choices=("row", "column", "both"), default=None,
-                        help="the neighbour rows' layout (warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN; default: the "
-                             "device's choice); both: each configuration in both layouts, timed in turn")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.block_dim is not None:
@@ -73,25 +70,14 @@ def main(argv=None):
     set_contact_cuda_options(args)
     wp.init()
     device = str(wp.get_device(args.device))
-    import warpdem.solver
-
-    kind = "cuda" if device.startswith("cuda") else "cpu"
-    layouts = {None: [None], "row": [False], "column": [True], "both": [False, True]}[args.neighbor_rows]
-    runs = {}  # label: (configuration, neighbour rows by column)
-    for name in args.only or list(CONFIGURATIONS):
-        for by_column in layouts:
-            label = name if len(layouts) == 1 else f"{name}, {'by column' if by_column else 'by row'}"
-            runs[label] = (name, by_column)
-    names = list(runs)
+    names = args.only or list(CONFIGURATIONS)
     sims = {}
-    for label, (name, by_column) in runs.items():
-        if by_column is not None:
-            warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN[kind] = by_column
+    for name in names:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
         sim.step(args.settle_steps)
-        sims[label] = sim
+        sims[name] = sim
     samples = {name: [] for name in names}
     for _ in range(args.repeats):
         for name in names:
@@ -105,19 +91,16 @@ def main(argv=None):
     for name in names:
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
-        rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]],
-                     "neighbor_rows_by_column": sims[name].solver.search.by_column,
-                     "seconds_per_step": per_step, "particle_steps_per_s": args.count / per_step,
-                     "bytes_per_sphere": held / args.count,
+        rows.append({"configuration": name, **CONFIGURATIONS[name], "seconds_per_step": per_step,
+                     "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})
-    bare = {r["neighbor_rows_by_column"]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
+    bare = rows[0]["seconds_per_step"] if names[0] == "bare" else None
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
-    print(f"{'configuration':<28} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    print(f"{'configuration':<18} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
     for r in rows:
-        base = bare.get(r["neighbor_rows_by_column"])
-        ratio = f"{r['seconds_per_step'] / base:>8.2f}" if base else f"{'-':>8}"
-        print(f"{r['configuration']:<28} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+        ratio = f"{r['seconds_per_step'] / bare:>8.2f}" if bare else f"{'-':>8}"
+        print(f"{r['configuration']:<18} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
     if args.json:
         with open(args.json, "w") as f:

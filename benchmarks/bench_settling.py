@@ -274,15 +274,7 @@ def main(argv=None):
                              "sort wins back)")
     parser.add_argument("--no-plane-masks", action="store_true",
                         help="every sphere tests every plane (warpdem.solver.PLANE_MASKS off), for an A/B")
-    parser.add_argument("--neighbor-rows", choices=("row", "column"), default=None,
-                        help="the neighbour rows' layout (warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN; default: the "
-                             "device's choice)")
     args = parser.parse_args(argv)
-    if args.neighbor_rows is not None:
-        import warpdem.solver
-
-        for kind in ("cpu", "cuda"):
-            warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN[kind] = args.neighbor_rows == "column"
     import warpdem.solver
 
     if args.block_dim is not None:

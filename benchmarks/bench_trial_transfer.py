@@ -85,15 +85,7 @@ def main(argv=None):
     parser.add_argument("--beside-pairs", choices=("yes", "no"), default=None,
                         help="the mesh stage into rows of its own, on a CUDA stream of its own beside the particle "
                              "contacts (warpdem.solver.MESH_BESIDE_PAIRS; default: the device's choice)")
-    parser.add_argument("--neighbor-rows", choices=("row", "column"), default=None,
-                        help="the neighbour rows' layout (warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN; default: the "
-                             "device's choice)")
     args = parser.parse_args(argv)
-    if args.neighbor_rows is not None:
-        import warpdem.solver
-
-        for kind in ("cpu", "cuda"):
-            warpdem.solver.NEIGHBOR_ROWS_BY_COLUMN[kind] = args.neighbor_rows == "column"
     if args.beside_pairs is not None:
         import warpdem.solver
 

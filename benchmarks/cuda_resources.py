@@ -107,7 +107,7 @@ def cuda_choices(unroll_planes: bool = False):
     import warpdem.solver as solver_module
 
     choices = (solver_module.UNROLL_PLANES, solver_module.KICK_EMPTIES_CELLS, solver_module.ROW_CANDIDATES_FIRST,
-               solver_module.MESH_BESIDE_PAIRS, solver_module.NEIGHBOR_ROWS_BY_COLUMN)
+               solver_module.MESH_BESIDE_PAIRS)
     saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in choices]
     solver_module.make_cuda_choices_on_the_cpu()
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes

@@ -43,7 +43,7 @@ from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 from .integrate import acceleration, step_losses
-from .neighbors import make_row_access, plane_gap
+from .neighbors import plane_gap
 
 
 ROLLING_MODELS = ("constant", "epsd")
@@ -285,7 +285,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, neighbors_by_column: bool = False, cuda_options: tuple = ()):
+                        unroll_planes: bool = True, cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -322,7 +322,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             array at run time. For CPU kernels: on CUDA the unrolled copies raise the kernel's
             registers (NVRTC, sm_90, dense block in a box: 255 with 160 B of spills against 222 and
             none with the EPSD law and the ledger; 184 against 119 with neither).
-        neighbors_by_column: the neighbour rows' layout (:func:`.neighbors.make_row_access`).
         cuda_options: CUDA-only options of ``wp.kernel``, as ``(name, value)`` pairs:
             ``cuda_max_registers`` (16-255: the most registers a thread may use, ``__maxnreg__``;
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
@@ -354,14 +353,13 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 neighbors_by_column=bool(neighbors_by_column), cuda_options=cuda_options)
+                                 cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, neighbors_by_column, cuda_options):
+                          half_pairs, plane_count, unroll_planes, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
-    neighbor_entry = make_row_access(neighbors_by_column)[0]
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
     row_vectors = wp.types.matrix(shape=(row_columns, 3), dtype=wp.float32)
@@ -509,7 +507,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         losses[j] = terms_j
 
         for s in range(neighbor_count[i]):
-            j = neighbor_entry(neighbors, i, s)
+            j = neighbors[i, s]
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread

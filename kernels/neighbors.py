@@ -139,39 +139,8 @@ def insert_cells(
 
 
 @functools.cache
-def make_row_access(by_column: bool):
-    """``(row_entry, set_row_entry)``: ``@wp.func``s reading and writing entry s of particle i's
-    neighbour row, in rows stored ``(particle_count, columns)`` (one particle's row contiguous,
-    the CPU's: a thread walks its row in cache lines) or, ``by_column``, ``(columns,
-    particle_count)`` (column s of consecutive particles contiguous, for CUDA: the 32 threads of
-    a warp that read entry s of their rows read one 128-byte line, not 32)."""
-
-    @wp.func
-    def row_entry(rows: wp.array2d(dtype=wp.int32), i: int, s: int) -> int:
-        if wp.static(by_column):
-            return rows[s, i]
-        return rows[i, s]
-
-    @wp.func
-    def set_row_entry(rows: wp.array2d(dtype=wp.int32), i: int, s: int, value: int):
-        if wp.static(by_column):
-            rows[s, i] = value
-        else:
-            rows[i, s] = value
-
-    return row_entry, set_row_entry
-
-
-def row_columns(rows_shape, by_column: bool) -> int:
-    """Columns of neighbour rows of array shape ``rows_shape`` (see :func:`make_row_access`)."""
-    return int(rows_shape[0] if by_column else rows_shape[1])
-
-
-@functools.cache
-def make_neighbor_kernel(exclude_same_body: bool, by_column: bool = False):
-    """Build the neighbour-row kernel; ``exclude_same_body`` skips spheres of the same clump;
-    ``by_column``: the rows' layout (:func:`make_row_access`)."""
-    row_entry, set_row_entry = make_row_access(by_column)
+def make_neighbor_kernel(exclude_same_body: bool):
+    """Build the neighbour-row kernel; ``exclude_same_body`` skips spheres of the same clump."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def build_neighbor_lists(
@@ -208,7 +177,7 @@ def make_neighbor_kernel(exclude_same_body: bool, by_column: bool = False):
         body_i = int(0)
         if wp.static(exclude_same_body):
             body_i = sphere_body[i]
-        capacity = neighbors.shape[0] if wp.static(by_column) else neighbors.shape[1]
+        capacity = neighbors.shape[1]
         mask = cell_head.shape[0] - 1
         slots = cell_next.shape[0]
         scale = coordinate_scale(xi)
@@ -249,10 +218,10 @@ def make_neighbor_kernel(exclude_same_body: bool, by_column: bool = False):
                             if within_reach(xj - xi, ri + radius[j] + skin, scale):
                                 if count < capacity:  # insertion keeps the row ascending
                                     k = count
-                                    while k > 0 and row_entry(neighbors, i, k - 1) > j:
-                                        set_row_entry(neighbors, i, k, row_entry(neighbors, i, k - 1))
+                                    while k > 0 and neighbors[i, k - 1] > j:
+                                        neighbors[i, k] = neighbors[i, k - 1]
                                         k -= 1
-                                    set_row_entry(neighbors, i, k, j)
+                                    neighbors[i, k] = j
                                 count += 1
                         j = cell_next[j]
         if count > capacity:
@@ -263,38 +232,29 @@ def make_neighbor_kernel(exclude_same_body: bool, by_column: bool = False):
     return build_neighbor_lists
 
 
-@functools.cache
-def make_count_touching(by_column: bool = False):
-    """Build the share-count kernel for neighbour rows laid out ``by_column`` or not
-    (:func:`make_row_access`)."""
-    row_entry = make_row_access(by_column)[0]
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def count_touching(
-        positions: wp.array(dtype=wp.vec3),
-        radius: wp.array(dtype=float),
-        active: wp.array(dtype=wp.int32),
-        neighbors: wp.array2d(dtype=wp.int32),
-        neighbor_count: wp.array(dtype=wp.int32),
-        touching_count: wp.array(dtype=wp.int32),
-    ):
-        """touching_count[i]: the entries of i's neighbour row (built with a skin) that rows built
-        without one would hold, |x_j - x_i| < r_i + r_j (the same padded float32 test as the row
-        build with skin 0, :func:`within_reach`), so that what depends on a particle's contact
-        count does not depend on the skin."""
-        i = wp.tid()
-        count = int(0)
-        if active[i] != 0:
-            xi = positions[i]
-            ri = radius[i]
-            scale = coordinate_scale(xi)
-            for s in range(neighbor_count[i]):
-                j = row_entry(neighbors, i, s)
-                if within_reach(positions[j] - xi, ri + radius[j] + 0.0, scale):
-                    count += 1
-        touching_count[i] = count
-
-    return count_touching
+@wp.kernel(enable_backward=False)
+def count_touching(
+    positions: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    neighbors: wp.array2d(dtype=wp.int32),
+    neighbor_count: wp.array(dtype=wp.int32),
+    touching_count: wp.array(dtype=wp.int32),
+):
+    """touching_count[i]: the entries of i's neighbour row (built with a skin) that rows built
+    without one would hold, |x_j - x_i| < r_i + r_j (the same padded float32 test as the row build
+    with skin 0, :func:`within_reach`), so that what depends on a particle's contact count does not depend on the skin."""
+    i = wp.tid()
+    count = int(0)
+    if active[i] != 0:
+        xi = positions[i]
+        ri = radius[i]
+        scale = coordinate_scale(xi)
+        for s in range(neighbor_count[i]):
+            j = neighbors[i, s]
+            if within_reach(positions[j] - xi, ri + radius[j] + 0.0, scale):
+                count += 1
+    touching_count[i] = count
 
 
 @wp.func

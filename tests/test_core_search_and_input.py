@@ -45,7 +45,7 @@ def test_neighbor_search_matches_brute_force(device, cell_in_r_min):
     alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
     search.update(state, alarms)
     assert alarms.numpy()[3] == 0
-    rows, counts = search.rows(), search.neighbor_count.numpy()
+    rows, counts = search.neighbors.numpy(), search.neighbor_count.numpy()
     found = {(i, int(rows[i, k])) for i in range(len(radii)) for k in range(counts[i])}
     # positions went through float32: compare with the same rounding
     expected = brute_force_pairs(centers.astype(np.float32).astype(np.float64),
@@ -70,7 +70,7 @@ def test_neighbor_skin_rows_keep_every_contact(device):
     for _ in range(200):
         sim.step(25)
         x = sim.positions()
-        rows, counts = sim.solver.search.rows(), sim.solver.search.neighbor_count.numpy()
+        rows, counts = sim.solver.search.neighbors.numpy(), sim.solver.search.neighbor_count.numpy()
         listed = {(i, int(rows[i, c])) for i in range(len(r)) for c in range(counts[i])}
         touching = brute_force_pairs(x, r)
         touching_seen += len(touching)
@@ -99,7 +99,7 @@ def test_neighbor_row_overflow_names_its_own_setting():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sim = wd.Simulation(scene, device="cpu", max_contacts_per_particle=6, max_neighbors_per_particle=6)
-        assert sim.contacts_history.capacity == 6 and sim.solver.search.capacity == 6
+        assert sim.contacts_history.capacity == 6 and sim.solver.search.neighbors.shape[1] == 6
     with pytest.raises(wd.CapacityError, match=r"neighbour rows hold 5: pass max_neighbors_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -145,12 +145,12 @@ def test_default_rows_of_equal_spheres():
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
     sim = wd.Simulation(scene, device="cpu")
-    assert sim.contacts_history.capacity == 8 and sim.solver.search.capacity == 8
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 8
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
-    assert sim.contacts_history.capacity == 8 and sim.solver.search.capacity == 16
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 16
     # a larger skin reaches more neighbours: 8 x ((2 + 1.2) / 2.4)^3 = 18.96, so 19 + max(8, 9)
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=1.2)
-    assert sim.contacts_history.capacity == 8 and sim.solver.search.capacity == 19 + 9
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 19 + 9
 
 
 def test_rayleigh_time_step_formula():
@@ -239,14 +239,13 @@ def test_only_the_effects_a_scene_uses_are_compiled(monkeypatch):
     assert sim.solver.half_pairs == wd.solver.HALF_PAIRS_ON_CPU  # the CPU (unless it makes CUDA's choices)
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
-        capacity=sim.contacts_history.capacity, book_losses=True, half_pairs=wd.solver.HALF_PAIRS_ON_CPU,
-        neighbors_by_column=sim.solver.search.by_column)
+        capacity=sim.contacts_history.capacity, book_losses=True, half_pairs=wd.solver.HALF_PAIRS_ON_CPU)
     assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == ((1,) if sim.solver.half_pairs else (0,))
     monkeypatch.setattr(warpdem.solver, "HALF_PAIRS_ON_CPU", False)
     sim = wd.Simulation(scene, device="cpu")
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
-        capacity=sim.contacts_history.capacity, book_losses=True, neighbors_by_column=sim.solver.search.by_column)
+        capacity=sim.contacts_history.capacity, book_losses=True)
     assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == (0,)
     rolling = wd.Scene()
     rolling.add_plane((0, 0, 0), (0, 0, 1), rock(rolling_friction=0.1))

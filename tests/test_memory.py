@@ -50,7 +50,7 @@ def inventory(count: int, skin: float, *, half_pairs: bool = False, **options):
     n = sim.model.particle_count
     per_slot, fixed = 0, {}
     for name, nbytes, shape in bench_settling.array_bytes(sim):
-        if shape and (shape[0] == n or (len(shape) == 2 and shape[1] == n)):  # rows by column: (columns, n)
+        if shape and shape[0] == n:
             per_slot += nbytes
         elif name != "solver.search.cell_head":
             fixed[name] = nbytes

@@ -105,7 +105,7 @@ def test_rows_that_overflow_mid_run_grow_and_the_rerun_equals_wide_rows_from_the
     assert "max_contacts_per_particle=12" in messages[0]
     assert went_back_to(messages[0]) > 0.0  # from a good state of the run, with contacts and springs
     assert grown.contacts_history.capacity == 12 and grown.row_sizes.contacts == 12
-    assert grown.solver.search.capacity == (12 if skin == 0.0 else 12 + 8)  # + the skin margin
+    assert grown.solver.search.neighbors.shape[1] == (12 if skin == 0.0 else 12 + 8)  # + the skin margin
     wide, _ = fcc_block(neighbor_skin=skin, max_contacts_per_particle=12)
     assert not stepped(wide, 200)
     assert_same_run(grown, wide)
@@ -133,7 +133,7 @@ def test_rows_that_overflow_at_the_start_grow_from_the_initial_state():
     grown, messages = fcc_block(vertical=0.9998, neighbor_skin=1.5)
     assert messages[0].startswith("contact rows grew from 8 to 12 and neighbour rows from 37 to 57 columns")
     assert "Pass max_contacts_per_particle=12 and max_neighbors_per_particle=38 to Simulation" in messages[0]
-    assert grown.solver.search.capacity == 57 and grown.contacts_history.capacity == 12
+    assert grown.solver.search.neighbors.shape[1] == 57 and grown.contacts_history.capacity == 12
     wide, quiet = fcc_block(vertical=0.9998, neighbor_skin=1.5, max_contacts_per_particle=12,
                             max_neighbors_per_particle=60)
     assert not quiet

@@ -586,7 +586,7 @@ class Simulation:
                                 f"trimesh's simplify_quadric_decimation) to triangles no smaller than a particle")
         # a full neighbour row also hides contacts: its count is the one to fix first
         if neighbor_overflow:
-            rows = self.solver.search.capacity
+            rows = self.solver.search.neighbors.shape[1]
             skin = " (with the skin, rows hold max_neighbors_per_particle plus max(8, half of it))" \
                 if self.solver.search.skin > 0.0 else ""
             raise CapacityError(f"a particle had {neighbor_overflow} neighbours but neighbour rows hold {rows}: pass "

@@ -17,8 +17,7 @@ from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
-                                flag_moved_particles, insert_cells, make_count_touching, make_neighbor_kernel,
-                                row_columns)
+                                count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
@@ -116,13 +115,6 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
 
-NEIGHBOR_ROWS_BY_COLUMN = {"cpu": False, "cuda": True}
-"""Whether the neighbour rows are stored column by column, ``(columns, particle_count)``, by device
-kind (:func:`~warpdem.kernels.neighbors.make_row_access`): on CUDA the threads of a warp that read
-entry s of their rows then read one line of memory; on the CPU one thread walks its own row, which
-row by row holds in one or two cache lines. The rows' entries, and so the results, are the same
-either way. Tests run the CUDA choice on the CPU too."""
-
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -137,7 +129,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, NEIGHBOR_ROWS_BY_COLUMN):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
         choice["cpu"] = choice["cuda"]
 
 
@@ -238,10 +230,7 @@ class NeighborSearch:
         """First particle of each hash bucket's list, int32 (buckets,); all -1 (empty) between builds."""
         self.cell_next = wp.zeros(n, dtype=wp.int32, device=device)
         """Next particle in the same bucket, int32 (particle_count,)."""
-        self.by_column = NEIGHBOR_ROWS_BY_COLUMN[device_kind(device)]
-        """The rows' layout: ``neighbors`` is (capacity, particle_count) if True, else
-        (particle_count, capacity) (``NEIGHBOR_ROWS_BY_COLUMN``); :meth:`rows` reads either."""
-        self.neighbors = self._allocate_rows(capacity)
+        self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=device)
         bodies = getattr(model, "bodies", None)
         self.span = n
@@ -250,8 +239,7 @@ class NeighborSearch:
         self._spans_slots = LAUNCH_SPAN
         self.cover_active()
         self._sphere_body = bodies.sphere_body if bodies is not None else wp.zeros(0, dtype=wp.int32, device=device)
-        self._kernel = make_neighbor_kernel(bodies is not None, self.by_column)
-        self._count_touching = make_count_touching(self.by_column)
+        self._kernel = make_neighbor_kernel(bodies is not None)
         self.reference_positions = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.vec3, device=device)
         """Positions at the last build [m] (empty without a skin)."""
         self.touching_count = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.int32, device=device)
@@ -317,7 +305,7 @@ class NeighborSearch:
         if self.skin <= 0.0:
             return self.neighbor_count
         m = self.model
-        wp.launch(self._count_touching, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+        wp.launch(count_touching, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self.neighbors, self.neighbor_count,
             self.touching_count])
         return self.touching_count
@@ -326,27 +314,12 @@ class NeighborSearch:
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
         self.rebuild_flag.fill_(1)
 
-    def _allocate_rows(self, capacity: int) -> wp.array:
-        n = self.model.particle_count
-        shape = (capacity, n) if self.by_column else (n, capacity)
-        return wp.zeros(shape, dtype=wp.int32, device=self.model.device)
-
-    @property
-    def capacity(self) -> int:
-        """Columns of the neighbour rows."""
-        return row_columns(self.neighbors.shape, self.by_column)
-
-    def rows(self) -> np.ndarray:
-        """The neighbour rows on the host, (particle_count, capacity) whatever the layout; entries
-        past each row's ``neighbor_count`` are left over from earlier builds."""
-        rows = self.neighbors.numpy()
-        return np.ascontiguousarray(rows.T) if self.by_column else rows
-
     def resize(self, capacity: int):
         """Rows of ``capacity`` columns (empty: rebuilt at the next update)."""
-        if capacity != self.capacity:
+        if capacity != self.neighbors.shape[1]:
+            n = self.model.particle_count
             self.neighbors = None  # freed before the new rows are allocated
-            self.neighbors = self._allocate_rows(capacity)
+            self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=self.model.device)
             self.neighbor_count.zero_()
         self.invalidate()
 
@@ -624,11 +597,11 @@ class Solver:
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
-            neighbors_by_column=self.search.by_column, cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=unroll_planes, neighbors_by_column=self.search.by_column)
+            unroll_planes=unroll_planes)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
