@@ -51,10 +51,10 @@ def trial_scene():
 def test_trial_transfer_with_a_skin_equals_the_search_every_step(device):
     """The trial transfer (belts, CAD chute, factory) for 6000 steps, the feed starting late on the
     belt: state and mesh contact rows with a skin of 0.4 R_min and of 1.2 (the scene's on the CPU
-    and on CUDA) equal those of skin 0 every 500 steps, and the rows were kept across many steps. On CUDA too, whose BVH walk returns a box's
-    triangles in another order than the CPU's (on an H100, 1096 triangles came out of the order a
-    smaller box's walk gave them, over 400 boxes per trial wall; the kernel sorts a wall's hits
-    by face, so the order does not matter)."""
+    and on CUDA) equal those of skin 0 every 500 steps, and the rows were kept across many steps.
+    On CUDA too, whose BVH walk returns a box's triangles in another order than the CPU's (on an
+    H100, 1096 triangles came out of the order a smaller box's walk gave them, over 400 boxes per
+    trial wall; the kernel sorts a wall's hits by face, so the order does not matter)."""
     scene = trial_scene()
     runs = [scene.build(device=device, feed_rate=400.0, feed_start=0.6, duration_hint=0.5, neighbor_skin=skin)
             for skin in (0.0, 0.4, 1.2)]
