@@ -86,7 +86,7 @@ def test_neighbor_overflow_is_reported_with_the_size_needed():
     with pytest.raises(wd.CapacityError, match="max_contacts_per_particle >= "):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_contacts_per_particle=8, overlap_limit=1.0)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=8, overlap_limit=1.0, neighbor_skin=0.0)
 
 
 def test_neighbor_row_overflow_names_its_own_setting():
@@ -98,16 +98,17 @@ def test_neighbor_row_overflow_names_its_own_setting():
     scene.add_spheres(centers, 0.005, rock())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = wd.Simulation(scene, device="cpu", max_contacts_per_particle=6, max_neighbors_per_particle=6)
+        sim = wd.Simulation(scene, device="cpu", max_contacts_per_particle=6, max_neighbors_per_particle=6,
+                            neighbor_skin=0.0)
         assert sim.contacts_history.capacity == 6 and sim.solver.search.neighbors.shape[1] == 6
     with pytest.raises(wd.CapacityError, match=r"neighbour rows hold 5: pass max_neighbors_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5, neighbor_skin=0.0)
     with pytest.raises(wd.CapacityError, match=r"6 contacts \(particles and planes\) but contact rows hold 4: pass max_contacts_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6, neighbor_skin=0.0)
 
 
 def test_plane_contacts_share_the_contact_rows():
@@ -141,11 +142,14 @@ def test_default_rows_of_equal_spheres():
     """Equal spheres: contact rows of 8 (a dense packing holds about 6 contacts a sphere; the rows
     grow where one needs more, see test_rows.py); neighbour rows as many without a skin (the
     neighbours are then the contacts), 8 + skin_margin(8) = 16 with one (rows.DEFAULT_SKIN_NEIGHBOR_COLUMNS),
-    more for a skin above 0.4 R_min (rows.skin_volume_factor)."""
+    the default skin of 0.4 R_min included, more for a skin above 0.4 R_min (rows.skin_volume_factor)."""
     scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
     scene.add_spheres([(0.0, 0.0, 0.0), (0.02, 0.0, 0.0)], 0.005, rock())
-    sim = wd.Simulation(scene, device="cpu")
+    sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.0)
     assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 8
+    sim = wd.Simulation(scene, device="cpu")
+    assert sim.solver.search.skin == pytest.approx(0.4 * 0.005)
+    assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 16
     sim = wd.Simulation(scene, device="cpu", neighbor_skin=0.2)
     assert sim.contacts_history.capacity == 8 and sim.solver.search.neighbors.shape[1] == 16
     # a larger skin reaches more neighbours: 8 x ((2 + 1.2) / 2.4)^3 = 18.96, so 19 + max(8, 9)

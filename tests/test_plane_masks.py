@@ -88,7 +88,7 @@ def test_plane_masks_need_a_skin_and_few_planes(monkeypatch):
     scene = box_scene(0.05)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert wd.Simulation(scene, device="cpu").solver.search.plane_mask.shape == (0,)
+        assert wd.Simulation(scene, device="cpu", neighbor_skin=0.0).solver.search.plane_mask.shape == (0,)
         many = wd.Scene()
         for k in range(33):
             angle = 2.0 * np.pi * k / 33

@@ -40,7 +40,8 @@ def fcc_block(*, vertical=1.0005, clumps=False, escaping=False, **options):
     t = 0), EPSD rolling, watchdog chunks of 20 steps (``options`` go to Simulation); ``clumps``:
     each pair of neighbours of a layer in a cell is one rigid two-sphere clump; ``escaping``: a
     sphere above the block rises into a sink at 1 m/s, in steps 40 to 60 (the chunk that
-    overflows). Returns (Simulation, warnings about rows)."""
+    overflows). Returns (Simulation, warnings about rows). No skin unless ``options`` give one."""
+    options.setdefault("neighbor_skin", 0.0)
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=0.05)
     side = 2.0 * np.sqrt(2.0) * R * 0.9998  # cell edge: layer neighbours overlap by 0.02 %

@@ -68,9 +68,12 @@ class Simulation:
             ((2 + skin) / 2.4)^3; the rows of equal spheres then hold 16 columns up to a skin of
             0.4 R_min), growing on overflow as the contact rows do. Set, a full row
             raises CapacityError.
-        neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0). 0 rebuilds the
-            neighbour rows every step; a skin rebuilds them only when a particle has moved half
-            of it (faster on GPUs; rows then hold max_neighbors_per_particle + max(8, half) entries).
+        neighbor_skin: neighbour-list skin as a multiple of R_min (>= 0; default 0.4). A skin
+            rebuilds the neighbour rows only when a particle has moved half of it (rows then hold
+            max_neighbors_per_particle + max(8, half) entries); 0 rebuilds them every step (the
+            least memory, 440 against 494 B a sphere in CUDA's rows of a dense block of equal
+            spheres, but slower: on this project's CPU the settling block of 2,000 and 10,000
+            spheres stepped 1.5 to 1.9 times faster with the skin, benchmarks/RESULTS.md).
             With mesh walls, each particle also keeps the triangles of the static walls (belts
             included) near its box enlarged by the skin, rebuilt with the neighbour rows, and the
             walls' trees are not searched in between; the contacts are bit-identical to those of
@@ -102,7 +105,7 @@ class Simulation:
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
                  rayleigh_fraction: float = 0.2, grid_cell: float | None = None, device=None,
                  max_contacts_per_particle: int | None = None, max_neighbors_per_particle: int | None = None,
-                 neighbor_skin: float = 0.0, mesh_candidate_capacity: int | None = None,
+                 neighbor_skin: float = 0.4, mesh_candidate_capacity: int | None = None,
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1,
