@@ -544,8 +544,8 @@ def build_mesh_candidate_rows(
     alarms: wp.array(dtype=wp.int32),
     first_slot: int,
 ):
-    """Fill each particle's candidate row (a launch covers slots ``first_slot``, ``first_slot`` + 1, ...): the global face number of every triangle of a static
-    wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
+    """Fill each particle's candidate row (a launch covers slots ``first_slot``, ``first_slot`` +
+    1, ...): the global face number of every triangle of a static wall whose box overlaps B = (x - o) -/+ (r + skin) in the wall's frame (x the centre [m], o
     the frame's origin, r the radius, ``skin`` [m]) and which lies within max(r, skin) + skin of
     x, ascending in face number (so wall by wall); ``row_count`` gets how many (-1 for an empty
     slot).

@@ -27,6 +27,7 @@ import warp as wp
 
 import warpdem as wd
 import warpdem.sensors  # noqa: F401  (wd.sensors)
+from warpdem.solver import device_kind
 
 # -- parameters (SI units unless stated) -------------------------------------------------------
 BELT_SPEED = 2.0  # both belts [m/s]
@@ -136,7 +137,7 @@ def build(*, device=None, feed_rate=FEED_RATE, belt_speed=BELT_SPEED, particle_r
     ``duration_hint`` [s] sizes the particle slots (removed particles' slots are reused).
     """
     if neighbor_skin is None:
-        neighbor_skin = NEIGHBOR_SKIN["cuda" if wp.get_device(device).is_cuda else "cpu"]
+        neighbor_skin = NEIGHBOR_SKIN[device_kind(wp.get_device(device))]
     if shape not in ("sphere", "rock3"):
         raise ValueError(f"trial_transfer.shape must be 'sphere' or 'rock3', got {shape!r}")
     model = contact_model_for(contact_model, belt_speed)

@@ -104,11 +104,13 @@ def test_neighbor_row_overflow_names_its_own_setting():
     with pytest.raises(wd.CapacityError, match=r"neighbour rows hold 5: pass max_neighbors_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5, neighbor_skin=0.0)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=5,
+                          neighbor_skin=0.0)
     with pytest.raises(wd.CapacityError, match=r"6 contacts \(particles and planes\) but contact rows hold 4: pass max_contacts_per_particle >= 6"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6, neighbor_skin=0.0)
+            wd.Simulation(scene, device="cpu", max_contacts_per_particle=4, max_neighbors_per_particle=6,
+                          neighbor_skin=0.0)
 
 
 def test_plane_contacts_share_the_contact_rows():
