@@ -106,6 +106,38 @@ def book_contact_losses(
     dissipated[i] = dissipated[i] + step_losses(losses[i], velocities[i], angular_velocities[i], dt)
 
 
+@wp.kernel(enable_backward=False)
+def count_row_contacts(
+    contact_other: wp.array2d(dtype=wp.int32),
+    contact_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    half_pairs: int,
+    share_count: wp.array(dtype=wp.int32),
+):
+    """share_count[i]: the contacts (particles and planes) that particle i's contact row holds, as
+    the full layout holds them: the contacts of the last step, by which the stepping kernel shares a
+    body's one-step rolling cap among its contacts (launched before it, as it rewrites the rows).
+
+    ``half_pairs`` 1 (Warp's CPU device, threads in ascending order; ``share_count`` zeroed before
+    the launch): a row holds only its partners above i, so thread i adds its row's count to its own
+    and one to each particle partner's, whose threads run later."""
+    i = wp.tid()
+    if active[i] == 0:
+        if half_pairs == 0:
+            share_count[i] = 0
+        return
+    count = wp.min(contact_count[i], contact_other.shape[1])
+    if half_pairs == 0:
+        share_count[i] = count
+        return
+    share_count[i] = share_count[i] + count
+    particles = contact_other.shape[0]
+    for k in range(count):
+        j = contact_other[i, k]
+        if j < particles:
+            share_count[j] = share_count[j] + 1
+
+
 @wp.func
 def write_report_row(
     report_overlap: wp.array2d(dtype=float),
@@ -458,8 +490,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         deepest = float(0.0)
         capacity = contact_other_out.shape[1]
         plane_id = positions.shape[0]  # plane p's contacts are listed as partner plane_id + p
-        plane_total = wp.static(plane_count)  # the scene's planes, compiled in (0 without planes)
-        share_i = float(share_count[i] + plane_total)  # contacts it may have (touching neighbours, planes)
+        # the contacts it had in the last step, at least one: this one (count_row_contacts)
+        share_i = float(wp.max(share_count[i], 1))
         # the old row (particles ascending, then planes ascending), copied before the new one is
         # written over it (in place)
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
@@ -544,8 +576,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 rolling_cap = float(0.0)
                 rolling_inertia = float(0.0)
                 if wp.static(rolling):
-                    # each body shares its (constant-law) cap among all the contacts it may have
-                    rolling_cap = inv_ii * share_i + inv_ij * float(share_count[j] + plane_total)
+                    # each body shares its (constant-law) cap among its contacts
+                    rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_count[j], 1))
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
                         rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))

@@ -232,31 +232,6 @@ def make_neighbor_kernel(exclude_same_body: bool):
     return build_neighbor_lists
 
 
-@wp.kernel(enable_backward=False)
-def count_touching(
-    positions: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    neighbors: wp.array2d(dtype=wp.int32),
-    neighbor_count: wp.array(dtype=wp.int32),
-    touching_count: wp.array(dtype=wp.int32),
-):
-    """touching_count[i]: the entries of i's neighbour row (built with a skin) that rows built
-    without one would hold, |x_j - x_i| < r_i + r_j (the same padded float32 test as the row build
-    with skin 0, :func:`within_reach`), so that what depends on a particle's contact count does not depend on the skin."""
-    i = wp.tid()
-    count = int(0)
-    if active[i] != 0:
-        xi = positions[i]
-        ri = radius[i]
-        scale = coordinate_scale(xi)
-        for s in range(neighbor_count[i]):
-            j = neighbors[i, s]
-            if within_reach(positions[j] - xi, ri + radius[j] + 0.0, scale):
-                count += 1
-    touching_count[i] = count
-
-
 @wp.func
 def plane_gap(x: wp.vec3, x_low: wp.vec3, point: wp.vec3, point_low: wp.vec3, normal: wp.vec3) -> float:
     """Signed distance [m] of the centre x + x_low (position and residual) from the plane through

@@ -77,7 +77,7 @@ def test_default_rows_hold_at_most_500_bytes_per_sphere():
 def test_default_rows_with_a_skin_hold_at_most_500_bytes_per_sphere():
     """The block as the benchmarks run it on the GPU, with a neighbour skin of 0.4 R_min and the
     default rows: 16 neighbour columns for equal spheres, and the reference positions the skin
-    needs (12 bytes), the count of touching neighbours (4) and the plane masks (4) on top."""
+    needs (12 bytes) and the plane masks (4) on top."""
     skinned, fixed = inventory(1000, 0.4, max_contacts=None)
     assert sum(fixed.values()) < FIXED_LIMIT, f"arrays that do not scale with N grew: {fixed}"
     assert skinned + BUCKET_BYTES <= BUDGET, f"{skinned:.0f} + {BUCKET_BYTES} bytes per sphere"
@@ -92,11 +92,12 @@ def test_half_pairs_add_the_reaction_terms_and_a_counter():
     assert half - full == 68 + 4
 
 
-@pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
+@pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12 - 4)])
 def test_bytes_per_sphere_follow_the_rows(options, change):
     """The count above is not a constant: rows of 12 columns (the library's default before rows
     grew on overflow) hold 4 x 32 bytes per sphere more (28 of history and 4 of neighbour row a
-    column, no skin); no rolling friction holds 8 x 12 fewer (no rolling springs)."""
+    column, no skin); no rolling friction holds 8 x 12 + 4 fewer (no rolling springs, no rolling-cap
+    share counts)."""
     base, _ = inventory(1000, 0.0)
     other, _ = inventory(1000, 0.0, **options)
     assert other - base == change

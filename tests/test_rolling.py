@@ -283,3 +283,21 @@ def test_mesh_floor_gives_the_plane_floors_rolling_response(law, device):
     print(f"rolling.mesh_vs_plane.{law}.stop_difference_m {ends['mesh'] - ends['plane']:.3g}")
     assert ends["plane"] == pytest.approx(0.5**2 / (2.0 * 5.0 / 7.0 * 0.5 * G), rel=0.01)
     assert abs(ends["mesh"] - ends["plane"]) < 1e-6
+
+
+def test_rolling_caps_are_shared_among_the_contacts_of_the_last_step(device):
+    """A body's one-step rolling cap is shared among the contacts its contact row holds from the
+    last step (particles and planes; ``Solver.count_shares``, from either row layout: the CPU's
+    half pairs hold a pair in its lower index's row only). In a settling box the count equals,
+    for every particle, its contacts in the contact report taken at the same positions."""
+    from test_cell_list import settling_box
+
+    sim = settling_box(device, 0.4)
+    sim.step(8000)  # bouncing: 38 pair and 26 plane contacts then
+    shares = sim.solver.count_shares(sim.contacts_history).numpy()
+    report = sim.contacts()
+    expected = np.zeros(sim.model.particle_count, dtype=np.int64)
+    np.add.at(expected, report.first, 1)
+    np.add.at(expected, report.second[report.kind == "particle"], 1)
+    assert (report.kind == "particle").sum() > 20 and (report.kind == "plane").sum() > 10
+    assert np.array_equal(shares, expected)

@@ -12,12 +12,12 @@ import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
-from .kernels.contacts import book_contact_losses, make_contact_kernel
+from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
-                                count_touching, flag_moved_particles, insert_cells, make_neighbor_kernel)
+                                flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
@@ -242,8 +242,6 @@ class NeighborSearch:
         self._kernel = make_neighbor_kernel(bodies is not None)
         self.reference_positions = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.vec3, device=device)
         """Positions at the last build [m] (empty without a skin)."""
-        self.touching_count = wp.zeros(n if self.skin > 0.0 else 0, dtype=wp.int32, device=device)
-        """With a skin: the entries of each row that touch now (see :meth:`share_counts`)."""
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=device)
         self._rebuilds = wp.zeros(1, dtype=wp.int32, device=device)
         self.drift_checks_displacement = self.skin > 0.0 and bodies is None
@@ -296,19 +294,6 @@ class NeighborSearch:
     def max_displacement_squared(self) -> float:
         """(skin / 2)^2 [m^2]: a rebuild is due when a particle moved farther since the last one."""
         return (0.5 * self.skin) ** 2
-
-    def share_counts(self, state: State) -> wp.array:
-        """Each particle's count of touching neighbours, as rows built without a skin hold them
-        (the contact kernel shares a body's one-step rolling cap among its contacts by it). Without
-        a skin that is the row count itself; with one, a pass over the rows counts them, so a skin
-        leaves the results as they are without it."""
-        if self.skin <= 0.0:
-            return self.neighbor_count
-        m = self.model
-        wp.launch(count_touching, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
-            state.positions, m.particle_radius, m.particle_active, self.neighbors, self.neighbor_count,
-            self.touching_count])
-        return self.touching_count
 
     def invalidate(self):
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
@@ -532,6 +517,11 @@ class Solver:
         self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
                                 dtype=LossTerms, device=model.device)
         self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
+        self.share_count = wp.zeros(n if f.rolling_friction else 0, dtype=wp.int32, device=model.device)
+        """With rolling friction: each particle's contacts (particles and planes) of the last step,
+        counted from the contact rows before each step's contact kernel
+        (:func:`~warpdem.kernels.contacts.count_row_contacts`). A body's one-step rolling cap is
+        shared among them (at least one), so several capped torques together do not reverse its spin."""
         """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
         (the overflow alarm checks the columns the full layout needs)."""
         self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
@@ -910,8 +900,9 @@ class Solver:
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
-        # the rolling caps' shares: only the rolling torque reads them
-        share_count = self.search.share_counts(state) if m.features.rolling_friction else self.search.neighbor_count
+        # the rolling caps' shares, the contacts of the last step: only a step's rolling torque reads them
+        share_count = self.count_shares(contacts) if m.features.rolling_friction and dt > 0.0 else \
+            self.search.neighbor_count
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
@@ -922,6 +913,16 @@ class Solver:
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary])
+
+    def count_shares(self, contacts: ContactHistory) -> wp.array:
+        """:attr:`share_count` from the contact rows as they stand (before a stepping launch
+        rewrites them): each particle's contacts of the last step."""
+        m = self.model
+        if self.half_pairs:
+            self.share_count.zero_()
+        wp.launch(count_row_contacts, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
+            contacts.other, contacts.count, m.particle_active, int(self.half_pairs), self.share_count])
+        return self.share_count
 
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
