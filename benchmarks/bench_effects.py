@@ -61,6 +61,9 @@ def main(argv=None):
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches (warpdem.solver.PARTICLE_BLOCK_DIM)")
+    parser.add_argument("--packed-gather", choices=("yes", "no", "both"), default=None,
+                        help="the contact kernel reads partners from packed records (warpdem.solver.PACKED_GATHER; "
+                             "default: the device's choice); both: each configuration both ways, timed in turn")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.block_dim is not None:
@@ -70,14 +73,25 @@ def main(argv=None):
     set_contact_cuda_options(args)
     wp.init()
     device = str(wp.get_device(args.device))
-    names = args.only or list(CONFIGURATIONS)
+    import warpdem.solver
+
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    flags = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.packed_gather]
+    runs = {}  # label: (configuration, PACKED_GATHER)
+    for name in args.only or list(CONFIGURATIONS):
+        for flag in flags:
+            label = name if flag is None or len(flags) == 1 else f"{name}, {'packed' if flag else 'arrays'}"
+            runs[label] = (name, flag)
+    names = list(runs)
     sims = {}
-    for name in names:
+    for label, (name, flag) in runs.items():
+        if flag is not None:
+            warpdem.solver.PACKED_GATHER[kind] = flag
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
         sim.step(args.settle_steps)
-        sims[name] = sim
+        sims[label] = sim
     samples = {name: [] for name in names}
     for _ in range(args.repeats):
         for name in names:
@@ -91,16 +105,18 @@ def main(argv=None):
     for name in names:
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
-        rows.append({"configuration": name, **CONFIGURATIONS[name], "seconds_per_step": per_step,
+        rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]], "packed_gather": runs[name][1],
+                     "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})
-    bare = rows[0]["seconds_per_step"] if names[0] == "bare" else None
+    bare = {r["packed_gather"]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
-    print(f"{'configuration':<18} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    print(f"{'configuration':<26} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
     for r in rows:
-        ratio = f"{r['seconds_per_step'] / bare:>8.2f}" if bare else f"{'-':>8}"
-        print(f"{r['configuration']:<18} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+        base = bare.get(r["packed_gather"])
+        ratio = f"{r['seconds_per_step'] / base:>8.2f}" if base else f"{'-':>8}"
+        print(f"{r['configuration']:<26} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
     if args.json:
         with open(args.json, "w") as f:
