@@ -12,8 +12,7 @@ from test_cell_list import settling_box
 def test_packed_partner_records_give_the_same_steps(device, skin, monkeypatch):
     """The settling box (EPSD rolling, the ledger, six planes) over 6,000 steps, with the partner
     read from the separate arrays and from the packed records: positions, spins and dissipated
-    energy equal bit for bit on the CPU; on CUDA within 1e-6 of the box (the compiler may fuse
-    multiplies and adds differently in the two kernels)."""
+    energy equal bit for bit."""
     kind = "cuda" if device.startswith("cuda") else "cpu"
     runs = []
     for packed in (False, True):
@@ -26,7 +25,4 @@ def test_packed_partner_records_give_the_same_steps(device, skin, monkeypatch):
                      sim.state.dissipated.numpy(), sim.contacts()))
     (x0, w0, e0, c0), (x1, w1, e1, c1) = runs
     assert len(c0.first) > 40  # the spheres are in contact
-    if kind == "cpu":
-        assert np.array_equal(x0, x1) and np.array_equal(w0, w1) and np.array_equal(e0, e1)
-    else:
-        assert np.abs(x0 - x1).max() < 1e-6 * 0.5
+    assert np.array_equal(x0, x1) and np.array_equal(w0, w1) and np.array_equal(e0, e1)
