@@ -50,10 +50,13 @@ def compensated_drift(positions: wp.array(dtype=wp.vec3), position_residuals: wp
 
 
 @functools.cache
-def make_kick_drift_kernel(removal: bool):
+def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
     free spheres right after their drift (no launch of its own: clumps go whole, by their centre
-    of mass, in :func:`warpdem.kernels.insertion.remove_bodies`)."""
+    of mass, in :func:`warpdem.kernels.insertion.remove_bodies`); ``finish_previous`` first gives
+    each particle the previous step's second half kick (:func:`second_half_kick`, as
+    :func:`integrate_kick` gives it, with the same arguments), so that consecutive steps take one
+    launch fewer."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_kick_drift(
@@ -88,6 +91,13 @@ def make_kick_drift_kernel(removal: bool):
         cell_head: wp.array(dtype=wp.int32),
         cell_next: wp.array(dtype=wp.int32),
         inv_cell: float,
+        speed_limit: float,
+        alarms: wp.array(dtype=wp.int32),
+        losses: wp.array(dtype=LossTerms),
+        dissipated: wp.array(dtype=wp.vec3d),
+        wall_forces: wp.array(dtype=wp.vec3),
+        wall_torques: wp.array(dtype=wp.vec3),
+        wall_losses: wp.array(dtype=LossTerms),
     ):
         """First half kick of v and omega with the last forces, then a full drift of x and q.
 
@@ -111,10 +121,16 @@ def make_kick_drift_kernel(removal: bool):
             time[0] = time[0] + wp.float64(dt)
         if active[i] == 0:
             return
-        a = acceleration(forces[i], inv_mass[i], gravity)
-        alpha = torques[i] * inv_inertia[i]
+        f = forces[i]
+        tau = torques[i]
         v_start = velocities[i]
         w_start = angular_velocities[i]
+        if wp.static(finish_previous):
+            f, tau = wall_summed_loads(i, forces, torques, wall_forces, wall_torques)
+            v_start, w_start = second_half_kick(i, v_start, w_start, f, tau, positions[i], inv_mass[i], inv_inertia[i],
+                                                gravity, dt, speed_limit, alarms, losses, dissipated, wall_losses)
+        a = acceleration(f, inv_mass[i], gravity)
+        alpha = tau * inv_inertia[i]
         v = v_start + (0.5 * dt) * a
         w = w_start + (0.5 * dt) * alpha
         velocities[i] = v
@@ -175,6 +191,44 @@ def loss_terms_sum(a: LossTerms, b: LossTerms) -> LossTerms:
     t.stored_tangential = a.stored_tangential + b.stored_tangential
     t.stored_rolling = a.stored_rolling + b.stored_rolling
     return t
+
+
+@wp.func
+def wall_summed_loads(i: int, forces: wp.array(dtype=wp.vec3), torques: wp.array(dtype=wp.vec3),
+                      wall_forces: wp.array(dtype=wp.vec3), wall_torques: wp.array(dtype=wp.vec3)):
+    """Particle i's force [N] and torque [N m] from every contact: with ``wall_forces`` not empty
+    (a mesh kernel built ``apart`` wrote the mesh contacts' rows of their own) the sums, stored
+    back, so that the state's forces and torques hold every contact's."""
+    f = forces[i]
+    tau = torques[i]
+    if wall_forces.shape[0] > 0:
+        f = f + wall_forces[i]
+        tau = tau + wall_torques[i]
+        forces[i] = f
+        torques[i] = tau
+    return f, tau
+
+
+@wp.func
+def second_half_kick(i: int, v: wp.vec3, w: wp.vec3, f: wp.vec3, tau: wp.vec3, position: wp.vec3, inv_mass: float,
+                     inv_inertia: float, gravity: wp.vec3, dt: float, speed_limit: float,
+                     alarms: wp.array(dtype=wp.int32), losses: wp.array(dtype=LossTerms),
+                     dissipated: wp.array(dtype=wp.vec3d), wall_losses: wp.array(dtype=LossTerms)):
+    """The second half kick of particle i, from the mid-step velocity v [m/s] and spin w [rad/s]
+    with the step's force f [N] and torque tau [N m]; returns the velocity and spin the step ends
+    with. With ``losses`` not empty, books the step's contact losses into ``dissipated`` [J] (and
+    ``wall_losses``' if not empty, see :func:`step_losses`); flags i in ``alarms`` where it is
+    non-finite or faster than ``speed_limit`` [m/s] at ``position`` [m]."""
+    v_end = v + (0.5 * dt) * acceleration(f, inv_mass, gravity)
+    w_end = w + (0.5 * dt) * (tau * inv_inertia)
+    if losses.shape[0] > 0:
+        terms = losses[i]
+        if wall_losses.shape[0] > 0:
+            terms = loss_terms_sum(terms, wall_losses[i])
+        dissipated[i] = dissipated[i] + step_losses(terms, v_end, w_end, dt)
+    if runaway(position, v_end, w_end, speed_limit):
+        wp.atomic_min(alarms, ALARM_UNSTABLE, i)
+    return v_end, w_end
 
 
 @wp.kernel(enable_backward=False)
@@ -238,21 +292,8 @@ def integrate_kick(
         clear_cells_strided(i, threads, cell_head)
     if active[i] == 0:
         return
-    f = forces[i]
-    tau = torques[i]
-    if wall_forces.shape[0] > 0:
-        f = f + wall_forces[i]
-        tau = tau + wall_torques[i]
-        forces[i] = f
-        torques[i] = tau
-    v = velocities[i] + (0.5 * dt) * acceleration(f, inv_mass[i], gravity)
-    w = angular_velocities[i] + (0.5 * dt) * (tau * inv_inertia[i])
+    f, tau = wall_summed_loads(i, forces, torques, wall_forces, wall_torques)
+    v, w = second_half_kick(i, velocities[i], angular_velocities[i], f, tau, positions[i], inv_mass[i], inv_inertia[i],
+                            gravity, dt, speed_limit, alarms, losses, dissipated, wall_losses)
     velocities[i] = v
     angular_velocities[i] = w
-    if losses.shape[0] > 0:
-        terms = losses[i]
-        if wall_losses.shape[0] > 0:
-            terms = loss_terms_sum(terms, wall_losses[i])
-        dissipated[i] = dissipated[i] + step_losses(terms, v, w, dt)
-    if runaway(positions[i], v, w, speed_limit):
-        wp.atomic_min(alarms, ALARM_UNSTABLE, i)

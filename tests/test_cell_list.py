@@ -333,3 +333,26 @@ def test_a_skin_changes_no_result_in_the_trial_transfer_with_rocks():
     assert skinned.solver.search.rebuild_count < plain.solver.search.rebuild_count / 4
     np.testing.assert_array_equal(skinned.positions(), plain.positions())
     np.testing.assert_array_equal(skinned.velocities(), plain.velocities())
+
+
+def test_kicks_fused_into_the_next_drift_change_no_result(device, monkeypatch):
+    """``Solver.steps`` gives each step's second half kick in the next step's kick-drift launch
+    (``kicks_fuse``: one launch a step fewer). The trial transfer (belts, CAD chute, factory,
+    removal, the ledger, mesh rows of their own added by the kick) over 3,000 steps, fused and
+    with a kick launch each step: state, mesh contact rows and removed particles equal bit for
+    bit every 500 steps (the CPU's two host lanes are off, so that both runs replay step graphs)."""
+    from test_mesh_skin import assert_identical, trial_scene
+
+    import warpdem.solver as solver_module
+
+    monkeypatch.setattr(solver_module, "CPU_MESH_LANE_MIN_SPAN", 10**9)
+    runs = [trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5)
+            for _ in range(2)]
+    assert runs[0].solver.kicks_fuse
+    runs[1].solver.kicks_fuse = False
+    for _ in range(6):
+        for sim in runs:
+            sim.step(500)
+        assert_identical(runs[0], runs[1])
+        assert runs[0].removed() == runs[1].removed()
+    assert runs[0].active().sum() > 100

@@ -474,8 +474,7 @@ class Simulation:
         key = steps
         if key not in self._graphs:
             with wp.ScopedCapture(device=self.model.device) as capture:
-                for _ in range(steps):
-                    self.solver.step(self.state, self.contacts_history, self.dt)
+                self.solver.steps(self.state, self.contacts_history, self.dt, steps)
             self._graphs[key] = capture.graph
         return self._graphs[key]
 

@@ -121,6 +121,10 @@ kind (``packed_gather`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`
 :class:`~warpdem.kernels.types.GatherRecords`, are written before each launch: 96 B a particle).
 An experiment (benchmarks set it)."""
 
+FUSE_KICKS = True
+"""Whether :meth:`Solver.steps` gives each step's second half kick in the next step's kick-drift
+launch where it can (:attr:`Solver.kicks_fuse`); benchmarks switch it off to time the gain."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -550,6 +554,13 @@ class Solver:
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
         (``KICK_EMPTIES_CELLS``)."""
+        self.kicks_fuse = FUSE_KICKS and model.bodies is None and not (
+            self.search.drift_inserts and self.kick_empties_cells)
+        """In :meth:`steps` the kick-drift of each step after the first also gives the previous
+        step's second half kick (one launch a step fewer): no clumps (their spheres' velocities
+        come from the bodies' kick, after the spheres'), and no kick emptying the cell list that
+        the same step's drift fills (``FUSE_KICKS``)."""
+        self._finishing_kick_drift_kernel = make_kick_drift_kernel(f.removal, True) if self.kicks_fuse else None
         self.mesh_rows = None
         """Mesh candidate rows kept with the neighbour skin (:class:`MeshCandidateRows`), or None:
         no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
@@ -629,12 +640,28 @@ class Solver:
                 self.search.clear()
             raise
 
-    def step_start(self, state: State, dt: float, *, rebuild: bool = True):
+    def steps(self, state: State, contacts: ContactHistory, dt: float, count: int):
+        """``count`` steps of :meth:`step`, the same to the bit; where :attr:`kicks_fuse`, each
+        step's second half kick is given by the next step's kick-drift launch, the last one's by
+        a kick of its own (velocities are mid-step between the launches, at the end again as
+        :meth:`step` leaves them)."""
+        if not self.kicks_fuse:
+            for _ in range(count):
+                self.step(state, contacts, dt)
+            return
+        for k in range(count):
+            self.step_start(state, dt, finish_previous=k > 0)
+            self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
+        self.step_end(state, dt)
+
+    def step_start(self, state: State, dt: float, *, rebuild: bool = True, finish_previous: bool = False):
         """The step's stages before the contact forces: kick and drift, the neighbour search.
         ``rebuild`` False (with a skin): the rebuild test only, the rebuild left to the caller
-        (:meth:`lane_stages`)."""
+        (:meth:`lane_stages`); ``finish_previous``: the kick-drift first gives the previous step's
+        second half kick (:meth:`steps`)."""
         fused = self.search.drift_inserts
-        self.integrate_kick_drift(state, dt, fill_cells=fused)  # + device clock, removal, skin check
+        # + device clock, removal, skin check
+        self.integrate_kick_drift(state, dt, fill_cells=fused, finish_previous=finish_previous)
         self.integrate_clumps_kick_drift(state, dt)
         self.remove_clumps(state, dt)
         if fused:
@@ -694,12 +721,14 @@ class Solver:
         return LaneStages(lambda: self.step_start(state, dt, rebuild=rows is None), rebuild_main, rebuild_second,
                           main_lane, second_lane, lambda: self.step_end(state, dt))
 
-    def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False):
+    def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False, finish_previous: bool = False):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
         (one launch): the device clock advances by dt where moving walls read it, free spheres
         that left the domain or entered a sink are removed, and the neighbour skin's
         displacement check runs (see :class:`NeighborSearch`). ``fill_cells``: also insert each
-        particle into the neighbour cell list (``Solver.step`` only: the kick must empty it)."""
+        particle into the neighbour cell list (``Solver.step`` only: the kick must empty it).
+        ``finish_previous`` (where :attr:`kicks_fuse`): first the previous step's second half kick,
+        as :meth:`step_end` gives it."""
         m = self.model
         search = self.search
         if search.drift_checks_displacement:
@@ -714,12 +743,30 @@ class Solver:
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
                        self._empty_vec, 1.0, self._empty_int, self._empty_time, self._empty_time)
-        wp.launch(self._kick_drift_kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
-                  inputs=[
+        kernel = self._kick_drift_kernel
+        kick = (self.speed_limit, self.alarms, self._no_losses, self._empty_vec3d, self._empty_vec, self._empty_vec,
+                self._no_losses)
+        if finish_previous:
+            if not self.kicks_fuse:
+                raise RuntimeError("finish_previous needs kicks_fuse (no clumps, no kick emptying the cell list)")
+            kernel = self._finishing_kick_drift_kernel
+            kick = (self.speed_limit, self.alarms, *self._kick_books(state), *self._kick_walls(self.mesh_apart))
+        wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
-            clock, *check, *removal, *(self._cell_args() if fill_cells else (self._empty_int, self._empty_int, 1.0))])
+            clock, *check, *removal, *(self._cell_args() if fill_cells else (self._empty_int, self._empty_int, 1.0)),
+            *kick])
+
+    def _kick_books(self, state: State) -> tuple:
+        """The second half kick's loss arguments: the loss terms and ``dissipated`` where it books."""
+        return (self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d)
+
+    def _kick_walls(self, add_walls: bool) -> tuple:
+        """The second half kick's wall-row arguments: the mesh rows of their own where it adds them."""
+        if add_walls:
+            return self.wall_forces, self.wall_torques, self.wall_losses
+        return self._empty_vec, self._empty_vec, self._no_losses
 
     def _cell_args(self):
         search = self.search
@@ -834,15 +881,13 @@ class Solver:
         ``add_walls``: first add the mesh contacts' rows of their own (:attr:`mesh_apart`, after
         ``eval_contact_forces(..., kick_adds_walls=True)``)."""
         m = self.model
-        walls = (self.wall_forces, self.wall_torques, self.wall_losses) if add_walls else (
-            self._empty_vec, self._empty_vec, self._no_losses)
+        walls = self._kick_walls(add_walls)
         wp.launch(integrate_kick, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.velocities, state.angular_velocities, state.forces, state.torques,
             m.particle_inv_mass, m.particle_inv_inertia, m.particle_active, self._gravity, dt,
             self.speed_limit, self.alarms, self.search.cell_head if empty_cells else self._empty_int,
             self.search.span,
-            *((self._losses, state.dissipated) if self.books_in_kick else (self._no_losses, self._empty_vec3d)),
-            *walls])
+            *self._kick_books(state), *walls])
 
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float, *,
                             kick_adds_walls: bool = False):
