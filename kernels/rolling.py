@@ -31,9 +31,9 @@ def rolling_resistance_torque(
     tau = -mu_r F_n R omega_r / |omega_r| on the first body, with omega_r the relative angular
     velocity in the tangent plane (twisting excluded). The magnitude is capped so that one step
     cannot reverse omega_r: |tau| <= |omega_r| / (inv_inertia_sum dt), where the caller passes
-    inv_inertia_sum = n_1/I_1 + n_2/I_2 with n_k the number of contacts body k may have (each
-    body's cap is shared among its contacts, else several capped torques together overshoot and
-    chatter). That cap is what stops a rolling sphere without reversing its spin or chattering
+    inv_inertia_sum = n_1/I_1 + n_2/I_2 with n_k the number of contacts body k had in the last
+    step, at least one (each body's cap is shared among its contacts, else several capped torques
+    together overshoot and chatter). That cap is what stops a rolling sphere without reversing its spin or chattering
     about zero. ``dt = 0`` applies no cap.
     """
     rolling = relative_angular_velocity - normal * wp.dot(normal, relative_angular_velocity)
