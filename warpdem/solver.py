@@ -529,16 +529,16 @@ class Solver:
         self._losses = wp.zeros(n if track_energy and (self.half_pairs or not self.books_in_contact_kernel) else 0,
                                 dtype=LossTerms, device=model.device)
         self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
+        """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
+        (the overflow alarm checks the columns the full layout needs)."""
         self.share_count = wp.zeros(n if f.rolling_friction else 0, dtype=wp.int32, device=model.device)
-        self.gather = self._gather_records(n if self.packed_gather else 0)
-        """With :attr:`packed_gather`: the partners' packed records; empty otherwise."""
-        self._no_gather = self._gather_records(0)
         """With rolling friction: each particle's contacts (particles and planes) of the last step,
         counted from the contact rows before each step's contact kernel
         (:func:`~warpdem.kernels.contacts.count_row_contacts`). A body's one-step rolling cap is
         shared among them (at least one), so several capped torques together do not reverse its spin."""
-        """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
-        (the overflow alarm checks the columns the full layout needs)."""
+        self.gather = self._gather_records(n if self.packed_gather else 0)
+        """With :attr:`packed_gather`: the partners' packed records; empty otherwise."""
+        self._no_gather = self._gather_records(0)
         self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
         self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
