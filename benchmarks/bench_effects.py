@@ -61,9 +61,6 @@ def main(argv=None):
                         help="CUDA: the contact kernel spills registers to shared memory (launch bounds 256)")
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches (warpdem.solver.PARTICLE_BLOCK_DIM)")
-    parser.add_argument("--packed-gather", choices=("yes", "no", "both"), default=None,
-                        help="the contact kernel reads partners from packed records (warpdem.solver.PACKED_GATHER; "
-                             "default: the device's choice); both: each configuration both ways, timed in turn")
     parser.add_argument("--fused-kicks", choices=("yes", "no", "both"), default=None,
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
@@ -78,24 +75,15 @@ def main(argv=None):
     device = str(wp.get_device(args.device))
     import warpdem.solver
 
-    kind = "cuda" if device.startswith("cuda") else "cpu"
-    choices = {None: [None], "yes": [True], "no": [False], "both": [False, True]}
-    packings, fusings = choices[args.packed_gather], choices[args.fused_kicks]
-    runs = {}  # label: (configuration, PACKED_GATHER, FUSE_KICKS)
+    fusings = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.fused_kicks]
+    runs = {}  # label: (configuration, FUSE_KICKS)
     for name in args.only or list(CONFIGURATIONS):
-        for packed in packings:
-            for fused in fusings:
-                label = name
-                if len(packings) > 1:
-                    label += ", packed" if packed else ", arrays"
-                if len(fusings) > 1:
-                    label += ", fused" if fused else ", kick apart"
-                runs[label] = (name, packed, fused)
+        for fused in fusings:
+            label = name if len(fusings) == 1 else f"{name}, {'fused' if fused else 'kick apart'}"
+            runs[label] = (name, fused)
     names = list(runs)
     sims = {}
-    for label, (name, packed, fused) in runs.items():
-        if packed is not None:
-            warpdem.solver.PACKED_GATHER[kind] = packed
+    for label, (name, fused) in runs.items():
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         with warnings.catch_warnings():
@@ -116,18 +104,18 @@ def main(argv=None):
     for name in names:
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
-        rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]], "packed_gather": runs[name][1],
-                     "fused_kicks": runs[name][2], "seconds_per_step": per_step,
+        rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]], "fused_kicks": runs[name][1],
+                     "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})
-    bare = {runs[r["configuration"]][1:]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
+    bare = {runs[r["configuration"]][1]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
-    print(f"{'configuration':<38} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    print(f"{'configuration':<30} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
     for r in rows:
-        base = bare.get(runs[r["configuration"]][1:])
+        base = bare.get(runs[r["configuration"]][1])
         ratio = f"{r['seconds_per_step'] / base:>8.2f}" if base else f"{'-':>8}"
-        print(f"{r['configuration']:<38} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
+        print(f"{r['configuration']:<30} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
     if args.json:
         with open(args.json, "w") as f:

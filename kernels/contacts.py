@@ -39,7 +39,7 @@ from .normal import limit_damping
 from .rolling import (inverse_rolling_inertia, rolling_resistance_torque, rolling_spring_stiffness,
                       rolling_spring_torque)
 from .tangential import tangential_spring_force
-from .types import ContactResponse, ContactSummary, GatherRecords, LossTerms, PairProperties
+from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
 from .integrate import acceleration, step_losses
@@ -136,47 +136,6 @@ def count_row_contacts(
         j = contact_other[i, k]
         if j < particles:
             share_count[j] = share_count[j] + 1
-
-
-@wp.kernel(enable_backward=False)
-def pack_gather_records(
-    positions: wp.array(dtype=wp.vec3),
-    position_residuals: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    velocity_estimates: wp.array(dtype=wp.vec3),
-    angular_velocity_estimates: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    mass: wp.array(dtype=float),
-    inv_inertia: wp.array(dtype=float),
-    material: wp.array(dtype=wp.int32),
-    share_count: wp.array(dtype=wp.int32),
-    gather: GatherRecords,
-):
-    """gather's records of particle i (:class:`.types.GatherRecords`), exact copies of the
-    separate arrays' values; share 0 where ``share_count`` is empty."""
-    i = wp.tid()
-    x = positions[i]
-    low = position_residuals[i]
-    v = velocities[i]
-    w = angular_velocities[i]
-    ve = velocity_estimates[i]
-    we = angular_velocity_estimates[i]
-    share = float(0.0)
-    if share_count.shape[0] > 0:
-        share = float(share_count[i])
-    gather.pose[i] = wp.vec4(x[0], x[1], x[2], radius[i])
-    gather.low[i] = wp.vec4(low[0], low[1], low[2], mass[i])
-    gather.velocity[i] = wp.vec4(v[0], v[1], v[2], inv_inertia[i])
-    gather.spin[i] = wp.vec4(w[0], w[1], w[2], float(material[i]))
-    gather.velocity_estimate[i] = wp.vec4(ve[0], ve[1], ve[2], share)
-    gather.spin_estimate[i] = wp.vec4(we[0], we[1], we[2], 0.0)
-
-
-@wp.func
-def xyz(r: wp.vec4) -> wp.vec3:
-    """The first three components of a packed record."""
-    return wp.vec3(r[0], r[1], r[2])
 
 
 @wp.func
@@ -358,7 +317,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, cuda_options: tuple = (), packed_gather: bool = False):
+                        unroll_planes: bool = True, cuda_options: tuple = ()):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -400,10 +359,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
             ``enable_cuda_smem_spilling`` (spills to shared memory; CUDA 13 toolkits). Ignored on
             the CPU.
-        packed_gather: read a partner particle's values from the packed records of ``gather``
-            (:class:`.types.GatherRecords`, written by :func:`pack_gather_records` before the
-            launch) instead of the separate arrays: fewer, wider loads a contact. Stepping
-            kernels only (a report reads the separate arrays).
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -430,12 +385,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 cuda_options=cuda_options, packed_gather=bool(packed_gather) and not report)
+                                 cuda_options=cuda_options)
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, cuda_options, packed_gather):
+                          half_pairs, plane_count, unroll_planes, cuda_options):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -502,7 +457,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         report_tangential_force: wp.array2d(dtype=wp.vec3),
         report_elastic_energy: wp.array2d(dtype=float),
         summary: ContactSummary,
-        gather: GatherRecords,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -589,45 +543,22 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread
-            if wp.static(packed_gather):
-                pose_j = gather.pose[j]
-                low_j = gather.low[j]
-                rj = pose_j[3]
-                d = (xyz(pose_j) - xi) + (xyz(low_j) - xi_low)  # centre_offset's arithmetic
-            else:
-                rj = radius[j]
-                d = centre_offset(positions, position_residuals, j, xi, xi_low)
+            rj = radius[j]
+            d = centre_offset(positions, position_residuals, j, xi, xi_low)
             dist = wp.length(d)
             overlap = ri + rj - dist
             if overlap > 0.0 and dist > 0.0 and count < capacity:
                 n = d / dist
-                if wp.static(packed_gather):
-                    velocity_j = gather.velocity[j]
-                    spin_j = gather.spin[j]
-                    estimate_j = gather.velocity_estimate[j]
-                    mat_j = int(spin_j[3])
-                    mj = low_j[3]
-                    inv_ij = velocity_j[3]
-                    vj = xyz(velocity_j)
-                    wj = xyz(spin_j)
-                    v_j_est = xyz(estimate_j)
-                    w_j_est = xyz(gather.spin_estimate[j])
-                    share_j = int(estimate_j[3])
-                else:
-                    mat_j = material[j]
-                    mj = mass[j]
-                    inv_ij = inv_inertia[j]
-                    vj = velocities[j]
-                    wj = angular_velocities[j]
-                    v_j_est = velocity_estimates[j]
-                    w_j_est = angular_velocity_estimates[j]
-                    share_j = share_count[j]
-                props = pair_properties[mat_i, mat_j]
+                props = pair_properties[mat_i, material[j]]
+                mj = mass[j]
+                inv_ij = inv_inertia[j]
                 lever_i = n * (ri - 0.5 * overlap)
                 lever_j = n * (-(rj - 0.5 * overlap))
+                wj = angular_velocities[j]
+                w_j_est = angular_velocity_estimates[j]
                 # mid-step velocities move the springs, end-of-step estimates drive the dashpots
-                v_mid = vi + wp.cross(wi, lever_i) - vj - wp.cross(wj, lever_j)
-                v_rel = vi_est + wp.cross(wi_est, lever_i) - v_j_est - wp.cross(w_j_est, lever_j)
+                v_mid = vi + wp.cross(wi, lever_i) - velocities[j] - wp.cross(wj, lever_j)
+                v_rel = vi_est + wp.cross(wi_est, lever_i) - velocity_estimates[j] - wp.cross(w_j_est, lever_j)
                 r_eff = ri * rj / (ri + rj)
                 m_eff = mi * mj / (mi + mj)
                 m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
@@ -641,12 +572,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 overlap_before = overlap
                 if wp.static(track_energy and not report):
                     # the overlap of the previous step (positions moved by dt * velocities)
-                    overlap_before = ri + rj - wp.length(d - dt * (vj - vi))
+                    overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
                 rolling_cap = float(0.0)
                 rolling_inertia = float(0.0)
                 if wp.static(rolling):
                     # each body shares its (constant-law) cap among its contacts
-                    rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_j, 1))
+                    rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_count[j], 1))
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
                         rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))

@@ -172,24 +172,3 @@ class ContactSummary:
     """Overlap over the smaller radius [-] above which a contact is deep."""
     wall_partner_base: int
     """particle_count + plane_count: mesh wall w is partner wall_partner_base + w."""
-
-
-@wp.struct
-class GatherRecords:
-    """What the contact kernel reads of a partner particle j, packed four floats a record
-    (``PACKED_GATHER``): one 16-byte load each where the separate arrays take 3 or 4 scalar
-    loads. Written by :func:`.contacts.pack_gather_records` before the launch; empty arrays: the
-    kernel reads the separate arrays."""
-
-    pose: wp.array(dtype=wp.vec4)
-    """x [m] (float32 part), radius [m]."""
-    low: wp.array(dtype=wp.vec4)
-    """Position residual [m], mass [kg]."""
-    velocity: wp.array(dtype=wp.vec4)
-    """Mid-step velocity [m/s], inverse moment of inertia [1/(kg m^2)]."""
-    spin: wp.array(dtype=wp.vec4)
-    """Mid-step angular velocity [rad/s], material index (as a float)."""
-    velocity_estimate: wp.array(dtype=wp.vec4)
-    """End-of-step velocity estimate [m/s], rolling-cap share count (as a float)."""
-    spin_estimate: wp.array(dtype=wp.vec4)
-    """End-of-step angular velocity estimate [rad/s], 0."""

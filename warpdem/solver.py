@@ -12,13 +12,13 @@ import warp as wp
 
 from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
-from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel, pack_gather_records
+from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
-from .kernels.types import ContactSummary, GatherRecords, LossTerms
+from .kernels.types import ContactSummary, LossTerms
 from .model import ContactHistory, Model, State
 
 HALF_PAIRS_ON_CPU = True
@@ -114,12 +114,6 @@ UNROLL_PLANES = {"cpu": True, "cuda": False}
 :func:`~warpdem.kernels.contacts.make_contact_kernel`): 9 % of the CPU contact stage of a dense
 block in a box; on CUDA the unrolled copies cost registers (255 and 160 B of spills against 222
 and none, with the EPSD law and the ledger; NVRTC for sm_90: benchmarks/cuda_resources.py)."""
-
-PACKED_GATHER = {"cpu": False, "cuda": False}
-"""Whether the stepping contact kernel reads a partner's values from packed records, by device
-kind (``packed_gather`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`; the records,
-:class:`~warpdem.kernels.types.GatherRecords`, are written before each launch: 96 B a particle).
-An experiment (benchmarks set it)."""
 
 FUSE_KICKS = True
 """Whether :meth:`Solver.steps` gives each step's second half kick in the next step's kick-drift
@@ -514,8 +508,6 @@ class Solver:
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
         particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
-        self.packed_gather = PACKED_GATHER[device_kind(model.device)]
-        """The stepping contact kernel reads partners from :attr:`gather` (``PACKED_GATHER``)."""
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
@@ -536,9 +528,6 @@ class Solver:
         counted from the contact rows before each step's contact kernel
         (:func:`~warpdem.kernels.contacts.count_row_contacts`). A body's one-step rolling cap is
         shared among them (at least one), so several capped torques together do not reverse its spin."""
-        self.gather = self._gather_records(n if self.packed_gather else 0)
-        """With :attr:`packed_gather`: the partners' packed records; empty otherwise."""
-        self._no_gather = self._gather_records(0)
         self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
         self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
@@ -609,7 +598,7 @@ class Solver:
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
-            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), packed_gather=self.packed_gather)
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
@@ -959,13 +948,6 @@ class Solver:
         # the rolling caps' shares, the contacts of the last step: only a step's rolling torque reads them
         share_count = self.count_shares(contacts) if m.features.rolling_friction and dt > 0.0 else \
             self.search.neighbor_count
-        gather = self._no_gather
-        if self.packed_gather and kernel is self._contact_kernel:
-            gather = self.gather
-            wp.launch(pack_gather_records, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM,
-                      inputs=[state.positions, state.position_residuals, state.velocities, state.angular_velocities,
-                              *estimates, m.particle_radius, m.particle_mass, m.particle_inv_inertia,
-                              m.particle_material, self.share_count, gather])
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
@@ -975,14 +957,7 @@ class Solver:
             self.search.plane_mask if plane_masks else self._empty_int,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
-            self._no_summary if summary is None else summary, gather])
-
-    def _gather_records(self, n: int) -> GatherRecords:
-        """Packed partner records for ``n`` particles (0: none)."""
-        records = GatherRecords()
-        for name in ("pose", "low", "velocity", "spin", "velocity_estimate", "spin_estimate"):
-            setattr(records, name, wp.zeros(n, dtype=wp.vec4, device=self.model.device))
-        return records
+            self._no_summary if summary is None else summary])
 
     def count_shares(self, contacts: ContactHistory) -> wp.array:
         """:attr:`share_count` from the contact rows as they stand (before a stepping launch
