@@ -114,7 +114,9 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
         with ``reference_positions`` not empty, ``rebuild_flag[0]`` is set when a particle
         moved more than sqrt(``max_displacement_squared``) [m] since the last neighbour build;
         with ``cell_head`` not empty, each particle still active is pushed onto the neighbour
-        cell list at its drifted position (cells of width 1 / ``inv_cell`` [m]).
+        cell list at its drifted position (cells of width 1 / ``inv_cell`` [m]). With
+        ``finish_previous`` compiled in, the previous step's second half kick comes first (its
+        arguments from ``speed_limit`` on are :func:`integrate_kick`'s; the other kernel ignores them).
         """
         i = wp.tid()
         if i == 0 and time.shape[0] > 0:
