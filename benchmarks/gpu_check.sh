@@ -17,7 +17,10 @@
 #   T_SKIN: trial step and loop at each neighbour skin of SKIN_VALUES [R_min] (default "0.4 0.8 1.2 0.4
 #   0.8 1.2"), with how often the rows were rebuilt (every 5.8 steps at the scene's 0.4 R_min)
 #   T_EFFECTS: bench_effects.py on the dense block (EFFECTS_N spheres); EFFECTS_ONLY="bare;default" picks
-#   configurations (names as bench_effects.py --only spells them, separated by ';')
+#   configurations (names as bench_effects.py --only spells them, separated by ';'); EFFECTS_FUSED=both times
+#   each configuration with the second half kick fused into the next drift and apart (--fused-kicks)
+#   T_STALLS: Nsight Compute's warp stall reasons and source counters of the 1M dense block's contact kernel
+#   (constant rolling, no ledger; the full report in $OUT/ncu_stalls.txt)
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
@@ -116,8 +119,15 @@ if on "${T_EFFECTS:-0}"; then
     only=()
     if [ -n "${EFFECTS_ONLY:-}" ]; then IFS=';' read -ra names <<< "$EFFECTS_ONLY"; only=(--only "${names[@]}"); fi
     timeout "$T_EFFECTS" python3 benchmarks/bench_effects.py --device cuda:0 --count ${EFFECTS_N:-1000000} --skin 0.4 \
-        --settle-steps 50 --steps 100 --repeats 5 "${only[@]}" --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" \
-        | tail -7 | tee "$out/bench_effects_cuda.log"
+        --settle-steps 50 --steps 100 --repeats 5 "${only[@]}" ${EFFECTS_FUSED:+--fused-kicks $EFFECTS_FUSED} \
+        --json "$out/bench_effects_cuda.json" 2>&1 | grep -v "^Module" | tail -12 | tee "$out/bench_effects_cuda.log"
+fi
+if on "${T_STALLS:-0}"; then
+    timeout "$T_STALLS" ncu --kernel-name regex:contact_kernel --launch-skip 2 --launch-count 1 --section SpeedOfLight \
+        --section Occupancy --section WarpStateStats --section SchedulerStats --section MemoryWorkloadAnalysis \
+        --section SourceCounters python3 benchmarks/ncu_step.py --scene settling --count ${NCU_N:-1000000} \
+        --rolling-model constant --no-ledger --warmup 20 --steps 3 > "$out/ncu_stalls.txt" 2>&1
+    grep -E "Duration|Stall|stall|Warp Cycles|Achieved Occupancy|Hit Rate|Mem Busy|Issued Ipc" "$out/ncu_stalls.txt" | head -40
 fi
 if on "${T_NCU:-0}"; then
     # Nsight Compute: each kernel's duration, DRAM and SM throughput, registers, achieved occupancy
