@@ -335,19 +335,25 @@ def test_a_skin_changes_no_result_in_the_trial_transfer_with_rocks():
     np.testing.assert_array_equal(skinned.velocities(), plain.velocities())
 
 
-def test_kicks_fused_into_the_next_drift_change_no_result(device, monkeypatch):
+@pytest.mark.parametrize("lanes", [False, True])
+def test_kicks_fused_into_the_next_drift_change_no_result(device, lanes, monkeypatch):
     """``Solver.steps`` gives each step's second half kick in the next step's kick-drift launch
-    (``kicks_fuse``: one launch a step fewer). The trial transfer (belts, CAD chute, factory,
-    removal, the ledger, mesh rows of their own added by the kick) over 3,000 steps, fused and
-    with a kick launch each step: state, mesh contact rows and removed particles equal bit for
-    bit every 500 steps (the CPU's two host lanes are off, so that both runs replay step graphs)."""
+    (``kicks_fuse``: one launch a step fewer), and so do the CPU's steps on two host lanes. The
+    trial transfer (belts, CAD chute, factory, removal, the ledger, mesh rows of their own added
+    by the kick) over 3,000 steps, fused and with a kick launch each step: state, mesh contact rows
+    and removed particles equal bit for bit every 500 steps, replaying step graphs (``lanes``
+    False: the CPU's two host lanes off) or the lanes' stage graphs (CPU only)."""
     from test_mesh_skin import assert_identical, trial_scene
 
     import warpdem.solver as solver_module
 
-    monkeypatch.setattr(solver_module, "CPU_MESH_LANE_MIN_SPAN", 10**9)
+    if lanes and device != "cpu":
+        pytest.skip("two host lanes are the CPU's")
+    monkeypatch.setattr(solver_module, "CPU_MESH_LANE_MIN_SPAN", 0 if lanes else 10**9)
     runs = [trial_scene().build(device=device, feed_rate=400.0, feed_start=0.0, duration_hint=0.5)
             for _ in range(2)]
+    if lanes and not runs[0].solver.mesh_lane:
+        pytest.skip("no host lanes with CUDA's choices (the mesh stage is not apart)")
     assert runs[0].solver.kicks_fuse
     runs[1].solver.kicks_fuse = False
     for _ in range(6):
@@ -356,3 +362,4 @@ def test_kicks_fused_into_the_next_drift_change_no_result(device, monkeypatch):
         assert_identical(runs[0], runs[1])
         assert runs[0].removed() == runs[1].removed()
     assert runs[0].active().sum() > 100
+    assert all(("lanes" in sim._graphs) == lanes for sim in runs)  # the steps went the way the case names

@@ -439,16 +439,19 @@ class Simulation:
     def _lane_steps(self, count: int):
         """Steps on two host threads (``Solver.lane_stages``): the same results to the bit. Where
         the rows are rebuilt on both threads, the host reads the rebuild flag after each drift (a
-        CPU array: no copy, no wait)."""
+        CPU array: no copy, no wait). Where the kicks fuse, each step after the first starts with
+        the previous step's kick (``start_finishing``) and only the last one ends with ``end``."""
         graphs = self._lane_graphs()
         lane = host_lane()
         rebuild_flag = self.solver.search.rebuild_flag.numpy() if graphs.rebuild_main is not None else None
-        for _ in range(count):
-            wp.capture_launch(graphs.start)
+        fused = graphs.start_finishing is not None
+        for k in range(count):
+            wp.capture_launch(graphs.start_finishing if fused and k > 0 else graphs.start)
             if rebuild_flag is not None and rebuild_flag[0]:
                 self._on_two_lanes(lane, graphs.rebuild_main, graphs.rebuild_second)
             self._on_two_lanes(lane, graphs.main, graphs.second)
-            wp.capture_launch(graphs.end)
+            if not fused or k == count - 1:
+                wp.capture_launch(graphs.end)
 
     @staticmethod
     def _on_two_lanes(lane, main, second):

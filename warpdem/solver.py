@@ -162,7 +162,9 @@ class LaneStages(NamedTuple):
     is not None and the rebuild flag is set, ``rebuild_main`` and ``rebuild_second`` at once (the
     rows rebuilt), then ``main`` and ``second`` at once (the contacts), then ``end`` (the kick).
     Without rows kept for a skin beside the neighbour rows, ``start`` holds the neighbour search
-    and the rebuild pair is None."""
+    and the rebuild pair is None. ``start_finishing`` (None unless :attr:`Solver.kicks_fuse`):
+    ``start`` with the previous step's kick first, for a step that follows one whose ``end`` was
+    left out."""
 
     start: Callable[[], None]
     rebuild_main: Callable[[], None] | None
@@ -170,6 +172,7 @@ class LaneStages(NamedTuple):
     main: Callable[[], None]
     second: Callable[[], None]
     end: Callable[[], None]
+    start_finishing: Callable[[], None] | None
 
 
 def device_kind(device) -> str:
@@ -707,8 +710,13 @@ class Solver:
             def rebuild_second():
                 rows.build(state, self.lane_alarms, slots=(0, rows_split))
 
+        start_finishing = None
+        if self.kicks_fuse:
+            def start_finishing():
+                self.step_start(state, dt, rebuild=rows is None, finish_previous=True)
+
         return LaneStages(lambda: self.step_start(state, dt, rebuild=rows is None), rebuild_main, rebuild_second,
-                          main_lane, second_lane, lambda: self.step_end(state, dt))
+                          main_lane, second_lane, lambda: self.step_end(state, dt), start_finishing)
 
     def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False, finish_previous: bool = False):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
