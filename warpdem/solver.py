@@ -623,28 +623,23 @@ class Solver:
         the cell list and the kick empties it (on CUDA; a memset after the rows on the CPU), so
         the neighbour stage is the rows alone.
         """
-        try:
-            self.step_start(state, dt)
-            self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
-            self.step_end(state, dt)
-        except BaseException:
-            if self.search.drift_inserts:  # interrupted between the drift and the kick: the buckets must be empty again
-                self.search.clear()
-            raise
+        self.steps(state, contacts, dt, 1)
 
     def steps(self, state: State, contacts: ContactHistory, dt: float, count: int):
         """``count`` steps of :meth:`step`, the same to the bit; where :attr:`kicks_fuse`, each
         step's second half kick is given by the next step's kick-drift launch, the last one's by
         a kick of its own (velocities are mid-step between the launches, at the end again as
         :meth:`step` leaves them)."""
-        if not self.kicks_fuse:
-            for _ in range(count):
-                self.step(state, contacts, dt)
-            return
-        for k in range(count):
-            self.step_start(state, dt, finish_previous=k > 0)
-            self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
-        self.step_end(state, dt)
+        try:
+            for k in range(count):
+                self.step_start(state, dt, finish_previous=self.kicks_fuse and k > 0)
+                self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
+                if not self.kicks_fuse or k == count - 1:
+                    self.step_end(state, dt)
+        except BaseException:
+            if self.search.drift_inserts:  # interrupted between the drift and the kick: the buckets must be empty again
+                self.search.clear()
+            raise
 
     def step_start(self, state: State, dt: float, *, rebuild: bool = True, finish_previous: bool = False):
         """The step's stages before the contact forces: kick and drift, the neighbour search.
@@ -740,14 +735,11 @@ class Solver:
         else:
             removal = (m.particle_mass, search._sphere_body, wp.vec3(0.0), wp.vec3(0.0), self._empty_vec,
                        self._empty_vec, 1.0, self._empty_int, self._empty_time, self._empty_time)
-        kernel = self._kick_drift_kernel
-        kick = (self.speed_limit, self.alarms, self._no_losses, self._empty_vec3d, self._empty_vec, self._empty_vec,
-                self._no_losses)
-        if finish_previous:
-            if not self.kicks_fuse:
-                raise RuntimeError("finish_previous needs kicks_fuse (no clumps, no kick emptying the cell list)")
-            kernel = self._finishing_kick_drift_kernel
-            kick = (self.speed_limit, self.alarms, *self._kick_books(state), *self._kick_walls(self.mesh_apart))
+        if finish_previous and not self.kicks_fuse:
+            raise RuntimeError("finish_previous needs kicks_fuse (no clumps, no kick emptying the cell list)")
+        kernel = self._finishing_kick_drift_kernel if finish_previous else self._kick_drift_kernel
+        books = self._kick_books(state) if finish_previous else (self._no_losses, self._empty_vec3d)
+        kick = (self.speed_limit, self.alarms, *books, *self._kick_walls(finish_previous and self.mesh_apart))
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, state.orientations,
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
