@@ -107,7 +107,7 @@ def cuda_choices(unroll_planes: bool = False):
     import warpdem.solver as solver_module
 
     choices = (solver_module.UNROLL_PLANES, solver_module.KICK_EMPTIES_CELLS, solver_module.ROW_CANDIDATES_FIRST,
-               solver_module.RULE_ONE_FIRST, solver_module.MESH_BESIDE_PAIRS)
+               solver_module.MESH_BESIDE_PAIRS)
     saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in choices]
     solver_module.make_cuda_choices_on_the_cpu()
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes
@@ -144,21 +144,14 @@ def main(argv=None):
     if args.trial:
         import bench_mesh_kernel
 
-        import warpdem.solver as solver_module
-        from warpdem.kernels.mesh import evaluate_row_candidates, keep_row_candidates
+        from warpdem.kernels.mesh import evaluate_row_candidates
 
-        cache = tempfile.mkdtemp()
-        for rule_one_first in (False, True):  # rule 1 in the mesh kernel, or first (RULE_ONE_FIRST)
-            with cuda_choices(args.unroll_planes):
-                solver_module.RULE_ONE_FIRST["cpu"] = rule_one_first
-                trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
-                                                                   fill=0.05, cache=cache))
-            label = ", rule 1 first" if trial.solver.mesh_rows.kept_first else ""
-            rows.append(("trial mesh contacts" + label, trial.solver._mesh_kernel))
+        with cuda_choices(args.unroll_planes):
+            trial = bench_mesh_kernel.build(argparse.Namespace(neighbor_skin=None, device="cpu", feed_rate=400.0,
+                                                               fill=0.05, cache=tempfile.mkdtemp()))
+        rows.append(("trial mesh contacts", trial.solver._mesh_kernel))
         if trial.solver.mesh_rows.evaluated_first:
             rows.append(("trial mesh row candidates", evaluate_row_candidates))
-        if trial.solver.mesh_rows.kept_first:
-            rows.append(("trial mesh row candidates kept (rule 1)", keep_row_candidates))
         rows.append(("trial particle contacts", trial.solver._contact_kernel))
     for label, kernel in rows:
         r = compile_resources(kernel)
