@@ -146,20 +146,12 @@ def main(argv=None):
     parser.add_argument("--row-candidates-first", choices=("yes", "no"), default=None,
                         help="mesh row candidates computed in a launch of their own first, or in the mesh "
                              "kernel (warpdem.solver.ROW_CANDIDATES_FIRST; default: the device's choice)")
-    parser.add_argument("--rule-one-first", choices=("yes", "no"), default=None,
-                        help="with the row candidates first: rule 1 applied to their hits in a launch of its own "
-                             "too (warpdem.solver.RULE_ONE_FIRST; default: the device's choice)")
     args = parser.parse_args(argv)
     if args.row_candidates_first is not None:
         import warpdem.solver
 
         for kind in ("cpu", "cuda"):
             warpdem.solver.ROW_CANDIDATES_FIRST[kind] = args.row_candidates_first == "yes"
-    if args.rule_one_first is not None:
-        import warpdem.solver
-
-        for kind in ("cpu", "cuda"):
-            warpdem.solver.RULE_ONE_FIRST[kind] = args.rule_one_first == "yes"
     wp.init()
     sim = build(args)
     kernel = sim.solver._mesh_kernel

@@ -318,14 +318,12 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @functools.cache
-def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False, kept_first: bool = False):
+def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
     frame is the world's orientation and no vector is rotated; ``evaluated`` (with ``rows``,
     without ``moving``): each row entry's candidate was computed before, one thread an entry
-    (:func:`evaluate_row_candidates`), and is read instead of computed; ``kept_first`` (with
-    ``evaluated``): rule 1 was applied to the row's hits before as well (:func:`keep_row_candidates`),
-    and a row's entries come in as the hits it keeps."""
+    (:func:`evaluate_row_candidates`), and is read instead of computed."""
 
     @wp.func
     def collect_wall_contacts(
@@ -350,7 +348,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         row_gap: wp.array2d(dtype=float),
         row_point: wp.array2d(dtype=wp.vec3),
         row_normal: wp.array2d(dtype=wp.vec3),
-        row_kept: wp.array2d(dtype=wp.int8),
         i: int,
         row_first: int,
         row_last: int,
@@ -377,10 +374,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         ``row_feature[i, k]`` (-1: no contact), ``row_gap``, ``row_point`` and ``row_normal``
         (:func:`evaluate_row_candidates`, the same test and function on the same inputs, launched
         just before): a thread's serial chain then holds no candidate computation of its row. Its
-        hits are coded by entry, not face (the same order, the row ascending in face). With
-        ``kept_first`` as well, ``row_kept[i, k]`` says whether rule 1 keeps entry k's hit
-        (:func:`keep_row_candidates`, the same comparisons one thread an entry): only those come
-        in, and rule 1's loop over pairs of hits is not run for a row.
+        hits are coded by entry, not face (the same order, the row ascending in face).
         Else (a moving wall, an overflowed row) the BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
@@ -406,9 +400,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                     g = row[i, k]
                     if wp.static(evaluated):
                         feature = int(row_feature[i, k])
-                        if wp.static(kept_first):
-                            if row_kept[i, k] == wp.int8(0):
-                                feature = -1  # no hit, or one that rule 1 drops
                         if feature >= 0:
                             if hits < wp.static(MAX_NEAR_FACES):
                                 # the row ascends in face: entries order the hits as faces do
@@ -490,11 +481,8 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
             # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
             # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
             genuine = bool(True)
-            screened = bool(False)  # rule 1 already kept this row's hits
-            if wp.static(kept_first):
-                screened = not walk
             for h2 in range(hits):
-                if genuine and h2 != h and not screened:
+                if genuine and h2 != h:
                     f2 = hit_code[h2] >> 2
                     feature2 = hit_code[h2] & 3
                     gap2 = hit_gap[h2]
@@ -722,80 +710,6 @@ def evaluate_row_candidates(
         candidate_feature[i, k] = wp.int8(feature)
 
 
-@wp.kernel(enable_backward=False)
-def keep_row_candidates(
-    radius: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    corners: wp.array(dtype=wp.vec3),
-    face_wall: wp.array(dtype=wp.int32),
-    candidate_faces: wp.array2d(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
-    candidate_feature: wp.array2d(dtype=wp.int8),
-    candidate_gap: wp.array2d(dtype=float),
-    candidate_point: wp.array2d(dtype=wp.vec3),
-    lanes: int,
-    alarms: wp.array(dtype=wp.int32),
-    candidate_kept: wp.array2d(dtype=wp.int8),
-):
-    """Rule 1 of the module's docstring for each entry k of particle i's candidate row, after
-    :func:`evaluate_row_candidates`: ``candidate_kept[i, k]`` is 1 where the entry's candidate is
-    a hit and no closer hit of the same wall contains its contact point, else 0. The comparisons
-    are :func:`collect_wall_contacts`' for a row's hits (the wall's first ``MAX_NEAR_FACES`` hits in
-    entry order, ties to the face contact, then to the lower entry), made by one thread an entry
-    instead of in each particle's serial chain; a hit beyond those raises the face-overflow alarm
-    there as here. Launched over (lanes, slots) as :func:`evaluate_row_candidates`; every entry
-    below the row's count is written."""
-    lane, i = wp.tid()
-    if active[i] == 0:
-        return
-    count = candidate_count[i]
-    if lane >= count:  # also no row (-1)
-        return
-    r = radius[i]
-    tolerance = ON_TRIANGLE_TOLERANCE * r
-    tie = GAP_TIE * r
-    for k in range(lane, count, lanes):
-        kept = int(0)
-        feature = int(candidate_feature[i, k])
-        if feature >= 0:
-            # the wall's entries: a run of the row, which ascends in face and so goes wall by wall
-            w = face_wall[candidate_faces[i, k]]
-            first = k
-            while first > 0 and face_wall[candidate_faces[i, first - 1]] == w:
-                first -= 1
-            end = k + 1
-            while end < count and face_wall[candidate_faces[i, end]] == w:
-                end += 1
-            before = int(0)  # the wall's hits ahead of this one
-            for k2 in range(first, k):
-                if int(candidate_feature[i, k2]) >= 0:
-                    before += 1
-            if before < wp.static(MAX_NEAR_FACES):
-                gap = candidate_gap[i, k]
-                p = candidate_point[i, k]
-                genuine = bool(True)
-                seen = int(0)
-                for k2 in range(first, end):
-                    feature2 = int(candidate_feature[i, k2])
-                    if feature2 >= 0:
-                        if genuine and k2 != k and seen < wp.static(MAX_NEAR_FACES):
-                            gap2 = candidate_gap[i, k2]
-                            if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
-                                    feature2 == feature and k2 < k))):
-                                g2 = candidate_faces[i, k2]
-                                q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
-                                                              triangle_vertex(corners, g2, 1),
-                                                              triangle_vertex(corners, g2, 2)).point
-                                if wp.length(q - p) < tolerance:
-                                    genuine = False
-                        seen += 1
-                if genuine:
-                    kept = 1
-            else:
-                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, wp.static(MAX_NEAR_FACES) + 1)
-        candidate_kept[i, k] = wp.int8(kept)
-
-
 @wp.func
 def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: wp.vec3, pulley_axis: wp.vec3,
                   pulley_radius: float) -> wp.vec3:
@@ -814,7 +728,7 @@ def belt_velocity(p: wp.vec3, speed: float, direction: wp.vec3, pulley_center: w
 
 def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: bool, track_energy: bool,
                              report: bool, rolling_model: str = "constant", cached: bool = False,
-                             evaluated: bool = False, kept_first: bool = False, apart: bool = False):
+                             evaluated: bool = False, apart: bool = False):
     """Build the mesh-wall contact kernel for one normal law and one set of features.
 
     Args:
@@ -840,10 +754,6 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             (:func:`evaluate_row_candidates`), and is read, not computed: the same contacts, while a
             thread's serial chain shrinks from its row's candidates to reading them. Else the
             ``candidate_*`` arrays are not read.
-        kept_first: with ``evaluated``: rule 1 was applied to each row's hits just before as well,
-            one thread an entry (:func:`keep_row_candidates`), and ``candidate_kept`` is read: the
-            same contacts, without the loop over pairs of hits in a thread's serial chain. Else
-            ``candidate_kept`` is not read.
         apart: write the particle's mesh forces, torques and loss terms to ``forces``/``torques``/
             ``losses`` rows of their own (overwritten: the second half kick adds them to the
             particle contacts'), so that the kernel may run beside the particle contact kernel.
@@ -855,19 +765,17 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
     """
     if evaluated and (moving or not cached):
         raise ValueError("evaluated candidates need cached candidate rows and no moving wall")
-    if kept_first and not evaluated:
-        raise ValueError("candidates kept first need evaluated candidates")
     return _build_mesh_contact_kernel(normal_law, rolling=bool(rolling), moving=bool(moving), belts=bool(belts),
                    track_energy=bool(track_energy), report=bool(report),
                    rolling_model=rolling_model if rolling else None, cached=bool(cached), evaluated=bool(evaluated),
-                   kept_first=bool(kept_first), apart=bool(apart) and not report)
+                   apart=bool(apart) and not report)
 
 
 @functools.cache
 def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
-                               evaluated, kept_first, apart):
+                               evaluated, apart):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached, moving, evaluated, kept_first)
+    collect_wall_contacts = make_collect_wall_contacts(cached, moving, evaluated)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -911,7 +819,6 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         candidate_gap: wp.array2d(dtype=float),
         candidate_point: wp.array2d(dtype=wp.vec3),
         candidate_normal: wp.array2d(dtype=wp.vec3),
-        candidate_kept: wp.array2d(dtype=wp.int8),
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -1045,8 +952,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
                                                     candidate_faces, candidate_feature, candidate_gap,
-                                                    candidate_point, candidate_normal, candidate_kept, i,
-                                                    row_first, row_last)
+                                                    candidate_point, candidate_normal, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

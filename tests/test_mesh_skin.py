@@ -111,30 +111,6 @@ def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, mo
     assert touched.sum() >= (20 if scene_name == "trial" else 6), "too few mesh contacts to compare"
 
 
-@pytest.mark.parametrize("scene_name", ["trial", "impacts"])
-def test_rule_one_applied_first_changes_no_contact(device, scene_name, monkeypatch):
-    """Rule 1 applied to the row candidates' hits in a launch of their own, one thread an entry
-    (``RULE_ONE_FIRST``, with ``ROW_CANDIDATES_FIRST``), against the mesh contact kernel comparing
-    each particle's pairs of hits itself: state and mesh contact rows bit-identical over 3000 steps
-    (the trial transfer; the fast impacts on thin walls), and rule 1 dropped hits along the way
-    (else the comparison would prove nothing), on the CPU and, where present, on CUDA."""
-    from warpdem import solver
-    monkeypatch.setitem(solver.ROW_CANDIDATES_FIRST, "cuda" if device != "cpu" else "cpu", True)
-    runs = runs_off_and_on(solver.RULE_ONE_FIRST, device, scene_name, monkeypatch)
-    assert [sim.solver.mesh_rows.kept_first for sim in runs] == [False, True]
-    rows = runs[1].solver.mesh_rows
-    dropped = 0
-    every = 250 if scene_name == "trial" else 25
-    for _ in range(3000 // every):
-        for sim in runs:
-            sim.step(every)
-        assert_identical(*runs)
-        count = np.maximum(rows.count.numpy(), 0)
-        entry = np.arange(rows.capacity)[None, :] < count[:, None]
-        dropped += int((entry & (rows.candidate_feature.numpy() >= 0) & (rows.candidate_kept.numpy() == 0)).sum())
-    assert dropped >= (3 if scene_name == "trial" else 10), f"rule 1 dropped {dropped} row hits: too few to compare"
-
-
 @pytest.mark.parametrize("scene_name", ["trial", "impacts", "resting"])
 def test_mesh_stage_beside_the_pair_contacts_changes_no_force(device, scene_name, monkeypatch):
     """The mesh stage writing rows of its own, which the second half kick adds

@@ -15,8 +15,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import (MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, keep_row_candidates,
-                           make_mesh_contact_kernel)
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
@@ -61,13 +60,6 @@ every row entry's candidate in a launch of its own (``MESH_CANDIDATE_LANES`` thr
 device kind. On CUDA a small scene's mesh stage is one thread's serial chain per particle, and
 the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
 only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
-
-RULE_ONE_FIRST = {"cpu": False, "cuda": False}
-"""Where the row candidates are computed first (``ROW_CANDIDATES_FIRST``), whether rule 1 (a hit
-is dropped if a closer hit of its wall contains its contact point) is applied to them in a launch
-of its own as well, one thread an entry (:func:`~warpdem.kernels.mesh.keep_row_candidates`), so that
-the mesh contact kernel's serial chain holds no loop over pairs of hits; by device kind. The
-contacts are the same (a test compares both). Not yet timed on a GPU: off until it is."""
 
 MESH_BESIDE_PAIRS = {"cpu": True, "cuda": True}
 """Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
@@ -141,7 +133,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, RULE_ONE_FIRST, MESH_BESIDE_PAIRS):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
         choice["cpu"] = choice["cuda"]
 
 
@@ -406,9 +398,6 @@ class MeshCandidateRows:
         self.evaluated_first = not model.meshes.moving and ROW_CANDIDATES_FIRST[device_kind(model.device)]
         """Each step computes every entry's candidate first, a launch of its own (:meth:`evaluate`,
         ``ROW_CANDIDATES_FIRST``), and the mesh contact kernel reads them (no wall moves)."""
-        self.kept_first = self.evaluated_first and RULE_ONE_FIRST[device_kind(model.device)]
-        """With :attr:`evaluated_first`: rule 1 is applied to the row's hits in a launch of its own
-        too (``RULE_ONE_FIRST``), and the mesh contact kernel reads which it keeps."""
         self._allocate_candidates()
         self._kernel = build_mesh_candidate_rows
         search.rebuild_stages.append(self.build)
@@ -427,20 +416,17 @@ class MeshCandidateRows:
     def _allocate_candidates(self):
         """The arrays :meth:`evaluate` writes, shaped as :attr:`faces` (empty without ``evaluated_first``):
         each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal: 29 B a
-        row entry, 1.4 KB a slot at the default 48 entries (mesh scenes only); with :attr:`kept_first`
-        also whether rule 1 keeps it (int8, 48 B a slot more)."""
+        row entry, 1.4 KB a slot at the default 48 entries (mesh scenes only)."""
         shape = self.faces.shape if self.evaluated_first else (0, 0)
         device = self.model.device
-        self.candidate_kept = wp.zeros(self.faces.shape if self.kept_first else (0, 0), dtype=wp.int8, device=device)
         self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
         self.candidate_gap = wp.zeros(shape, dtype=float, device=device)
         self.candidate_point = wp.zeros(shape, dtype=wp.vec3, device=device)
         self.candidate_normal = wp.zeros(shape, dtype=wp.vec3, device=device)
 
-    def evaluate(self, state: State, contacts: ContactHistory, dt: float, alarms: wp.array):
+    def evaluate(self, state: State, contacts: ContactHistory, dt: float):
         """Each row entry's candidate at ``state`` (one launch, ``MESH_CANDIDATE_LANES`` threads a
-        particle; with :attr:`evaluated_first` only), just before the mesh contact kernel reads them;
-        with :attr:`kept_first`, then which hits rule 1 keeps (a second launch)."""
+        particle; with :attr:`evaluated_first` only), just before the mesh contact kernel reads them."""
         m = self.model
         w = m.meshes
         wp.launch(evaluate_row_candidates, dim=(MESH_CANDIDATE_LANES, self.search.span), device=m.device,
@@ -449,12 +435,6 @@ class MeshCandidateRows:
             w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
             contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES, self.candidate_feature,
             self.candidate_gap, self.candidate_point, self.candidate_normal])
-        if self.kept_first:
-            wp.launch(keep_row_candidates, dim=(MESH_CANDIDATE_LANES, self.search.span), device=m.device,
-                      block_dim=MESH_BLOCK_DIM, inputs=[
-                m.particle_radius, m.particle_active, w.corners, w.face_wall, self.faces, self.count,
-                self.candidate_feature, self.candidate_gap, self.candidate_point, MESH_CANDIDATE_LANES, alarms,
-                self.candidate_kept])
 
     def build(self, state: State, alarms: wp.array, *, slots: tuple[int, int] | None = None):
         """Rebuild every row from the current positions (one launch, no host synchronisation);
@@ -471,8 +451,7 @@ class MeshCandidateRows:
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
         return (self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared,
-                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal,
-                self.candidate_kept)
+                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal)
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -562,8 +541,7 @@ class Solver:
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device),
-                                   self._empty_float2, self._empty_vec2, self._empty_vec2,
-                                   wp.zeros((0, 0), dtype=wp.int8, device=model.device))
+                                   self._empty_float2, self._empty_vec2, self._empty_vec2)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
@@ -605,8 +583,7 @@ class Solver:
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=track_energy, report=False, rolling_model=rolling_model,
                 cached=self.mesh_rows is not None,
-                evaluated=self.mesh_rows is not None and self.mesh_rows.evaluated_first,
-                kept_first=self.mesh_rows is not None and self.mesh_rows.kept_first, apart=self.mesh_apart)
+                evaluated=self.mesh_rows is not None and self.mesh_rows.evaluated_first, apart=self.mesh_apart)
             self._mesh_report_kernel = make_mesh_contact_kernel(
                 law, rolling=f.rolling_friction, moving=walls.moving, belts=walls.belts,
                 track_energy=False, report=True, rolling_model=rolling_model)
@@ -949,7 +926,7 @@ class Solver:
         :attr:`MeshCandidateRows.evaluated_first`. ``slots`` and ``alarms``: see
         :meth:`eval_mesh_forces` (the row candidates are evaluated for every slot)."""
         if self.mesh_rows is not None and self.mesh_rows.evaluated_first:
-            self.mesh_rows.evaluate(state, contacts, dt, self.alarms if alarms is None else alarms)
+            self.mesh_rows.evaluate(state, contacts, dt)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
