@@ -550,7 +550,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             if overlap > 0.0 and dist > 0.0 and count < capacity:
                 n = d / dist
                 # every load of the partner first, side by side: on a GPU the contact waits on these
-                # gathers' latency (1M block, constant rolling: 562.8 -> 551.0 us a step on an H100)
+                # gathers' latency (this load order took 2 % off the 1M constant-rolling step on an
+                # H100, timed in another tree: benchmarks/RESULTS.md, 2026-12-24)
                 mat_j = material[j]
                 mj = mass[j]
                 inv_ij = inv_inertia[j]
