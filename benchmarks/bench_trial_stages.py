@@ -11,11 +11,13 @@ another, the whole step first and last (its drift over the run shows the noise):
 * ``no shares``: the contact kernel reads the neighbour counts as its shares;
 * ``no rebuild test``: no conditional rebuild node (the rows of the fill are kept);
 * ``mesh after pairs``: one stream (the mesh stage after the particle contacts, not beside them);
+* ``pairs only``, ``mesh only``: the one contact stage, no rebuild test;
 * ``integration only``: kick-drift and kick.
 
 A left-out stage changes the physics (a variant's few hundred steps are not a simulation to
 trust): this is a timing of graph shapes, for the question which launch the step waits on. The
-variants run in one process on one state; each is captured, replayed once to warm up, then timed
+variants run in one process, each from the filled state (copied once, put back with the
+neighbour rows rebuilt before each); each is captured, replayed once to warm up, then timed
 ``--repeats`` times over ``--replays`` replays (median).
 
     python benchmarks/bench_trial_stages.py --device cuda:0 --fill 1.0
@@ -71,6 +73,8 @@ def variants(sim):
         "no shares": lambda: patch((solver, "count_shares", lambda contacts: search.neighbor_count)),
         "no rebuild test": lambda: patch((search, "update", noop)),
         "mesh after pairs": stream_apart,
+        "pairs only": lambda: patch((solver, "eval_mesh_contacts", noop), (search, "update", noop)),
+        "mesh only": lambda: patch((solver, "eval_pair_contacts", noop), (search, "update", noop)),
         "integration only": lambda: patch((solver, "eval_mesh_contacts", noop), (solver, "eval_pair_contacts", noop),
                                           (search, "update", noop)),
     }
@@ -122,8 +126,14 @@ def main(argv=None):
     print(f"trial transfer, device {label}: {active} particles after {args.fill:g} s, graph of {GRAPH_STEPS} steps, "
           f"{args.replays} replays x {args.repeats}")
     print(f"{'variant':>20} {'us/step':>9}")
+    from warpdem.watchdog import LastGoodState
+
+    filled = LastGoodState()
+    filled.capture(sim)
     rows = []
     for name in names:
+        filled.restore(sim)
+        sim.solver.update_neighbors(sim.state)
         undo = table[name]()
         try:
             per_step = time_variant(sim, GRAPH_STEPS, args.replays, args.repeats)

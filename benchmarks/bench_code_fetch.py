@@ -1,0 +1,151 @@
+"""Benchmark: what a GPU thread's code size costs when few threads run (small scenes).
+
+A small scene's kernels run a handful of threads each, so a launch lasts as long as one
+thread's chain of instructions. This times that chain two ways for the same arithmetic: the
+same ``--ops`` independent fused multiply-adds (eight accumulators) written out straight
+(``wp.static`` unrolled: ``ops`` instructions of machine code, about 16 bytes each) and as a
+loop of eight a pass (a few hundred bytes of code, fetched once). If the straight code takes
+longer than the loop, a thread's chain is bound by fetching its instructions, and the step's
+large kernels (the mesh contact kernel's 111 KB) pay for their size, not only for their loads.
+
+Each kernel is launched over ``--threads`` threads, ``--launches`` times in a CUDA graph, alone
+and alternated with an evicting kernel (straight code of the largest size) that stands in for
+the step's other kernels; the table gives microseconds a launch (median of ``--repeats``), the
+evicting kernel's own time subtracted from the alternated column.
+
+    python benchmarks/bench_code_fetch.py --device cuda:0
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import statistics
+import time
+
+import warp as wp
+
+LANES = 8  # independent accumulators: the arithmetic is not one dependent chain
+
+
+@functools.cache
+def straight_kernel(ops: int):
+    """``ops`` multiply-adds written out (machine code grows with ``ops``)."""
+    passes = ops // LANES
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def straight(scale: wp.array(dtype=float), out: wp.array(dtype=float)):
+        i = wp.tid()
+        s = scale[i]
+        a0 = s
+        a1 = s + 1.0
+        a2 = s + 2.0
+        a3 = s + 3.0
+        a4 = s + 4.0
+        a5 = s + 5.0
+        a6 = s + 6.0
+        a7 = s + 7.0
+        for k in range(wp.static(passes)):
+            c = float(k) * 1.0e-6 + 0.999
+            a0 = a0 * c + s
+            a1 = a1 * c + s
+            a2 = a2 * c + s
+            a3 = a3 * c + s
+            a4 = a4 * c + s
+            a5 = a5 * c + s
+            a6 = a6 * c + s
+            a7 = a7 * c + s
+        out[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7
+
+    return straight
+
+
+@wp.kernel(enable_backward=False)
+def looped(scale: wp.array(dtype=float), passes: int, out: wp.array(dtype=float)):
+    """The same multiply-adds as :func:`straight_kernel`'s, in a loop (small code)."""
+    i = wp.tid()
+    s = scale[i]
+    a0 = s
+    a1 = s + 1.0
+    a2 = s + 2.0
+    a3 = s + 3.0
+    a4 = s + 4.0
+    a5 = s + 5.0
+    a6 = s + 6.0
+    a7 = s + 7.0
+    for k in range(passes):
+        c = float(k) * 1.0e-6 + 0.999
+        a0 = a0 * c + s
+        a1 = a1 * c + s
+        a2 = a2 * c + s
+        a3 = a3 * c + s
+        a4 = a4 * c + s
+        a5 = a5 * c + s
+        a6 = a6 * c + s
+        a7 = a7 * c + s
+    out[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7
+
+
+def time_graph(device, launches, repeats) -> float:
+    """Median seconds per replay of a graph of the ``launches`` callables."""
+    with wp.ScopedCapture(device=device) as capture:
+        for launch in launches:
+            launch()
+    graph = capture.graph
+    wp.capture_launch(graph)
+    samples = []
+    for _ in range(repeats):
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(10):
+            wp.capture_launch(graph)
+        wp.synchronize_device(device)
+        samples.append((time.perf_counter() - t0) / 10)
+    return statistics.median(samples)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--ops", type=int, nargs="*", default=[0, 1024, 4096, 8192])
+    parser.add_argument("--threads", type=int, nargs="*", default=[1, 864])
+    parser.add_argument("--launches", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    wp.init()
+    device = wp.get_device(args.device)
+    largest = max(args.ops)
+    rows = []
+    print(f"device {device.name}: {args.launches} launches a graph, microseconds a launch")
+    print(f"{'threads':>8} {'ops':>6} {'straight':>9} {'looped':>8} {'straight, evicted':>18} {'looped, evicted':>16}")
+    for threads in args.threads:
+        scale = wp.full(threads, 1.0, dtype=float, device=device)
+        out = wp.zeros(threads, dtype=float, device=device)
+
+        def launch_straight(ops):
+            return lambda: wp.launch(straight_kernel(ops), dim=threads, inputs=[scale, out], device=device)
+
+        def launch_looped(ops):
+            return lambda: wp.launch(looped, dim=threads, inputs=[scale, ops // LANES, out], device=device)
+
+        evict = launch_straight(largest)
+        evict_alone = time_graph(device, [evict] * args.launches, args.repeats) / args.launches
+        for ops in args.ops:
+            row = {"threads": threads, "ops": ops}
+            for name, make in (("straight", launch_straight), ("looped", launch_looped)):
+                kernel = make(ops)
+                row[name] = time_graph(device, [kernel] * args.launches, args.repeats) / args.launches * 1e6
+                pair = time_graph(device, [kernel, evict] * args.launches, args.repeats) / args.launches
+                row[name + "_evicted"] = (pair - evict_alone) * 1e6
+            rows.append(row)
+            print(f"{threads:>8} {ops:>6} {row['straight']:>9.2f} {row['looped']:>8.2f} {row['straight_evicted']:>18.2f} "
+                  f"{row['looped_evicted']:>16.2f}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device.name, "launches": args.launches, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
