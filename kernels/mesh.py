@@ -285,49 +285,6 @@ class KeptContacts:
     """delta [m]."""
 
 
-ROW_HIT_CHUNK = 64
-"""Row entries one hit mask covers: their int8 features are four 16-byte loads (the feature rows
-of :func:`evaluate_row_candidates` have a multiple of this many columns)."""
-
-
-@wp.func
-def row_hit_mask(feature_words: wp.array2d(dtype=wp.vec4i), i: int, chunk: int, count: int) -> wp.uint64:
-    """Bit b set: entry ``chunk * ROW_HIT_CHUNK + b`` of particle i's candidate row (of ``count``
-    entries) touches the sphere, its feature (``feature_words``: the int8 features of
-    :func:`evaluate_row_candidates`, 16 to a vec4i) not -1. Four independent loads, so a thread
-    learns a row's hits in one memory latency, not one a row entry."""
-    mask = wp.uint64(0)
-    for q in range(wp.static(ROW_HIT_CHUNK // 16)):
-        words = feature_words[i, chunk * wp.static(ROW_HIT_CHUNK // 16) + q]
-        for e in range(4):
-            word = words[e]
-            for b in range(4):  # the byte's sign bit is clear for features 0, 1, 2
-                clear = ((word >> wp.static(8 * b + 7)) & 1) ^ 1
-                mask = mask | (wp.uint64(clear) << wp.uint64(wp.static(16 * q + 4 * e + b)))
-    left = count - chunk * wp.static(ROW_HIT_CHUNK)
-    if left < wp.static(ROW_HIT_CHUNK):  # entries past the row's end hold stale features
-        mask = mask & ((wp.uint64(1) << wp.uint64(left)) - wp.uint64(1))
-    return mask
-
-
-@wp.func
-def next_row_hit(feature_words: wp.array2d(dtype=wp.vec4i), i: int, k: int, count: int) -> int:
-    """The first entry at or after ``k`` of particle i's candidate row (``count`` entries) that
-    touches the sphere (:func:`row_hit_mask`), or ``count`` if none does."""
-    if k >= count:
-        return count
-    chunk = k // wp.static(ROW_HIT_CHUNK)
-    below = wp.uint64(k - chunk * wp.static(ROW_HIT_CHUNK))
-    mask = row_hit_mask(feature_words, i, chunk, count) & ~((wp.uint64(1) << below) - wp.uint64(1))
-    while mask == wp.uint64(0):
-        chunk += 1
-        if chunk * wp.static(ROW_HIT_CHUNK) >= count:
-            return count
-        mask = row_hit_mask(feature_words, i, chunk, count)
-    lowest = mask & (wp.uint64(0) - mask)
-    return chunk * wp.static(ROW_HIT_CHUNK) + int(wp.bit_count(lowest - wp.uint64(1)))
-
-
 @wp.func
 def boxes_overlap(lo: wp.vec3, hi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3) -> bool:
     """Whether boxes lo..hi and box_lo..box_hi [m] overlap (touching counts): the test Warp's BVH
@@ -859,7 +816,6 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
         candidate_feature: wp.array2d(dtype=wp.int8),
-        candidate_feature_words: wp.array2d(dtype=wp.vec4i),
         candidate_gap: wp.array2d(dtype=float),
         candidate_point: wp.array2d(dtype=wp.vec3),
         candidate_normal: wp.array2d(dtype=wp.vec3),
@@ -946,25 +902,12 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             row_first = int(0)
             row_last = int(-1)
             if by_row:
-                if wp.static(evaluated):
-                    # only the walls of the row's hits (a wall without one adds no contact): the
-                    # hits from the features' masks, not a load of each entry in turn
-                    k = next_row_hit(candidate_feature_words, i, k, row_count)
-                    if k >= row_count:
-                        break
                 w = face_wall[candidate_faces[i, k]]
                 row_first = k
                 end_face = wall_face_end(face_offset, face_wall, w)
                 k += 1
-                if wp.static(evaluated):
-                    # to the wall's last hit (collect_wall_contacts skips the entries between by feature)
-                    k_hit = next_row_hit(candidate_feature_words, i, k, row_count)
-                    while k_hit < row_count and candidate_faces[i, k_hit] < end_face:
-                        k = k_hit + 1
-                        k_hit = next_row_hit(candidate_feature_words, i, k, row_count)
-                else:
-                    while k < row_count and candidate_faces[i, k] < end_face:
-                        k += 1
+                while k < row_count and candidate_faces[i, k] < end_face:
+                    k += 1
                 row_last = k
             else:
                 w += 1
