@@ -12,6 +12,8 @@ another, the whole step first and last (its drift over the run shows the noise):
 * ``no rebuild test``: no conditional rebuild node (the rows of the fill are kept);
 * ``mesh after pairs``: one stream (the mesh stage after the particle contacts, not beside them);
 * ``pairs only``, ``mesh only``: the one contact stage, no rebuild test;
+* ``pairs only, idle rebuild test``: the particle contacts after a conditional rebuild node whose
+  flag is never raised (the node's own cost, no rebuild);
 * ``integration only``: kick-drift and kick.
 
 A left-out stage changes the physics (a variant's few hundred steps are not a simulation to
@@ -66,6 +68,12 @@ def variants(sim):
             solver._mesh_stream = saved
         return undo
 
+    never = wp.zeros(1, dtype=wp.int32, device=sim.model.device)
+
+    def idle_rebuild_test(state, alarms):
+        search.flag_moves(state)
+        wp.capture_if(never, on_true=search.rebuild, state=state, alarms=alarms)
+
     table = {
         "whole": lambda: patch(),
         "no mesh stage": lambda: patch((solver, "eval_mesh_contacts", noop)),
@@ -74,6 +82,8 @@ def variants(sim):
         "no rebuild test": lambda: patch((search, "update", noop)),
         "mesh after pairs": stream_apart,
         "pairs only": lambda: patch((solver, "eval_mesh_contacts", noop), (search, "update", noop)),
+        "pairs only, idle rebuild test": lambda: patch((solver, "eval_mesh_contacts", noop),
+                                                      (search, "update", idle_rebuild_test)),
         "mesh only": lambda: patch((solver, "eval_pair_contacts", noop), (search, "update", noop)),
         "integration only": lambda: patch((solver, "eval_mesh_contacts", noop), (solver, "eval_pair_contacts", noop),
                                           (search, "update", noop)),
