@@ -285,49 +285,6 @@ class KeptContacts:
     """delta [m]."""
 
 
-ROW_HIT_CHUNK = 64
-"""Row entries one hit mask covers: their int8 features are four 16-byte loads (the feature rows
-of :func:`evaluate_row_candidates` have a multiple of this many columns)."""
-
-
-@wp.func
-def row_hit_mask(feature_words: wp.array2d(dtype=wp.vec4i), i: int, chunk: int, count: int) -> wp.uint64:
-    """Bit b set: entry ``chunk * ROW_HIT_CHUNK + b`` of particle i's candidate row (of ``count``
-    entries) touches the sphere, its feature (``feature_words``: the int8 features of
-    :func:`evaluate_row_candidates`, 16 to a vec4i) not -1. Four independent loads, so a thread
-    learns a row's hits in one memory latency, not one a row entry."""
-    mask = wp.uint64(0)
-    for q in range(wp.static(ROW_HIT_CHUNK // 16)):
-        words = feature_words[i, chunk * wp.static(ROW_HIT_CHUNK // 16) + q]
-        for e in range(4):
-            word = words[e]
-            for b in range(4):  # the byte's sign bit is clear for features 0, 1, 2
-                clear = ((word >> wp.static(8 * b + 7)) & 1) ^ 1
-                mask = mask | (wp.uint64(clear) << wp.uint64(wp.static(16 * q + 4 * e + b)))
-    left = count - chunk * wp.static(ROW_HIT_CHUNK)
-    if left < wp.static(ROW_HIT_CHUNK):  # entries past the row's end hold stale features
-        mask = mask & ((wp.uint64(1) << wp.uint64(left)) - wp.uint64(1))
-    return mask
-
-
-@wp.func
-def next_row_hit(feature_words: wp.array2d(dtype=wp.vec4i), i: int, k: int, count: int) -> int:
-    """The first entry at or after ``k`` of particle i's candidate row (``count`` entries) that
-    touches the sphere (:func:`row_hit_mask`), or ``count`` if none does."""
-    if k >= count:
-        return count
-    chunk = k // wp.static(ROW_HIT_CHUNK)
-    below = wp.uint64(k - chunk * wp.static(ROW_HIT_CHUNK))
-    mask = row_hit_mask(feature_words, i, chunk, count) & ~((wp.uint64(1) << below) - wp.uint64(1))
-    while mask == wp.uint64(0):
-        chunk += 1
-        if chunk * wp.static(ROW_HIT_CHUNK) >= count:
-            return count
-        mask = row_hit_mask(feature_words, i, chunk, count)
-    lowest = mask & (wp.uint64(0) - mask)
-    return chunk * wp.static(ROW_HIT_CHUNK) + int(wp.bit_count(lowest - wp.uint64(1)))
-
-
 @wp.func
 def boxes_overlap(lo: wp.vec3, hi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3) -> bool:
     """Whether boxes lo..hi and box_lo..box_hi [m] overlap (touching counts): the test Warp's BVH
@@ -388,7 +345,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         alarms: wp.array(dtype=wp.int32),
         row: wp.array2d(dtype=wp.int32),
         row_feature: wp.array2d(dtype=wp.int8),
-        row_feature_words: wp.array2d(dtype=wp.vec4i),
         row_gap: wp.array2d(dtype=float),
         row_point: wp.array2d(dtype=wp.vec3),
         row_normal: wp.array2d(dtype=wp.vec3),
@@ -415,8 +371,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         :func:`build_mesh_candidate_rows`), kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
         walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
         the same to the last bit. With ``evaluated`` compiled in, entry k's candidate is read from
-        ``row_feature[i, k]`` (-1: no contact; which entries touch comes from ``row_feature_words``,
-        the same bytes 16 to a word, :func:`row_hit_mask`), ``row_gap``, ``row_point`` and ``row_normal``
+        ``row_feature[i, k]`` (-1: no contact), ``row_gap``, ``row_point`` and ``row_normal``
         (:func:`evaluate_row_candidates`, the same test and function on the same inputs, launched
         just before): a thread's serial chain then holds no candidate computation of its row. Its
         hits are coded by entry, not face (the same order, the row ascending in face).
@@ -436,37 +391,24 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
         hit_code = HitInts()  # face * 4 + feature (evaluated row entries: entry * 4 + feature)
         hit_gap = HitFloats()
-        hit_face = HitInts()  # evaluated row entries: the hit's global face
         hits = int(0)
         walk = bool(True)
         if wp.static(rows):
             if row_last >= 0:
                 walk = False
-                if wp.static(evaluated):
-                    # the entries that touch, from the features' masks (row_hit_mask), in ascending
-                    # order: no load of an entry that does not
-                    chunk = row_first // wp.static(ROW_HIT_CHUNK)
-                    below = wp.uint64(row_first - chunk * wp.static(ROW_HIT_CHUNK))
-                    while chunk * wp.static(ROW_HIT_CHUNK) < row_last:
-                        mask = row_hit_mask(row_feature_words, i, chunk, row_last) & ~(
-                            (wp.uint64(1) << below) - wp.uint64(1))
-                        below = wp.uint64(0)
-                        while mask != wp.uint64(0):
-                            lowest = mask & (wp.uint64(0) - mask)
-                            mask = mask ^ lowest
-                            k = chunk * wp.static(ROW_HIT_CHUNK) + int(wp.bit_count(lowest - wp.uint64(1)))
+                for k in range(row_first, row_last):
+                    g = row[i, k]
+                    if wp.static(evaluated):
+                        feature = int(row_feature[i, k])
+                        if feature >= 0:
                             if hits < wp.static(MAX_NEAR_FACES):
                                 # the row ascends in face: entries order the hits as faces do
-                                hit_code[hits] = k * 4 + int(row_feature[i, k])
+                                hit_code[hits] = k * 4 + feature
                                 hit_gap[hits] = row_gap[i, k]
-                                hit_face[hits] = row[i, k]
                                 hits += 1
                             else:
                                 wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
-                        chunk += 1
-                else:
-                    for k in range(row_first, row_last):
-                        g = row[i, k]
+                    else:
                         a = triangle_vertex(corners, g, 0)
                         b = triangle_vertex(corners, g, 1)
                         c = triangle_vertex(corners, g, 2)
@@ -500,18 +442,13 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         for a in range(1, hits):
             code = hit_code[a]
             gap_a = hit_gap[a]
-            face_a = hit_face[a]
             k = a
             while k > 0 and hit_code[k - 1] > code:
                 hit_code[k] = hit_code[k - 1]
                 hit_gap[k] = hit_gap[k - 1]
-                if wp.static(evaluated):
-                    hit_face[k] = hit_face[k - 1]
                 k -= 1
             hit_code[k] = code
             hit_gap[k] = gap_a
-            if wp.static(evaluated):
-                hit_face[k] = face_a
         tolerance = ON_TRIANGLE_TOLERANCE * r
         tie = GAP_TIE * r
         count = kept.count
@@ -529,7 +466,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
             computed = bool(True)
             if wp.static(evaluated):
                 if not walk:  # f is the row entry
-                    g = hit_face[h]
+                    g = row[i, f]
                     computed = False
                     p = row_point[i, f]
                     n_hit = row_normal[i, f]
@@ -554,7 +491,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                         g2 = base + f2
                         if wp.static(evaluated):
                             if not walk:
-                                g2 = hit_face[h2]
+                                g2 = row[i, f2]
                         q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
                                                       triangle_vertex(corners, g2, 1),
                                                       triangle_vertex(corners, g2, 2)).point
@@ -879,7 +816,6 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
         candidate_feature: wp.array2d(dtype=wp.int8),
-        candidate_feature_words: wp.array2d(dtype=wp.vec4i),
         candidate_gap: wp.array2d(dtype=float),
         candidate_point: wp.array2d(dtype=wp.vec3),
         candidate_normal: wp.array2d(dtype=wp.vec3),
@@ -966,25 +902,12 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             row_first = int(0)
             row_last = int(-1)
             if by_row:
-                if wp.static(evaluated):
-                    # only the walls of the row's hits (a wall without one adds no contact): the
-                    # hits from the features' masks, not a load of each entry in turn
-                    k = next_row_hit(candidate_feature_words, i, k, row_count)
-                    if k >= row_count:
-                        break
                 w = face_wall[candidate_faces[i, k]]
                 row_first = k
                 end_face = wall_face_end(face_offset, face_wall, w)
                 k += 1
-                if wp.static(evaluated):
-                    # to the wall's last hit (collect_wall_contacts reads only the hits between, by mask)
-                    k_hit = next_row_hit(candidate_feature_words, i, k, row_count)
-                    while k_hit < row_count and candidate_faces[i, k_hit] < end_face:
-                        k = k_hit + 1
-                        k_hit = next_row_hit(candidate_feature_words, i, k, row_count)
-                else:
-                    while k < row_count and candidate_faces[i, k] < end_face:
-                        k += 1
+                while k < row_count and candidate_faces[i, k] < end_face:
+                    k += 1
                 row_last = k
             else:
                 w += 1
@@ -1028,8 +951,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     row_last = row_next
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
-                                                    candidate_faces, candidate_feature, candidate_feature_words,
-                                                    candidate_gap,
+                                                    candidate_faces, candidate_feature, candidate_gap,
                                                     candidate_point, candidate_normal, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall

@@ -15,8 +15,7 @@ from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrat
 from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
 from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
-from .kernels.mesh import (MESH_SLOTS, ROW_HIT_CHUNK, build_mesh_candidate_rows, evaluate_row_candidates,
-                           make_mesh_contact_kernel)
+from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
 from .kernels.types import ContactSummary, LossTerms
@@ -420,13 +419,7 @@ class MeshCandidateRows:
         row entry, 1.4 KB a slot at the default 48 entries (mesh scenes only)."""
         shape = self.faces.shape if self.evaluated_first else (0, 0)
         device = self.model.device
-        # the features' columns padded to whole hit masks: the contact kernel reads them 16 to a load
-        columns = -(-shape[1] // ROW_HIT_CHUNK) * ROW_HIT_CHUNK
-        self.candidate_feature = wp.full((shape[0], columns), -1, dtype=wp.int8, device=device)
-        self.candidate_feature_words = wp.array(ptr=self.candidate_feature.ptr, dtype=wp.vec4i,
-                                                shape=(shape[0], columns // 16), device=device) if columns else \
-            wp.zeros((0, 0), dtype=wp.vec4i, device=device)
-        """:attr:`candidate_feature` as vec4i words (a view of its memory, 16 features a word)."""
+        self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
         self.candidate_gap = wp.zeros(shape, dtype=float, device=device)
         self.candidate_point = wp.zeros(shape, dtype=wp.vec3, device=device)
         self.candidate_normal = wp.zeros(shape, dtype=wp.vec3, device=device)
@@ -458,8 +451,7 @@ class MeshCandidateRows:
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
         return (self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared,
-                self.candidate_feature, self.candidate_feature_words, self.candidate_gap, self.candidate_point,
-                self.candidate_normal)
+                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal)
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -549,7 +541,6 @@ class Solver:
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device),
-                                   wp.zeros((0, 0), dtype=wp.vec4i, device=model.device),
                                    self._empty_float2, self._empty_vec2, self._empty_vec2)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
