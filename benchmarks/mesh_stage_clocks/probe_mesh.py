@@ -64,6 +64,15 @@ def main():
                 print(f"{label} launch {rep}: total median {np.median(total):.0f} max {total.max()} cycles; "
                       f"per stage median/max: {stages}; pass1 {np.median(pass1):.0f}/{pass1.max()} "
                       f"pass2 {np.median(pass2):.0f}/{pass2.max()}")
+                if rep == 2:  # the slowest threads, each with its row and contacts
+                    rows = sim.solver.mesh_rows
+                    row_count = rows.count.numpy() if rows is not None else np.full(len(saved), -1)
+                    mesh_count = sim.contacts_history.mesh_count.numpy()
+                    for t in np.argsort(-total)[:4]:
+                        slot = particles[t]
+                        stages = ", ".join(f"{name} {v}" for name, v in zip(STAGES, d[t]))
+                        print(f"  slow thread: particle {slot}, row {row_count[slot]} entries, {mesh_count[slot]} "
+                              f"mesh contacts, total {total[t]}; {stages}; pass1 {pass1[t]} pass2 {pass2[t]}")
     active.assign(saved)
 
 
