@@ -22,6 +22,8 @@
 #   T_STALLS: Nsight Compute's warp stall reasons and source counters of the 1M dense block's contact kernel
 #   (constant rolling, no ledger; the full report in $OUT/ncu_stalls.txt)
 #   T_NCU: per-kernel Nsight Compute metrics of the trial scene and the dense block (NCU_N spheres)
+#   T_STAGES: the trial step's graph with stages left out (bench_trial_stages.py: which stage sets the step)
+#   T_FETCH: straight code against a loop of the same arithmetic, one thread and 864 (bench_code_fetch.py)
 #   SIZES="10000 1000000" SKINS="0 0.4" SETTLE_ARGS="--settle-steps 100 --steps 200 --repeats 3
 #   --stage-steps 10 --baseline-frames 10"
 set -u
@@ -141,5 +143,13 @@ if on "${T_NCU:-0}"; then
     timeout "$T_NCU" ncu --csv --metrics $metrics --launch-skip 10 --launch-count 40 python3 benchmarks/ncu_step.py \
         --count ${NCU_N:-1000000} --warmup 3 --steps 3 > "$out/ncu_dense.csv" 2> "$out/ncu_dense.err"
     python3 benchmarks/ncu_summary.py "$out/ncu_dense.csv" | tee "$out/ncu_dense_summary.txt"
+fi
+if on "${T_STAGES:-0}"; then
+    timeout "$T_STAGES" python3 benchmarks/bench_trial_stages.py --device cuda:0 --fill 1.0 --replays 30 --repeats 5 \
+        --json "$out/trial_stages_cuda.json" 2>&1 | grep -v "^Module" | tail -14 | tee "$out/trial_stages_cuda.log"
+fi
+if on "${T_FETCH:-0}"; then
+    timeout "$T_FETCH" python3 benchmarks/bench_code_fetch.py --device cuda:0 --json "$out/code_fetch_cuda.json" 2>&1 \
+        | grep -v "^Module" | tail -10 | tee "$out/code_fetch_cuda.log"
 fi
 tar czf "$out/logs.tgz" -C "$out" --exclude logs.tgz . 2>/dev/null
