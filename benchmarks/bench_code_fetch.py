@@ -7,6 +7,8 @@ same ``--ops`` independent fused multiply-adds (eight accumulators) written out 
 loop of eight a pass (a few hundred bytes of code, fetched once). If the straight code takes
 longer than the loop, a thread's chain is bound by fetching its instructions, and the step's
 large kernels (the mesh contact kernel's 111 KB) pay for their size, not only for their loads.
+NVRTC for sm_90 makes the straight kernels 19, 68 and 134 KB of machine code at 1,024, 4,096 and
+8,192 multiply-adds (``cuda_resources.compile_resources``), the loop 4.6 KB.
 
 Each kernel is launched over ``--threads`` threads, ``--launches`` times in a CUDA graph, alone
 and alternated with an evicting kernel (straight code of the largest size) that stands in for
@@ -27,6 +29,19 @@ import time
 import warp as wp
 
 LANES = 8  # independent accumulators: the arithmetic is not one dependent chain
+Accumulators = wp.types.vector(length=LANES, dtype=float)
+
+
+@wp.func
+def start_accumulators(s: float) -> Accumulators:
+    return Accumulators(s, s + 1.0, s + 2.0, s + 3.0, s + 4.0, s + 5.0, s + 6.0, s + 7.0)
+
+
+@wp.func
+def multiply_add_pass(a: Accumulators, k: int, s: float) -> Accumulators:
+    """One pass: LANES independent multiply-adds (one FFMA each on a GPU)."""
+    c = float(k) * 1.0e-6 + 0.999
+    return a * c + Accumulators(s)
 
 
 @functools.cache
@@ -38,25 +53,12 @@ def straight_kernel(ops: int):
     def straight(scale: wp.array(dtype=float), out: wp.array(dtype=float)):
         i = wp.tid()
         s = scale[i]
-        a0 = s
-        a1 = s + 1.0
-        a2 = s + 2.0
-        a3 = s + 3.0
-        a4 = s + 4.0
-        a5 = s + 5.0
-        a6 = s + 6.0
-        a7 = s + 7.0
+        a = start_accumulators(s)
         for k in range(wp.static(passes)):
-            c = float(k) * 1.0e-6 + 0.999
-            a0 = a0 * c + s
-            a1 = a1 * c + s
-            a2 = a2 * c + s
-            a3 = a3 * c + s
-            a4 = a4 * c + s
-            a5 = a5 * c + s
-            a6 = a6 * c + s
-            a7 = a7 * c + s
-        out[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7
+            # wp.static in the body: Warp unrolls the loop whatever its length (the compiler would
+            # keep a loop of more than about 128 passes)
+            a = multiply_add_pass(a, wp.static(k), s)
+        out[i] = wp.dot(a, Accumulators(1.0))
 
     return straight
 
@@ -66,25 +68,10 @@ def looped(scale: wp.array(dtype=float), passes: int, out: wp.array(dtype=float)
     """The same multiply-adds as :func:`straight_kernel`'s, in a loop (small code)."""
     i = wp.tid()
     s = scale[i]
-    a0 = s
-    a1 = s + 1.0
-    a2 = s + 2.0
-    a3 = s + 3.0
-    a4 = s + 4.0
-    a5 = s + 5.0
-    a6 = s + 6.0
-    a7 = s + 7.0
+    a = start_accumulators(s)
     for k in range(passes):
-        c = float(k) * 1.0e-6 + 0.999
-        a0 = a0 * c + s
-        a1 = a1 * c + s
-        a2 = a2 * c + s
-        a3 = a3 * c + s
-        a4 = a4 * c + s
-        a5 = a5 * c + s
-        a6 = a6 * c + s
-        a7 = a7 * c + s
-    out[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7
+        a = multiply_add_pass(a, k, s)
+    out[i] = wp.dot(a, Accumulators(1.0))
 
 
 def time_graph(device, launches, repeats) -> float:
