@@ -19,7 +19,8 @@ Usage (on the GPU machine, warp on PYTHONPATH):
 Columns of PROBE_CLOCKS: 0..6 the clock at the kernel's start, after the old rows are copied (and, with candidate rows, before the row is looked up),
 after the wall loop (BVH walks, rules 1 and 2), after the new rows are written, after the
 forces, after the ended contacts' books, at the end; 8 and 9 minus the cycles spent in pass 1
-(BVH walk or candidate row, one candidate per triangle) and pass 2 (rules 1 and 2), summed over walls.
+(BVH walk or candidate row, one candidate per triangle) and pass 2 (rules 1 and 2), summed over walls;
+10 and 11 the cycles of pass 1 spent creating the hit lists and sorting them, summed over walls.
 """
 
 import pathlib
@@ -58,11 +59,19 @@ MESH_EDITS = [
     ("        row_last: int,\n    ) -> KeptContacts:",
      "        row_last: int,\n        stage_clock: wp.array2d(dtype=wp.int64),\n    ) -> KeptContacts:"),
     ("        hit_code = HitInts()  # face * 4 + feature",
-     "        if wp.static(PROBE):\n            stage_clock[i, 8] = stage_clock[i, 8] + cycle_clock()\n"
+     "        if wp.static(PROBE):\n            t_pass1 = cycle_clock()\n            stage_clock[i, 8] = stage_clock[i, 8] + t_pass1\n"
      "        hit_code = HitInts()  # face * 4 + feature"),
+    ("        hit_gap = HitFloats()\n        hits = int(0)\n",
+     "        hit_gap = HitFloats()\n"
+     "        if wp.static(PROBE):\n            stage_clock[i, 10] = stage_clock[i, 10] + (cycle_clock() - t_pass1)\n"
+     "        hits = int(0)\n"),
+    ("        # in ascending face order: rules 1 and 2 then see",
+     "        if wp.static(PROBE):\n            t_sort = cycle_clock()\n"
+     "        # in ascending face order: rules 1 and 2 then see"),
     ("        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count",
      "        if wp.static(PROBE):\n            tq = cycle_clock()\n            stage_clock[i, 8] = stage_clock[i, 8] - tq\n"
      "            stage_clock[i, 9] = stage_clock[i, 9] + tq\n"
+     "            stage_clock[i, 11] = stage_clock[i, 11] + (tq - t_sort)\n"
      "        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count"),
     ("        out = KeptContacts()\n        out.count = count\n",
      "        if wp.static(PROBE):\n            stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
@@ -102,11 +111,11 @@ SOLVER_EDITS = [
     ("            *report_rows, self._no_summary if summary is None else summary, first])\n",
      "            *report_rows, self._no_summary if summary is None else summary, first, probe_array(m)])\n"),
     ("@dataclass\nclass ContactReport:", '''def probe_array(m):
-    """Stage clocks of the mesh kernel (probe copy only): (particle_count, 10) int64."""
+    """Stage clocks of the mesh kernel (probe copy only): (particle_count, 12) int64."""
     global PROBE_CLOCKS
     a = globals().get("PROBE_CLOCKS")
     if a is None or a.shape[0] != m.particle_count or a.device != m.device:
-        PROBE_CLOCKS = wp.zeros((m.particle_count, 10), dtype=wp.int64, device=m.device)
+        PROBE_CLOCKS = wp.zeros((m.particle_count, 12), dtype=wp.int64, device=m.device)
     return PROBE_CLOCKS
 
 

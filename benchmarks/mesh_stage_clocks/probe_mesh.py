@@ -71,8 +71,10 @@ def main():
                     for t in np.argsort(-total)[:4]:
                         slot = particles[t]
                         stages = ", ".join(f"{name} {v}" for name, v in zip(STAGES, d[t]))
+                        clocks = solver_module.PROBE_CLOCKS.numpy()[slot]
                         print(f"  slow thread: particle {slot}, row {row_count[slot]} entries, {mesh_count[slot]} "
-                              f"mesh contacts, total {total[t]}; {stages}; pass1 {pass1[t]} pass2 {pass2[t]}")
+                              f"mesh contacts, total {total[t]}; {stages}; pass1 {pass1[t]} (hit lists made "
+                              f"{clocks[10]}, sorted {clocks[11]}) pass2 {pass2[t]}")
     active.assign(saved)
 
 
