@@ -23,10 +23,13 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import statistics
-import time
+import os
+import sys
 
 import warp as wp
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from graph_timing import seconds_per_replay  # noqa: E402
 
 LANES = 8  # independent accumulators: the arithmetic is not one dependent chain
 Accumulators = wp.types.vector(length=LANES, dtype=float)
@@ -75,21 +78,11 @@ def looped(scale: wp.array(dtype=float), passes: int, out: wp.array(dtype=float)
 
 
 def time_graph(device, launches, repeats) -> float:
-    """Median seconds per replay of a graph of the ``launches`` callables."""
-    with wp.ScopedCapture(device=device) as capture:
+    """Median seconds per replay of a graph of the ``launches`` callables (10 replays a run)."""
+    def record():
         for launch in launches:
             launch()
-    graph = capture.graph
-    wp.capture_launch(graph)
-    samples = []
-    for _ in range(repeats):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(10):
-            wp.capture_launch(graph)
-        wp.synchronize_device(device)
-        samples.append((time.perf_counter() - t0) / 10)
-    return statistics.median(samples)
+    return seconds_per_replay(device, record, 10, repeats)
 
 
 def main(argv=None):

@@ -30,9 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 import warp as wp
 
@@ -40,6 +38,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from bench_trial_transfer import load_scene  # noqa: E402
+from graph_timing import seconds_per_replay  # noqa: E402
 
 
 def variants(sim):
@@ -95,20 +94,9 @@ def variants(sim):
 
 def time_variant(sim, steps: int, replays: int, repeats: int) -> float:
     """Median wall time per step [s] of replays of a graph of ``steps`` steps."""
-    device = sim.model.device
-    with wp.ScopedCapture(device=device) as capture:
-        sim.solver.steps(sim.state, sim.contacts_history, sim.dt, steps)
-    graph = capture.graph
-    wp.capture_launch(graph)  # warm-up
-    samples = []
-    for _ in range(repeats):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(replays):
-            wp.capture_launch(graph)
-        wp.synchronize_device(device)
-        samples.append((time.perf_counter() - t0) / (steps * replays))
-    return statistics.median(samples)
+    return seconds_per_replay(sim.model.device,
+                              lambda: sim.solver.steps(sim.state, sim.contacts_history, sim.dt, steps),
+                              replays, repeats) / steps
 
 
 def main(argv=None):
