@@ -348,6 +348,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         row_gap: wp.array2d(dtype=float),
         row_point: wp.array2d(dtype=wp.vec3),
         row_normal: wp.array2d(dtype=wp.vec3),
+        row_kept: wp.array2d(dtype=wp.int8),
         i: int,
         row_first: int,
         row_last: int,
@@ -399,15 +400,13 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                 for k in range(row_first, row_last):
                     g = row[i, k]
                     if wp.static(evaluated):
-                        feature = int(row_feature[i, k])
-                        if feature >= 0:
-                            if hits < wp.static(MAX_NEAR_FACES):
-                                # the row ascends in face: entries order the hits as faces do
-                                hit_code[hits] = k * 4 + feature
-                                hit_gap[hits] = row_gap[i, k]
-                                hits += 1
-                            else:
-                                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+                        # only the hits rule 1 keeps (evaluate_row_candidates tested them, and
+                        # raised the face-overflow alarm where a wall has too many)
+                        if row_kept[i, k] != 0 and hits < wp.static(MAX_NEAR_FACES):
+                            # the row ascends in face: entries order the hits as faces do
+                            hit_code[hits] = k * 4 + int(row_feature[i, k])
+                            hit_gap[hits] = row_gap[i, k]
+                            hits += 1
                     else:
                         a = triangle_vertex(corners, g, 0)
                         b = triangle_vertex(corners, g, 1)
@@ -479,19 +478,20 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                 n_hit = cand.normal
                 overlap_h = cand.overlap
             # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
-            # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
+            # rounding: a face contact beats an edge one, an edge a vertex, then the lower index);
+            # evaluated row entries were tested before (the list holds only those kept)
             genuine = bool(True)
+            tested = bool(False)
+            if wp.static(evaluated):
+                tested = not walk
             for h2 in range(hits):
-                if genuine and h2 != h:
+                if genuine and not tested and h2 != h:
                     f2 = hit_code[h2] >> 2
                     feature2 = hit_code[h2] & 3
                     gap2 = hit_gap[h2]
                     if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
                             feature2 == feature and f2 < f))):
                         g2 = base + f2
-                        if wp.static(evaluated):
-                            if not walk:
-                                g2 = row[i, f2]
                         q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
                                                       triangle_vertex(corners, g2, 1),
                                                       triangle_vertex(corners, g2, 2)).point
@@ -634,44 +634,60 @@ def build_mesh_candidate_rows(
     row_count[i] = count
 
 
-@wp.kernel(enable_backward=False)
-def evaluate_row_candidates(
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return 1;
+#else
+return 0;
+#endif
+""")
+def lanes_run_together() -> int:
+    """1 on CUDA (the threads of a warp run at once), 0 on the CPU (a launch's threads run one after
+    another)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+const unsigned first = (threadIdx.x & 31u) & ~(unsigned)(lanes - 1);
+const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << first);
+__syncwarp(mask);
+#endif
+""")
+def lanes_barrier(lanes: int):
+    """CUDA: the ``lanes`` threads of this thread's group (``lanes`` a power of two up to 32, the
+    groups aligned in the warp) wait here for each other, and each then sees the group's global
+    writes made before it (``__syncwarp``). The CPU runs one lane per group (see
+    :func:`evaluate_row_candidates`): nothing to wait for."""
+    ...
+
+
+@wp.func
+def evaluate_row_entries(
+    i: int,
+    first: int,
+    stride: int,
+    count: int,
     positions: wp.array(dtype=wp.vec3),
     position_residuals: wp.array(dtype=wp.vec3),
     velocities: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
     corners: wp.array(dtype=wp.vec3),
     face_wall: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3),
     origin_residuals: wp.array(dtype=wp.vec3),
     candidate_faces: wp.array2d(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
     normal_in: wp.array2d(dtype=wp.vec3),
     overlap_in: wp.array2d(dtype=float),
     count_in: wp.array(dtype=wp.int32),
     dt: float,
-    lanes: int,
     candidate_feature: wp.array2d(dtype=wp.int8),
     candidate_gap: wp.array2d(dtype=float),
     candidate_point: wp.array2d(dtype=wp.vec3),
     candidate_normal: wp.array2d(dtype=wp.vec3),
 ):
-    """The candidate of each entry k of particle i's candidate row (walls that never move), as the
-    mesh contact kernel's row walk computes it: the triangle's box against the sphere's swept box,
-    then :func:`mesh_candidate` with the old contacts of ``normal_in``/``overlap_in`` (the rows of
-    the last step, before the contact kernel rewrites them). ``candidate_feature[i, k]`` gets the
-    contact's feature (2 face, 1 edge, 0 vertex) or -1 (no contact); ``candidate_gap`` [m],
-    ``candidate_point`` [m] and ``candidate_normal`` the rest, in the world's orientation relative
-    to the wall's origin. Launched over (lanes, slots), the slot index fastest: lane l takes the
-    entries l, l + lanes, ..., so a row's triangles are computed side by side and the contact kernel
-    that follows (``evaluated``) only reads them. Every entry below the row's count is written."""
-    lane, i = wp.tid()
-    if active[i] == 0:
-        return
-    count = candidate_count[i]
-    if lane >= count:  # also no row (-1)
-        return
+    """The candidates of entries ``first``, ``first + stride``, ... below ``count`` of particle i's
+    candidate row (see :func:`evaluate_row_candidates`)."""
     xi = positions[i]
     xi_low = position_residuals[i]
     ri = radius[i]
@@ -683,7 +699,7 @@ def evaluate_row_candidates(
     for m in range(old_count):
         old_n[m] = normal_in[i, m]
         old_o[m] = overlap_in[i, m]
-    for k in range(lane, count, lanes):
+    for k in range(first, count, stride):
         g = candidate_faces[i, k]
         w = face_wall[g]
         xb = xi - origin[w]
@@ -708,6 +724,133 @@ def evaluate_row_candidates(
                 candidate_point[i, k] = cand.point
                 candidate_normal[i, k] = cand.normal
         candidate_feature[i, k] = wp.int8(feature)
+
+
+@wp.func
+def resolve_row_entries(
+    i: int,
+    first: int,
+    stride: int,
+    count: int,
+    radius: wp.array(dtype=float),
+    corners: wp.array(dtype=wp.vec3),
+    face_wall: wp.array(dtype=wp.int32),
+    face_offset: wp.array(dtype=wp.int32),
+    candidate_faces: wp.array2d(dtype=wp.int32),
+    candidate_feature: wp.array2d(dtype=wp.int8),
+    candidate_gap: wp.array2d(dtype=float),
+    candidate_point: wp.array2d(dtype=wp.vec3),
+    candidate_kept: wp.array2d(dtype=wp.int8),
+    alarms: wp.array(dtype=wp.int32),
+):
+    """Rule 1 of the module's docstring for entries ``first``, ``first + stride``, ... below
+    ``count`` of particle i's candidate row, whose candidates are all computed:
+    ``candidate_kept[i, k]`` gets 1 where entry k is a hit that no other hit of the same wall
+    drops (a closer one containing its contact point; gaps equal to rounding: a face beats an
+    edge, an edge a vertex, then the lower entry, which is the lower face), else 0. The same test
+    on the same numbers as the contact kernel's pass 2 over a wall's hits (the row ascends in face,
+    so entries order them as faces do). A wall with more than ``MAX_NEAR_FACES`` hits raises the
+    face-overflow alarm, as the contact kernel's hit list does."""
+    ri = radius[i]
+    tolerance = ON_TRIANGLE_TOLERANCE * ri
+    tie = GAP_TIE * ri
+    for k in range(first, count, stride):
+        kept = int(0)
+        feature = int(candidate_feature[i, k])
+        if feature >= 0:
+            g = candidate_faces[i, k]
+            w = face_wall[g]
+            wall_first = face_offset[w]
+            wall_end = wall_face_end(face_offset, face_wall, w)
+            gap = candidate_gap[i, k]
+            p = candidate_point[i, k]
+            genuine = bool(True)
+            wall_hits = int(0)
+            for k2 in range(count):
+                g2 = candidate_faces[i, k2]
+                if g2 >= wall_first and g2 < wall_end:
+                    feature2 = int(candidate_feature[i, k2])
+                    if feature2 >= 0:
+                        wall_hits += 1
+                        if genuine and k2 != k:
+                            gap2 = candidate_gap[i, k2]
+                            if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
+                                    feature2 == feature and k2 < k))):
+                                q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
+                                                              triangle_vertex(corners, g2, 1),
+                                                              triangle_vertex(corners, g2, 2)).point
+                                if wp.length(q - p) < tolerance:
+                                    genuine = False
+            if wall_hits > wp.static(MAX_NEAR_FACES):
+                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, wall_hits)
+            if genuine:
+                kept = 1
+        candidate_kept[i, k] = wp.int8(kept)
+
+
+@wp.kernel(enable_backward=False)
+def evaluate_row_candidates(
+    positions: wp.array(dtype=wp.vec3),
+    position_residuals: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    corners: wp.array(dtype=wp.vec3),
+    face_wall: wp.array(dtype=wp.int32),
+    face_offset: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3),
+    origin_residuals: wp.array(dtype=wp.vec3),
+    candidate_faces: wp.array2d(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32),
+    normal_in: wp.array2d(dtype=wp.vec3),
+    overlap_in: wp.array2d(dtype=float),
+    count_in: wp.array(dtype=wp.int32),
+    dt: float,
+    lanes: int,
+    candidate_feature: wp.array2d(dtype=wp.int8),
+    candidate_gap: wp.array2d(dtype=float),
+    candidate_point: wp.array2d(dtype=wp.vec3),
+    candidate_normal: wp.array2d(dtype=wp.vec3),
+    candidate_kept: wp.array2d(dtype=wp.int8),
+    alarms: wp.array(dtype=wp.int32),
+    first_slot: int,
+):
+    """The candidate of each entry k of particle i's candidate row (walls that never move), as the
+    mesh contact kernel's row walk computes it, and whether rule 1 keeps it. First the triangle's
+    box against the sphere's swept box, then :func:`mesh_candidate` with the old contacts of
+    ``normal_in``/``overlap_in`` (the rows of the last step, before the contact kernel rewrites
+    them): ``candidate_feature[i, k]`` gets the contact's feature (2 face, 1 edge, 0 vertex) or -1
+    (no contact); ``candidate_gap`` [m], ``candidate_point`` [m] and ``candidate_normal`` the
+    rest, in the world's orientation relative to the wall's origin. Then, every candidate of the
+    row written, rule 1 (:func:`resolve_row_entries`) fills ``candidate_kept``. Launched over
+    (slots, lanes), the lane fastest, ``lanes`` a power of two up to 32: lane l takes the entries
+    l, l + lanes, ..., so a row's triangles are computed side by side, and a particle's lanes,
+    one group of a warp, wait for each other between the two (:func:`lanes_barrier`). The contact
+    kernel that follows (``evaluated``) only reads the kept entries and merges them (rule 2): a
+    thread's serial chain holds neither its row's candidates nor rule 1's tests. On the CPU the
+    first lane does the particle's whole row, in turn. Every entry below the row's count is
+    written; no thread leaves before the barrier. A launch covers slots ``first_slot``,
+    ``first_slot`` + 1, ..."""
+    slot, lane = wp.tid()
+    i = first_slot + slot
+    together = lanes_run_together()
+    first = lane
+    stride = lanes
+    if together == 0:
+        first = 0
+        stride = 1
+    count = int(0)
+    if active[i] != 0 and (together == 1 or lane == 0):
+        count = candidate_count[i]  # -1: no row
+    if count > 0:
+        evaluate_row_entries(i, first, stride, count, positions, position_residuals, velocities, radius, corners,
+                             face_wall, origin, origin_residuals, candidate_faces, normal_in, overlap_in, count_in,
+                             dt, candidate_feature, candidate_gap, candidate_point, candidate_normal)
+    if together == 1:
+        lanes_barrier(lanes)
+    if count > 0:
+        resolve_row_entries(i, first, stride, count, radius, corners, face_wall, face_offset, candidate_faces,
+                            candidate_feature, candidate_gap, candidate_point, candidate_kept, alarms)
 
 
 @wp.func
@@ -819,6 +962,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         candidate_gap: wp.array2d(dtype=float),
         candidate_point: wp.array2d(dtype=wp.vec3),
         candidate_normal: wp.array2d(dtype=wp.vec3),
+        candidate_kept: wp.array2d(dtype=wp.int8),
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -952,7 +1096,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
                                                     candidate_faces, candidate_feature, candidate_gap,
-                                                    candidate_point, candidate_normal, i, row_first, row_last)
+                                                    candidate_point, candidate_normal, candidate_kept, i, row_first,
+                                                    row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

@@ -415,26 +415,35 @@ class MeshCandidateRows:
 
     def _allocate_candidates(self):
         """The arrays :meth:`evaluate` writes, shaped as :attr:`faces` (empty without ``evaluated_first``):
-        each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal: 29 B a
-        row entry, 1.4 KB a slot at the default 48 entries (mesh scenes only)."""
+        each entry's feature (int8, -1: no contact), gap [m], contact point [m], normal, and whether
+        rule 1 keeps it (int8): 30 B a row entry, 1.4 KB a slot at the default 48 entries (mesh
+        scenes only)."""
         shape = self.faces.shape if self.evaluated_first else (0, 0)
         device = self.model.device
         self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
         self.candidate_gap = wp.zeros(shape, dtype=float, device=device)
         self.candidate_point = wp.zeros(shape, dtype=wp.vec3, device=device)
         self.candidate_normal = wp.zeros(shape, dtype=wp.vec3, device=device)
+        self.candidate_kept = wp.zeros(shape, dtype=wp.int8, device=device)
 
-    def evaluate(self, state: State, contacts: ContactHistory, dt: float):
-        """Each row entry's candidate at ``state`` (one launch, ``MESH_CANDIDATE_LANES`` threads a
-        particle; with :attr:`evaluated_first` only), just before the mesh contact kernel reads them."""
+    def evaluate(self, state: State, contacts: ContactHistory, dt: float, alarms: wp.array, *,
+                 slots: tuple[int, int] | None = None):
+        """Each row entry's candidate at ``state``, and whether rule 1 keeps it (one launch,
+        ``MESH_CANDIDATE_LANES`` threads a particle; with :attr:`evaluated_first` only), just
+        before the mesh contact kernel reads them; ``alarms`` gets the face-overflow alarm.
+        ``slots`` (first, end): only those slots' rows (default: the launch span)."""
         m = self.model
         w = m.meshes
-        wp.launch(evaluate_row_candidates, dim=(MESH_CANDIDATE_LANES, self.search.span), device=m.device,
+        first, end = slot_range(slots, self.search.span)
+        if end <= first:
+            return
+        wp.launch(evaluate_row_candidates, dim=(end - first, MESH_CANDIDATE_LANES), device=m.device,
                   block_dim=MESH_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, m.particle_radius, m.particle_active,
-            w.corners, w.face_wall, w.origin, w.origin_residuals, self.faces, self.count, contacts.mesh_normal,
-            contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES, self.candidate_feature,
-            self.candidate_gap, self.candidate_point, self.candidate_normal])
+            w.corners, w.face_wall, w.face_offset, w.origin, w.origin_residuals, self.faces, self.count,
+            contacts.mesh_normal, contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES,
+            self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal,
+            self.candidate_kept, alarms, first])
 
     def build(self, state: State, alarms: wp.array, *, slots: tuple[int, int] | None = None):
         """Rebuild every row from the current positions (one launch, no host synchronisation);
@@ -451,7 +460,8 @@ class MeshCandidateRows:
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
         return (self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared,
-                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal)
+                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal,
+                self.candidate_kept)
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -541,7 +551,8 @@ class Solver:
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device),
-                                   self._empty_float2, self._empty_vec2, self._empty_vec2)
+                                   self._empty_float2, self._empty_vec2, self._empty_vec2,
+                                   wp.zeros((0, 0), dtype=wp.int8, device=model.device))
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
@@ -923,10 +934,10 @@ class Solver:
                            slots: tuple[int, int] | None = None, alarms: wp.array | None = None):
         """The step's mesh-wall contacts: forces added (or, with :attr:`mesh_apart`, written to
         rows of their own), the mesh rows rebuilt in place; the row candidates first where
-        :attr:`MeshCandidateRows.evaluated_first`. ``slots`` and ``alarms``: see
-        :meth:`eval_mesh_forces` (the row candidates are evaluated for every slot)."""
+        :attr:`MeshCandidateRows.evaluated_first` (of the same slots). ``slots`` and ``alarms``:
+        see :meth:`eval_mesh_forces`."""
         if self.mesh_rows is not None and self.mesh_rows.evaluated_first:
-            self.mesh_rows.evaluate(state, contacts, dt)
+            self.mesh_rows.evaluate(state, contacts, dt, self.alarms if alarms is None else alarms, slots=slots)
         self.eval_mesh_forces(self._mesh_kernel, state, estimates, contacts,
                               (contacts.mesh_wall, contacts.mesh_normal, contacts.mesh_spring,
                                contacts.mesh_rolling, contacts.mesh_overlap, contacts.mesh_count), dt,
