@@ -93,21 +93,27 @@ def runs_off_and_on(choice: dict, device, scene_name, monkeypatch, *, moving_pla
 
 @pytest.mark.parametrize("scene_name", ["trial", "impacts"])
 def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, monkeypatch):
-    """Each row entry's candidate computed first, in a launch of its own (CUDA's choice,
-    ``ROW_CANDIDATES_FIRST``), against the contact kernel computing them itself: state and mesh
-    contact rows bit-identical over 3000 steps (the trial transfer with its factory, belts and
-    chute; the fast impacts on thin walls, whose remembered sides and swept crossings are in the
-    candidates too), on the CPU and, where present, on CUDA."""
+    """Each row entry's candidate, and rule 1 over them, computed first, in a launch of its own
+    (CUDA's choice, ``ROW_CANDIDATES_FIRST``), against the contact kernel computing them itself:
+    state and mesh contact rows bit-identical over 3000 steps (the trial transfer with its
+    factory, belts and chute; the fast impacts on thin walls, whose remembered sides and swept
+    crossings are in the candidates too), on the CPU and, where present, on CUDA; rule 1 dropped
+    some of the evaluated hits (a sphere near a shared edge or vertex touches several triangles)."""
     from warpdem import solver
     runs = runs_off_and_on(solver.ROW_CANDIDATES_FIRST, device, scene_name, monkeypatch)
     assert [sim.solver.mesh_rows.evaluated_first for sim in runs] == [False, True]
     touched = np.zeros(runs[1].model.particle_count, dtype=bool)
+    dropped = 0
     every = 250 if scene_name == "trial" else 25  # the impacts are brief
     for _ in range(3000 // every):
         for sim in runs:
             sim.step(every)
         assert_identical(*runs)
         touched |= runs[1].contacts_history.mesh_count.numpy() > 0
+        rows = runs[1].solver.mesh_rows
+        entries = np.arange(rows.capacity)[None, :] < rows.count.numpy()[:, None]
+        dropped += int(np.sum(entries & (rows.candidate_feature.numpy() >= 0) & (rows.candidate_kept.numpy() == 0)))
+    assert dropped > 0, "rule 1 dropped no evaluated hit: nothing to compare"
     assert touched.sum() >= (20 if scene_name == "trial" else 6), "too few mesh contacts to compare"
 
 

@@ -34,6 +34,26 @@ def launch_once(sim):
     wp.synchronize_device(sim.model.device)
 
 
+def print_warp(sim, slot: int, saved: np.ndarray, row_count: np.ndarray, mesh_count: np.ndarray):
+    """Each thread of the warp (32 slots from a multiple of 32) that holds ``slot``: its row, whether
+    it reads the row (within half the skin of the rows' build) or walks the BVHs, its contacts and
+    its pass 1 and 2 cycles, which on CUDA include the waits for the warp's other threads."""
+    clocks = solver_module.PROBE_CLOCKS.numpy()
+    search = sim.solver.search
+    x = sim.state.positions.numpy()
+    v = sim.state.velocities.numpy()
+    ref = search.reference_positions.numpy()
+    limit = float(search.max_displacement_squared)
+    first = slot - slot % 32
+    print(f"  warp of slots {first}..{first + 31}: slot active row reads-row mesh total pass1 pass2")
+    for s in range(first, min(first + 32, len(saved))):
+        d_now = float(np.sum((x[s] - ref[s]) ** 2))
+        d_prev = float(np.sum((x[s] - v[s] * sim.dt - ref[s]) ** 2))
+        reads = row_count[s] >= 0 and d_now <= limit and d_prev <= limit
+        total = int(clocks[s, 6] - clocks[s, 0]) if saved[s] else 0
+        print(f"    {s} {saved[s]} {row_count[s]} {int(reads)} {mesh_count[s]} {total} {-clocks[s, 8]} {-clocks[s, 9]}")
+
+
 def main():
     args = argparse.Namespace(device=os.environ.get("DEV", "cuda:0"), feed_rate=400.0, fill=1.0,
                               cache=os.environ.get("CACHE", "/tmp/mesh_cache"),
@@ -75,6 +95,7 @@ def main():
                         print(f"  slow thread: particle {slot}, row {row_count[slot]} entries, {mesh_count[slot]} "
                               f"mesh contacts, total {total[t]}; {stages}; pass1 {pass1[t]} (hit lists made "
                               f"{clocks[10]}, sorted {clocks[11]}) pass2 {pass2[t]}")
+                    print_warp(sim, particles[np.argmax(total)], saved, row_count, mesh_count)
     active.assign(saved)
 
 
