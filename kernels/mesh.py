@@ -317,13 +317,34 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
             and omega[2] == 0.0)
 
 
+@wp.func
+def merge_wall_contact(kept: KeptContacts, w: int, normal: wp.vec3, overlap: float) -> KeptContacts:
+    """Rule 2 of the module's docstring: ``kept`` with the genuine contact of wall ``w`` (world
+    ``normal`` from the centre towards the wall, ``overlap`` [m]) added, or merged into the first
+    kept contact whose normal is within ``MERGE_ANGLE`` of it (the deeper of the two stays); a
+    particle holds at most ``MESH_SLOTS`` contacts."""
+    out = kept
+    merged = bool(False)
+    for k in range(kept.count):
+        if not merged and wp.dot(kept.normal[k], normal) > MERGE_COS:
+            merged = True
+            if overlap > kept.overlap[k]:
+                out.wall[k] = w
+                out.normal[k] = normal
+                out.overlap[k] = overlap
+    if not merged and kept.count < wp.static(MESH_SLOTS):
+        out.wall[kept.count] = w
+        out.normal[kept.count] = normal
+        out.overlap[kept.count] = overlap
+        out.count = kept.count + 1
+    return out
+
+
 @functools.cache
-def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False):
+def make_collect_wall_contacts(rows: bool, moving: bool):
     """Build :func:`collect_wall_contacts`; ``rows`` compiles in the walk of a candidate row
     (the contact kernel's ``cached``), else it walks the BVH only; without ``moving`` every wall's
-    frame is the world's orientation and no vector is rotated; ``evaluated`` (with ``rows``,
-    without ``moving``): each row entry's candidate was computed before, one thread an entry
-    (:func:`evaluate_row_candidates`), and is read instead of computed."""
+    frame is the world's orientation and no vector is rotated."""
 
     @wp.func
     def collect_wall_contacts(
@@ -344,11 +365,6 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         old_count: int,
         alarms: wp.array(dtype=wp.int32),
         row: wp.array2d(dtype=wp.int32),
-        row_feature: wp.array2d(dtype=wp.int8),
-        row_gap: wp.array2d(dtype=float),
-        row_point: wp.array2d(dtype=wp.vec3),
-        row_normal: wp.array2d(dtype=wp.vec3),
-        row_kept: wp.array2d(dtype=wp.int8),
         i: int,
         row_first: int,
         row_last: int,
@@ -371,12 +387,9 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         ascending, of the triangles the BVH returned for a box holding lo..hi:
         :func:`build_mesh_candidate_rows`), kept where the BVH's own test (triangle box against lo..hi) keeps them: the triangles the
         walk would return; both lists are sorted by face before rules 1 and 2, so the contacts are
-        the same to the last bit. With ``evaluated`` compiled in, entry k's candidate is read from
-        ``row_feature[i, k]`` (-1: no contact), ``row_gap``, ``row_point`` and ``row_normal``
-        (:func:`evaluate_row_candidates`, the same test and function on the same inputs, launched
-        just before): a thread's serial chain then holds no candidate computation of its row. Its
-        hits are coded by entry, not face (the same order, the row ascending in face).
-        Else (a moving wall, an overflowed row) the BVH is walked.
+        the same to the last bit (a kernel built ``evaluated`` reads the outcome of both rules for the
+        row instead: :func:`evaluate_row_candidates`). Else (a moving wall, an overflowed row) the
+        BVH is walked.
         """
         # the old contacts in this wall's frame: normals, and contact points one step ago
         old_nb = SlotVectors()
@@ -390,7 +403,7 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
         # pass 1: the candidate of every triangle near the sphere, kept if it touches
         # only what rule 1 compares is kept (8 bytes a triangle, not 40: a thread's local memory is
         # what bounds this kernel on a GPU); a survivor's point, normal and overlap are computed again
-        hit_code = HitInts()  # face * 4 + feature (evaluated row entries: entry * 4 + feature)
+        hit_code = HitInts()  # face * 4 + feature
         hit_gap = HitFloats()
         hits = int(0)
         walk = bool(True)
@@ -399,27 +412,18 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                 walk = False
                 for k in range(row_first, row_last):
                     g = row[i, k]
-                    if wp.static(evaluated):
-                        # only the hits rule 1 keeps (evaluate_row_candidates tested them, and
-                        # raised the face-overflow alarm where a wall has too many)
-                        if row_kept[i, k] != 0 and hits < wp.static(MAX_NEAR_FACES):
-                            # the row ascends in face: entries order the hits as faces do
-                            hit_code[hits] = k * 4 + int(row_feature[i, k])
-                            hit_gap[hits] = row_gap[i, k]
-                            hits += 1
-                    else:
-                        a = triangle_vertex(corners, g, 0)
-                        b = triangle_vertex(corners, g, 1)
-                        c = triangle_vertex(corners, g, 2)
-                        if triangle_box_overlaps(a, b, c, lo, hi):
-                            cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
-                            if cand.hit != 0:
-                                if hits < wp.static(MAX_NEAR_FACES):
-                                    hit_code[hits] = (g - base) * 4 + cand.feature
-                                    hit_gap[hits] = cand.gap
-                                    hits += 1
-                                else:
-                                    wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
+                    a = triangle_vertex(corners, g, 0)
+                    b = triangle_vertex(corners, g, 1)
+                    c = triangle_vertex(corners, g, 2)
+                    if triangle_box_overlaps(a, b, c, lo, hi):
+                        cand = mesh_candidate(xb, xb_low, xb_prev, r, a, b, c, old_nb, old_pb, old_count)
+                        if cand.hit != 0:
+                            if hits < wp.static(MAX_NEAR_FACES):
+                                hit_code[hits] = (g - base) * 4 + cand.feature
+                                hit_gap[hits] = cand.gap
+                                hits += 1
+                            else:
+                                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, hits + 1)
         if walk:
             query = wp.mesh_query_aabb(mesh, lo, hi)
             f = int(0)
@@ -450,42 +454,20 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
             hit_gap[k] = gap_a
         tolerance = ON_TRIANGLE_TOLERANCE * r
         tie = GAP_TIE * r
-        count = kept.count
-        kept_w = kept.wall
-        kept_n = kept.normal
-        kept_o = kept.overlap
         for h in range(hits):
             f = hit_code[h] >> 2
             feature = hit_code[h] & 3
             gap = hit_gap[h]
             g = base + f
-            p = wp.vec3(0.0)
-            n_hit = wp.vec3(0.0)
-            overlap_h = float(0.0)
-            computed = bool(True)
-            if wp.static(evaluated):
-                if not walk:  # f is the row entry
-                    g = row[i, f]
-                    computed = False
-                    p = row_point[i, f]
-                    n_hit = row_normal[i, f]
-                    overlap_h = r - gap  # as mesh_candidate's overlap (r - gap, also behind the wall)
-            if computed:
-                cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
-                                      triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
-                                      old_nb, old_pb, old_count)
-                p = cand.point
-                n_hit = cand.normal
-                overlap_h = cand.overlap
+            cand = mesh_candidate(xb, xb_low, xb_prev, r, triangle_vertex(corners, g, 0),
+                                  triangle_vertex(corners, g, 1), triangle_vertex(corners, g, 2),
+                                  old_nb, old_pb, old_count)
+            p = cand.point
             # rule 1: dropped if a closer triangle contains this contact point (gaps equal to
-            # rounding: a face contact beats an edge one, an edge a vertex, then the lower index);
-            # evaluated row entries were tested before (the list holds only those kept)
+            # rounding: a face contact beats an edge one, an edge a vertex, then the lower index)
             genuine = bool(True)
-            tested = bool(False)
-            if wp.static(evaluated):
-                tested = not walk
             for h2 in range(hits):
-                if genuine and not tested and h2 != h:
+                if genuine and h2 != h:
                     f2 = hit_code[h2] >> 2
                     feature2 = hit_code[h2] & 3
                     gap2 = hit_gap[h2]
@@ -498,29 +480,11 @@ def make_collect_wall_contacts(rows: bool, moving: bool, evaluated: bool = False
                         if wp.length(q - p) < tolerance:
                             genuine = False
             if genuine:
-                # rule 2: merge with a contact of nearly the same normal, keeping the deeper one
-                n_world = n_hit
+                n_world = cand.normal
                 if wp.static(moving):
                     n_world = wp.quat_rotate(rot, n_world)
-                merged = bool(False)
-                for k in range(count):
-                    if not merged and wp.dot(kept_n[k], n_world) > MERGE_COS:
-                        merged = True
-                        if overlap_h > kept_o[k]:
-                            kept_w[k] = w
-                            kept_n[k] = n_world
-                            kept_o[k] = overlap_h
-                if not merged and count < wp.static(MESH_SLOTS):
-                    kept_w[count] = w
-                    kept_n[count] = n_world
-                    kept_o[count] = overlap_h
-                    count += 1
-        out = KeptContacts()
-        out.count = count
-        out.wall = kept_w
-        out.normal = kept_n
-        out.overlap = kept_o
-        return out
+                kept = merge_wall_contact(kept, w, n_world, cand.overlap)
+        return kept
 
     return collect_wall_contacts
 
@@ -726,11 +690,28 @@ def evaluate_row_entries(
         candidate_feature[i, k] = wp.int8(feature)
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+const unsigned lane = threadIdx.x & 31u;
+const unsigned first = lane & ~(unsigned)(lanes - 1);
+const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << first);
+const unsigned bits = __ballot_sync(mask, flag != 0) & mask;
+return (__popc(bits & ((1u << lane) - 1u)) << 8) | __popc(bits);
+#else
+return flag != 0 ? 1 : 0;
+#endif
+""")
+def lanes_rank(flag: int, lanes: int) -> int:
+    """Over this thread's group of ``lanes`` threads (see :func:`lanes_barrier`; every one of them
+    calls it): how many of the group's lower threads pass a non-zero ``flag``, times 256, plus how
+    many of the group do (CUDA: ``__ballot_sync``); on the CPU, one lane a group: 0 * 256 + (flag != 0)."""
+    ...
+
+
 @wp.func
-def resolve_row_entries(
+def row_entry_kept(
     i: int,
-    first: int,
-    stride: int,
+    k: int,
     count: int,
     radius: wp.array(dtype=float),
     corners: wp.array(dtype=wp.vec3),
@@ -740,52 +721,48 @@ def resolve_row_entries(
     candidate_feature: wp.array2d(dtype=wp.int8),
     candidate_gap: wp.array2d(dtype=float),
     candidate_point: wp.array2d(dtype=wp.vec3),
-    candidate_kept: wp.array2d(dtype=wp.int8),
     alarms: wp.array(dtype=wp.int32),
-):
-    """Rule 1 of the module's docstring for entries ``first``, ``first + stride``, ... below
-    ``count`` of particle i's candidate row, whose candidates are all computed:
-    ``candidate_kept[i, k]`` gets 1 where entry k is a hit that no other hit of the same wall
-    drops (a closer one containing its contact point; gaps equal to rounding: a face beats an
-    edge, an edge a vertex, then the lower entry, which is the lower face), else 0. The same test
-    on the same numbers as the contact kernel's pass 2 over a wall's hits (the row ascends in face,
-    so entries order them as faces do). A wall with more than ``MAX_NEAR_FACES`` hits raises the
-    face-overflow alarm, as the contact kernel's hit list does."""
+) -> int:
+    """Rule 1 of the module's docstring for entry k of particle i's candidate row (``count``
+    entries), whose candidates are all computed: 1 where entry k is a hit that no other hit of the
+    same wall drops (a closer one containing its contact point; gaps equal to rounding: a face
+    beats an edge, an edge a vertex, then the lower entry, which is the lower face), else 0. The
+    same test on the same numbers as the contact kernel's pass 2 over a wall's hits (the row
+    ascends in face, so entries order them as faces do). A wall with more than ``MAX_NEAR_FACES``
+    hits raises the face-overflow alarm, as the contact kernel's hit list does."""
+    feature = int(candidate_feature[i, k])
+    if feature < 0:
+        return 0
     ri = radius[i]
     tolerance = ON_TRIANGLE_TOLERANCE * ri
     tie = GAP_TIE * ri
-    for k in range(first, count, stride):
-        kept = int(0)
-        feature = int(candidate_feature[i, k])
-        if feature >= 0:
-            g = candidate_faces[i, k]
-            w = face_wall[g]
-            wall_first = face_offset[w]
-            wall_end = wall_face_end(face_offset, face_wall, w)
-            gap = candidate_gap[i, k]
-            p = candidate_point[i, k]
-            genuine = bool(True)
-            wall_hits = int(0)
-            for k2 in range(count):
-                g2 = candidate_faces[i, k2]
-                if g2 >= wall_first and g2 < wall_end:
-                    feature2 = int(candidate_feature[i, k2])
-                    if feature2 >= 0:
-                        wall_hits += 1
-                        if genuine and k2 != k:
-                            gap2 = candidate_gap[i, k2]
-                            if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
-                                    feature2 == feature and k2 < k))):
-                                q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
-                                                              triangle_vertex(corners, g2, 1),
-                                                              triangle_vertex(corners, g2, 2)).point
-                                if wp.length(q - p) < tolerance:
-                                    genuine = False
-            if wall_hits > wp.static(MAX_NEAR_FACES):
-                wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, wall_hits)
-            if genuine:
-                kept = 1
-        candidate_kept[i, k] = wp.int8(kept)
+    w = face_wall[candidate_faces[i, k]]
+    wall_first = face_offset[w]
+    wall_end = wall_face_end(face_offset, face_wall, w)
+    gap = candidate_gap[i, k]
+    p = candidate_point[i, k]
+    genuine = bool(True)
+    wall_hits = int(0)
+    for k2 in range(count):
+        g2 = candidate_faces[i, k2]
+        if g2 >= wall_first and g2 < wall_end:
+            feature2 = int(candidate_feature[i, k2])
+            if feature2 >= 0:
+                wall_hits += 1
+                if genuine and k2 != k:
+                    gap2 = candidate_gap[i, k2]
+                    if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
+                            feature2 == feature and k2 < k))):
+                        q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
+                                                      triangle_vertex(corners, g2, 1),
+                                                      triangle_vertex(corners, g2, 2)).point
+                        if wp.length(q - p) < tolerance:
+                            genuine = False
+    if wall_hits > wp.static(MAX_NEAR_FACES):
+        wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, wall_hits)
+    if genuine:
+        return 1
+    return 0
 
 
 @wp.kernel(enable_backward=False)
@@ -811,26 +788,29 @@ def evaluate_row_candidates(
     candidate_gap: wp.array2d(dtype=float),
     candidate_point: wp.array2d(dtype=wp.vec3),
     candidate_normal: wp.array2d(dtype=wp.vec3),
-    candidate_kept: wp.array2d(dtype=wp.int8),
+    kept_entries: wp.array2d(dtype=wp.int16),
+    kept_count: wp.array(dtype=wp.int32),
     alarms: wp.array(dtype=wp.int32),
     first_slot: int,
 ):
     """The candidate of each entry k of particle i's candidate row (walls that never move), as the
-    mesh contact kernel's row walk computes it, and whether rule 1 keeps it. First the triangle's
-    box against the sphere's swept box, then :func:`mesh_candidate` with the old contacts of
+    mesh contact kernel's row walk computes it, then rule 1 over them. First the triangle's box
+    against the sphere's swept box, then :func:`mesh_candidate` with the old contacts of
     ``normal_in``/``overlap_in`` (the rows of the last step, before the contact kernel rewrites
     them): ``candidate_feature[i, k]`` gets the contact's feature (2 face, 1 edge, 0 vertex) or -1
     (no contact); ``candidate_gap`` [m], ``candidate_point`` [m] and ``candidate_normal`` the
     rest, in the world's orientation relative to the wall's origin. Then, every candidate of the
-    row written, rule 1 (:func:`resolve_row_entries`) fills ``candidate_kept``. Launched over
-    (slots, lanes), the lane fastest, ``lanes`` a power of two up to 32: lane l takes the entries
-    l, l + lanes, ..., so a row's triangles are computed side by side, and a particle's lanes,
-    one group of a warp, wait for each other between the two (:func:`lanes_barrier`). The contact
-    kernel that follows (``evaluated``) only reads the kept entries and merges them (rule 2): a
-    thread's serial chain holds neither its row's candidates nor rule 1's tests. On the CPU the
-    first lane does the particle's whole row, in turn. Every entry below the row's count is
-    written; no thread leaves before the barrier. A launch covers slots ``first_slot``,
-    ``first_slot`` + 1, ..."""
+    row written, rule 1 (:func:`row_entry_kept`): ``kept_entries[i, :kept_count[i]]`` get the
+    entries it keeps, ascending (also for an empty row: count 0).
+
+    Launched over (slots, lanes), the lane fastest, ``lanes`` a power of two up to 32: lane l takes
+    the entries l, l + lanes, ..., so a row's triangles are computed side by side; a particle's
+    lanes, one group of a warp, wait for each other between the two rules (:func:`lanes_barrier`)
+    and place their kept entries by rank (:func:`lanes_rank`). The contact kernel that follows
+    (``evaluated``) then only merges the kept entries (rule 2): a thread's serial chain holds
+    neither its row's candidates, nor rule 1's tests, nor a walk of its row. On the CPU the first
+    lane does the particle's whole row, in turn. Every entry below the row's count is written; no
+    thread leaves before the barrier. A launch covers slots ``first_slot``, ``first_slot`` + 1, ..."""
     slot, lane = wp.tid()
     i = first_slot + slot
     together = lanes_run_together()
@@ -839,7 +819,7 @@ def evaluate_row_candidates(
     if together == 0:
         first = 0
         stride = 1
-    count = int(0)
+    count = int(-1)
     if active[i] != 0 and (together == 1 or lane == 0):
         count = candidate_count[i]  # -1: no row
     if count > 0:
@@ -848,9 +828,23 @@ def evaluate_row_candidates(
                              dt, candidate_feature, candidate_gap, candidate_point, candidate_normal)
     if together == 1:
         lanes_barrier(lanes)
+    # rule 1, a round of the group's lanes at a time (every lane of the group takes part in each)
+    placed = int(0)
+    rounds = int(0)
     if count > 0:
-        resolve_row_entries(i, first, stride, count, radius, corners, face_wall, face_offset, candidate_faces,
-                            candidate_feature, candidate_gap, candidate_point, candidate_kept, alarms)
+        rounds = (count + stride - 1) // stride
+    for r in range(rounds):
+        k = r * stride + first
+        kept = int(0)
+        if k < count:
+            kept = row_entry_kept(i, k, count, radius, corners, face_wall, face_offset, candidate_faces,
+                                  candidate_feature, candidate_gap, candidate_point, alarms)
+        rank = lanes_rank(kept, lanes)
+        if kept != 0:
+            kept_entries[i, placed + (rank >> 8)] = wp.int16(k)
+        placed += rank & 255
+    if count >= 0 and first == 0:
+        kept_count[i] = placed
 
 
 @wp.func
@@ -892,11 +886,13 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
             contacts). Where no wall moves (``moving`` off), a particle with a row visits only the walls
             it names. Moving walls, overflowed rows (count -1) and particles out of that reach walk the BVHs.
             Without it the row arguments are not read (pass empty arrays).
-        evaluated: with ``cached`` and without ``moving``: each row entry's candidate (feature, gap,
-            point, normal) was computed just before on the same state, one thread an entry
-            (:func:`evaluate_row_candidates`), and is read, not computed: the same contacts, while a
-            thread's serial chain shrinks from its row's candidates to reading them. Else the
-            ``candidate_*`` arrays are not read.
+        evaluated: with ``cached`` and without ``moving``: each row entry's candidate and rule 1 over
+            them were taken just before on the same state, a thread an entry
+            (:func:`evaluate_row_candidates`); a particle that reads its row merges the kept entries
+            (``kept_entries``, their gaps and normals; rule 2) and visits no wall: the same contacts,
+            while a thread's serial chain shrinks from its row's candidates, rule 1 and the walls'
+            set-up to a few reads. Else ``candidate_gap``, ``candidate_normal``, ``kept_entries``
+            and ``kept_count`` are not read.
         apart: write the particle's mesh forces, torques and loss terms to ``forces``/``torques``/
             ``losses`` rows of their own (overwritten: the second half kick adds them to the
             particle contacts'), so that the kernel may run beside the particle contact kernel.
@@ -918,7 +914,7 @@ def make_mesh_contact_kernel(normal_law, *, rolling: bool, moving: bool, belts: 
 def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_energy, report, rolling_model, cached,
                                evaluated, apart):
     """The cached build (arguments normalised by the public factory)."""
-    collect_wall_contacts = make_collect_wall_contacts(cached, moving, evaluated)
+    collect_wall_contacts = make_collect_wall_contacts(cached and not evaluated, moving)
     response = make_contact_response(normal_law, rolling_model if rolling else None, track_energy and not report)
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
@@ -958,11 +954,10 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         candidate_count: wp.array(dtype=wp.int32),
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
-        candidate_feature: wp.array2d(dtype=wp.int8),
         candidate_gap: wp.array2d(dtype=float),
-        candidate_point: wp.array2d(dtype=wp.vec3),
         candidate_normal: wp.array2d(dtype=wp.vec3),
-        candidate_kept: wp.array2d(dtype=wp.int8),
+        kept_entries: wp.array2d(dtype=wp.int16),
+        kept_count: wp.array(dtype=wp.int32),
         wall_in: wp.array2d(dtype=wp.int32),
         normal_in: wp.array2d(dtype=wp.vec3),
         spring_in: wp.array2d(dtype=wp.vec3),
@@ -1042,6 +1037,15 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         wall_total = mesh_ids.shape[0]
         k = int(0)  # by_row: the row's next entry
         w = int(-1)  # else: the wall visited last
+        if wp.static(evaluated):
+            if by_row:
+                # rules 1 and 2 of the row's entries were taken (evaluate_row_candidates): merge the
+                # kept ones, ascending in entry, so wall by wall and face by face as the walk does
+                for j in range(kept_count[i]):
+                    e = int(kept_entries[i, j])
+                    kept = merge_wall_contact(kept, face_wall[candidate_faces[i, e]], candidate_normal[i, e],
+                                              ri - candidate_gap[i, e])
+                k = row_count  # no wall left to visit
         while (by_row and k < row_count) or (not by_row and w + 1 < wall_total):
             row_first = int(0)
             row_last = int(-1)
@@ -1095,9 +1099,7 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
                     row_last = row_next
             kept = wp.static(collect_wall_contacts)(kept, w, mesh_ids[w], corners, face_offset[w], lo, hi,
                                                     xb, xb_low, xb_prev, ri, rot, old_n, old_o, old_count, alarms,
-                                                    candidate_faces, candidate_feature, candidate_gap,
-                                                    candidate_point, candidate_normal, candidate_kept, i, row_first,
-                                                    row_last)
+                                                    candidate_faces, i, row_first, row_last)
         count = kept.count
         kept_w = kept.wall
         kept_n = kept.normal

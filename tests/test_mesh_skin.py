@@ -112,7 +112,8 @@ def test_row_candidates_evaluated_first_change_no_contact(device, scene_name, mo
         touched |= runs[1].contacts_history.mesh_count.numpy() > 0
         rows = runs[1].solver.mesh_rows
         entries = np.arange(rows.capacity)[None, :] < rows.count.numpy()[:, None]
-        dropped += int(np.sum(entries & (rows.candidate_feature.numpy() >= 0) & (rows.candidate_kept.numpy() == 0)))
+        hits = np.sum(entries & (rows.candidate_feature.numpy() >= 0), axis=1)
+        dropped += int(np.sum(np.where(rows.count.numpy() >= 0, hits - rows.kept_count.numpy(), 0)))
     assert dropped > 0, "rule 1 dropped no evaluated hit: nothing to compare"
     assert touched.sum() >= (20 if scene_name == "trial" else 6), "too few mesh contacts to compare"
 

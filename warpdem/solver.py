@@ -415,16 +415,17 @@ class MeshCandidateRows:
 
     def _allocate_candidates(self):
         """The arrays :meth:`evaluate` writes, shaped as :attr:`faces` (empty without ``evaluated_first``):
-        each entry's feature (int8, -1: no contact), gap [m], contact point [m], normal, and whether
-        rule 1 keeps it (int8): 30 B a row entry, 1.4 KB a slot at the default 48 entries (mesh
-        scenes only)."""
+        each entry's feature (int8, -1: no contact), gap [m], contact point [m] and normal, and the
+        entries rule 1 keeps (int16 each, and their count): 31 B a row entry, 1.5 KB a slot at the
+        default 48 entries (mesh scenes only)."""
         shape = self.faces.shape if self.evaluated_first else (0, 0)
         device = self.model.device
         self.candidate_feature = wp.zeros(shape, dtype=wp.int8, device=device)
         self.candidate_gap = wp.zeros(shape, dtype=float, device=device)
         self.candidate_point = wp.zeros(shape, dtype=wp.vec3, device=device)
         self.candidate_normal = wp.zeros(shape, dtype=wp.vec3, device=device)
-        self.candidate_kept = wp.zeros(shape, dtype=wp.int8, device=device)
+        self.kept_entries = wp.zeros(shape, dtype=wp.int16, device=device)
+        self.kept_count = wp.zeros(shape[0], dtype=wp.int32, device=device)
 
     def evaluate(self, state: State, contacts: ContactHistory, dt: float, alarms: wp.array, *,
                  slots: tuple[int, int] | None = None):
@@ -443,7 +444,7 @@ class MeshCandidateRows:
             w.corners, w.face_wall, w.face_offset, w.origin, w.origin_residuals, self.faces, self.count,
             contacts.mesh_normal, contacts.mesh_overlap, contacts.mesh_count, dt, MESH_CANDIDATE_LANES,
             self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal,
-            self.candidate_kept, alarms, first])
+            self.kept_entries, self.kept_count, alarms, first])
 
     def build(self, state: State, alarms: wp.array, *, slots: tuple[int, int] | None = None):
         """Rebuild every row from the current positions (one launch, no host synchronisation);
@@ -460,8 +461,7 @@ class MeshCandidateRows:
     def kernel_args(self) -> tuple:
         """The mesh contact kernel's row arguments (``cached``)."""
         return (self.faces, self.count, self.search.reference_positions, self.search.max_displacement_squared,
-                self.candidate_feature, self.candidate_gap, self.candidate_point, self.candidate_normal,
-                self.candidate_kept)
+                self.candidate_gap, self.candidate_normal, self.kept_entries, self.kept_count)
 
     @staticmethod
     def smallest_skin(model: Model) -> float:
@@ -550,9 +550,8 @@ class Solver:
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._no_summary = self._contact_summary(0, 0.0)
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
-                                   self._empty_vec, 0.0, wp.zeros((0, 0), dtype=wp.int8, device=model.device),
-                                   self._empty_float2, self._empty_vec2, self._empty_vec2,
-                                   wp.zeros((0, 0), dtype=wp.int8, device=model.device))
+                                   self._empty_vec, 0.0, self._empty_float2, self._empty_vec2,
+                                   wp.zeros((0, 0), dtype=wp.int16, device=model.device), self._empty_int)
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows

@@ -84,8 +84,8 @@ MESH_EDITS = [
      "        xi = positions[i]\n"),
     ("        kept = KeptContacts()\n        kept.count = 0\n",
      "        kept = KeptContacts()\n        kept.count = 0\n" + mark(1, "        ")),
-    ("candidate_kept, i, row_first,\n                                                    row_last)",
-     "candidate_kept, i, row_first,\n                                                    row_last, stage_clock)"),
+    ("candidate_faces, i, row_first, row_last)",
+     "candidate_faces, i, row_first, row_last, stage_clock)"),
     ("        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n        kept_o = kept.overlap\n"
      "        for k in range(count):\n            wall_out",
      mark(2, "        ") + "        count = kept.count\n        kept_w = kept.wall\n        kept_n = kept.normal\n"
