@@ -55,11 +55,12 @@ choice on the CPU too."""
 
 ROW_CANDIDATES_FIRST = {"cpu": False, "cuda": True}
 """Where the mesh candidate rows are in use and no wall moves, whether each step first computes
-every row entry's candidate in a launch of its own (``MESH_CANDIDATE_LANES`` threads a particle,
-:func:`~warpdem.kernels.mesh.evaluate_row_candidates`) for the mesh contact kernel to read, by
-device kind. On CUDA a small scene's mesh stage is one thread's serial chain per particle, and
-the row's candidates were most of it; the CPU runs every thread in turn, so the extra launch
-only adds its loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
+every row entry's candidate, and rule 1 over them, in a launch of its own (``MESH_CANDIDATE_LANES``
+threads a particle, :func:`~warpdem.kernels.mesh.evaluate_row_candidates`), so that the mesh
+contact kernel only merges the kept entries, by device kind. On CUDA a small scene's mesh stage is
+one thread's serial chain per particle, and the row's candidates, rule 1's tests and the walk of
+the row were most of it; the CPU runs every thread in turn, so the extra launch only adds its
+loop. Tests run the CUDA choice on the CPU too; the contacts are the same."""
 
 MESH_BESIDE_PAIRS = {"cpu": True, "cuda": True}
 """Whether, in a scene of mesh walls and no clumps, the mesh contacts write their forces, torques
@@ -99,8 +100,9 @@ time on (360 against 490 us at 800 particles, eager, on this project's CPU)."""
 
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
-16th entry of the row): the trial scene's rows hold at most 10 triangles (12 before the rows'
-distance test, d7f237b)."""
+16th entry of the row), a power of two up to 32 (a particle's threads are one group of a warp,
+which waits for itself between the rules): the trial scene's rows hold at most 10 triangles (12
+before the rows' distance test, d7f237b)."""
 
 PARTICLE_BLOCK_DIM = 128
 """Threads per block of the per-particle launches other than the mesh kernel's (benchmarks may set
@@ -435,6 +437,9 @@ class MeshCandidateRows:
         ``slots`` (first, end): only those slots' rows (default: the launch span)."""
         m = self.model
         w = m.meshes
+        if MESH_CANDIDATE_LANES not in (1, 2, 4, 8, 16, 32) or MESH_BLOCK_DIM % 32:
+            raise ValueError(f"MESH_CANDIDATE_LANES is {MESH_CANDIDATE_LANES} and MESH_BLOCK_DIM {MESH_BLOCK_DIM}: "
+                             "the lanes must be a power of two from 1 to 32, the block a multiple of 32 threads")
         first, end = slot_range(slots, self.search.span)
         if end <= first:
             return

@@ -68,14 +68,14 @@ MESH_EDITS = [
     ("        # in ascending face order: rules 1 and 2 then see",
      "        if wp.static(PROBE):\n            t_sort = cycle_clock()\n"
      "        # in ascending face order: rules 1 and 2 then see"),
-    ("        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count",
+    ("        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        for h in range(hits):",
      "        if wp.static(PROBE):\n            tq = cycle_clock()\n            stage_clock[i, 8] = stage_clock[i, 8] - tq\n"
      "            stage_clock[i, 9] = stage_clock[i, 9] + tq\n"
      "            stage_clock[i, 11] = stage_clock[i, 11] + (tq - t_sort)\n"
-     "        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        count = kept.count"),
-    ("        out = KeptContacts()\n        out.count = count\n",
+     "        tolerance = ON_TRIANGLE_TOLERANCE * r\n        tie = GAP_TIE * r\n        for h in range(hits):"),
+    ("        return kept\n\n    return collect_wall_contacts",
      "        if wp.static(PROBE):\n            stage_clock[i, 9] = stage_clock[i, 9] - cycle_clock()\n"
-     "        out = KeptContacts()\n        out.count = count\n"),
+     "        return kept\n\n    return collect_wall_contacts"),
     ("        summary: ContactSummary,\n        first_slot: int,\n    ):\n        i = first_slot + wp.tid()",
      "        summary: ContactSummary,\n        first_slot: int,\n        stage_clock: wp.array2d(dtype=wp.int64),\n"
      "    ):\n        i = first_slot + wp.tid()"),
