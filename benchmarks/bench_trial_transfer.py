@@ -79,6 +79,9 @@ def main(argv=None):
     parser.add_argument("--block-dim", type=int, default=None,
                         help="threads per block of the per-particle launches other than the mesh kernel "
                              "(warpdem.solver.PARTICLE_BLOCK_DIM)")
+    parser.add_argument("--mesh-block-dim", type=int, default=None,
+                        help="threads per block of the mesh stage's launches (warpdem.solver.MESH_BLOCK_DIM, a "
+                             "multiple of 32)")
     parser.add_argument("--row-candidates-first", choices=("yes", "no"), default=None,
                         help="mesh row candidates computed in a launch of their own first, or in the mesh "
                              "kernel (warpdem.solver.ROW_CANDIDATES_FIRST; default: the device's choice)")
@@ -96,6 +99,10 @@ def main(argv=None):
 
         for kind in ("cpu", "cuda"):
             warpdem.solver.ROW_CANDIDATES_FIRST[kind] = args.row_candidates_first == "yes"
+    if args.mesh_block_dim is not None:
+        import warpdem.solver
+
+        warpdem.solver.MESH_BLOCK_DIM = args.mesh_block_dim
     if args.block_dim is not None:
         import warpdem.solver
 
