@@ -708,37 +708,6 @@ def lanes_rank(flag: int, lanes: int) -> int:
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-const unsigned lane = threadIdx.x & 31u;
-const unsigned first = lane & ~(unsigned)(lanes - 1);
-const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << first);
-return __shfl_sync(mask, value, first + source);
-#else
-return value;
-#endif
-""")
-def lanes_read_int(value: int, source: int, lanes: int) -> int:
-    """``value`` of lane ``source`` of this thread's group of ``lanes`` threads (every one of them
-    calls it; CUDA ``__shfl_sync``); on the CPU, one lane a group, this thread's own ``value``."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-const unsigned lane = threadIdx.x & 31u;
-const unsigned first = lane & ~(unsigned)(lanes - 1);
-const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << first);
-return __shfl_sync(mask, value, first + source);
-#else
-return value;
-#endif
-""")
-def lanes_read_float(value: float, source: int, lanes: int) -> float:
-    """:func:`lanes_read_int` for a float."""
-    ...
-
-
 @wp.func
 def row_entry_kept(
     i: int,
@@ -864,45 +833,6 @@ def evaluate_row_candidates(
     rounds = int(0)
     if count > 0:
         rounds = (count + stride - 1) // stride
-    if together == 1 and rounds == 1:
-        # a lane an entry: the other entries' faces, features and gaps come from their lanes'
-        # registers (not from memory, one load after another), the same tests on the same numbers
-        own_face = int(-1)
-        own_wall = int(-1)
-        own_feature = int(-1)
-        own_gap = float(0.0)
-        own_point = wp.vec3(0.0)
-        if lane < count:
-            own_face = candidate_faces[i, lane]
-            own_wall = face_wall[own_face]
-            own_feature = int(candidate_feature[i, lane])
-            own_gap = candidate_gap[i, lane]
-            own_point = candidate_point[i, lane]
-        ri = radius[i]
-        tolerance = ON_TRIANGLE_TOLERANCE * ri
-        tie = GAP_TIE * ri
-        genuine = own_feature >= 0
-        for k2 in range(count):
-            face2 = lanes_read_int(own_face, k2, lanes)
-            wall2 = lanes_read_int(own_wall, k2, lanes)
-            feature2 = lanes_read_int(own_feature, k2, lanes)
-            gap2 = lanes_read_float(own_gap, k2, lanes)
-            if genuine and k2 != lane and feature2 >= 0 and wall2 == own_wall:
-                if gap2 < own_gap - tie or (gap2 <= own_gap + tie and (feature2 > own_feature or (
-                        feature2 == own_feature and k2 < lane))):
-                    q = closest_point_on_triangle(own_point, triangle_vertex(corners, face2, 0),
-                                                  triangle_vertex(corners, face2, 1),
-                                                  triangle_vertex(corners, face2, 2)).point
-                    if wp.length(q - own_point) < tolerance:
-                        genuine = False
-        kept = int(0)
-        if genuine:
-            kept = 1
-        rank = lanes_rank(kept, lanes)
-        if kept != 0:
-            kept_entries[i, rank >> 8] = wp.int16(lane)
-        placed = rank & 255
-        rounds = 0  # done
     for r in range(rounds):
         k = r * stride + first
         kept = int(0)
