@@ -50,13 +50,15 @@ def compensated_drift(positions: wp.array(dtype=wp.vec3), position_residuals: wp
 
 
 @functools.cache
-def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
+def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares: bool = False):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
     free spheres right after their drift (no launch of its own: clumps go whole, by their centre
     of mass, in :func:`warpdem.kernels.insertion.remove_bodies`); ``finish_previous`` first gives
     each particle the previous step's second half kick (:func:`second_half_kick`, as
     :func:`integrate_kick` gives it, with the same arguments), so that consecutive steps take one
-    launch fewer."""
+    launch fewer; ``shares`` compiles in the copy of each particle's contact count of the last
+    step into the rolling caps' shares (:func:`~warpdem.kernels.contacts.count_row_contacts` on full
+    rows, one launch fewer a step)."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_kick_drift(
@@ -98,6 +100,9 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
         wall_forces: wp.array(dtype=wp.vec3),
         wall_torques: wp.array(dtype=wp.vec3),
         wall_losses: wp.array(dtype=LossTerms),
+        contact_count: wp.array(dtype=wp.int32),
+        contact_columns: int,
+        share_count: wp.array(dtype=wp.int32),
     ):
         """First half kick of v and omega with the last forces, then a full drift of x and q.
 
@@ -117,12 +122,23 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
         cell list at its drifted position (cells of width 1 / ``inv_cell`` [m]). With
         ``finish_previous`` compiled in, the previous step's second half kick comes first (its
         arguments from ``speed_limit`` on are :func:`integrate_kick`'s; the other kernel ignores them).
+        With ``shares`` compiled in and ``contact_count`` not empty, ``share_count[i]`` gets
+        min(``contact_count[i]``, ``contact_columns``), the contacts particle i's full contact row
+        holds from the last step (0 for a slot not active after the drift), before the contact
+        kernel rewrites the rows.
         """
         i = wp.tid()
         if i == 0 and time.shape[0] > 0:
             time[0] = time[0] + wp.float64(dt)
+        copy_shares = False
+        if wp.static(shares):
+            copy_shares = contact_count.shape[0] > 0
         if active[i] == 0:
+            if copy_shares:
+                share_count[i] = 0
             return
+        if copy_shares:
+            share_count[i] = wp.min(contact_count[i], contact_columns)
         f = forces[i]
         tau = torques[i]
         v_start = velocities[i]
@@ -158,6 +174,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False):
                                                gravity)
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
                                     active, park_spacing, removed_count, removed_mass, energy, removed_energy)
+                    if copy_shares:
+                        share_count[i] = 0
                     return
         if cell_head.shape[0] > 0:
             insert_into_cell(i, t, inv_cell, cell_head, cell_next)

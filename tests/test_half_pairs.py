@@ -228,3 +228,24 @@ def test_checkpoint_restarts_on_the_other_layout(monkeypatch, tmp_path, writer_h
     reader.step(99)
     assert velocity_difference(writer, reader) < LATER_VELOCITY
     assert np.abs(writer.positions() - reader.positions()).max() < LATER_POSITION * R
+
+
+@pytest.mark.parametrize("make", [dense_block, lambda: dense_block(skin=0.0)], ids=["skin", "no skin"])
+def test_shares_copied_by_the_drift_equal_their_own_launch(monkeypatch, make):
+    """On full rows, the kick-drift's copy of the contact counts into the rolling caps' shares
+    (``DRIFT_COUNTS_SHARES``, one launch fewer a step) against ``count_row_contacts`` before the
+    contact kernel: state bit-identical after 300 steps of a dense block with EPSD rolling, with
+    a neighbour skin (the kicks fused into the next drift) and without (the drift fills the cell
+    list, a kick of its own each step)."""
+    runs = []
+    for copied in (False, True):
+        monkeypatch.setattr(solver_module, "DRIFT_COUNTS_SHARES", copied)
+        runs.append(build(monkeypatch, make, False))
+        assert runs[-1].solver.drift_counts_shares == copied
+    for sim in runs:
+        sim.step(300)
+    for name in ("positions", "velocities", "angular_velocities", "orientations"):
+        np.testing.assert_array_equal(getattr(runs[0].state, name).numpy(), getattr(runs[1].state, name).numpy(),
+                                      err_msg=name)
+    np.testing.assert_array_equal(runs[0].solver.share_count.numpy(), runs[1].solver.share_count.numpy())
+    assert runs[1].solver.share_count.numpy().max() >= 2, "no particle with several contacts to share a cap"

@@ -98,6 +98,13 @@ of the rows on two threads (``CPU_MESH_LANE``, :meth:`Solver.lane_stages`): the 
 the neighbour rows as well, which the trial scene's rebuild spends about 0.7 of its candidate rows'
 time on (360 against 490 us at 800 particles, eager, on this project's CPU)."""
 
+DRIFT_COUNTS_SHARES = True
+"""With rolling friction on full contact rows (CUDA; the CPU with CUDA's choices), whether each
+step's kick-drift launch copies the contact counts of the last step into the rolling caps' shares
+(``make_kick_drift_kernel``'s ``shares``), instead of a launch of its own before the contact
+kernel (:func:`~warpdem.kernels.contacts.count_row_contacts`): the same counts, one launch fewer a
+step. False keeps the launch (the tests compare both)."""
+
 MESH_CANDIDATE_LANES = 16
 """Threads a particle of :func:`~warpdem.kernels.mesh.evaluate_row_candidates` (each takes every
 16th entry of the row), a power of two up to 32 (a particle's threads are one group of a warp,
@@ -557,7 +564,12 @@ class Solver:
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0, self._empty_float2, self._empty_vec2,
                                    wp.zeros((0, 0), dtype=wp.int16, device=model.device), self._empty_int)
-        self._kick_drift_kernel = make_kick_drift_kernel(f.removal)
+        self.drift_counts_shares = DRIFT_COUNTS_SHARES and f.rolling_friction and not self.half_pairs
+        """The kick-drift copies the shares (``DRIFT_COUNTS_SHARES``) where :meth:`steps` passes it
+        the contact rows; :meth:`_launch_contacts` counts them itself otherwise."""
+        self._shares_counted = False
+        """Set by a kick-drift that copied the shares, cleared by the contact launch that reads them."""
+        self._kick_drift_kernel = make_kick_drift_kernel(f.removal, shares=self.drift_counts_shares)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
         (``KICK_EMPTIES_CELLS``)."""
@@ -567,7 +579,8 @@ class Solver:
         step's second half kick (one launch a step fewer): no clumps (their spheres' velocities
         come from the bodies' kick, after the spheres'), and no kick emptying the cell list that
         the same step's drift fills (``FUSE_KICKS``)."""
-        self._finishing_kick_drift_kernel = make_kick_drift_kernel(f.removal, True) if self.kicks_fuse else None
+        self._finishing_kick_drift_kernel = make_kick_drift_kernel(
+            f.removal, True, shares=self.drift_counts_shares) if self.kicks_fuse else None
         self.mesh_rows = None
         """Mesh candidate rows kept with the neighbour skin (:class:`MeshCandidateRows`), or None:
         no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
@@ -647,7 +660,7 @@ class Solver:
         :meth:`step` leaves them)."""
         try:
             for k in range(count):
-                self.step_start(state, dt, finish_previous=self.kicks_fuse and k > 0)
+                self.step_start(state, dt, finish_previous=self.kicks_fuse and k > 0, contacts=contacts)
                 self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
                 if not self.kicks_fuse or k == count - 1:
                     self.step_end(state, dt)
@@ -656,14 +669,16 @@ class Solver:
                 self.search.clear()
             raise
 
-    def step_start(self, state: State, dt: float, *, rebuild: bool = True, finish_previous: bool = False):
+    def step_start(self, state: State, dt: float, *, rebuild: bool = True, finish_previous: bool = False,
+                   contacts: ContactHistory | None = None):
         """The step's stages before the contact forces: kick and drift, the neighbour search.
         ``rebuild`` False (with a skin): the rebuild test only, the rebuild left to the caller
         (:meth:`lane_stages`); ``finish_previous``: the kick-drift first gives the previous step's
-        second half kick (:meth:`steps`)."""
+        second half kick (:meth:`steps`); ``contacts``: the step's contact rows, whose counts the
+        kick-drift copies into the rolling caps' shares where :attr:`drift_counts_shares`."""
         fused = self.search.drift_inserts
         # + device clock, removal, skin check
-        self.integrate_kick_drift(state, dt, fill_cells=fused, finish_previous=finish_previous)
+        self.integrate_kick_drift(state, dt, fill_cells=fused, finish_previous=finish_previous, contacts=contacts)
         self.integrate_clumps_kick_drift(state, dt)
         self.remove_clumps(state, dt)
         if fused:
@@ -728,16 +743,22 @@ class Solver:
         return LaneStages(lambda: self.step_start(state, dt, rebuild=rows is None), rebuild_main, rebuild_second,
                           main_lane, second_lane, lambda: self.step_end(state, dt), start_finishing)
 
-    def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False, finish_previous: bool = False):
+    def integrate_kick_drift(self, state: State, dt: float, *, fill_cells: bool = False, finish_previous: bool = False,
+                             contacts: ContactHistory | None = None):
         """Half kick and drift of every sphere, with what needs the drifted positions folded in
         (one launch): the device clock advances by dt where moving walls read it, free spheres
         that left the domain or entered a sink are removed, and the neighbour skin's
         displacement check runs (see :class:`NeighborSearch`). ``fill_cells``: also insert each
         particle into the neighbour cell list (``Solver.step`` only: the kick must empty it).
         ``finish_previous`` (where :attr:`kicks_fuse`): first the previous step's second half kick,
-        as :meth:`step_end` gives it."""
+        as :meth:`step_end` gives it. ``contacts``: see :meth:`step_start`."""
         m = self.model
         search = self.search
+        if contacts is not None and self.drift_counts_shares:
+            shares = (contacts.count, contacts.capacity, self.share_count)
+            self._shares_counted = True
+        else:
+            shares = (self._empty_int, 0, self._empty_int)
         if search.drift_checks_displacement:
             check = (search.reference_positions, search.max_displacement_squared, search.rebuild_flag)
         else:
@@ -760,7 +781,7 @@ class Solver:
             state.forces, state.torques, m.particle_inv_mass, m.particle_inv_inertia,
             m.particle_active, self._gravity, dt, self.velocity_estimates, self.angular_velocity_estimates,
             clock, *check, *removal, *(self._cell_args() if fill_cells else (self._empty_int, self._empty_int, 1.0)),
-            *kick])
+            *kick, *shares])
 
     def _kick_books(self, state: State) -> tuple:
         """The second half kick's loss arguments: the loss terms and ``dissipated`` where it books."""
@@ -961,8 +982,11 @@ class Solver:
         if self.half_pairs:
             self._lower_contacts.zero_()
         # the rolling caps' shares, the contacts of the last step: only a step's rolling torque reads them
-        share_count = self.count_shares(contacts) if m.features.rolling_friction and dt > 0.0 else \
-            self.search.neighbor_count
+        if m.features.rolling_friction and dt > 0.0:
+            share_count = self.share_count if self._shares_counted else self.count_shares(contacts)
+        else:
+            share_count = self.search.neighbor_count
+        self._shares_counted = False
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
