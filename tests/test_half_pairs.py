@@ -36,7 +36,7 @@ HAIR = 1e-5
 of 90 contacts of the dense block after 200 steps, at 1.9e-7 R)."""
 
 
-def dense_block(side=6, layers=6, skin=0.4):
+def dense_block(side=6, layers=6, skin=0.4, device="cpu"):
     """Spheres of a slightly compressed, jittered simple-cubic block in a box, EPSD rolling, skin."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=0.05)
@@ -50,7 +50,7 @@ def dense_block(side=6, layers=6, skin=0.4):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model="epsd"), rayleigh_fraction=0.2,
-                             device="cpu", neighbor_skin=skin, max_contacts_per_particle=8)
+                             device=device, neighbor_skin=skin, max_contacts_per_particle=8)
 
 
 def slope(clumps=False):
@@ -230,17 +230,18 @@ def test_checkpoint_restarts_on_the_other_layout(monkeypatch, tmp_path, writer_h
     assert np.abs(writer.positions() - reader.positions()).max() < LATER_POSITION * R
 
 
-@pytest.mark.parametrize("make", [dense_block, lambda: dense_block(skin=0.0)], ids=["skin", "no skin"])
-def test_shares_copied_by_the_drift_equal_their_own_launch(monkeypatch, make):
+@pytest.mark.parametrize("skin", [0.4, 0.0], ids=["skin", "no skin"])
+def test_shares_copied_by_the_drift_equal_their_own_launch(monkeypatch, skin, device):
     """On full rows, the kick-drift's copy of the contact counts into the rolling caps' shares
     (``DRIFT_COUNTS_SHARES``, one launch fewer a step) against ``count_row_contacts`` before the
     contact kernel: state bit-identical after 300 steps of a dense block with EPSD rolling, with
     a neighbour skin (the kicks fused into the next drift) and without (the drift fills the cell
-    list, a kick of its own each step)."""
+    list, a kick of its own each step), on the CPU and, where present, on CUDA."""
+    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", False)
     runs = []
     for copied in (False, True):
         monkeypatch.setattr(solver_module, "DRIFT_COUNTS_SHARES", copied)
-        runs.append(build(monkeypatch, make, False))
+        runs.append(dense_block(skin=skin, device=device))
         assert runs[-1].solver.drift_counts_shares == copied
     for sim in runs:
         sim.step(300)
