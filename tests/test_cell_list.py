@@ -188,13 +188,15 @@ def test_a_plain_step_is_four_launches():
     """Spheres and planes: without a skin kick-drift (filling the cell list), neighbour rows,
     contacts, kick (emptying it); with a skin and no rebuild due, kick-drift (with the
     displacement check), contacts, kick; with rolling friction, either way, the count of each
-    contact row's entries before the contacts (the rolling caps' shares); a due rebuild adds the
+    contact row's entries before the contacts (the rolling caps' shares), unless the kick-drift
+    copies them (full rows: ``drift_counts_shares``); a due rebuild adds the
     plane masks, insert, rows, clear. Energy tracking (on by default) adds no launch: without
     mesh walls or clumps the contact kernel books the losses itself."""
     sim = settling_box("cpu", 0.0)
     assert sim.solver.track_energy
-    shares = 1 if sim.model.features.rolling_friction else 0
-    assert shares == 1
+    assert sim.model.features.rolling_friction
+    assert sim.solver.drift_counts_shares == (not sim.solver.half_pairs)
+    shares = 0 if sim.solver.drift_counts_shares else 1
     assert count_step_launches(sim) == 4 + shares
     assert np.all(sim.solver.search.cell_head.numpy() == -1)  # emptied again by the kick
     skinned = settling_box("cpu", 0.4)
