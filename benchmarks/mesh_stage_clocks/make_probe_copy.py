@@ -101,6 +101,25 @@ MESH_EDITS = [
      + "\n    return mesh_contact_kernel"),
 ]
 
+def eval_mark(column: int, indent: str) -> str:
+    return f"{indent}if wp.static(PROBE):\n{indent}    eval_clock[i * lanes + lane, {column}] = cycle_clock()\n"
+
+
+EVAL_EDITS = [
+    ("    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n):\n    \"\"\"The candidate of each entry k",
+     "    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n    eval_clock: wp.array2d(dtype=wp.int64),\n):\n"
+     "    \"\"\"The candidate of each entry k"),
+    ("    slot, lane = wp.tid()\n    i = first_slot + slot\n",
+     "    slot, lane = wp.tid()\n    i = first_slot + slot\n" + eval_mark(0, "    ")),
+    ("    if together == 1:\n        lanes_barrier(lanes)\n",
+     eval_mark(1, "    ") + "    if together == 1:\n        lanes_barrier(lanes)\n" + eval_mark(2, "    ")),
+    ("    if count >= 0 and first == 0:\n        kept_count[i] = placed\n",
+     eval_mark(3, "    ") + "    if count >= 0 and first == 0:\n        kept_count[i] = placed\n" + eval_mark(4, "    ")),
+]
+"""Stage clocks of the row candidates' launch (``evaluate_row_candidates``), a row a lane of each
+particle (``PROBE_EVAL_CLOCKS``, (particle_count * lanes, 5)): at its start, after the candidates,
+after the lanes' barrier, after rule 1 and the kept list, at the end."""
+
 NOINLINE_DECORATOR = "    @wp.func(inline=False if __import__('os').environ.get('WARPDEM_NOINLINE') == '1' else None)\n"
 CONTACT_EDITS = [
     ("    @wp.func\n    def stored_energy(", NOINLINE_DECORATOR + "    def stored_energy("),
@@ -110,7 +129,19 @@ CONTACT_EDITS = [
 SOLVER_EDITS = [
     ("            *report_rows, self._no_summary if summary is None else summary, first])\n",
      "            *report_rows, self._no_summary if summary is None else summary, first, probe_array(m)])\n"),
-    ("@dataclass\nclass ContactReport:", '''def probe_array(m):
+    ("            self.kept_entries, self.kept_count, alarms, first])",
+     "            self.kept_entries, self.kept_count, alarms, first, eval_probe_array(m)])"),
+    ("@dataclass\nclass ContactReport:", '''def eval_probe_array(m):
+    """Stage clocks of the row candidates' launch (probe copy only): (particle_count * lanes, 5) int64."""
+    global PROBE_EVAL_CLOCKS
+    a = globals().get("PROBE_EVAL_CLOCKS")
+    rows = m.particle_count * MESH_CANDIDATE_LANES
+    if a is None or a.shape[0] != rows or a.device != m.device:
+        PROBE_EVAL_CLOCKS = wp.zeros((rows, 5), dtype=wp.int64, device=m.device)
+    return PROBE_EVAL_CLOCKS
+
+
+def probe_array(m):
     """Stage clocks of the mesh kernel (probe copy only): (particle_count, 12) int64."""
     global PROBE_CLOCKS
     a = globals().get("PROBE_CLOCKS")
@@ -140,7 +171,7 @@ def main():
     for part in ("kernels", "warpdem", "scenes", "benchmarks"):
         shutil.copytree(root / part, dest / part, dirs_exist_ok=True,
                         ignore=shutil.ignore_patterns("__pycache__", ".bench_cache"))
-    edit(dest / "kernels" / "mesh.py", MESH_EDITS)
+    edit(dest / "kernels" / "mesh.py", MESH_EDITS + EVAL_EDITS)
     edit(dest / "kernels" / "contacts.py", CONTACT_EDITS)
     edit(dest / "warpdem" / "solver.py", SOLVER_EDITS)
     print(f"instrumented copy in {dest}")

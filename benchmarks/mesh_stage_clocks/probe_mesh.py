@@ -28,7 +28,36 @@ def stage_cycles(particles: np.ndarray):
     return np.diff(clocks[:, :7], axis=1), -clocks[:, 8], -clocks[:, 9]
 
 
+EVAL_STAGES = ["candidates", "barrier", "rule 1 and kept list", "count"]
+"""Differences of PROBE_EVAL_CLOCKS columns 0..4 (the row candidates' launch, see make_probe_copy.py)."""
+
+
+def eval_cycles(sim, particles: np.ndarray):
+    """Cycles per stage of the row candidates' launch, (lanes of ``particles`` whose row has
+    entries, 4), or None where the launch does not run (``evaluated_first`` off)."""
+    clocks = getattr(solver_module, "PROBE_EVAL_CLOCKS", None)
+    rows = sim.solver.mesh_rows
+    if clocks is None or rows is None or not rows.evaluated_first:
+        return None
+    lanes = solver_module.MESH_CANDIDATE_LANES
+    counts = rows.count.numpy()[particles]
+    particles = particles[counts > 0]
+    index = (particles[:, None] * lanes + np.arange(lanes)[None, :]).ravel()
+    return np.diff(clocks.numpy()[index, :5], axis=1)
+
+
+def print_eval(label: str, d):
+    if d is None or len(d) == 0:
+        return
+    total = d.sum(axis=1)
+    stages = ", ".join(f"{name} {np.median(d[:, k]):.0f}/{d[:, k].max()}" for k, name in enumerate(EVAL_STAGES))
+    print(f"  row candidates' launch, {label}: total median {np.median(total):.0f} max {total.max()} cycles "
+          f"over {len(d)} lanes; per stage median/max: {stages}")
+
+
 def launch_once(sim):
+    if getattr(solver_module, "PROBE_EVAL_CLOCKS", None) is not None:
+        solver_module.PROBE_EVAL_CLOCKS.zero_()
     solver_module.PROBE_CLOCKS.zero_()
     bmk.launch(sim, sim.solver._mesh_kernel)
     wp.synchronize_device(sim.model.device)
@@ -76,6 +105,7 @@ def main():
             launch_once(sim)
             d, pass1, pass2 = stage_cycles(particles)
             total = d.sum(axis=1)
+            print_eval(f"{label} launch {rep}", eval_cycles(sim, particles))
             if len(particles) == 1:
                 stages = ", ".join(f"{name} {v}" for name, v in zip(STAGES, d[0]))
                 print(f"{label} launch {rep}: total {total[0]} cycles; {stages}; pass1 {pass1[0]} pass2 {pass2[0]}")
