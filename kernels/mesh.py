@@ -44,7 +44,10 @@ Candidate rows (with a neighbour skin): where the neighbour rows are rebuilt,
 its box enlarged by the skin; until the next rebuild the contact kernel (``cached``) reads them
 from that row instead of walking the static walls' BVHs, and gets the same triangles in the same
 order (see the kernel's docstring), so the same contacts to the last bit. Walls that move
-rigidly are walked every step. In a scene where no wall moves, the row also says which walls a
+rigidly are walked every step. Where no wall moves, a step may first take rules 1 and 2 apart
+(:func:`evaluate_row_candidates`, CUDA's choice): a particle's lanes compute its row's candidates
+side by side, apply rule 1 to them, and list the entries it keeps; the contact kernel's thread then
+only merges those (rule 2, :func:`merge_wall_contact`) before the forces. In a scene where no wall moves, the row also says which walls a
 particle visits at all: only those it names (the walls' frames, box tests and per-wall set-up of
 the others cost nothing), where otherwise every wall is tried in turn.
 
