@@ -120,6 +120,38 @@ EVAL_EDITS = [
 particle (``PROBE_EVAL_CLOCKS``, (particle_count * lanes, 5)): at its start, after the candidates,
 after the lanes' barrier, after rule 1 and the kept list, at the end."""
 
+def build_mark(text: str, indent: str) -> str:
+    return f"{indent}if wp.static(PROBE):\n{indent}    {text}\n"
+
+
+BUILD_EDITS = [
+    ("    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n):\n    \"\"\"Fill each particle's candidate row",
+     "    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n    build_clock: wp.array2d(dtype=wp.int64),\n):\n"
+     "    \"\"\"Fill each particle's candidate row"),
+    ("    i = first_slot + wp.tid()\n    if active[i] == 0:\n        row_count[i] = -1",
+     "    i = first_slot + wp.tid()\n" + build_mark("build_clock[i, 0] = cycle_clock()", "    ")
+     + "    if active[i] == 0:\n        row_count[i] = -1"),
+    ("    head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory\n",
+     "    head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory\n"
+     + build_mark("t_walls = cycle_clock()", "    ")),
+    ("                    closest = closest_point_on_triangle(xb, triangle_vertex(corners, g, 0),",
+     build_mark("t_c = cycle_clock()", "                    ")
+     + "                    closest = closest_point_on_triangle(xb, triangle_vertex(corners, g, 0),"),
+    ("                    offset = closest.point - xb\n",
+     "                    offset = closest.point - xb\n"
+     + build_mark("build_clock[i, 2] = build_clock[i, 2] + (cycle_clock() - t_c)", "                    ")
+     + build_mark("build_clock[i, 4] = build_clock[i, 4] + wp.int64(1)", "                    ")),
+    ("    if count > capacity:\n        wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)",
+     build_mark("build_clock[i, 1] = cycle_clock() - t_walls", "    ")
+     + "    if count > capacity:\n        wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)"),
+    ("    row_count[i] = count\n\n\n@wp.func_native",
+     "    row_count[i] = count\n" + build_mark("build_clock[i, 3] = cycle_clock()", "    ") + "\n\n@wp.func_native"),
+]
+"""Stage clocks of the candidate rows' build (``build_mesh_candidate_rows``, ``PROBE_BUILD_CLOCKS``,
+(particle_count, 5)): 0 its start, 3 its end, 1 the cycles of the loop over the walls (box tests, BVH
+walks, the triangles' closest points and the row's insertion sort), 2 those of the closest points
+alone, 4 how many triangles the BVH walks returned."""
+
 NOINLINE_DECORATOR = "    @wp.func(inline=False if __import__('os').environ.get('WARPDEM_NOINLINE') == '1' else None)\n"
 CONTACT_EDITS = [
     ("    @wp.func\n    def stored_energy(", NOINLINE_DECORATOR + "    def stored_energy("),
@@ -131,7 +163,19 @@ SOLVER_EDITS = [
      "            *report_rows, self._no_summary if summary is None else summary, first, probe_array(m)])\n"),
     ("            self.kept_entries, self.kept_count, alarms, first])",
      "            self.kept_entries, self.kept_count, alarms, first, eval_probe_array(m)])"),
-    ("@dataclass\nclass ContactReport:", '''def eval_probe_array(m):
+    ("            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms, first])",
+     "            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms, first,\n"
+     "            build_probe_array(m)])"),
+    ("@dataclass\nclass ContactReport:", '''def build_probe_array(m):
+    """Stage clocks of the candidate rows' build (probe copy only): (particle_count, 5) int64."""
+    global PROBE_BUILD_CLOCKS
+    a = globals().get("PROBE_BUILD_CLOCKS")
+    if a is None or a.shape[0] != m.particle_count or a.device != m.device:
+        PROBE_BUILD_CLOCKS = wp.zeros((m.particle_count, 5), dtype=wp.int64, device=m.device)
+    return PROBE_BUILD_CLOCKS
+
+
+def eval_probe_array(m):
     """Stage clocks of the row candidates' launch (probe copy only): (particle_count * lanes, 5) int64."""
     global PROBE_EVAL_CLOCKS
     a = globals().get("PROBE_EVAL_CLOCKS")
@@ -171,7 +215,7 @@ def main():
     for part in ("kernels", "warpdem", "scenes", "benchmarks"):
         shutil.copytree(root / part, dest / part, dirs_exist_ok=True,
                         ignore=shutil.ignore_patterns("__pycache__", ".bench_cache"))
-    edit(dest / "kernels" / "mesh.py", MESH_EDITS + EVAL_EDITS)
+    edit(dest / "kernels" / "mesh.py", MESH_EDITS + EVAL_EDITS + BUILD_EDITS)
     edit(dest / "kernels" / "contacts.py", CONTACT_EDITS)
     edit(dest / "warpdem" / "solver.py", SOLVER_EDITS)
     print(f"instrumented copy in {dest}")

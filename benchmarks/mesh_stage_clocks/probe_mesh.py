@@ -127,6 +127,33 @@ def main():
                               f"{clocks[10]}, sorted {clocks[11]}) pass2 {pass2[t]}")
                     print_warp(sim, particles[np.argmax(total)], saved, row_count, mesh_count)
     active.assign(saved)
+    print_build(sim)
+
+
+def print_build(sim):
+    """One build of the candidate rows from the present positions (as loading the state built
+    them), with its clocks: the slowest threads' total, wall loop and closest points, and how many
+    triangles their walks returned."""
+    rows = sim.solver.mesh_rows
+    if rows is None:
+        return
+    for rep in range(2):
+        if getattr(solver_module, "PROBE_BUILD_CLOCKS", None) is not None:
+            solver_module.PROBE_BUILD_CLOCKS.zero_()
+        rows.build(sim.state, sim.solver.alarms)
+        wp.synchronize_device(sim.model.device)
+    clocks = solver_module.PROBE_BUILD_CLOCKS.numpy()
+    active = np.nonzero(sim.model.particle_active.numpy())[0]
+    total = clocks[active, 3] - clocks[active, 0]
+    count = rows.count.numpy()
+    print(f"candidate rows' build: total median {np.median(total):.0f} max {total.max()} cycles over {len(active)} "
+          f"particles; walls loop median {np.median(clocks[active, 1]):.0f}, closest points median "
+          f"{np.median(clocks[active, 2]):.0f}, triangles returned median {np.median(clocks[active, 4]):.0f} "
+          f"max {clocks[active, 4].max()}")
+    for t in np.argsort(-total)[:4]:
+        s = active[t]
+        print(f"  slow thread: particle {s}, total {total[t]}, walls loop {clocks[s, 1]}, closest points {clocks[s, 2]}, "
+              f"triangles returned {clocks[s, 4]}, row {count[s]} entries")
 
 
 if __name__ == "__main__":
