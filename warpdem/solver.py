@@ -566,9 +566,7 @@ class Solver:
                                    wp.zeros((0, 0), dtype=wp.int16, device=model.device), self._empty_int)
         self.drift_counts_shares = DRIFT_COUNTS_SHARES and f.rolling_friction and not self.half_pairs
         """The kick-drift copies the shares (``DRIFT_COUNTS_SHARES``) where :meth:`steps` passes it
-        the contact rows; :meth:`_launch_contacts` counts them itself otherwise."""
-        self._shares_counted = False
-        """Set by a kick-drift that copied the shares, cleared by the contact launch that reads them."""
+        the contact rows (and tells the contact launch so); the contact launch counts them otherwise."""
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal, shares=self.drift_counts_shares)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
@@ -661,7 +659,8 @@ class Solver:
         try:
             for k in range(count):
                 self.step_start(state, dt, finish_previous=self.kicks_fuse and k > 0, contacts=contacts)
-                self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True)
+                self.eval_contact_forces(state, contacts, dt, kick_adds_walls=True,
+                                         shares_copied=self.drift_counts_shares)
                 if not self.kicks_fuse or k == count - 1:
                     self.step_end(state, dt)
         except BaseException:
@@ -756,7 +755,6 @@ class Solver:
         search = self.search
         if contacts is not None and self.drift_counts_shares:
             shares = (contacts.count, contacts.capacity, self.share_count)
-            self._shares_counted = True
         else:
             shares = (self._empty_int, 0, self._empty_int)
         if search.drift_checks_displacement:
@@ -915,14 +913,15 @@ class Solver:
             *self._kick_books(state), *walls])
 
     def eval_contact_forces(self, state: State, contacts: ContactHistory, dt: float, *,
-                            kick_adds_walls: bool = False):
+                            kick_adds_walls: bool = False, shares_copied: bool = False):
         """Contact forces and torques at the current positions; advances the contact history by dt.
 
         With dt = 0 (the first evaluation) the dashpots see the state's own velocities. The
         rows are rebuilt in place. With :attr:`mesh_apart` the mesh stage runs beside the particle
         contacts (a stream of its own on CUDA) into rows of its own, which are then added to the
         state's forces, torques and loss terms, or left for the kick to add (``kick_adds_walls``:
-        ``Solver.step``, whose kick is passed ``add_walls``).
+        ``Solver.step``, whose kick is passed ``add_walls``). ``shares_copied``: this step's
+        kick-drift copied the rolling caps' shares (:meth:`steps`), else the contact launch counts them.
         """
         m = self.model
         estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
@@ -935,7 +934,7 @@ class Solver:
                 self.eval_mesh_contacts(state, contacts, estimates, dt)
         elif self.mesh_apart:
             self.eval_mesh_contacts(state, contacts, estimates, dt)
-        self.eval_pair_contacts(state, contacts, estimates, dt)
+        self.eval_pair_contacts(state, contacts, estimates, dt, shares_copied=shares_copied)
         if side is not None:
             main.wait_stream(side)  # join
         if m.features.meshes and not self.mesh_apart:
@@ -945,15 +944,18 @@ class Solver:
                 state.forces, state.torques, self._losses, m.particle_active, self.wall_forces, self.wall_torques,
                 self.wall_losses if self._losses.shape[0] > 0 else self._no_losses])
 
-    def eval_pair_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float):
-        """The step's particle and plane contacts (the contact rows rebuilt in place)."""
+    def eval_pair_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float, *,
+                           shares_copied: bool = False):
+        """The step's particle and plane contacts (the contact rows rebuilt in place);
+        ``shares_copied``: see :meth:`eval_contact_forces`."""
         if self.half_pairs:  # the kernel adds the reactions to particles whose threads run later
             state.forces.zero_()
             state.torques.zero_()
             self._losses.zero_()
         self._launch_contacts(self._contact_kernel, state, estimates, contacts,
                               (contacts.other, contacts.spring, contacts.rolling, contacts.count), dt,
-                              self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2)
+                              self._empty_float2, self._empty_vec2, self._empty_vec2, self._empty_float2,
+                              shares_copied=shares_copied)
 
     def eval_mesh_contacts(self, state: State, contacts: ContactHistory, estimates, dt: float, *,
                            slots: tuple[int, int] | None = None, alarms: wp.array | None = None):
@@ -976,17 +978,17 @@ class Solver:
         self.search.update(state, self.alarms)
 
     def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy,
-                         summary: ContactSummary | None = None, plane_masks: bool = True):
-        """One launch of a contact kernel; ``plane_masks`` False has it test every plane (reports)."""
+                         summary: ContactSummary | None = None, plane_masks: bool = True, shares_copied: bool = False):
+        """One launch of a contact kernel; ``plane_masks`` False has it test every plane (reports);
+        ``shares_copied``: :attr:`share_count` already holds this step's shares (the kick-drift copied them)."""
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
         # the rolling caps' shares, the contacts of the last step: only a step's rolling torque reads them
         if m.features.rolling_friction and dt > 0.0:
-            share_count = self.share_count if self._shares_counted else self.count_shares(contacts)
+            share_count = self.share_count if shares_copied else self.count_shares(contacts)
         else:
             share_count = self.search.neighbor_count
-        self._shares_counted = False
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
