@@ -46,8 +46,13 @@ MESH_SLOTS = 8
 '''
 
 
+def probed(text: str, indent: str) -> str:
+    """A line of the probe copy, compiled in only with WARPDEM_PROBE=1."""
+    return f"{indent}if wp.static(PROBE):\n{indent}    {text}\n"
+
+
 def mark(column: int, indent: str) -> str:
-    return f"{indent}if wp.static(PROBE):\n{indent}    stage_clock[i, {column}] = cycle_clock()\n"
+    return probed(f"stage_clock[i, {column}] = cycle_clock()", indent)
 
 
 MESH_EDITS = [
@@ -101,8 +106,9 @@ MESH_EDITS = [
      + "\n    return mesh_contact_kernel"),
 ]
 
+
 def eval_mark(column: int, indent: str) -> str:
-    return f"{indent}if wp.static(PROBE):\n{indent}    eval_clock[i * lanes + lane, {column}] = cycle_clock()\n"
+    return probed(f"eval_clock[i * lanes + lane, {column}] = cycle_clock()", indent)
 
 
 EVAL_EDITS = [
@@ -120,32 +126,28 @@ EVAL_EDITS = [
 particle (``PROBE_EVAL_CLOCKS``, (particle_count * lanes, 5)): at its start, after the candidates,
 after the lanes' barrier, after rule 1 and the kept list, at the end."""
 
-def build_mark(text: str, indent: str) -> str:
-    return f"{indent}if wp.static(PROBE):\n{indent}    {text}\n"
-
-
 BUILD_EDITS = [
     ("    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n):\n    \"\"\"Fill each particle's candidate row",
      "    alarms: wp.array(dtype=wp.int32),\n    first_slot: int,\n    build_clock: wp.array2d(dtype=wp.int64),\n):\n"
      "    \"\"\"Fill each particle's candidate row"),
     ("    i = first_slot + wp.tid()\n    if active[i] == 0:\n        row_count[i] = -1",
-     "    i = first_slot + wp.tid()\n" + build_mark("build_clock[i, 0] = cycle_clock()", "    ")
+     "    i = first_slot + wp.tid()\n" + probed("build_clock[i, 0] = cycle_clock()", "    ")
      + "    if active[i] == 0:\n        row_count[i] = -1"),
     ("    head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory\n",
      "    head = RowBuildInts()  # the first ROW_BUILD_LOCAL entries, sorted in the thread's own memory\n"
-     + build_mark("t_walls = cycle_clock()", "    ")),
+     + probed("t_walls = cycle_clock()", "    ")),
     ("                    closest = closest_point_on_triangle(xb, triangle_vertex(corners, g, 0),",
-     build_mark("t_c = cycle_clock()", "                    ")
+     probed("t_c = cycle_clock()", "                    ")
      + "                    closest = closest_point_on_triangle(xb, triangle_vertex(corners, g, 0),"),
     ("                    offset = closest.point - xb\n",
      "                    offset = closest.point - xb\n"
-     + build_mark("build_clock[i, 2] = build_clock[i, 2] + (cycle_clock() - t_c)", "                    ")
-     + build_mark("build_clock[i, 4] = build_clock[i, 4] + wp.int64(1)", "                    ")),
+     + probed("build_clock[i, 2] = build_clock[i, 2] + (cycle_clock() - t_c)", "                    ")
+     + probed("build_clock[i, 4] = build_clock[i, 4] + wp.int64(1)", "                    ")),
     ("    if count > capacity:\n        wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)",
-     build_mark("build_clock[i, 1] = cycle_clock() - t_walls", "    ")
+     probed("build_clock[i, 1] = cycle_clock() - t_walls", "    ")
      + "    if count > capacity:\n        wp.atomic_max(alarms, ALARM_MESH_CANDIDATE_OVERFLOW, count)"),
     ("    row_count[i] = count\n\n\n@wp.func_native",
-     "    row_count[i] = count\n" + build_mark("build_clock[i, 3] = cycle_clock()", "    ") + "\n\n@wp.func_native"),
+     "    row_count[i] = count\n" + probed("build_clock[i, 3] = cycle_clock()", "    ") + "\n\n@wp.func_native"),
 ]
 """Stage clocks of the candidate rows' build (``build_mesh_candidate_rows``, ``PROBE_BUILD_CLOCKS``,
 (particle_count, 5)): 0 its start, 3 its end, 1 the cycles of the loop over the walls (box tests, BVH
@@ -166,32 +168,28 @@ SOLVER_EDITS = [
     ("            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms, first])",
      "            w.lower, w.upper, w.origin, w.linear_velocity, w.angular_velocity, self.faces, self.count, alarms, first,\n"
      "            build_probe_array(m)])"),
-    ("@dataclass\nclass ContactReport:", '''def build_probe_array(m):
-    """Stage clocks of the candidate rows' build (probe copy only): (particle_count, 5) int64."""
-    global PROBE_BUILD_CLOCKS
-    a = globals().get("PROBE_BUILD_CLOCKS")
-    if a is None or a.shape[0] != m.particle_count or a.device != m.device:
-        PROBE_BUILD_CLOCKS = wp.zeros((m.particle_count, 5), dtype=wp.int64, device=m.device)
-    return PROBE_BUILD_CLOCKS
+    ("@dataclass\nclass ContactReport:", '''def probe_clocks(name, rows, columns, device):
+    """The probe copy's clock array ``name`` of this module, (rows, columns) int64, made again where
+    its shape or device changed."""
+    a = globals().get(name)
+    if a is None or a.shape != (rows, columns) or a.device != device:
+        a = globals()[name] = wp.zeros((rows, columns), dtype=wp.int64, device=device)
+    return a
+
+
+def build_probe_array(m):
+    """Stage clocks of the candidate rows' build (probe copy only)."""
+    return probe_clocks("PROBE_BUILD_CLOCKS", m.particle_count, 5, m.device)
 
 
 def eval_probe_array(m):
-    """Stage clocks of the row candidates' launch (probe copy only): (particle_count * lanes, 5) int64."""
-    global PROBE_EVAL_CLOCKS
-    a = globals().get("PROBE_EVAL_CLOCKS")
-    rows = m.particle_count * MESH_CANDIDATE_LANES
-    if a is None or a.shape[0] != rows or a.device != m.device:
-        PROBE_EVAL_CLOCKS = wp.zeros((rows, 5), dtype=wp.int64, device=m.device)
-    return PROBE_EVAL_CLOCKS
+    """Stage clocks of the row candidates' launch (probe copy only), a row a lane."""
+    return probe_clocks("PROBE_EVAL_CLOCKS", m.particle_count * MESH_CANDIDATE_LANES, 5, m.device)
 
 
 def probe_array(m):
-    """Stage clocks of the mesh kernel (probe copy only): (particle_count, 12) int64."""
-    global PROBE_CLOCKS
-    a = globals().get("PROBE_CLOCKS")
-    if a is None or a.shape[0] != m.particle_count or a.device != m.device:
-        PROBE_CLOCKS = wp.zeros((m.particle_count, 12), dtype=wp.int64, device=m.device)
-    return PROBE_CLOCKS
+    """Stage clocks of the mesh kernel (probe copy only)."""
+    return probe_clocks("PROBE_CLOCKS", m.particle_count, 12, m.device)
 
 
 @dataclass
