@@ -407,6 +407,9 @@ class MeshCandidateRows:
         self.evaluated_first = not model.meshes.moving and ROW_CANDIDATES_FIRST[device_kind(model.device)]
         """Each step computes every entry's candidate first, a launch of its own (:meth:`evaluate`,
         ``ROW_CANDIDATES_FIRST``), and the mesh contact kernel reads them (no wall moves)."""
+        if self.evaluated_first and (MESH_CANDIDATE_LANES not in (1, 2, 4, 8, 16, 32) or MESH_BLOCK_DIM % 32):
+            raise ValueError(f"MESH_CANDIDATE_LANES is {MESH_CANDIDATE_LANES} and MESH_BLOCK_DIM {MESH_BLOCK_DIM}: "
+                             "the lanes must be a power of two from 1 to 32, the block a multiple of 32 threads")
         self._allocate_candidates()
         self._kernel = build_mesh_candidate_rows
         search.rebuild_stages.append(self.build)
@@ -444,9 +447,6 @@ class MeshCandidateRows:
         ``slots`` (first, end): only those slots' rows (default: the launch span)."""
         m = self.model
         w = m.meshes
-        if MESH_CANDIDATE_LANES not in (1, 2, 4, 8, 16, 32) or MESH_BLOCK_DIM % 32:
-            raise ValueError(f"MESH_CANDIDATE_LANES is {MESH_CANDIDATE_LANES} and MESH_BLOCK_DIM {MESH_BLOCK_DIM}: "
-                             "the lanes must be a power of two from 1 to 32, the block a multiple of 32 threads")
         first, end = slot_range(slots, self.search.span)
         if end <= first:
             return
