@@ -56,7 +56,7 @@ def build_trial(args) -> wd.Simulation:
 
 def build_settling(args, count: int, skin: float) -> wd.Simulation:
     sim = bench_settling.build(count, args.device, skin, rolling_friction=args.rolling_friction,
-                               track_energy=not args.no_ledger)
+                               rolling_model=args.rolling_model, track_energy=not args.no_ledger)
     sim.step(args.settle_steps)
     return sim
 
@@ -259,6 +259,8 @@ def main(argv=None):
     parser.add_argument("--rolling-friction", type=float, default=0.05,
                         help="settling: mu_r (0 compiles rolling friction out)")
     parser.add_argument("--no-ledger", action="store_true", help="settling: energy ledger off")
+    parser.add_argument("--rolling-model", choices=("epsd", "constant"), default="epsd",
+                        help="settling: the rolling-resistance law (with --rolling-friction above 0)")
     parser.add_argument("--feed-rate", type=float, default=400.0, help="trial: particles/s")
     parser.add_argument("--fill", type=float, default=1.0, help="trial: simulated seconds before profiling")
     parser.add_argument("--steps", type=int, default=20, help="eager steps profiled")
