@@ -42,7 +42,7 @@ from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
-from .integrate import acceleration, step_losses
+from .integrate import acceleration, record_vector, step_losses
 from .neighbors import plane_gap
 
 
@@ -317,7 +317,7 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, cuda_options: tuple = ()):
+                        unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -359,6 +359,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             fewer let more warps share an SM, at the cost of spills), ``launch_bounds`` and
             ``enable_cuda_smem_spilling`` (spills to shared memory; CUDA 13 toolkits). Ignored on
             the CPU.
+        one_particle_material: every particle slot has one material (factories' slots too), so
+            the constants of a particle pair are the ``particle_pair`` argument (its material with
+            itself): no load of the partner's material or of the pair table a contact. Planes
+            still read the table.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -385,12 +389,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 cuda_options=cuda_options)
+                                 cuda_options=cuda_options, one_particle_material=bool(one_particle_material))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, cuda_options):
+                          half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -418,8 +422,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
-        velocity_estimates: wp.array(dtype=wp.vec3),
-        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        velocity_estimates: wp.array(dtype=wp.vec4),
+        angular_velocity_estimates: wp.array(dtype=wp.vec4),
         radius: wp.array(dtype=float),
         mass: wp.array(dtype=float),
         inv_mass: wp.array(dtype=float),
@@ -457,6 +461,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         report_tangential_force: wp.array2d(dtype=wp.vec3),
         report_elastic_energy: wp.array2d(dtype=float),
         summary: ContactSummary,
+        particle_pair: PairProperties,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -466,18 +471,20 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         xi_low = position_residuals[i]
         vi = velocities[i]
         wi = angular_velocities[i]
-        vi_est = velocity_estimates[i]
-        wi_est = angular_velocity_estimates[i]
+        estimate_i = velocity_estimates[i]
+        vi_est = record_vector(estimate_i)
+        wi_est = record_vector(angular_velocity_estimates[i])
         ri = radius[i]
         mi = mass[i]
         inv_ii = inv_inertia[i]
         mat_i = material[i]
-        # i's own terms of the pair quantities below, once per particle instead of per contact
-        inv_mi = 1.0 / mi
+        # i's own terms of the pair quantities below, once per particle instead of per contact; 1/m
+        # of the estimate record, which i's partners read (the pair's m* the same from both sides)
+        inv_mi = estimate_i[3]
         lever_inv_inertia_i = ri * ri * inv_ii  # r_i^2 / I_i [1/kg]
         inv_rolling_inertia_i = float(0.0)
         if wp.static(epsd):
-            inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, mi, ri)
+            inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, 1.0 / inv_mi, ri)
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
@@ -552,25 +559,33 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 # every load of the partner first, side by side: on a GPU the contact waits on these
                 # gathers' latency (this load order took 2 % off the 1M constant-rolling step on an
                 # H100, timed in another tree: benchmarks/RESULTS.md, 2026-12-24)
-                mat_j = material[j]
-                mj = mass[j]
-                inv_ij = inv_inertia[j]
+                # (1/m and 1/I in the estimate records: two 16-byte loads for four; with one
+                # particle material, its pair constants are a kernel argument: no loads)
+                mat_j = int(0)
+                if wp.static(not one_particle_material):
+                    mat_j = material[j]
+                estimate_j = velocity_estimates[j]
+                spin_estimate_j = angular_velocity_estimates[j]
                 vj = velocities[j]
                 wj = angular_velocities[j]
-                v_j_est = velocity_estimates[j]
-                w_j_est = angular_velocity_estimates[j]
                 share_j = int(0)
                 if wp.static(rolling):
                     share_j = share_count[j]
-                props = pair_properties[mat_i, mat_j]
+                inv_mj = estimate_j[3]
+                inv_ij = spin_estimate_j[3]
+                v_j_est = record_vector(estimate_j)
+                w_j_est = record_vector(spin_estimate_j)
+                props = particle_pair
+                if wp.static(not one_particle_material):
+                    props = pair_properties[mat_i, mat_j]
                 lever_i = n * (ri - 0.5 * overlap)
                 lever_j = n * (-(rj - 0.5 * overlap))
                 # mid-step velocities move the springs, end-of-step estimates drive the dashpots
                 v_mid = vi + wp.cross(wi, lever_i) - vj - wp.cross(wj, lever_j)
                 v_rel = vi_est + wp.cross(wi_est, lever_i) - v_j_est - wp.cross(w_j_est, lever_j)
                 r_eff = ri * rj / (ri + rj)
-                m_eff = mi * mj / (mi + mj)
-                m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
+                m_eff = 1.0 / (inv_mi + inv_mj)
+                m_t = 1.0 / (inv_mi + inv_mj + lever_inv_inertia_i + rj * rj * inv_ij)
                 old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
@@ -589,7 +604,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_j, 1))
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
-                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))
+                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, 1.0 / inv_mj,
+                                                                                                    rj))
                 c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi - wj, wi_est - w_j_est,
                                         r_eff, m_eff, m_t, props, spring_old, rolling_old, 2.0 * r_eff, rolling_cap,
                                         rolling_inertia, dt)

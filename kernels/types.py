@@ -29,6 +29,15 @@ class PairProperties:
     """Linear law only: impact speed [m/s] at which a derived k_n matches Hertz's peak overlap."""
 
 
+def pair_properties_of(values: dict) -> PairProperties:
+    """A :class:`PairProperties` of a material pair's constants (a contact law's
+    ``pair_properties`` dict, SI units)."""
+    pair = PairProperties()
+    for key, value in values.items():
+        setattr(pair, key, float(value))
+    return pair
+
+
 @wp.struct
 class NormalResponse:
     """What a normal force law returns for one contact."""

@@ -11,7 +11,7 @@ from . import _validate as check
 from .contact_models import ContactModel, resolve_contact_model
 from .kernels.insertion import PARK_OFFSET
 from .geometry import MeshWalls, MeshWallSpec, Surface, check_triangles, load_mesh, rigid_motion, rotation_matrix
-from .kernels.types import PairProperties
+from .kernels.types import PairProperties, pair_properties_of
 from .materials import Interaction, Material, check_restitution, default_interaction
 from .model import Features, Model, State
 
@@ -475,10 +475,7 @@ class Scene:
                 ma, mb = self._materials[a], self._materials[b]
                 values = model_law.pair_properties(ma, mb, self.interaction(ma, mb))
                 table[a][b] = values
-                s = PairProperties()
-                for key, value in values.items():
-                    setattr(s, key, float(value))
-                row.append(s)
+                row.append(pair_properties_of(values))
             structs.append(row)
         pair_properties = wp.array([s for row in structs for s in row], dtype=PairProperties,
                                    device=device).reshape((count, count))

@@ -14,11 +14,11 @@ from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
-from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
+from .kernels.integrate import add_wall_loads, estimates_at_rest, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
-from .kernels.types import ContactSummary, LossTerms
+from .kernels.types import ContactSummary, LossTerms, PairProperties, pair_properties_of
 from .model import ContactHistory, Model, State
 
 HALF_PAIRS_ON_CPU = True
@@ -157,6 +157,16 @@ def host_cores() -> int:
 def slot_range(slots: tuple[int, int] | None, span: int) -> tuple[int, int]:
     """(first, end) of a per-particle launch: ``slots``, or every slot of the launch span."""
     return (0, span) if slots is None else slots
+
+
+def one_particle_material(model: Model) -> PairProperties | None:
+    """The pair constants of a particle with another of the same material, where every particle
+    slot (placed, or a factory's to fill) has that one material; None where there are several."""
+    materials = np.unique(np.asarray(model.host["material"]))
+    if len(materials) != 1:
+        return None
+    mat = int(materials[0])
+    return pair_properties_of(model.pair_properties_host[mat][mat])
 
 
 def lane_split(share: float, span: int) -> int:
@@ -533,11 +543,18 @@ class Solver:
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
         particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
+        self._particle_pair = one_particle_material(model)
+        """The pair constants of the one material every particle slot has (None: several
+        materials): the contact kernels take them as an argument instead of reading the pair table."""
+        self._particle_pair_argument = self._particle_pair if self._particle_pair is not None else PairProperties()
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
-        self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
-        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self.velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
+        """The kick-drift's end-of-step velocity estimates, each with 1/m beside it (estimate records,
+        :func:`~warpdem.kernels.integrate.estimate_record`): (v_est [m/s], 1/m [1/kg])."""
+        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
+        """(omega_est [rad/s], 1/I [1/(kg m^2)]), as :attr:`velocity_estimates`."""
         clumps = model.bodies.count if model.bodies is not None else 0
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
@@ -627,11 +644,11 @@ class Solver:
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
-            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()))
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=unroll_planes)
+            unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
@@ -818,7 +835,8 @@ class Solver:
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
             state.velocities, state.angular_velocities, state.orientations,
-            self.velocity_estimates, self.angular_velocity_estimates])
+            self.velocity_estimates, self.angular_velocity_estimates, self.model.particle_mass,
+            self.model.particle_inv_inertia])
 
     def gather_clump_loads(self, state: State):
         """Forces and torques of each clump's spheres summed at its centre of mass."""
@@ -924,8 +942,7 @@ class Solver:
         kick-drift copied the rolling caps' shares (:meth:`steps`), else the contact launch counts them.
         """
         m = self.model
-        estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
-            state.velocities, state.angular_velocities)
+        estimates = self.estimates(state) if dt == 0.0 else (self.velocity_estimates, self.angular_velocity_estimates)
         side = self._mesh_stream
         if side is not None:  # fork: the mesh stage starts once the drift and the rebuild are done
             main = wp.get_stream(m.device)
@@ -972,6 +989,16 @@ class Solver:
                               self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows,
                               slots=slots, alarms=alarms)
 
+    def estimates(self, state: State) -> tuple[wp.array, wp.array]:
+        """The estimate records of an evaluation without a step (dt = 0): the velocities themselves
+        (:func:`~warpdem.kernels.integrate.estimates_at_rest`), written into :attr:`velocity_estimates`
+        and :attr:`angular_velocity_estimates`, which the next kick-drift writes again."""
+        m = self.model
+        wp.launch(estimates_at_rest, dim=m.particle_count, device=m.device, inputs=[
+            state.velocities, state.angular_velocities, m.particle_mass, m.particle_inv_inertia,
+            self.velocity_estimates, self.angular_velocity_estimates])
+        return self.velocity_estimates, self.angular_velocity_estimates
+
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
         self.search.invalidate()
@@ -998,7 +1025,7 @@ class Solver:
             self.search.plane_mask if plane_masks else self._empty_int,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
-            self._no_summary if summary is None else summary])
+            self._no_summary if summary is None else summary, self._particle_pair_argument])
 
     def count_shares(self, contacts: ContactHistory) -> wp.array:
         """:attr:`share_count` from the contact rows as they stand (before a stepping launch
@@ -1036,7 +1063,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
+        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
                               (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, summary,
                               plane_masks=False)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
@@ -1086,7 +1113,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_rows_vec, no_rows_float = self._empty_vec2, self._empty_float2
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
+        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
                               (other, no_rows_vec, no_rows_vec, count), 0.0, no_rows_float, no_rows_vec, no_rows_vec,
                               no_rows_float, summary, plane_masks=False)
         del other
@@ -1117,7 +1144,7 @@ class Solver:
         wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
         rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # the report writes no history
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
+        self.eval_mesh_forces(self._mesh_report_kernel, state, self.estimates(state),
                               contacts, (wall, normal, spring, rolling, overlap, count), 0.0, report_rows,
                               self._no_candidate_rows, summary)
         return wall, overlap, count
