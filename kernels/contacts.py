@@ -42,7 +42,7 @@ from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
-from .integrate import acceleration, record_vector, step_losses
+from .integrate import acceleration, step_losses
 from .neighbors import plane_gap
 
 
@@ -422,8 +422,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
-        velocity_estimates: wp.array(dtype=wp.vec4),
-        angular_velocity_estimates: wp.array(dtype=wp.vec4),
+        velocity_estimates: wp.array(dtype=wp.vec3),
+        angular_velocity_estimates: wp.array(dtype=wp.vec3),
         radius: wp.array(dtype=float),
         mass: wp.array(dtype=float),
         inv_mass: wp.array(dtype=float),
@@ -471,20 +471,18 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         xi_low = position_residuals[i]
         vi = velocities[i]
         wi = angular_velocities[i]
-        estimate_i = velocity_estimates[i]
-        vi_est = record_vector(estimate_i)
-        wi_est = record_vector(angular_velocity_estimates[i])
+        vi_est = velocity_estimates[i]
+        wi_est = angular_velocity_estimates[i]
         ri = radius[i]
         mi = mass[i]
         inv_ii = inv_inertia[i]
         mat_i = material[i]
-        # i's own terms of the pair quantities below, once per particle instead of per contact; 1/m
-        # of the estimate record, which i's partners read (the pair's m* the same from both sides)
-        inv_mi = estimate_i[3]
+        # i's own terms of the pair quantities below, once per particle instead of per contact
+        inv_mi = 1.0 / mi
         lever_inv_inertia_i = ri * ri * inv_ii  # r_i^2 / I_i [1/kg]
         inv_rolling_inertia_i = float(0.0)
         if wp.static(epsd):
-            inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, 1.0 / inv_mi, ri)
+            inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, mi, ri)
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
@@ -559,22 +557,20 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 # every load of the partner first, side by side: on a GPU the contact waits on these
                 # gathers' latency (this load order took 2 % off the 1M constant-rolling step on an
                 # H100, timed in another tree: benchmarks/RESULTS.md, 2026-12-24)
-                # (1/m and 1/I in the estimate records: two 16-byte loads for four; with one
-                # particle material, its pair constants are a kernel argument: no loads)
+                # (with one particle material, its pair constants are a kernel argument: no load
+                # of the partner's material or of the pair table)
                 mat_j = int(0)
                 if wp.static(not one_particle_material):
                     mat_j = material[j]
-                estimate_j = velocity_estimates[j]
-                spin_estimate_j = angular_velocity_estimates[j]
+                mj = mass[j]
+                inv_ij = inv_inertia[j]
                 vj = velocities[j]
                 wj = angular_velocities[j]
+                v_j_est = velocity_estimates[j]
+                w_j_est = angular_velocity_estimates[j]
                 share_j = int(0)
                 if wp.static(rolling):
                     share_j = share_count[j]
-                inv_mj = estimate_j[3]
-                inv_ij = spin_estimate_j[3]
-                v_j_est = record_vector(estimate_j)
-                w_j_est = record_vector(spin_estimate_j)
                 props = particle_pair
                 if wp.static(not one_particle_material):
                     props = pair_properties[mat_i, mat_j]
@@ -584,8 +580,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 v_mid = vi + wp.cross(wi, lever_i) - vj - wp.cross(wj, lever_j)
                 v_rel = vi_est + wp.cross(wi_est, lever_i) - v_j_est - wp.cross(w_j_est, lever_j)
                 r_eff = ri * rj / (ri + rj)
-                m_eff = 1.0 / (inv_mi + inv_mj)
-                m_t = 1.0 / (inv_mi + inv_mj + lever_inv_inertia_i + rj * rj * inv_ij)
+                m_eff = mi * mj / (mi + mj)
+                m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
                 old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
@@ -604,8 +600,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_j, 1))
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
-                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, 1.0 / inv_mj,
-                                                                                                    rj))
+                        rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))
                 c = wp.static(response)(overlap, overlap_before, n, lever_i, v_mid, v_rel, wi - wj, wi_est - w_j_est,
                                         r_eff, m_eff, m_t, props, spring_old, rolling_old, 2.0 * r_eff, rolling_cap,
                                         rolling_inertia, dt)

@@ -49,38 +49,6 @@ def compensated_drift(positions: wp.array(dtype=wp.vec3), position_residuals: wp
     return t
 
 
-@wp.func
-def estimate_record(velocity: wp.vec3, inverse: float) -> wp.vec4:
-    """A velocity estimate and the inverse mass or inertia of its body in one 16-byte record:
-    (v_est [m/s], 1/m [1/kg]) or (omega_est [rad/s], 1/I [1/(kg m^2)]). A contact kernel reads a
-    partner's two records in two aligned loads instead of four (the 1M dense block's contact kernel
-    waits on its partners' loads: benchmarks/RESULTS.md, 2026-12-24, twenty-first session)."""
-    return wp.vec4(velocity[0], velocity[1], velocity[2], inverse)
-
-
-@wp.func
-def record_vector(record: wp.vec4) -> wp.vec3:
-    """The velocity of an estimate record (:func:`estimate_record`)."""
-    return wp.vec3(record[0], record[1], record[2])
-
-
-@wp.kernel(enable_backward=False)
-def estimates_at_rest(
-    velocities: wp.array(dtype=wp.vec3),
-    angular_velocities: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    inv_inertia: wp.array(dtype=float),
-    velocity_estimates: wp.array(dtype=wp.vec4),
-    angular_velocity_estimates: wp.array(dtype=wp.vec4),
-):
-    """Estimate records of the velocities themselves (an evaluation without a step, dt = 0), with
-    1/m from ``mass`` [kg] (a clump sphere's: its clump's) and 1/I."""
-    i = wp.tid()
-    m = mass[i]
-    velocity_estimates[i] = estimate_record(velocities[i], wp.where(m > 0.0, 1.0 / m, 0.0))
-    angular_velocity_estimates[i] = estimate_record(angular_velocities[i], inv_inertia[i])
-
-
 @functools.cache
 def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares: bool = False):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
@@ -106,8 +74,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         active: wp.array(dtype=wp.int32),
         gravity: wp.vec3,
         dt: float,
-        velocity_estimates: wp.array(dtype=wp.vec4),
-        angular_velocity_estimates: wp.array(dtype=wp.vec4),
+        velocity_estimates: wp.array(dtype=wp.vec3),
+        angular_velocity_estimates: wp.array(dtype=wp.vec3),
         time: wp.array(dtype=wp.float64),
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
@@ -140,9 +108,7 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
 
         Also writes v and omega extrapolated to the end of the step with the last accelerations
         (v_n + dt a_n). Dashpots use them, which keeps velocity-dependent forces second order in dt
-        and the dissipated energy consistent with the kinetic energy the kicks remove. They are
-        written as estimate records (:func:`estimate_record`), with 1/m and 1/I beside them (a
-        clump sphere's, whose 1/m here is 0, are written again by the clumps' placement).
+        and the dissipated energy consistent with the kinetic energy the kicks remove.
 
         Folded in so that a step needs fewer launches: thread 0 advances the device clock
         ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere
@@ -187,8 +153,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         w = w_start + (0.5 * dt) * alpha
         velocities[i] = v
         angular_velocities[i] = w
-        velocity_estimates[i] = estimate_record(v + (0.5 * dt) * a, inv_mass[i])
-        angular_velocity_estimates[i] = estimate_record(w + (0.5 * dt) * alpha, inv_inertia[i])
+        velocity_estimates[i] = v + (0.5 * dt) * a
+        angular_velocity_estimates[i] = w + (0.5 * dt) * alpha
         t = compensated_drift(positions, position_residuals, i, dt * v)
         q = orientations[i]
         dq = wp.quat(w[0], w[1], w[2], 0.0) * q

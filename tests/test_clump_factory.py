@@ -305,17 +305,14 @@ def poured_pile(shape, device, *, count=200, seed=3):
 @pytest.mark.filterwarnings("ignore")
 def test_rock_pile_stands_steeper_than_sphere_pile(device):
     """The same factory (region, rate, seed 3) pours 200 spheres or 200 three-sphere rocks of the
-    same volume and friction: the rocks interlock and stand steeper, and higher. Measured on the CPU
-    (the contact kernels of the twenty-first session, m* = 1 / (1/m_i + 1/m_j)): spheres 5.0 deg (they
-    roll: no rolling friction), rocks 27.1 deg, the rock pile 1.19x as high; seeds 5 and 11 gave
-    5.0 / 23.2 and 4.1 / 20.2 deg, 1.33x and 1.41x. (With m* = m_i m_j / (m_i + m_j), equal to it but
-    for rounding, seed 3's rocks stood at 26.1 deg and 1.21x: a pile is chaotic, so the height's bound
-    keeps a margin.)"""
+    same volume and friction: the rocks interlock and stand steeper. Measured on the CPU: spheres
+    3.6 deg (they roll: no rolling friction), rocks 26.5 deg; seeds 5 and 11 gave 4.8 / 22.2 and
+    4.3 / 19.3 deg."""
     spheres, spheres_height = poured_pile("sphere", device)
     rocks, rocks_height = poured_pile("rock3", device)
     assert rocks > spheres + 10.0
     assert rocks > 15.0
-    assert rocks_height > 1.1 * spheres_height
+    assert rocks_height > 1.2 * spheres_height
 
 
 def test_factory_clumps_in_outputs_carry_orientation_and_scale(tmp_path):

@@ -14,7 +14,7 @@ from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
-from .kernels.integrate import add_wall_loads, estimates_at_rest, integrate_kick, make_kick_drift_kernel
+from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
@@ -550,11 +550,8 @@ class Solver:
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
-        self.velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
-        """The kick-drift's end-of-step velocity estimates, each with 1/m beside it (estimate records,
-        :func:`~warpdem.kernels.integrate.estimate_record`): (v_est [m/s], 1/m [1/kg])."""
-        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
-        """(omega_est [rad/s], 1/I [1/(kg m^2)]), as :attr:`velocity_estimates`."""
+        self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
         clumps = model.bodies.count if model.bodies is not None else 0
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
@@ -835,8 +832,7 @@ class Solver:
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
             state.velocities, state.angular_velocities, state.orientations,
-            self.velocity_estimates, self.angular_velocity_estimates, self.model.particle_mass,
-            self.model.particle_inv_inertia])
+            self.velocity_estimates, self.angular_velocity_estimates])
 
     def gather_clump_loads(self, state: State):
         """Forces and torques of each clump's spheres summed at its centre of mass."""
@@ -942,7 +938,8 @@ class Solver:
         kick-drift copied the rolling caps' shares (:meth:`steps`), else the contact launch counts them.
         """
         m = self.model
-        estimates = self.estimates(state) if dt == 0.0 else (self.velocity_estimates, self.angular_velocity_estimates)
+        estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
+            state.velocities, state.angular_velocities)
         side = self._mesh_stream
         if side is not None:  # fork: the mesh stage starts once the drift and the rebuild are done
             main = wp.get_stream(m.device)
@@ -988,16 +985,6 @@ class Solver:
                               (self._empty_vec2, self._empty_vec2, self._empty_float2),
                               self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows,
                               slots=slots, alarms=alarms)
-
-    def estimates(self, state: State) -> tuple[wp.array, wp.array]:
-        """The estimate records of an evaluation without a step (dt = 0): the velocities themselves
-        (:func:`~warpdem.kernels.integrate.estimates_at_rest`), written into :attr:`velocity_estimates`
-        and :attr:`angular_velocity_estimates`, which the next kick-drift writes again."""
-        m = self.model
-        wp.launch(estimates_at_rest, dim=m.particle_count, device=m.device, inputs=[
-            state.velocities, state.angular_velocities, m.particle_mass, m.particle_inv_inertia,
-            self.velocity_estimates, self.angular_velocity_estimates])
-        return self.velocity_estimates, self.angular_velocity_estimates
 
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
@@ -1063,7 +1050,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
                               (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, summary,
                               plane_masks=False)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
@@ -1113,7 +1100,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_rows_vec, no_rows_float = self._empty_vec2, self._empty_float2
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
+        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
                               (other, no_rows_vec, no_rows_vec, count), 0.0, no_rows_float, no_rows_vec, no_rows_vec,
                               no_rows_float, summary, plane_masks=False)
         del other
@@ -1144,7 +1131,7 @@ class Solver:
         wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
         rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # the report writes no history
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self.eval_mesh_forces(self._mesh_report_kernel, state, self.estimates(state),
+        self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
                               contacts, (wall, normal, spring, rolling, overlap, count), 0.0, report_rows,
                               self._no_candidate_rows, summary)
         return wall, overlap, count
