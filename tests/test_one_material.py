@@ -1,0 +1,84 @@
+"""Scenes whose particles all have one material: the contact kernel takes that material's pair
+constants as an argument (``one_particle_material``) instead of loading the partner's material and
+the pair table for each contact. The constants are the table's, so the steps are the same to the bit
+as the table kernel's, in both row layouts; a scene with a second particle material (placed, or only
+a factory's) keeps the table."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import warpdem as wd
+import warpdem.solver as solver_module
+
+R = 0.005  # [m]
+
+
+def rock(**kw):
+    values = dict(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5, static_friction=0.5,
+                  rolling_friction=0.05)
+    values.update(kw)
+    return wd.Material(**values)
+
+
+def pile(device, rolling_model="constant"):
+    """A jittered, compressed block of 125 spheres in a box whose walls are steel: every particle pair
+    rock on rock, every plane contact rock on steel."""
+    stone, steel = rock(), rock(density=7800.0, shear_modulus=8.0e10, restitution=0.6, static_friction=0.3,
+                                rolling_friction=0.02)
+    rng = np.random.default_rng(4)
+    side = 5
+    idx = np.arange(side**3)
+    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.998 * R + R
+    centers = centers + rng.uniform(-5e-4, 5e-4, centers.shape) * R
+    scene = wd.Scene()
+    scene.add_box((0, 0, 0), (side * 1.998 * R + 0.5 * R,) * 2 + (side * 4 * R,), steel)
+    scene.add_spheres(centers, R, stone)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model), rayleigh_fraction=0.2,
+                             device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
+
+
+@pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
+@pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
+def test_one_material_constants_step_as_the_table(device, monkeypatch, half_pairs, rolling_model):
+    if device != "cpu" and half_pairs:
+        pytest.skip("half rows are the CPU's")
+    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
+    runs = []
+    for specialised in (True, False):
+        if not specialised:
+            monkeypatch.setattr(solver_module, "one_particle_material", lambda model: None)
+        sim = pile(device, rolling_model)
+        assert (sim.solver._particle_pair is not None) == specialised
+        sim.step(150)
+        runs.append(sim)
+    one, table = runs
+    assert one.contacts_history.count.numpy().sum() > 25, "too few contacts to compare"
+    for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+        np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(table.state, name).numpy(), err_msg=name)
+    np.testing.assert_array_equal(one.contacts_history.spring.numpy(), table.contacts_history.spring.numpy())
+
+
+def test_a_second_particle_material_keeps_the_table():
+    """A second material among the placed spheres, or only in a factory's slots: no specialisation.
+    One particle material with walls of another: specialised, with the particles' own constants."""
+    scene = wd.Scene()
+    scene.add_plane((0, 0, 0), (0, 0, 1), rock(shear_modulus=5e9))
+    scene.add_sphere((0, 0, 0.02), R, rock())
+    sim = wd.Simulation(scene, device="cpu")
+    pair = sim.solver._particle_pair
+    table = sim.model.pair_properties_host[int(sim.model.host["material"][0])][int(sim.model.host["material"][0])]
+    assert pair is not None and pair.shear_modulus_eff == pytest.approx(table["shear_modulus_eff"], rel=1e-7)
+    scene.add_sphere((0.05, 0, 0.02), R, rock(density=3000.0))
+    assert wd.Simulation(scene, device="cpu").solver._particle_pair is None
+    fed = wd.Scene()
+    fed.add_plane((0, 0, 0), (0, 0, 1), rock())
+    fed.add_sphere((0, 0, 0.02), R, rock())
+    fed.add_factory(wd.Region.box((-0.02, -0.02, 0.05), (0.02, 0.02, 0.08)), rock(density=3000.0), wd.Fixed(R),
+                    particles_per_second=100.0, stop=0.05)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert wd.Simulation(fed, device="cpu").solver._particle_pair is None
