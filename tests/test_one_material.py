@@ -56,7 +56,7 @@ def test_one_material_constants_step_as_the_table(device, monkeypatch, half_pair
         sim.step(150)
         runs.append(sim)
     one, table = runs
-    assert one.contacts_history.count.numpy().sum() > 25, "too few contacts to compare"
+    assert table.contacts_history.count.numpy().sum() > 25, "too few contacts to compare"
     for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
         np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(table.state, name).numpy(), err_msg=name)
     np.testing.assert_array_equal(one.contacts_history.spring.numpy(), table.contacts_history.spring.numpy())
