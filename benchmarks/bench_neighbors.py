@@ -143,7 +143,7 @@ def main(argv=None):
             by_grid()
             by_cell_list()
             a_rows, a_counts = rows.numpy(), counts.numpy()
-            b_rows, b_counts = search.neighbors.numpy(), search.neighbor_count.numpy()
+            b_rows, b_counts = search.neighbors.numpy(), search.row_counts()
             assert np.array_equal(a_counts, b_counts), "the two searches disagree"
             assert all(sorted(a_rows[i, :c]) == b_rows[i, :c].tolist() for i, c in enumerate(a_counts))
             t_grid = median_time(by_grid, device, args.repeats)

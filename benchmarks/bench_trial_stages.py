@@ -8,7 +8,8 @@ another, the whole step first and last (its drift over the run shows the noise):
 * ``no mesh stage``: neither the row candidates nor the mesh contact kernel;
 * ``no row candidates``: the mesh kernel reads the candidates the last evaluation left;
 * ``no pair stage``: neither the shares nor the particle contact kernel;
-* ``no shares``: the contact kernel reads the neighbour counts as its shares;
+* ``no shares``: no launch of the rolling caps' shares (where the kick-drift does not copy them, the
+  contact kernel reads the records' stale ones);
 * ``no rebuild test``: no conditional rebuild node (the rows of the fill are kept);
 * ``mesh after pairs``: one stream (the mesh stage after the particle contacts, not beside them);
 * ``pairs only``, ``mesh only``: the one contact stage, no rebuild test;
@@ -77,7 +78,7 @@ def variants(sim):
         "whole": lambda: patch(),
         "no mesh stage": lambda: patch((solver, "eval_mesh_contacts", noop)),
         "no pair stage": lambda: patch((solver, "eval_pair_contacts", noop)),
-        "no shares": lambda: patch((solver, "count_shares", lambda contacts: search.neighbor_count)),
+        "no shares": lambda: patch((solver, "count_shares", lambda contacts: None)),
         "no rebuild test": lambda: patch((search, "update", noop)),
         "mesh after pairs": stream_apart,
         "pairs only": lambda: patch((solver, "eval_mesh_contacts", noop), (search, "update", noop)),

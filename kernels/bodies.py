@@ -10,7 +10,7 @@ quaternion unit, and the kinetic energy of a torque-free asymmetric body without
 import warp as wp
 
 from .alarms import ALARM_UNSTABLE
-from .integrate import acceleration, compensated_drift, runaway
+from .integrate import acceleration, compensated_drift, estimate_record, runaway
 
 
 @wp.struct
@@ -156,8 +156,11 @@ def scatter_bodies_to_spheres(
     sphere_velocities: wp.array(dtype=wp.vec3),
     sphere_angular_velocities: wp.array(dtype=wp.vec3),
     sphere_orientations: wp.array(dtype=wp.quat),
-    sphere_velocity_estimates: wp.array(dtype=wp.vec3),
-    sphere_angular_velocity_estimates: wp.array(dtype=wp.vec3),
+    sphere_velocity_estimates: wp.array(dtype=wp.vec4),
+    sphere_angular_velocity_estimates: wp.array(dtype=wp.vec4),
+    sphere_mass: wp.array(dtype=float),
+    sphere_inv_inertia: wp.array(dtype=float),
+    keep_shares: int,
 ):
     """Place each component sphere from its body: x = X + R(q) r_body, v = V + omega x r.
 
@@ -180,8 +183,13 @@ def scatter_bodies_to_spheres(
     sphere_orientations[s] = q
     if with_estimates != 0:
         w_est = body_angular_velocity_estimates[b]
-        sphere_velocity_estimates[s] = body_velocity_estimates[b] + wp.cross(w_est, arm)
-        sphere_angular_velocity_estimates[s] = w_est
+        # estimate records (integrate.estimate_record), with the clump's mass m* uses
+        sphere_velocity_estimates[s] = estimate_record(body_velocity_estimates[b] + wp.cross(w_est, arm),
+                                                       sphere_mass[s])
+        spin_record = sphere_inv_inertia[s]
+        if keep_shares != 0:  # the record's fourth component is the rolling caps' share the kick-drift copied
+            spin_record = sphere_angular_velocity_estimates[s][3]
+        sphere_angular_velocity_estimates[s] = estimate_record(w_est, spin_record)
 
 
 @wp.kernel(enable_backward=False)

@@ -42,7 +42,7 @@ from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
-from .integrate import acceleration, step_losses
+from .integrate import acceleration, record_vector, step_losses
 from .neighbors import plane_gap
 
 
@@ -113,22 +113,31 @@ def count_row_contacts(
     active: wp.array(dtype=wp.int32),
     half_pairs: int,
     share_count: wp.array(dtype=wp.int32),
+    share_records: wp.array(dtype=wp.vec4),
 ):
     """share_count[i]: the contacts (particles and planes) that particle i's contact row holds, as
     the full layout holds them: the contacts of the last step, by which the stepping kernel shares a
     body's one-step rolling cap among its contacts (launched before it, as it rewrites the rows).
+    Full rows with ``share_records`` not empty (the angular estimate records,
+    :func:`~warpdem.kernels.integrate.estimate_record`): the count goes to the record's fourth
+    component instead (as a float), where the kick-drift copies it otherwise.
 
     ``half_pairs`` 1 (Warp's CPU device, threads in ascending order; ``share_count`` zeroed before
     the launch): a row holds only its partners above i, so thread i adds its row's count to its own
     and one to each particle partner's, whose threads run later."""
     i = wp.tid()
-    if active[i] == 0:
-        if half_pairs == 0:
-            share_count[i] = 0
-        return
-    count = wp.min(contact_count[i], contact_other.shape[1])
+    count = int(0)
+    if active[i] != 0:
+        count = wp.min(contact_count[i], contact_other.shape[1])
     if half_pairs == 0:
-        share_count[i] = count
+        if share_records.shape[0] > 0:
+            record = share_records[i]
+            record[3] = float(count)
+            share_records[i] = record
+        else:
+            share_count[i] = count
+        return
+    if active[i] == 0:
         return
     share_count[i] = share_count[i] + count
     particles = contact_other.shape[0]
@@ -317,7 +326,8 @@ CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_
 def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy: bool, report: bool,
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
-                        unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False):
+                        unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
+                        shares_in_records: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -363,6 +373,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             the constants of a particle pair are the ``particle_pair`` argument (its material with
             itself): no load of the partner's material or of the pair table a contact. Planes
             still read the table.
+        shares_in_records: (full rows, with rolling friction) the rolling caps' shares are the
+            angular estimate records' fourth component (the kick-drift's copy, or
+            :func:`count_row_contacts`'s), a partner's 1/I a load of ``inv_inertia``; else the
+            records carry 1/I and the shares are ``share_count``.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -389,12 +403,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  capacity=int(capacity), book_losses=bool(book_losses) and track_energy and not report,
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
-                                 cuda_options=cuda_options, one_particle_material=bool(one_particle_material))
+                                 cuda_options=cuda_options, one_particle_material=bool(one_particle_material),
+                                 shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
-                          half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material):
+                          half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
+                          shares_in_records):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -422,8 +438,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
-        velocity_estimates: wp.array(dtype=wp.vec3),
-        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        velocity_estimates: wp.array(dtype=wp.vec4),
+        angular_velocity_estimates: wp.array(dtype=wp.vec4),
         radius: wp.array(dtype=float),
         mass: wp.array(dtype=float),
         inv_mass: wp.array(dtype=float),
@@ -432,7 +448,6 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         active: wp.array(dtype=wp.int32),
         pair_properties: wp.array2d(dtype=PairProperties),
         neighbors: wp.array2d(dtype=wp.int32),
-        neighbor_count: wp.array(dtype=wp.int32),
         share_count: wp.array(dtype=wp.int32),
         contact_other_in: wp.array2d(dtype=wp.int32),
         contact_spring_in: wp.array2d(dtype=wp.vec3),
@@ -471,8 +486,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         xi_low = position_residuals[i]
         vi = velocities[i]
         wi = angular_velocities[i]
-        vi_est = velocity_estimates[i]
-        wi_est = angular_velocity_estimates[i]
+        estimate_i = velocity_estimates[i]
+        spin_estimate_i = angular_velocity_estimates[i]
+        vi_est = record_vector(estimate_i)
+        wi_est = record_vector(spin_estimate_i)
         ri = radius[i]
         mi = mass[i]
         inv_ii = inv_inertia[i]
@@ -496,7 +513,11 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         capacity = contact_other_out.shape[1]
         plane_id = positions.shape[0]  # plane p's contacts are listed as partner plane_id + p
         # the contacts it had in the last step, at least one: this one (count_row_contacts)
-        share_i = float(wp.max(share_count[i], 1))
+        share_i = float(0.0)
+        if wp.static(shares_in_records):
+            share_i = wp.max(spin_estimate_i[3], 1.0)
+        elif wp.static(rolling):
+            share_i = float(wp.max(share_count[i], 1))
         # the old row (particles ascending, then planes ascending), copied before the new one is
         # written over it (in place)
         old_count = wp.min(contact_count_in[i], wp.static(row_columns))
@@ -543,8 +564,10 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
                         losses[j] = terms_j
 
-        for s in range(neighbor_count[i]):
+        for s in range(neighbors.shape[1]):
             j = neighbors[i, s]
+            if j < 0:
+                break  # the row's end (neighbors.EMPTY)
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread
@@ -557,20 +580,27 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 # every load of the partner first, side by side: on a GPU the contact waits on these
                 # gathers' latency (this load order took 2 % off the 1M constant-rolling step on an
                 # H100, timed in another tree: benchmarks/RESULTS.md, 2026-12-24)
-                # (with one particle material, its pair constants are a kernel argument: no load
-                # of the partner's material or of the pair table)
+                # (m and 1/I, or the cap's share, in the estimate records: two 16-byte loads for
+                # four; with one particle material, its pair constants are a kernel argument: no loads)
                 mat_j = int(0)
                 if wp.static(not one_particle_material):
                     mat_j = material[j]
-                mj = mass[j]
-                inv_ij = inv_inertia[j]
+                estimate_j = velocity_estimates[j]
+                spin_estimate_j = angular_velocity_estimates[j]
                 vj = velocities[j]
                 wj = angular_velocities[j]
-                v_j_est = velocity_estimates[j]
-                w_j_est = angular_velocity_estimates[j]
-                share_j = int(0)
-                if wp.static(rolling):
-                    share_j = share_count[j]
+                share_j = float(0.0)
+                inv_ij = float(0.0)
+                if wp.static(shares_in_records):
+                    inv_ij = inv_inertia[j]
+                    share_j = spin_estimate_j[3]
+                else:
+                    inv_ij = spin_estimate_j[3]
+                    if wp.static(rolling):
+                        share_j = float(share_count[j])
+                mj = estimate_j[3]
+                v_j_est = record_vector(estimate_j)
+                w_j_est = record_vector(spin_estimate_j)
                 props = particle_pair
                 if wp.static(not one_particle_material):
                     props = pair_properties[mat_i, mat_j]
@@ -597,7 +627,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 rolling_inertia = float(0.0)
                 if wp.static(rolling):
                     # each body shares its (constant-law) cap among its contacts
-                    rolling_cap = inv_ii * share_i + inv_ij * float(wp.max(share_j, 1))
+                    rolling_cap = inv_ii * share_i + inv_ij * wp.max(share_j, 1.0)
                     if wp.static(epsd):
                         # Ai et al. 2011, eq. 20: 1/I_r = 1/(I_i + m_i r_i^2) + 1/(I_j + m_j r_j^2)
                         rolling_inertia = 1.0 / (inv_rolling_inertia_i + inverse_rolling_inertia(inv_ij, mj, rj))

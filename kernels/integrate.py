@@ -49,6 +49,39 @@ def compensated_drift(positions: wp.array(dtype=wp.vec3), position_residuals: wp
     return t
 
 
+@wp.func
+def estimate_record(velocity: wp.vec3, value: float) -> wp.vec4:
+    """A velocity estimate and a value of its body that the contact kernels read with it, in one
+    16-byte record: (v_est [m/s], m [kg], the mass m* uses: a clump sphere's is its clump's) and
+    (omega_est [rad/s], 1/I [1/(kg m^2)], or with rolling friction on full contact rows the rolling
+    caps' share: the contacts of the last step). A contact kernel reads a partner's two records in
+    two aligned loads instead of four scalar and vector ones (the 1M dense block's contact kernel
+    waits on its partners' loads: benchmarks/RESULTS.md, 2026-12-24, twenty-first session)."""
+    return wp.vec4(velocity[0], velocity[1], velocity[2], value)
+
+
+@wp.func
+def record_vector(record: wp.vec4) -> wp.vec3:
+    """The velocity of an estimate record (:func:`estimate_record`)."""
+    return wp.vec3(record[0], record[1], record[2])
+
+
+@wp.kernel(enable_backward=False)
+def estimates_at_rest(
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    inv_inertia: wp.array(dtype=float),
+    velocity_estimates: wp.array(dtype=wp.vec4),
+    angular_velocity_estimates: wp.array(dtype=wp.vec4),
+):
+    """Estimate records of the velocities themselves (an evaluation without a step, dt = 0), with
+    ``mass`` [kg] (a clump sphere's: its clump's) and 1/I."""
+    i = wp.tid()
+    velocity_estimates[i] = estimate_record(velocities[i], mass[i])
+    angular_velocity_estimates[i] = estimate_record(angular_velocities[i], inv_inertia[i])
+
+
 @functools.cache
 def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares: bool = False):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
@@ -57,8 +90,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
     each particle the previous step's second half kick (:func:`second_half_kick`, as
     :func:`integrate_kick` gives it, with the same arguments), so that consecutive steps take one
     launch fewer; ``shares`` compiles in the copy of each particle's contact count of the last
-    step into the rolling caps' shares (:func:`~warpdem.kernels.contacts.count_row_contacts` on full
-    rows, one launch fewer a step)."""
+    step into the rolling caps' shares, the angular estimate records' fourth component
+    (:func:`~warpdem.kernels.contacts.count_row_contacts` on full rows, one launch fewer a step)."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_kick_drift(
@@ -74,8 +107,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         active: wp.array(dtype=wp.int32),
         gravity: wp.vec3,
         dt: float,
-        velocity_estimates: wp.array(dtype=wp.vec3),
-        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        velocity_estimates: wp.array(dtype=wp.vec4),
+        angular_velocity_estimates: wp.array(dtype=wp.vec4),
         time: wp.array(dtype=wp.float64),
         reference_positions: wp.array(dtype=wp.vec3),
         max_displacement_squared: float,
@@ -102,13 +135,14 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         wall_losses: wp.array(dtype=LossTerms),
         contact_count: wp.array(dtype=wp.int32),
         contact_columns: int,
-        share_count: wp.array(dtype=wp.int32),
     ):
         """First half kick of v and omega with the last forces, then a full drift of x and q.
 
         Also writes v and omega extrapolated to the end of the step with the last accelerations
         (v_n + dt a_n). Dashpots use them, which keeps velocity-dependent forces second order in dt
-        and the dissipated energy consistent with the kinetic energy the kicks remove.
+        and the dissipated energy consistent with the kinetic energy the kicks remove. They are
+        written as estimate records (:func:`estimate_record`), with m and 1/I (or the share) beside
+        them (a clump sphere's are written again by the clumps' placement).
 
         Folded in so that a step needs fewer launches: thread 0 advances the device clock
         ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere
@@ -122,10 +156,10 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         cell list at its drifted position (cells of width 1 / ``inv_cell`` [m]). With
         ``finish_previous`` compiled in, the previous step's second half kick comes first (its
         arguments from ``speed_limit`` on are :func:`integrate_kick`'s; the other kernel ignores them).
-        With ``shares`` compiled in and ``contact_count`` not empty, ``share_count[i]`` gets
-        min(``contact_count[i]``, ``contact_columns``), the contacts particle i's full contact row
-        holds from the last step (0 for a slot not active after the drift), before the contact
-        kernel rewrites the rows.
+        With ``shares`` compiled in and ``contact_count`` not empty, the angular estimate record's
+        fourth component gets min(``contact_count[i]``, ``contact_columns``), the contacts particle
+        i's full contact row holds from the last step (the rolling caps' share; 0 for a slot not
+        active after the drift), before the contact kernel rewrites the rows; else it gets 1/I.
         """
         i = wp.tid()
         if i == 0 and time.shape[0] > 0:
@@ -135,10 +169,14 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
             copy_shares = contact_count.shape[0] > 0
         if active[i] == 0:
             if copy_shares:
-                share_count[i] = 0
+                no_share = angular_velocity_estimates[i]
+                no_share[3] = 0.0
+                angular_velocity_estimates[i] = no_share
             return
+        # the angular record's fourth component: the rolling caps' share where copied, else 1/I
+        spin_record = inv_inertia[i]
         if copy_shares:
-            share_count[i] = wp.min(contact_count[i], contact_columns)
+            spin_record = float(wp.min(contact_count[i], contact_columns))
         f = forces[i]
         tau = torques[i]
         v_start = velocities[i]
@@ -153,8 +191,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         w = w_start + (0.5 * dt) * alpha
         velocities[i] = v
         angular_velocities[i] = w
-        velocity_estimates[i] = v + (0.5 * dt) * a
-        angular_velocity_estimates[i] = w + (0.5 * dt) * alpha
+        velocity_estimates[i] = estimate_record(v + (0.5 * dt) * a, mass[i])
+        angular_velocity_estimates[i] = estimate_record(w + (0.5 * dt) * alpha, spin_record)
         t = compensated_drift(positions, position_residuals, i, dt * v)
         q = orientations[i]
         dq = wp.quat(w[0], w[1], w[2], 0.0) * q
@@ -175,7 +213,9 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
                                     active, park_spacing, removed_count, removed_mass, energy, removed_energy)
                     if copy_shares:
-                        share_count[i] = 0
+                        no_share = angular_velocity_estimates[i]
+                        no_share[3] = 0.0
+                        angular_velocity_estimates[i] = no_share
                     return
         if cell_head.shape[0] > 0:
             insert_into_cell(i, t, inv_cell, cell_head, cell_next)

@@ -65,6 +65,7 @@ import warp as wp
 
 from .alarms import ALARM_MESH_CANDIDATE_OVERFLOW, ALARM_MESH_FACE_OVERFLOW, ALARM_OVERLAP
 from .contacts import add_loss_terms, make_contact_response, make_stored_energy, summarize_contact
+from .integrate import record_vector
 from .rolling import inverse_rolling_inertia
 from .types import ContactSummary, LossTerms, PairProperties
 
@@ -928,8 +929,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
         position_residuals: wp.array(dtype=wp.vec3),
         velocities: wp.array(dtype=wp.vec3),
         angular_velocities: wp.array(dtype=wp.vec3),
-        velocity_estimates: wp.array(dtype=wp.vec3),
-        angular_velocity_estimates: wp.array(dtype=wp.vec3),
+        velocity_estimates: wp.array(dtype=wp.vec4),
+        angular_velocity_estimates: wp.array(dtype=wp.vec4),
         radius: wp.array(dtype=float),
         mass: wp.array(dtype=float),
         inv_inertia: wp.array(dtype=float),
@@ -1115,8 +1116,8 @@ def _build_mesh_contact_kernel(normal_law, *, rolling, moving, belts, track_ener
 
         # -- forces of the kept contacts ------------------------------------------------------
         wi = angular_velocities[i]
-        vi_est = velocity_estimates[i]
-        wi_est = angular_velocity_estimates[i]
+        vi_est = record_vector(velocity_estimates[i])
+        wi_est = record_vector(angular_velocity_estimates[i])
         mi = mass[i]
         inv_ii = inv_inertia[i]
         mat_i = material[i]

@@ -154,12 +154,13 @@ def make_neighbor_kernel(exclude_same_body: bool):
         max_radius: float,
         skin: float,
         neighbors: wp.array2d(dtype=wp.int32),
-        neighbor_count: wp.array(dtype=wp.int32),
         rebuild_count: wp.array(dtype=wp.int32),
         alarms: wp.array(dtype=wp.int32),
     ):
         """For each sphere i, list every j != i with |x_i - x_j| < r_i + r_j + skin, ascending in j
-        (padded for the contact kernels' residuals: :func:`within_reach`).
+        (padded for the contact kernels' residuals: :func:`within_reach`); a row shorter than the
+        rows' columns ends at its first ``EMPTY`` (-1) entry (no count of its own: 4 bytes a
+        sphere fewer; the columns after it are stale).
 
         Visits the cells within r_i + r_max + skin [m] of x_i (padded for float32 round-off),
         so the list is exact for polydisperse sizes and any cell width.
@@ -169,15 +170,16 @@ def make_neighbor_kernel(exclude_same_body: bool):
         i = wp.tid()
         if i == 0:
             rebuild_count[0] = rebuild_count[0] + 1
+        capacity = neighbors.shape[1]
         if active[i] == 0:
-            neighbor_count[i] = 0
+            if capacity > 0:
+                neighbors[i, 0] = EMPTY
             return
         xi = positions[i]
         ri = radius[i]
         body_i = int(0)
         if wp.static(exclude_same_body):
             body_i = sphere_body[i]
-        capacity = neighbors.shape[1]
         mask = cell_head.shape[0] - 1
         slots = cell_next.shape[0]
         scale = coordinate_scale(xi)
@@ -226,8 +228,8 @@ def make_neighbor_kernel(exclude_same_body: bool):
                         j = cell_next[j]
         if count > capacity:
             wp.atomic_max(alarms, ALARM_NEIGHBOR_OVERFLOW, count)
-            count = capacity
-        neighbor_count[i] = count
+        elif count < capacity:
+            neighbors[i, count] = EMPTY  # the row's end
 
     return build_neighbor_lists
 

@@ -32,7 +32,7 @@ def brute_force_pairs(centers, radii, skin=0.0, live=None):
 
 
 def rows_of(search, count):
-    rows, counts = search.neighbors.numpy(), search.neighbor_count.numpy()
+    rows, counts = search.neighbors.numpy(), search.row_counts()
     return [rows[i, :counts[i]].tolist() for i in range(count)]
 
 

@@ -45,7 +45,7 @@ def test_neighbor_search_matches_brute_force(device, cell_in_r_min):
     alarms = wp.zeros(ALARM_COUNT, dtype=wp.int32, device=device)
     search.update(state, alarms)
     assert alarms.numpy()[3] == 0
-    rows, counts = search.neighbors.numpy(), search.neighbor_count.numpy()
+    rows, counts = search.neighbors.numpy(), search.row_counts()
     found = {(i, int(rows[i, k])) for i in range(len(radii)) for k in range(counts[i])}
     # positions went through float32: compare with the same rounding
     expected = brute_force_pairs(centers.astype(np.float32).astype(np.float64),
@@ -70,7 +70,7 @@ def test_neighbor_skin_rows_keep_every_contact(device):
     for _ in range(200):
         sim.step(25)
         x = sim.positions()
-        rows, counts = sim.solver.search.neighbors.numpy(), sim.solver.search.neighbor_count.numpy()
+        rows, counts = sim.solver.search.neighbors.numpy(), sim.solver.search.row_counts()
         listed = {(i, int(rows[i, c])) for i in range(len(r)) for c in range(counts[i])}
         touching = brute_force_pairs(x, r)
         touching_seen += len(touching)

@@ -248,5 +248,7 @@ def test_shares_copied_by_the_drift_equal_their_own_launch(monkeypatch, skin, de
     for name in ("positions", "velocities", "angular_velocities", "orientations"):
         np.testing.assert_array_equal(getattr(runs[0].state, name).numpy(), getattr(runs[1].state, name).numpy(),
                                       err_msg=name)
-    np.testing.assert_array_equal(runs[0].solver.share_count.numpy(), runs[1].solver.share_count.numpy())
-    assert runs[1].solver.share_count.numpy().max() >= 2, "no particle with several contacts to share a cap"
+    assert runs[0].solver.shares_in_records and runs[1].solver.share_count.shape == (0,)
+    shares = [sim.solver.share_counts() for sim in runs]  # the angular estimate records' fourth component
+    np.testing.assert_array_equal(shares[0], shares[1])
+    assert shares[1].max() >= 2, "no particle with several contacts to share a cap"

@@ -52,7 +52,7 @@ def test_two_host_threads_step_the_trial_transfer_to_the_bit(monkeypatch):
         arrays = [{**{name: getattr(sim.state, name).numpy() for name in STATE},
                    **{name: getattr(sim.contacts_history, name).numpy() for name in MESH_ROWS},
                    "alarms": sim.solver.read_alarms(), "rebuilds": sim.solver.search.rebuild_count,
-                   "neighbor_count": sim.solver.search.neighbor_count.numpy(),
+                   "neighbor_count": sim.solver.search.row_counts(),
                    "neighbors": sim.solver.search.neighbors.numpy(),
                    "mesh_candidate_count": sim.solver.mesh_rows.count.numpy(),
                    "mesh_candidates": sim.solver.mesh_rows.faces.numpy()} for sim in runs]

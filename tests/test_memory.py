@@ -85,19 +85,20 @@ def test_default_rows_with_a_skin_hold_at_most_500_bytes_per_sphere():
 
 
 def test_half_pairs_add_the_reaction_terms_and_a_counter():
-    """The CPU's half pairs: the loss terms of each particle (5 vec3 and 2 floats, 68 bytes) and its
-    count of contacts with lower partners (4 bytes), nothing else."""
+    """The CPU's half pairs: the loss terms of each particle (5 vec3 and 2 floats, 68 bytes), its
+    count of contacts with lower partners (4 bytes) and the rolling caps' shares (4 bytes: on full
+    rows they are the angular estimate records' fourth component), nothing else."""
     full, _ = inventory(1000, 0.0)
     half, _ = inventory(1000, 0.0, half_pairs=True)
-    assert half - full == 68 + 4
+    assert half - full == 68 + 4 + 4
 
 
-@pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12 - 4)])
+@pytest.mark.parametrize("options, change", [(dict(max_contacts=12), 4 * 32), (dict(rolling_friction=0.0), -8 * 12)])
 def test_bytes_per_sphere_follow_the_rows(options, change):
     """The count above is not a constant: rows of 12 columns (the library's default before rows
     grew on overflow) hold 4 x 32 bytes per sphere more (28 of history and 4 of neighbour row a
-    column, no skin); no rolling friction holds 8 x 12 + 4 fewer (no rolling springs, no rolling-cap
-    share counts)."""
+    column, no skin); no rolling friction holds 8 x 12 fewer (no rolling springs; the rolling caps'
+    shares take no bytes of their own on full rows)."""
     base, _ = inventory(1000, 0.0)
     other, _ = inventory(1000, 0.0, **options)
     assert other - base == change

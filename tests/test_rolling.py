@@ -294,7 +294,8 @@ def test_rolling_caps_are_shared_among_the_contacts_of_the_last_step(device):
 
     sim = settling_box(device, 0.4)
     sim.step(8000)  # bouncing: 38 pair and 26 plane contacts then
-    shares = sim.solver.count_shares(sim.contacts_history).numpy()
+    sim.solver.count_shares(sim.contacts_history)
+    shares = sim.solver.share_counts()
     report = sim.contacts()
     expected = np.zeros(sim.model.particle_count, dtype=np.int64)
     np.add.at(expected, report.first, 1)

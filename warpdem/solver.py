@@ -14,7 +14,7 @@ from .kernels.alarms import ALARM_COUNT, ALARM_MIN_SLOTS, NO_PARTICLE
 from .kernels.bodies import gather_sphere_loads, integrate_bodies_kick, integrate_bodies_kick_drift, scatter_bodies_to_spheres
 from .kernels.contacts import book_contact_losses, count_row_contacts, make_contact_kernel
 from .kernels.insertion import remove_bodies
-from .kernels.integrate import add_wall_loads, integrate_kick, make_kick_drift_kernel
+from .kernels.integrate import add_wall_loads, estimates_at_rest, integrate_kick, make_kick_drift_kernel
 from .kernels.mesh import MESH_SLOTS, build_mesh_candidate_rows, evaluate_row_candidates, make_mesh_contact_kernel
 from .kernels.neighbors import (MAX_MASKED_PLANES, MAX_QUERY_SPAN, bucket_count, build_plane_masks, clear_cells,
                                 flag_moved_particles, insert_cells, make_neighbor_kernel)
@@ -256,8 +256,9 @@ class NeighborSearch:
         """First particle of each hash bucket's list, int32 (buckets,); all -1 (empty) between builds."""
         self.cell_next = wp.zeros(n, dtype=wp.int32, device=device)
         """Next particle in the same bucket, int32 (particle_count,)."""
-        self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=device)
-        self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=device)
+        self.neighbors = wp.full((n, capacity), -1, dtype=wp.int32, device=device)
+        """Each slot's neighbours, ascending, int32 (particle_count, columns); a row shorter than the
+        columns ends at its first -1 (:func:`~warpdem.kernels.neighbors.make_neighbor_kernel`)."""
         bodies = getattr(model, "bodies", None)
         self.span = n
         """Slots the per-particle launches cover (0 .. span - 1): every slot that has held a particle
@@ -325,13 +326,18 @@ class NeighborSearch:
         """Force a rebuild at the next update (after particles were inserted or moved by hand)."""
         self.rebuild_flag.fill_(1)
 
+    def row_counts(self) -> np.ndarray:
+        """Each slot's neighbour count (host, int64): the entries before its row's first -1."""
+        rows = self.neighbors.numpy()
+        ended = rows < 0
+        return np.where(ended.any(axis=1), ended.argmax(axis=1), rows.shape[1]).astype(np.int64)
+
     def resize(self, capacity: int):
         """Rows of ``capacity`` columns (empty: rebuilt at the next update)."""
         if capacity != self.neighbors.shape[1]:
             n = self.model.particle_count
             self.neighbors = None  # freed before the new rows are allocated
-            self.neighbors = wp.zeros((n, capacity), dtype=wp.int32, device=self.model.device)
-            self.neighbor_count.zero_()
+            self.neighbors = wp.full((n, capacity), -1, dtype=wp.int32, device=self.model.device)
         self.invalidate()
 
     def update(self, state: State, alarms: wp.array):
@@ -373,8 +379,7 @@ class NeighborSearch:
         m = self.model
         wp.launch(self._kernel, dim=self.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, m.particle_radius, m.particle_active, self._sphere_body, self.cell_head, self.cell_next,
-            1.0 / self.cell_size, m.max_radius, self.skin, self.neighbors, self.neighbor_count, self._rebuilds,
-            alarms])
+            1.0 / self.cell_size, m.max_radius, self.skin, self.neighbors, self._rebuilds, alarms])
 
     def clear(self):
         """Empty every bucket."""
@@ -543,6 +548,10 @@ class Solver:
         """Each particle pair evaluated once, the reaction added by the same thread (the CPU, whose
         launches run their threads in order): the contact rows hold only partners above the row's
         particle, then the planes (see :mod:`warpdem.kernels.contacts`)."""
+        self.shares_in_records = f.rolling_friction and not self.half_pairs
+        """With rolling friction on full contact rows: the rolling caps' shares are the fourth
+        component of :attr:`angular_velocity_estimates` (a partner's share read with its angular
+        estimate, no array of their own); the CPU's half rows keep :attr:`share_count`."""
         self._particle_pair = one_particle_material(model)
         """The pair constants of the one material every particle slot has (None: several
         materials): the contact kernels take them as an argument instead of reading the pair table."""
@@ -550,8 +559,12 @@ class Solver:
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
-        self.velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
-        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec3, device=model.device)
+        self.velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
+        """The kick-drift's end-of-step velocity estimates, each with its mass beside it (estimate
+        records, :func:`~warpdem.kernels.integrate.estimate_record`): (v_est [m/s], m [kg])."""
+        self.angular_velocity_estimates = wp.zeros(n, dtype=wp.vec4, device=model.device)
+        """(omega_est [rad/s], 1/I [1/(kg m^2)]), or with :attr:`shares_in_records` (omega_est, the
+        rolling caps' share), as :attr:`velocity_estimates`."""
         clumps = model.bodies.count if model.bodies is not None else 0
         self._clump_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
         self._clump_angular_velocity_estimates = wp.zeros(clumps, dtype=wp.vec3, device=model.device)
@@ -562,16 +575,19 @@ class Solver:
         self._lower_contacts = wp.zeros(n if self.half_pairs else 0, dtype=wp.int32, device=model.device)
         """Half pairs: each particle's contacts with lower partners, counted by the contact kernel
         (the overflow alarm checks the columns the full layout needs)."""
-        self.share_count = wp.zeros(n if f.rolling_friction else 0, dtype=wp.int32, device=model.device)
-        """With rolling friction: each particle's contacts (particles and planes) of the last step,
-        counted from the contact rows before each step's contact kernel
+        self.share_count = wp.zeros(n if f.rolling_friction and not self.shares_in_records else 0, dtype=wp.int32,
+                                    device=model.device)
+        """With rolling friction on the CPU's half rows: each particle's contacts (particles and
+        planes) of the last step, counted from the contact rows before each step's contact kernel
         (:func:`~warpdem.kernels.contacts.count_row_contacts`). A body's one-step rolling cap is
-        shared among them (at least one), so several capped torques together do not reverse its spin."""
+        shared among them (at least one), so several capped torques together do not reverse its
+        spin. Empty on full rows (:attr:`shares_in_records`)."""
         self._no_losses = wp.zeros(0, dtype=LossTerms, device=model.device)
         self._empty_vec3d = wp.zeros(0, dtype=wp.vec3d, device=model.device)
         self._empty_float2 = wp.zeros((0, 0), dtype=float, device=model.device)
         self._empty_vec2 = wp.zeros((0, 0), dtype=wp.vec3, device=model.device)
         self._empty_vec = wp.zeros(0, dtype=wp.vec3, device=model.device)
+        self._empty_vec4 = wp.zeros(0, dtype=wp.vec4, device=model.device)
         self._empty_int = wp.zeros(0, dtype=wp.int32, device=model.device)  # also: no plane masks (every plane)
         self._empty_time = wp.zeros(0, dtype=wp.float64, device=model.device)
         self._no_summary = self._contact_summary(0, 0.0)
@@ -641,11 +657,13 @@ class Solver:
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=self.track_energy, report=False,
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
-            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None)
+            cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None,
+            shares_in_records=self.shares_in_records)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
-            unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None)
+            unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None,
+            shares_in_records=self.shares_in_records)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
@@ -768,9 +786,9 @@ class Solver:
         m = self.model
         search = self.search
         if contacts is not None and self.drift_counts_shares:
-            shares = (contacts.count, contacts.capacity, self.share_count)
+            shares = (contacts.count, contacts.capacity)
         else:
-            shares = (self._empty_int, 0, self._empty_int)
+            shares = (self._empty_int, 0)
         if search.drift_checks_displacement:
             check = (search.reference_positions, search.max_displacement_squared, search.rebuild_flag)
         else:
@@ -832,7 +850,8 @@ class Solver:
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
             state.velocities, state.angular_velocities, state.orientations,
-            self.velocity_estimates, self.angular_velocity_estimates])
+            self.velocity_estimates, self.angular_velocity_estimates, self.model.particle_mass,
+            self.model.particle_inv_inertia, int(self.shares_in_records)])
 
     def gather_clump_loads(self, state: State):
         """Forces and torques of each clump's spheres summed at its centre of mass."""
@@ -938,8 +957,7 @@ class Solver:
         kick-drift copied the rolling caps' shares (:meth:`steps`), else the contact launch counts them.
         """
         m = self.model
-        estimates = (self.velocity_estimates, self.angular_velocity_estimates) if dt > 0.0 else (
-            state.velocities, state.angular_velocities)
+        estimates = self.estimates(state) if dt == 0.0 else (self.velocity_estimates, self.angular_velocity_estimates)
         side = self._mesh_stream
         if side is not None:  # fork: the mesh stage starts once the drift and the rebuild are done
             main = wp.get_stream(m.device)
@@ -986,6 +1004,16 @@ class Solver:
                               self.mesh_rows.kernel_args() if self.mesh_rows is not None else self._no_candidate_rows,
                               slots=slots, alarms=alarms)
 
+    def estimates(self, state: State) -> tuple[wp.array, wp.array]:
+        """The estimate records of an evaluation without a step (dt = 0): the velocities themselves
+        (:func:`~warpdem.kernels.integrate.estimates_at_rest`), written into :attr:`velocity_estimates`
+        and :attr:`angular_velocity_estimates`, which the next kick-drift writes again."""
+        m = self.model
+        wp.launch(estimates_at_rest, dim=m.particle_count, device=m.device, inputs=[
+            state.velocities, state.angular_velocities, m.particle_mass, m.particle_inv_inertia,
+            self.velocity_estimates, self.angular_velocity_estimates])
+        return self.velocity_estimates, self.angular_velocity_estimates
+
     def update_neighbors(self, state: State):
         """Rebuild the neighbour rows now (after positions were set from the host: start, restore)."""
         self.search.invalidate()
@@ -999,14 +1027,12 @@ class Solver:
         if self.half_pairs:
             self._lower_contacts.zero_()
         # the rolling caps' shares, the contacts of the last step: only a step's rolling torque reads them
-        if m.features.rolling_friction and dt > 0.0:
-            share_count = self.share_count if shares_copied else self.count_shares(contacts)
-        else:
-            share_count = self.search.neighbor_count
+        if m.features.rolling_friction and dt > 0.0 and not shares_copied:
+            self.count_shares(contacts)
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
-            m.particle_active, m.pair_properties, self.search.neighbors, self.search.neighbor_count, share_count,
+            m.particle_active, m.pair_properties, self.search.neighbors, self.share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self.search.plane_mask if plane_masks else self._empty_int,
@@ -1014,15 +1040,24 @@ class Solver:
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary, self._particle_pair_argument])
 
-    def count_shares(self, contacts: ContactHistory) -> wp.array:
-        """:attr:`share_count` from the contact rows as they stand (before a stepping launch
-        rewrites them): each particle's contacts of the last step."""
+    def count_shares(self, contacts: ContactHistory):
+        """The rolling caps' shares from the contact rows as they stand (before a stepping launch
+        rewrites them), each particle's contacts of the last step: into :attr:`share_count`, or on
+        full rows into the angular estimate records (:attr:`shares_in_records`), after the
+        kick-drift wrote them."""
         m = self.model
         if self.half_pairs:
             self.share_count.zero_()
+        records = self.angular_velocity_estimates if self.shares_in_records else self._empty_vec4
         wp.launch(count_row_contacts, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
-            contacts.other, contacts.count, m.particle_active, int(self.half_pairs), self.share_count])
-        return self.share_count
+            contacts.other, contacts.count, m.particle_active, int(self.half_pairs), self.share_count, records])
+
+    def share_counts(self) -> np.ndarray:
+        """The rolling caps' shares as they stand (host, int64 (particle_count,)): the last
+        :meth:`count_shares` or kick-drift copy."""
+        if self.shares_in_records:
+            return self.angular_velocity_estimates.numpy()[:, 3].astype(np.int64)
+        return self.share_count.numpy().astype(np.int64)
 
     # -- outputs -----------------------------------------------------------------------------
     def report_contacts(self, state: State, contacts: ContactHistory) -> ContactReport:
@@ -1050,7 +1085,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_history = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # a report writes no springs
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
+        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
                               (other, no_history, no_history, count), 0.0, overlap, fn, ft, energy, summary,
                               plane_masks=False)
         overlap_h, fn_h, ft_h, energy_h = overlap.numpy(), fn.numpy(), ft.numpy(), energy.numpy()
@@ -1100,7 +1135,7 @@ class Solver:
         other = wp.zeros((n, capacity), dtype=wp.int32, device=device)
         no_rows_vec, no_rows_float = self._empty_vec2, self._empty_float2
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self._launch_contacts(self._report_kernel, state, (state.velocities, state.angular_velocities), contacts,
+        self._launch_contacts(self._report_kernel, state, self.estimates(state), contacts,
                               (other, no_rows_vec, no_rows_vec, count), 0.0, no_rows_float, no_rows_vec, no_rows_vec,
                               no_rows_float, summary, plane_masks=False)
         del other
@@ -1131,7 +1166,7 @@ class Solver:
         wall, normal, spring, overlap = rows(wp.int32), rows(wp.vec3), rows(wp.vec3), rows(float)
         rolling = wp.zeros((n, 0), dtype=wp.vec3, device=device)  # the report writes no history
         count = wp.zeros(n, dtype=wp.int32, device=device)
-        self.eval_mesh_forces(self._mesh_report_kernel, state, (state.velocities, state.angular_velocities),
+        self.eval_mesh_forces(self._mesh_report_kernel, state, self.estimates(state),
                               contacts, (wall, normal, spring, rolling, overlap, count), 0.0, report_rows,
                               self._no_candidate_rows, summary)
         return wall, overlap, count
