@@ -1022,7 +1022,7 @@ class Solver:
     def _launch_contacts(self, kernel, state, estimates, contacts, out_rows, dt, overlap, fn, ft, energy,
                          summary: ContactSummary | None = None, plane_masks: bool = True, shares_copied: bool = False):
         """One launch of a contact kernel; ``plane_masks`` False has it test every plane (reports);
-        ``shares_copied``: :attr:`share_count` already holds this step's shares (the kick-drift copied them)."""
+        ``shares_copied``: this step's kick-drift already copied the shares (into the angular estimate records)."""
         m = self.model
         if self.half_pairs:
             self._lower_contacts.zero_()
