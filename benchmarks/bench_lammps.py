@@ -9,8 +9,10 @@ run by warpdem on Warp's CPU device (one thread) and by LAMMPS (serial, OMP_NUM_
     python3 -m venv /tmp/lmp && /tmp/lmp/bin/pip install "lammps[mpi]"
     LD_LIBRARY_PATH=/tmp/lmp/lib python benchmarks/bench_lammps.py --lammps-python /tmp/lmp/bin/python
 
-Prints particle-steps per second of each and their ratio, and the mean overlap of both after
-the same simulated time (a physics cross-check: the same block should compress the same way).
+Both settle the block for ``--settle-steps``, run ``--warm-runs`` untimed runs of ``--steps`` (so
+that neither's first-call costs of a run length enter the timing), then the timed run. Prints
+particle-steps per second of each and their ratio, and the mean overlap of both after the same
+simulated time (a physics cross-check: the same block should compress the same way).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ LAMMPS_SCRIPT = textwrap.dedent('''
     ]:
         lmp.command(line)
     lmp.command(f"run {cfg['settle_steps']}")
+    for _ in range(cfg["warm_runs"]):
+        lmp.command(f"run {cfg['steps']}")
     t0 = time.perf_counter()
     lmp.command(f"run {cfg['steps']}")
     seconds = time.perf_counter() - t0
@@ -83,6 +87,9 @@ def main(argv=None):
     parser.add_argument("--sizes", type=int, nargs="+", default=[3000])
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--settle-steps", type=int, default=50)
+    parser.add_argument("--warm-runs", type=int, default=1,
+                        help="untimed runs of --steps steps after the settle, in both codes, before the timed one "
+                             "(warpdem's first call of a new length captures its step graphs: 0.16 s at 3,000 spheres)")
     parser.add_argument("--skin", type=float, default=0.4, help="neighbour skin [R_min], both codes")
     parser.add_argument("--rolling-friction", type=float, default=0.0,
                         help="mu_r of both codes (0: no rolling resistance in either; > 0: warpdem's EPSD law "
@@ -105,6 +112,8 @@ def main(argv=None):
         width, height = float(planes[:, 0].max()), float(planes[:, 2].max())
         # warpdem
         sim.step(args.settle_steps)
+        for _ in range(args.warm_runs):  # warpdem captures its step graphs for a new call length in the first
+            sim.step(args.steps)
         t0 = time.perf_counter()
         sim.step(args.steps)
         warp_seconds = time.perf_counter() - t0
@@ -117,14 +126,15 @@ def main(argv=None):
                    "friction": props["static_friction"], "width": width, "height": height, "data": data,
                    "dt": sim.dt, "skin": args.skin * RADIUS,
                    "rolling_friction": args.rolling_friction, "rolling_stiffness": ROLLING_STIFFNESS,
-                   "rolling_damping": ROLLING_DAMPING, "steps": args.steps, "settle_steps": args.settle_steps}
+                   "rolling_damping": ROLLING_DAMPING, "steps": args.steps, "settle_steps": args.settle_steps,
+                   "warm_runs": args.warm_runs}
             out = subprocess.run([args.lammps_python, "-c", LAMMPS_SCRIPT, json.dumps(cfg)], capture_output=True,
                                  text=True, env=env)
             if out.returncode != 0:
                 raise SystemExit(f"LAMMPS failed: {out.stderr.strip().splitlines()[-1] if out.stderr else out.returncode}")
             lmp = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append({"N": count, "rolling_friction": args.rolling_friction, "track_energy": args.track_energy,
-                     "steps": args.steps, "dt": sim.dt,
+                     "steps": args.steps, "warm_runs": args.warm_runs, "dt": sim.dt,
                      "warpdem_particle_steps_per_s": count * args.steps / warp_seconds,
                      "lammps_particle_steps_per_s": count * args.steps / lmp["seconds"],
                      "warpdem_z_mean": warp_z, "lammps_z_mean": lmp["z_mean"]})
