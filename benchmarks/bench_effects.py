@@ -9,6 +9,8 @@ bare                no rolling resistance (mu_r = 0: the rolling path is compile
 + rolling, const    mu_r = 0.05, the constant torque (EDEM type A): no rolling history
 + rolling, EPSD     mu_r = 0.05, the EPSD spring-dashpot (Ai et al. 2011): rolling history rows
 default             EPSD rolling and the ledger, as ``warpdem.Simulation`` runs by default
+const, no orient.   ``+ rolling, const`` without the spheres' orientations integrated
+                    (``Simulation(sphere_orientations=False)``)
 ==================  ==========================================================================
 
 Each configuration is built once (kernels compiled, block settled for ``--settle-steps``), then
@@ -43,6 +45,8 @@ CONFIGURATIONS = {
     "+ rolling, const": dict(rolling_friction=0.05, rolling_model="constant", track_energy=False),
     "+ rolling, EPSD": dict(rolling_friction=0.05, rolling_model="epsd", track_energy=False),
     "default": dict(rolling_friction=0.05, rolling_model="epsd", track_energy=True),
+    "const, no orient.": dict(rolling_friction=0.05, rolling_model="constant", track_energy=False,
+                              sphere_orientations=False),
 }
 
 

@@ -52,13 +52,15 @@ max_contacts_per_particle). Without a skin the neighbour rows take as many colum
 
 def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float = 0.05,
           rolling_model: str = "epsd", track_energy: bool = True,
-          max_contacts: int | None = MAX_CONTACTS, shuffle: bool = False) -> wd.Simulation:
+          max_contacts: int | None = MAX_CONTACTS, shuffle: bool = False,
+          sphere_orientations: bool = True) -> wd.Simulation:
     """A block of ``count`` spheres on a jittered lattice above the floor of a box; ``rolling_friction``
     mu_r [-] (0: no rolling friction compiled in), ``rolling_model`` "epsd" or "constant",
     ``track_energy`` False drops the loss ledger, ``max_contacts`` columns of the contact rows
     (None: the library's default, 8 for equal spheres, growing on overflow); ``shuffle``: the spheres
     in a random slot order (as after a flow has mixed them), not the lattice's, which keeps
-    neighbours in nearby slots."""
+    neighbours in nearby slots; ``sphere_orientations`` False: the spheres' orientations are not
+    integrated (``Simulation(sphere_orientations=False)``)."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=rolling_friction)
     side = max(1, int(round((count / 2.0) ** (1.0 / 3.0))))  # footprint side; the block is ~2x taller
@@ -77,7 +79,7 @@ def build(count: int, device: str, skin: float = 0.0, *, rolling_friction: float
         warnings.simplefilter("ignore")
         return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model),
                              rayleigh_fraction=0.2, device=device, neighbor_skin=skin, track_energy=track_energy,
-                             max_contacts_per_particle=max_contacts)
+                             max_contacts_per_particle=max_contacts, sphere_orientations=sphere_orientations)
 
 
 def _arrays_in(value, name, seen, depth=0):

@@ -83,7 +83,8 @@ def estimates_at_rest(
 
 
 @functools.cache
-def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares: bool = False):
+def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares: bool = False,
+                           orientations: bool = True):
     """Build the kick-drift kernel; ``removal`` compiles in the domain-box and sink test of
     free spheres right after their drift (no launch of its own: clumps go whole, by their centre
     of mass, in :func:`warpdem.kernels.insertion.remove_bodies`); ``finish_previous`` first gives
@@ -91,7 +92,11 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
     :func:`integrate_kick` gives it, with the same arguments), so that consecutive steps take one
     launch fewer; ``shares`` compiles in the copy of each particle's contact count of the last
     step into the rolling caps' shares, the angular estimate records' fourth component
-    (:func:`~warpdem.kernels.contacts.count_row_contacts` on full rows, one launch fewer a step)."""
+    (:func:`~warpdem.kernels.contacts.count_row_contacts` on full rows, one launch fewer a step);
+    ``orientations`` False leaves the orientations as they are (no quaternion read or written: a
+    lone sphere's orientation enters no force)."""
+
+    integrate_orientations = bool(orientations)
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_kick_drift(
@@ -194,9 +199,10 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         velocity_estimates[i] = estimate_record(v + (0.5 * dt) * a, mass[i])
         angular_velocity_estimates[i] = estimate_record(w + (0.5 * dt) * alpha, spin_record)
         t = compensated_drift(positions, position_residuals, i, dt * v)
-        q = orientations[i]
-        dq = wp.quat(w[0], w[1], w[2], 0.0) * q
-        orientations[i] = wp.normalize(q + dq * (0.5 * dt))
+        if wp.static(integrate_orientations):
+            q = orientations[i]
+            dq = wp.quat(w[0], w[1], w[2], 0.0) * q
+            orientations[i] = wp.normalize(q + dq * (0.5 * dt))
         if wp.static(removal):
             free = True
             if sphere_body.shape[0] > 0:

@@ -82,3 +82,4 @@ def test_a_second_particle_material_keeps_the_table():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert wd.Simulation(fed, device="cpu").solver._particle_pair is None
+

@@ -100,6 +100,12 @@ class Simulation:
         sort_interval: steps between sorts of the particles' slots by cell (integer >= 0; 0, the
             default: never), which keep neighbours in nearby memory as a flow mixes them (see
             :meth:`sort_particles`; not with clumps).
+        sphere_orientations: integrate the orientation of each lone sphere from its spin (True,
+            the default). False leaves a lone sphere's orientation as it was placed: it enters no
+            force or torque, so positions, velocities and spins are the same to the bit, and each
+            step's kick-drift reads and writes 32 bytes a sphere fewer (about 7 us of the 1M
+            dense block's 490 us step on an H200, benchmarks/RESULTS.md; LIGGGHTS' ``fix
+            nve/sphere`` does not integrate it either). Clumps always carry their orientation.
     """
 
     def __init__(self, scene: Scene, *, contact_model: ContactModel | str = "hertz_mindlin", dt: float | None = None,
@@ -109,7 +115,7 @@ class Simulation:
                  expected_impact_speed: float | None = None,
                  overlap_limit: float = 0.3, speed_limit: float | None = None, track_energy: bool = True,
                  watchdog_interval: int = 1000, failure_checkpoint=None, initial_overlap_speed: float = 0.1,
-                 sort_interval: int = 0):
+                 sort_interval: int = 0, sphere_orientations: bool = True):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a warpdem.Scene, got {type(scene).__name__}")
         rayleigh_fraction = check.in_range("rayleigh_fraction", rayleigh_fraction, 0.0, 1.0,
@@ -123,6 +129,7 @@ class Simulation:
             raise ValueError(f"failure_checkpoint must be a path or None, got {failure_checkpoint!r}")
         self.failure_checkpoint = failure_checkpoint
         track_energy = check.boolean("track_energy", track_energy)
+        sphere_orientations = check.boolean("sphere_orientations", sphere_orientations)
         sort_interval = check.non_negative_int("sort_interval", sort_interval)  # before the scene's checks
         if not isinstance(contact_model, (str, ContactModel)):
             raise ValueError(f"contact_model must be a name or a ContactModel, got {type(contact_model).__name__}")
@@ -185,7 +192,8 @@ class Simulation:
         self.solver = Solver(m, cell_size=self.grid_cell * r_min, capacity=capacity, neighbor_skin=skin,
                              neighbor_capacity=self.row_sizes.neighbor_rows,
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
-                             mesh_candidate_capacity=self._mesh_candidate_capacity(skin, mesh_candidate_capacity))
+                             mesh_candidate_capacity=self._mesh_candidate_capacity(skin, mesh_candidate_capacity),
+                             sphere_orientations=sphere_orientations)
         self._mesh_candidates_grow = mesh_candidate_capacity is None
         """Mesh candidate rows left at their default size widen where a particle needs more."""
         self.time = 0.0

@@ -521,8 +521,11 @@ class Solver:
 
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
-                 neighbor_capacity: int | None = None, mesh_candidate_capacity: int = 0):
+                 neighbor_capacity: int | None = None, mesh_candidate_capacity: int = 0,
+                 sphere_orientations: bool = True):
         self.model = model
+        self.sphere_orientations = bool(sphere_orientations)
+        """The kick-drift integrates lone spheres' orientations (``Simulation(sphere_orientations=)``)."""
         self.overlap_limit = float(overlap_limit)
         self.speed_limit = float(speed_limit)
         self.track_energy = track_energy
@@ -597,7 +600,8 @@ class Solver:
         self.drift_counts_shares = DRIFT_COUNTS_SHARES and f.rolling_friction and not self.half_pairs
         """The kick-drift copies the shares (``DRIFT_COUNTS_SHARES``) where :meth:`steps` passes it
         the contact rows (and tells the contact launch so); the contact launch counts them otherwise."""
-        self._kick_drift_kernel = make_kick_drift_kernel(f.removal, shares=self.drift_counts_shares)
+        self._kick_drift_kernel = make_kick_drift_kernel(f.removal, shares=self.drift_counts_shares,
+                                                         orientations=self.sphere_orientations)
         self.kick_empties_cells = KICK_EMPTIES_CELLS[device_kind(model.device)]
         """Where the drift fills the cell list: the kick empties it, else a memset after the rows
         (``KICK_EMPTIES_CELLS``)."""
@@ -608,7 +612,8 @@ class Solver:
         come from the bodies' kick, after the spheres'), and no kick emptying the cell list that
         the same step's drift fills (``FUSE_KICKS``)."""
         self._finishing_kick_drift_kernel = make_kick_drift_kernel(
-            f.removal, True, shares=self.drift_counts_shares) if self.kicks_fuse else None
+            f.removal, True, shares=self.drift_counts_shares,
+            orientations=self.sphere_orientations) if self.kicks_fuse else None
         self.mesh_rows = None
         """Mesh candidate rows kept with the neighbour skin (:class:`MeshCandidateRows`), or None:
         no mesh walls, no skin, or ``mesh_candidate_capacity`` 0 (every step walks the BVHs)."""
