@@ -42,7 +42,7 @@ from .tangential import tangential_spring_force
 from .types import ContactResponse, ContactSummary, LossTerms, PairProperties
 
 from .alarms import ALARM_CONTACT_OVERFLOW, ALARM_OVERLAP
-from .integrate import acceleration, record_vector, step_losses
+from .integrate import acceleration, record_vector, step_losses, with_record_value
 from .neighbors import plane_gap
 
 
@@ -131,9 +131,7 @@ def count_row_contacts(
         count = wp.min(contact_count[i], contact_other.shape[1])
     if half_pairs == 0:
         if share_records.shape[0] > 0:
-            record = share_records[i]
-            record[3] = float(count)
-            share_records[i] = record
+            share_records[i] = with_record_value(share_records[i], float(count))
         else:
             share_count[i] = count
         return
@@ -371,8 +369,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             the CPU.
         one_particle_material: every particle slot has one material (factories' slots too), so
             the constants of a particle pair are the ``particle_pair`` argument (its material with
-            itself): no load of the partner's material or of the pair table a contact. Planes
-            still read the table.
+            itself): no load of the partner's material or of the pair table a contact (nor for the
+            books of a contact that ends). Planes still read the table.
         shares_in_records: (full rows, with rolling friction) the rolling caps' shares are the
             angular estimate records' fourth component (the kick-drift's copy, or
             :func:`count_row_contacts`'s), a partner's 1/I a load of ``inv_inertia``; else the
@@ -552,9 +550,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     rolling_old = wp.vec3(0.0)
                     if wp.static(epsd):
                         rolling_old = wp.vec3(old_rolling[k])
+                    ended_props = particle_pair
+                    if wp.static(not one_particle_material):
+                        ended_props = pair_properties[mat_i, material[j]]
                     lost = wp.static(stored_energy)(overlap_before, ri * rj / (ri + rj), mi * mass[j] / (mi + mass[j]),
-                                                    pair_properties[mat_i, material[j]], wp.vec3(old_springs[k]),
-                                                    rolling_old, 2.0 * ri * rj / (ri + rj))
+                                                    ended_props, wp.vec3(old_springs[k]), rolling_old,
+                                                    2.0 * ri * rj / (ri + rj))
                     terms.stored_tangential = terms.stored_tangential - 0.5 * lost[0]
                     terms.stored_rolling = terms.stored_rolling - 0.5 * lost[1]
                     if wp.static(half_pairs):

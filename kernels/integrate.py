@@ -61,6 +61,12 @@ def estimate_record(velocity: wp.vec3, value: float) -> wp.vec4:
 
 
 @wp.func
+def with_record_value(record: wp.vec4, value: float) -> wp.vec4:
+    """An estimate record (:func:`estimate_record`) with its fourth component set to ``value``."""
+    return wp.vec4(record[0], record[1], record[2], value)
+
+
+@wp.func
 def record_vector(record: wp.vec4) -> wp.vec3:
     """The velocity of an estimate record (:func:`estimate_record`)."""
     return wp.vec3(record[0], record[1], record[2])
@@ -174,9 +180,7 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
             copy_shares = contact_count.shape[0] > 0
         if active[i] == 0:
             if copy_shares:
-                no_share = angular_velocity_estimates[i]
-                no_share[3] = 0.0
-                angular_velocity_estimates[i] = no_share
+                angular_velocity_estimates[i] = with_record_value(angular_velocity_estimates[i], 0.0)
             return
         # the angular record's fourth component: the rolling caps' share where copied, else 1/I
         spin_record = inv_inertia[i]
@@ -219,9 +223,7 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
                     remove_particle(i, where, positions, velocities, angular_velocities, forces, torques, mass,
                                     active, park_spacing, removed_count, removed_mass, energy, removed_energy)
                     if copy_shares:
-                        no_share = angular_velocity_estimates[i]
-                        no_share[3] = 0.0
-                        angular_velocity_estimates[i] = no_share
+                        angular_velocity_estimates[i] = with_record_value(angular_velocity_estimates[i], 0.0)
                     return
         if cell_head.shape[0] > 0:
             insert_into_cell(i, t, inv_cell, cell_head, cell_next)

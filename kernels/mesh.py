@@ -322,6 +322,22 @@ def wall_is_static(linear_velocity: wp.array(dtype=wp.vec3), angular_velocity: w
 
 
 @wp.func
+def drops_contact(gap: float, feature: int, order: int, gap2: float, feature2: int, order2: int, p: wp.vec3,
+                  corners: wp.array(dtype=wp.vec3), g2: int, tie: float, tolerance: float) -> bool:
+    """Rule 1 of the module's docstring: whether another hit of the same wall (gap ``gap2`` [m],
+    ``feature2``, triangle ``g2``) drops the hit whose contact point is ``p`` (``gap``, ``feature``):
+    it is closer (gaps within ``tie`` [m] of each other: a face beats an edge, an edge a vertex,
+    then the lower ``order``, the hits' order by face) and its triangle holds ``p`` within
+    ``tolerance`` [m]. The contact kernel's pass over a wall's hits and
+    :func:`row_entry_kept` both take it."""
+    if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (feature2 == feature and order2 < order))):
+        q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0), triangle_vertex(corners, g2, 1),
+                                      triangle_vertex(corners, g2, 2)).point
+        return wp.length(q - p) < tolerance
+    return False
+
+
+@wp.func
 def merge_wall_contact(kept: KeptContacts, w: int, normal: wp.vec3, overlap: float) -> KeptContacts:
     """Rule 2 of the module's docstring: ``kept`` with the genuine contact of wall ``w`` (world
     ``normal`` from the centre towards the wall, ``overlap`` [m]) added, or merged into the first
@@ -473,16 +489,9 @@ def make_collect_wall_contacts(rows: bool, moving: bool):
             for h2 in range(hits):
                 if genuine and h2 != h:
                     f2 = hit_code[h2] >> 2
-                    feature2 = hit_code[h2] & 3
-                    gap2 = hit_gap[h2]
-                    if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
-                            feature2 == feature and f2 < f))):
-                        g2 = base + f2
-                        q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
-                                                      triangle_vertex(corners, g2, 1),
-                                                      triangle_vertex(corners, g2, 2)).point
-                        if wp.length(q - p) < tolerance:
-                            genuine = False
+                    if drops_contact(gap, feature, f, hit_gap[h2], hit_code[h2] & 3, f2, p, corners, base + f2, tie,
+                                     tolerance):
+                        genuine = False
             if genuine:
                 n_world = cand.normal
                 if wp.static(moving):
@@ -754,14 +763,9 @@ def row_entry_kept(
             if feature2 >= 0:
                 wall_hits += 1
                 if genuine and k2 != k:
-                    gap2 = candidate_gap[i, k2]
-                    if gap2 < gap - tie or (gap2 <= gap + tie and (feature2 > feature or (
-                            feature2 == feature and k2 < k))):
-                        q = closest_point_on_triangle(p, triangle_vertex(corners, g2, 0),
-                                                      triangle_vertex(corners, g2, 1),
-                                                      triangle_vertex(corners, g2, 2)).point
-                        if wp.length(q - p) < tolerance:
-                            genuine = False
+                    if drops_contact(gap, feature, k, candidate_gap[i, k2], feature2, k2, p, corners, g2, tie,
+                                     tolerance):
+                        genuine = False
     if wall_hits > wp.static(MAX_NEAR_FACES):
         wp.atomic_max(alarms, ALARM_MESH_FACE_OVERFLOW, wall_hits)
     if genuine:

@@ -597,7 +597,7 @@ class Solver:
         self._no_candidate_rows = (wp.zeros((0, 0), dtype=wp.int32, device=model.device), self._empty_int,
                                    self._empty_vec, 0.0, self._empty_float2, self._empty_vec2,
                                    wp.zeros((0, 0), dtype=wp.int16, device=model.device), self._empty_int)
-        self.drift_counts_shares = DRIFT_COUNTS_SHARES and f.rolling_friction and not self.half_pairs
+        self.drift_counts_shares = DRIFT_COUNTS_SHARES and self.shares_in_records
         """The kick-drift copies the shares (``DRIFT_COUNTS_SHARES``) where :meth:`steps` passes it
         the contact rows (and tells the contact launch so); the contact launch counts them otherwise."""
         self._kick_drift_kernel = make_kick_drift_kernel(f.removal, shares=self.drift_counts_shares,
