@@ -158,9 +158,6 @@ def scatter_bodies_to_spheres(
     sphere_orientations: wp.array(dtype=wp.quat),
     sphere_velocity_estimates: wp.array(dtype=wp.vec4),
     sphere_angular_velocity_estimates: wp.array(dtype=wp.vec4),
-    sphere_mass: wp.array(dtype=float),
-    sphere_inv_inertia: wp.array(dtype=float),
-    keep_shares: int,
 ):
     """Place each component sphere from its body: x = X + R(q) r_body, v = V + omega x r.
 
@@ -183,13 +180,12 @@ def scatter_bodies_to_spheres(
     sphere_orientations[s] = q
     if with_estimates != 0:
         w_est = body_angular_velocity_estimates[b]
-        # estimate records (integrate.estimate_record), with the clump's mass m* uses
+        # estimate records (integrate.estimate_record): the velocities are the clump's, the fourth
+        # components stay as the spheres' kick-drift of this step wrote them (the clump's mass, and
+        # 1/I or the rolling caps' share)
         sphere_velocity_estimates[s] = estimate_record(body_velocity_estimates[b] + wp.cross(w_est, arm),
-                                                       sphere_mass[s])
-        spin_record = sphere_inv_inertia[s]
-        if keep_shares != 0:  # the record's fourth component is the rolling caps' share the kick-drift copied
-            spin_record = sphere_angular_velocity_estimates[s][3]
-        sphere_angular_velocity_estimates[s] = estimate_record(w_est, spin_record)
+                                                       sphere_velocity_estimates[s][3])
+        sphere_angular_velocity_estimates[s] = estimate_record(w_est, sphere_angular_velocity_estimates[s][3])
 
 
 @wp.kernel(enable_backward=False)

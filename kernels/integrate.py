@@ -153,7 +153,8 @@ def make_kick_drift_kernel(removal: bool, finish_previous: bool = False, shares:
         (v_n + dt a_n). Dashpots use them, which keeps velocity-dependent forces second order in dt
         and the dissipated energy consistent with the kinetic energy the kicks remove. They are
         written as estimate records (:func:`estimate_record`), with m and 1/I (or the share) beside
-        them (a clump sphere's are written again by the clumps' placement).
+        them (a clump sphere's velocities are written again by the clumps' placement, which keeps
+        these fourth components).
 
         Folded in so that a step needs fewer launches: thread 0 advances the device clock
         ``time[0]`` [s] by dt (if ``time`` is not empty); with removal compiled in, a free sphere

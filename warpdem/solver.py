@@ -855,8 +855,7 @@ class Solver:
             b.angular_velocities, b.orientations, self._clump_velocity_estimates,
             self._clump_angular_velocity_estimates, int(with_estimates), state.positions, state.position_residuals,
             state.velocities, state.angular_velocities, state.orientations,
-            self.velocity_estimates, self.angular_velocity_estimates, self.model.particle_mass,
-            self.model.particle_inv_inertia, int(self.shares_in_records)])
+            self.velocity_estimates, self.angular_velocity_estimates])
 
     def gather_clump_loads(self, state: State):
         """Forces and torques of each clump's spheres summed at its centre of mass."""
