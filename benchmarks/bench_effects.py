@@ -50,6 +50,10 @@ CONFIGURATIONS = {
 }
 
 
+PAIR_LOOPS = {"plain": (False, False), "screen": (True, False), "prefetch": (False, True), "both": (True, True)}
+"""``--pair-loop`` choices: (SCREEN_PARTNERS, PREFETCH_PARTNERS) of :mod:`warpdem.solver`."""
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None)
@@ -68,6 +72,10 @@ def main(argv=None):
     parser.add_argument("--fused-kicks", choices=("yes", "no", "both"), default=None,
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
+    parser.add_argument("--pair-loop", nargs="+", choices=list(PAIR_LOOPS), default=None,
+                        help="the contact kernel's pair loop on CUDA (warpdem.solver.SCREEN_PARTNERS and "
+                             "PREFETCH_PARTNERS; default: the library's); several: each configuration each way, "
+                             "timed in turn")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.block_dim is not None:
@@ -80,16 +88,24 @@ def main(argv=None):
     import warpdem.solver
 
     fusings = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.fused_kicks]
-    runs = {}  # label: (configuration, FUSE_KICKS)
+    loops = args.pair_loop or [None]
+    runs = {}  # label: (configuration, FUSE_KICKS, pair loop)
     for name in args.only or list(CONFIGURATIONS):
         for fused in fusings:
-            label = name if len(fusings) == 1 else f"{name}, {'fused' if fused else 'kick apart'}"
-            runs[label] = (name, fused)
+            for loop in loops:
+                label = name if len(fusings) == 1 else f"{name}, {'fused' if fused else 'kick apart'}"
+                if len(loops) > 1:
+                    label = f"{label}, {loop}"
+                runs[label] = (name, fused, loop)
     names = list(runs)
     sims = {}
-    for label, (name, fused) in runs.items():
+    for label, (name, fused, loop) in runs.items():
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
+        if loop is not None:
+            screen, prefetch = PAIR_LOOPS[loop]
+            warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
+            warpdem.solver.PREFETCH_PARTNERS.update(cpu=prefetch, cuda=prefetch)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
@@ -109,15 +125,16 @@ def main(argv=None):
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
         rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]], "fused_kicks": runs[name][1],
+                     "pair_loop": runs[name][2],
                      "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})
-    bare = {runs[r["configuration"]][1]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
+    bare = {runs[r["configuration"]][1:]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
     print(f"{'configuration':<30} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
     for r in rows:
-        base = bare.get(runs[r["configuration"]][1])
+        base = bare.get(runs[r["configuration"]][1:])
         ratio = f"{r['seconds_per_step'] / base:>8.2f}" if base else f"{'-':>8}"
         print(f"{r['configuration']:<30} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
               f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")

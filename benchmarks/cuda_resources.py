@@ -134,7 +134,16 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--unroll-planes", action="store_true", help="the plane loop unrolled, as on the CPU")
     parser.add_argument("--trial", action="store_true", help="also the trial scene's mesh contact kernel")
+    parser.add_argument("--screen-partners", choices=("yes", "no"), default=None,
+                        help="the contact kernel's partner screen (default: CUDA's choice, SCREEN_PARTNERS)")
+    parser.add_argument("--prefetch-partners", choices=("yes", "no"), default=None,
+                        help="the contact kernel's next-partner prefetch (default: CUDA's, PREFETCH_PARTNERS)")
     args = parser.parse_args(argv)
+    import warpdem.solver as solver_module
+
+    for choice, value in ((solver_module.SCREEN_PARTNERS, args.screen_partners),
+                          (solver_module.PREFETCH_PARTNERS, args.prefetch_partners)):
+        choice["cpu"] = choice["cuda"] if value is None else value == "yes"
     wp.config.quiet = True
     wp.init()
     print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}")

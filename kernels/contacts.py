@@ -309,12 +309,44 @@ def add_reaction_loss_terms(terms: LossTerms, c: ContactResponse, lever: wp.vec3
 
 
 @wp.func
-def centre_offset(positions: wp.array(dtype=wp.vec3), position_residuals: wp.array(dtype=wp.vec3), j: int,
-                  xi: wp.vec3, xi_low: wp.vec3) -> wp.vec3:
-    """Centre of particle j relative to the centre xi + xi_low [m]: the difference of two nearby
-    float32 positions is exact, the residuals add the rest. The pair loop and the booking of ended
-    contacts both use it, so that they agree to the bit on which contacts still touch."""
-    return (positions[j] - xi) + (position_residuals[j] - xi_low)
+def centre_offset(xj: wp.vec3, xj_low: wp.vec3, xi: wp.vec3, xi_low: wp.vec3) -> wp.vec3:
+    """Centre xj + xj_low of a partner relative to the centre xi + xi_low [m] (float32 positions
+    and their residuals): the difference of two nearby float32 positions is exact, the residuals
+    add the rest. The pair loop and the booking of ended contacts both use it, so that they agree
+    to the bit on which contacts still touch."""
+    return (xj - xi) + (xj_low - xi_low)
+
+
+PARTNER_SCREEN_MARGIN = 2.0**-18
+"""The partner screen's margin, relative to the larger of the first centre's largest coordinate
+and the float32 distance [-]. A position residual is at most one float32 spacing of its position
+(2^-23 of it: the round-off of one Fast2Sum, or of a float64 split), so the distance without the
+residuals differs from the compensated one by far less than this margin."""
+
+
+@wp.func
+def screened_apart(d_float: wp.vec3, reach: float, scale: float) -> bool:
+    """True where a partner at float32 offset ``d_float`` [m] (the residuals left out) is certainly
+    not touching: farther than ``reach`` = r_i + r_j [m] by more than the round-off that the
+    residuals could make up (:data:`PARTNER_SCREEN_MARGIN` of ``scale`` [m], the first centre's
+    largest coordinate, plus the distance). The exact test of the pair loop then fails too."""
+    dist = wp.length(d_float)
+    return reach - dist < -wp.static(PARTNER_SCREEN_MARGIN) * (scale + dist)
+
+
+@wp.struct
+class PartnerRecord:
+    """What the pair loop reads of a touching partner: its estimate records (v_est [m/s], m [kg])
+    and (omega_est [rad/s], 1/I or the rolling cap's share), velocity [m/s] and spin [rad/s] at mid
+    step, material index, 1/I [1/(kg m^2)] and the rolling cap's share [-]."""
+
+    estimate: wp.vec4
+    spin_estimate: wp.vec4
+    velocity: wp.vec3
+    angular_velocity: wp.vec3
+    material: wp.int32
+    inv_inertia: float
+    share: float
 
 
 CUDA_KERNEL_OPTIONS = ("cuda_max_registers", "launch_bounds", "enable_cuda_smem_spilling")
@@ -325,7 +357,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
-                        shares_in_records: bool = False):
+                        shares_in_records: bool = False, screen_partners: bool = False,
+                        prefetch_partners: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -375,6 +408,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             angular estimate records' fourth component (the kick-drift's copy, or
             :func:`count_row_contacts`'s), a partner's 1/I a load of ``inv_inertia``; else the
             records carry 1/I and the shares are ``share_count``.
+        screen_partners: test each neighbour first with its float32 centre alone
+            (:func:`screened_apart`): one certainly apart is skipped without loading its position
+            residual, and one past the screen has its records loaded beside the residual (nearly
+            every one touches). The contacts found are the same, to the bit.
+        prefetch_partners: load the next neighbour's index, centre and radius before this one's
+            arithmetic (software pipelining of the pair loop). The same results, to the bit.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -402,13 +441,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  half_pairs=bool(half_pairs), plane_count=int(plane_count) if planes else 0,
                                  unroll_planes=bool(unroll_planes) and bool(planes),
                                  cuda_options=cuda_options, one_particle_material=bool(one_particle_material),
-                                 shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs))
+                                 shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs),
+                                 screen_partners=bool(screen_partners), prefetch_partners=bool(prefetch_partners))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
-                          shares_in_records):
+                          shares_in_records, screen_partners, prefetch_partners):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -429,6 +469,32 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     column = k
                 break
         return column
+
+    @wp.func
+    def load_partner(velocity_estimates: wp.array(dtype=wp.vec4), angular_velocity_estimates: wp.array(dtype=wp.vec4),
+                     velocities: wp.array(dtype=wp.vec3), angular_velocities: wp.array(dtype=wp.vec3),
+                     inv_inertia: wp.array(dtype=float), material: wp.array(dtype=wp.int32),
+                     share_count: wp.array(dtype=wp.int32), j: int) -> PartnerRecord:
+        """Every load of a touching partner j, side by side: on a GPU the contact waits on these
+        gathers' latency (this load order took 2 % off the 1M constant-rolling step on an H100,
+        timed in another tree: benchmarks/RESULTS.md, 2026-12-24). m and 1/I, or the cap's share,
+        are in the estimate records: two 16-byte loads for four; with one particle material, its
+        pair constants are a kernel argument: no load."""
+        out = PartnerRecord()
+        if wp.static(not one_particle_material):
+            out.material = material[j]
+        out.estimate = velocity_estimates[j]
+        out.spin_estimate = angular_velocity_estimates[j]
+        out.velocity = velocities[j]
+        out.angular_velocity = angular_velocities[j]
+        if wp.static(shares_in_records):
+            out.inv_inertia = inv_inertia[j]
+            out.share = out.spin_estimate[3]
+        else:
+            out.inv_inertia = out.spin_estimate[3]
+            if wp.static(rolling):
+                out.share = float(share_count[j])
+        return out
 
     @wp.kernel(enable_backward=False, module="unique", **dict(cuda_options))
     def contact_kernel(
@@ -482,6 +548,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             return
         xi = positions[i]
         xi_low = position_residuals[i]
+        scale_i = float(0.0)  # the partner screen's scale [m]: the centre's largest coordinate
+        if wp.static(screen_partners):
+            scale_i = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
         vi = velocities[i]
         wi = angular_velocities[i]
         estimate_i = velocity_estimates[i]
@@ -543,7 +612,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             for k in range(old_planes):
                 j = old_ids[k]
                 rj = radius[j]
-                d = centre_offset(positions, position_residuals, j, xi, xi_low)
+                d = centre_offset(positions[j], position_residuals[j], xi, xi_low)
                 dist = wp.length(d)
                 if not (ri + rj - dist > 0.0 and dist > 0.0):
                     overlap_before = ri + rj - wp.length(d - dt * (velocities[j] - vi))
@@ -565,43 +634,64 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
                         losses[j] = terms_j
 
+        j_next = int(-1)  # prefetch_partners: the next column's partner, its centre and radius
+        x_next = wp.vec3(0.0)
+        r_next = float(0.0)
+        if wp.static(prefetch_partners):
+            if neighbors.shape[1] > 0:
+                j_next = neighbors[i, 0]
+                if j_next >= 0:
+                    x_next = positions[j_next]
+                    r_next = radius[j_next]
         for s in range(neighbors.shape[1]):
-            j = neighbors[i, s]
-            if j < 0:
-                break  # the row's end (neighbors.EMPTY)
+            j = int(-1)
+            xj = wp.vec3(0.0)
+            rj = float(0.0)
+            if wp.static(prefetch_partners):
+                # the next column's loads issued before this partner's arithmetic (software pipelining)
+                j = j_next
+                xj = x_next
+                rj = r_next
+                if j < 0:
+                    break  # the row's end (neighbors.EMPTY)
+                j_next = -1
+                if s + 1 < neighbors.shape[1]:
+                    j_next = neighbors[i, s + 1]
+                    if j_next >= 0:
+                        x_next = positions[j_next]
+                        r_next = radius[j_next]
+            else:
+                j = neighbors[i, s]
+                if j < 0:
+                    break  # the row's end (neighbors.EMPTY)
+                xj = positions[j]
+                rj = radius[j]
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread
-            rj = radius[j]
-            d = centre_offset(positions, position_residuals, j, xi, xi_low)
+            partner = PartnerRecord()
+            if wp.static(screen_partners):
+                if screened_apart(xj - xi, ri + rj, scale_i):
+                    continue  # not touching: neither its residual nor its records are loaded
+                # nearly every partner past the screen touches: its records are loaded beside its residual
+                partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
+                                                  angular_velocities, inv_inertia, material, share_count, j)
+            d = centre_offset(xj, position_residuals[j], xi, xi_low)
             dist = wp.length(d)
             overlap = ri + rj - dist
             if overlap > 0.0 and dist > 0.0 and count < capacity:
                 n = d / dist
-                # every load of the partner first, side by side: on a GPU the contact waits on these
-                # gathers' latency (this load order took 2 % off the 1M constant-rolling step on an
-                # H100, timed in another tree: benchmarks/RESULTS.md, 2026-12-24)
-                # (m and 1/I, or the cap's share, in the estimate records: two 16-byte loads for
-                # four; with one particle material, its pair constants are a kernel argument: no loads)
-                mat_j = int(0)
-                if wp.static(not one_particle_material):
-                    mat_j = material[j]
-                estimate_j = velocity_estimates[j]
-                spin_estimate_j = angular_velocity_estimates[j]
-                vj = velocities[j]
-                wj = angular_velocities[j]
-                share_j = float(0.0)
-                inv_ij = float(0.0)
-                if wp.static(shares_in_records):
-                    inv_ij = inv_inertia[j]
-                    share_j = spin_estimate_j[3]
-                else:
-                    inv_ij = spin_estimate_j[3]
-                    if wp.static(rolling):
-                        share_j = float(share_count[j])
-                mj = estimate_j[3]
-                v_j_est = record_vector(estimate_j)
-                w_j_est = record_vector(spin_estimate_j)
+                if wp.static(not screen_partners):
+                    partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
+                                                      angular_velocities, inv_inertia, material, share_count, j)
+                mat_j = partner.material
+                vj = partner.velocity
+                wj = partner.angular_velocity
+                share_j = partner.share
+                inv_ij = partner.inv_inertia
+                mj = partner.estimate[3]
+                v_j_est = record_vector(partner.estimate)
+                w_j_est = record_vector(partner.spin_estimate)
                 props = particle_pair
                 if wp.static(not one_particle_material):
                     props = pair_properties[mat_i, mat_j]

@@ -128,6 +128,15 @@ FUSE_KICKS = True
 """Whether :meth:`Solver.steps` gives each step's second half kick in the next step's kick-drift
 launch where it can (:attr:`Solver.kicks_fuse`); benchmarks switch it off to time the gain."""
 
+SCREEN_PARTNERS = {"cpu": False, "cuda": False}
+"""Whether the contact kernel screens each neighbour with its float32 centre before loading its
+position residual and records (``screen_partners`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind; benchmarks set it."""
+
+PREFETCH_PARTNERS = {"cpu": False, "cuda": False}
+"""Whether the contact kernel's pair loop loads the next neighbour before this one's arithmetic
+(``prefetch_partners``), by device kind; benchmarks set it."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -656,6 +665,8 @@ class Solver:
         law = m.contact_model.normal_law
         rolling_model = getattr(m.contact_model, "rolling_model", "constant")
         unroll_planes = UNROLL_PLANES[device_kind(m.device)]
+        pair_loop = dict(screen_partners=SCREEN_PARTNERS[device_kind(m.device)],
+                         prefetch_partners=PREFETCH_PARTNERS[device_kind(m.device)])
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
         self._contact_kernel = make_contact_kernel(
@@ -663,12 +674,12 @@ class Solver:
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
             cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records)
+            shares_in_records=self.shares_in_records, **pair_loop)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
             unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records)
+            shares_in_records=self.shares_in_records, **pair_loop)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
