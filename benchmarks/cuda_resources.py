@@ -107,7 +107,7 @@ def cuda_choices(unroll_planes: bool = False):
     import warpdem.solver as solver_module
 
     choices = (solver_module.UNROLL_PLANES, solver_module.KICK_EMPTIES_CELLS, solver_module.ROW_CANDIDATES_FIRST,
-               solver_module.MESH_BESIDE_PAIRS)
+               solver_module.MESH_BESIDE_PAIRS, solver_module.SCREEN_PARTNERS, solver_module.PREFETCH_PARTNERS)
     saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in choices]
     solver_module.make_cuda_choices_on_the_cpu()
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes
@@ -143,7 +143,8 @@ def main(argv=None):
 
     for choice, value in ((solver_module.SCREEN_PARTNERS, args.screen_partners),
                           (solver_module.PREFETCH_PARTNERS, args.prefetch_partners)):
-        choice["cpu"] = choice["cuda"] if value is None else value == "yes"
+        if value is not None:
+            choice["cuda"] = value == "yes"
     wp.config.quiet = True
     wp.init()
     print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}")

@@ -151,7 +151,8 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, SCREEN_PARTNERS,
+                   PREFETCH_PARTNERS):
         choice["cpu"] = choice["cuda"]
 
 

@@ -1,0 +1,113 @@
+"""The contact kernel's pair-loop options change how the partners are read, never what is found:
+the partner screen (``screen_partners``: a neighbour certainly apart by its float32 centre is
+skipped before its position residual is loaded) and the next-partner prefetch
+(``prefetch_partners``) step as the plain loop does, to the bit, in both row layouts.
+
+The hard case for the screen is a scene far from the origin, where float32 centres are 61 µm
+apart and only the position residuals decide whether a pair touches by a few µm."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import warpdem as wd
+import warpdem.solver as solver_module
+
+R = 0.01  # [m]
+ORIGIN = np.array([1000.0, -750.0, 20.0])  # [m]: float32 spacing 61 µm in x
+GAPS = np.linspace(-6.0e-5, 6.0e-5, 96)  # [m] surface gaps of the pairs (negative: overlap), 1.3 µm apart
+
+
+def rock():
+    return wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
+                       static_friction=0.5, rolling_friction=0.05)
+
+
+def pair_centres():
+    """(first, second) centres [m], float64: the first spheres' x a fraction of a millimetre apart, so
+    that each pair's float32 centres round differently."""
+    k = np.arange(len(GAPS))
+    first = ORIGIN + np.stack([np.random.default_rng(3).uniform(0.0, 1.0e-3, len(GAPS)), k * 3.0 * R, 0.0 * k], axis=1)
+    second = first + np.stack([2.0 * R + GAPS, 0.0 * k, 0.0 * k], axis=1)
+    return first, second
+
+
+def far_pairs(device, rolling_model="constant"):
+    """96 pairs of spheres at rest 1 km from the origin, in a row 3 R apart, each pair's gap one of
+    ``GAPS`` (float64 centres, split by the scene into float32 and residual), no gravity."""
+    first, second = pair_centres()
+    scene = wd.Scene(gravity=(0.0, 0.0, 0.0))
+    scene.add_spheres(np.concatenate([first, second]), R, rock())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model),
+                             rayleigh_fraction=0.2, device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
+
+
+def with_pair_loop(monkeypatch, device, screen, prefetch):
+    kind = "cpu" if device == "cpu" else "cuda"
+    monkeypatch.setitem(solver_module.SCREEN_PARTNERS, kind, screen)
+    monkeypatch.setitem(solver_module.PREFETCH_PARTNERS, kind, prefetch)
+
+
+LOOPS = [(False, False), (True, False), (False, True), (True, True)]
+
+
+@pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
+def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, monkeypatch, half_pairs):
+    """The contacts found are the float64 truth's (gaps below zero touch), with every pair loop."""
+    if device != "cpu" and half_pairs:
+        pytest.skip("half rows are the CPU's")
+    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
+    first, second = pair_centres()
+    apart32 = second[:, 0].astype(np.float32).astype(np.float64) - first[:, 0].astype(np.float32)
+    assert np.count_nonzero((apart32 < 2.0 * R) != (GAPS < 0.0)) >= 10, "the case must need the residuals"
+    n = len(GAPS)
+    for screen, prefetch in LOOPS:
+        with_pair_loop(monkeypatch, device, screen, prefetch)
+        sim = far_pairs(device)
+        sim.step(1)
+        counts = sim.contacts_history.count.numpy()
+        touching = counts[:n] + (0 if half_pairs else counts[n:])  # half rows: held by the lower index only
+        expected = (GAPS < 0.0).astype(int) * (1 if half_pairs else 2)
+        np.testing.assert_array_equal(touching, expected, err_msg=f"screen {screen}, prefetch {prefetch}")
+        pushed = sim.state.forces.numpy()[:n, 0]
+        assert np.all(pushed[GAPS < 0.0] < 0.0) and np.all(pushed[GAPS >= 0.0] == 0.0)
+
+
+def dense_block(device, rolling_model):
+    """125 jittered spheres in a compressed block on a floor 1 km from the origin, gravity on."""
+    rng = np.random.default_rng(7)
+    side = 5
+    idx = np.arange(side**3)
+    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.998 * R + R
+    centers = ORIGIN + centers + rng.uniform(-5e-4, 5e-4, centers.shape) * R
+    scene = wd.Scene()
+    scene.add_box(tuple(ORIGIN), tuple(ORIGIN + np.array([side * 1.998 * R + 0.5 * R] * 2 + [side * 4 * R])), rock())
+    scene.add_spheres(centers, R, rock())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model), rayleigh_fraction=0.2,
+                             device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
+
+
+@pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
+@pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
+def test_pair_loops_step_alike_to_the_bit(device, monkeypatch, half_pairs, rolling_model):
+    if device != "cpu" and half_pairs:
+        pytest.skip("half rows are the CPU's")
+    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
+    runs = []
+    for screen, prefetch in LOOPS:
+        with_pair_loop(monkeypatch, device, screen, prefetch)
+        sim = dense_block(device, rolling_model)
+        sim.step(120)
+        runs.append(sim)
+    plain = runs[0]
+    assert plain.contacts_history.count.numpy().sum() > 150, "too few contacts to compare"
+    for sim, loop in zip(runs[1:], LOOPS[1:]):
+        for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+            np.testing.assert_array_equal(getattr(sim.state, name).numpy(), getattr(plain.state, name).numpy(),
+                                          err_msg=f"{name}, screen and prefetch {loop}")
+        np.testing.assert_array_equal(sim.contacts_history.spring.numpy(), plain.contacts_history.spring.numpy())
