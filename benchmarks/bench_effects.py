@@ -50,8 +50,10 @@ CONFIGURATIONS = {
 }
 
 
-PAIR_LOOPS = {"plain": (False, False), "screen": (True, False), "prefetch": (False, True), "both": (True, True)}
-"""``--pair-loop`` choices: (SCREEN_PARTNERS, PREFETCH_PARTNERS) of :mod:`warpdem.solver`."""
+PAIR_LOOPS = {"plain": ("never", False, False), "screen": ("always", False, False),
+              "prefetch": ("never", True, False), "both": ("always", True, False), "solid": ("always", False, True)}
+"""``--pair-loop`` choices: (SCREEN_PARTNERS, PREFETCH_PARTNERS, SOLID_SPHERE_INERTIA) of
+:mod:`warpdem.solver`; "solid": the screen, and a partner's 1/I from its mass and radius."""
 
 
 def main(argv=None):
@@ -73,8 +75,8 @@ def main(argv=None):
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
     parser.add_argument("--pair-loop", nargs="+", choices=list(PAIR_LOOPS), default=None,
-                        help="the contact kernel's pair loop on CUDA (warpdem.solver.SCREEN_PARTNERS and "
-                             "PREFETCH_PARTNERS; default: the library's); several: each configuration each way, "
+                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS, PREFETCH_PARTNERS "
+                             "and SOLID_SPHERE_INERTIA; default: the library's); several: each configuration each way, "
                              "timed in turn")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
@@ -103,9 +105,10 @@ def main(argv=None):
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
-            screen, prefetch = PAIR_LOOPS[loop]
+            screen, prefetch, solid = PAIR_LOOPS[loop]
             warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
             warpdem.solver.PREFETCH_PARTNERS.update(cpu=prefetch, cuda=prefetch)
+            warpdem.solver.SOLID_SPHERE_INERTIA.update(cpu=solid, cuda=solid)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])

@@ -128,10 +128,18 @@ FUSE_KICKS = True
 """Whether :meth:`Solver.steps` gives each step's second half kick in the next step's kick-drift
 launch where it can (:attr:`Solver.kicks_fuse`); benchmarks switch it off to time the gain."""
 
-SCREEN_PARTNERS = {"cpu": False, "cuda": False}
-"""Whether the contact kernel screens each neighbour with its float32 centre before loading its
+SCREEN_PARTNERS = {"cpu": "never", "cuda": "rolling"}
+"""Where the contact kernel screens each neighbour with its float32 centre before loading its
 position residual and records (``screen_partners`` of
-:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind; benchmarks set it."""
+:func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind: ``"always"``,
+``"rolling"`` (with rolling friction compiled in) or ``"never"``. On an H100, 1M dense block: the
+constant law 525.3 -> 509.0 us a step, EPSD 791.0 -> 762.6, EPSD with the ledger 884.2 -> 859.9,
+but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); benchmarks set it."""
+
+SOLID_SPHERE_INERTIA = {"cpu": False, "cuda": False}
+"""Whether, in scenes without clumps, the contact kernel computes a partner's 1/I from its mass and
+radius instead of loading it (``solid_spheres``; with rolling friction on full rows), by device
+kind; benchmarks set it."""
 
 PREFETCH_PARTNERS = {"cpu": False, "cuda": False}
 """Whether the contact kernel's pair loop loads the next neighbour before this one's arithmetic
@@ -152,7 +160,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
     for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, SCREEN_PARTNERS,
-                   PREFETCH_PARTNERS):
+                   PREFETCH_PARTNERS, SOLID_SPHERE_INERTIA):
         choice["cpu"] = choice["cuda"]
 
 
@@ -666,8 +674,16 @@ class Solver:
         law = m.contact_model.normal_law
         rolling_model = getattr(m.contact_model, "rolling_model", "constant")
         unroll_planes = UNROLL_PLANES[device_kind(m.device)]
-        pair_loop = dict(screen_partners=SCREEN_PARTNERS[device_kind(m.device)],
-                         prefetch_partners=PREFETCH_PARTNERS[device_kind(m.device)])
+        kind = device_kind(m.device)
+        screen = SCREEN_PARTNERS[kind]
+        if screen not in ("always", "rolling", "never"):
+            raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
+        pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
+                         prefetch_partners=PREFETCH_PARTNERS[kind],
+                         solid_spheres=SOLID_SPHERE_INERTIA[kind] and m.bodies is None)
+        self.pair_loop = pair_loop
+        """The pair-loop options the contact kernels are built with (``screen_partners``,
+        ``prefetch_partners``, ``solid_spheres`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
         self._contact_kernel = make_contact_kernel(
