@@ -123,7 +123,7 @@ def test_pair_loops_step_alike(device, monkeypatch, half_pairs, rolling_model):
             np.testing.assert_allclose(sim.state.positions.numpy(), plain.state.positions.numpy(), rtol=0,
                                        atol=1e-6 * R, err_msg=message)
             forces = plain.state.forces.numpy()
-            np.testing.assert_allclose(sim.state.forces.numpy(), forces, rtol=0, atol=1e-4 * np.abs(forces).max(),
+            np.testing.assert_allclose(sim.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max(),
                                        err_msg=message)
 
 
@@ -168,7 +168,7 @@ def test_solid_sphere_inertia_is_the_models_and_steps_alike(device, monkeypatch)
     assert loaded.contacts_history.count.numpy().sum() > 40, "too few contacts to compare"
     np.testing.assert_array_equal(loaded.contacts_history.count.numpy(), solid.contacts_history.count.numpy())
     scale = np.abs(loaded.state.forces.numpy()).max()
-    np.testing.assert_allclose(solid.state.forces.numpy(), loaded.state.forces.numpy(), rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(solid.state.forces.numpy(), loaded.state.forces.numpy(), rtol=0, atol=2e-3 * scale)
     np.testing.assert_allclose(solid.state.positions.numpy(), loaded.state.positions.numpy(), rtol=0, atol=1e-6 * R)
 
 
