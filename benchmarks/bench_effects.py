@@ -50,10 +50,8 @@ CONFIGURATIONS = {
 }
 
 
-PAIR_LOOPS = {"plain": ("never", False, False), "screen": ("always", False, False),
-              "prefetch": ("never", True, False), "both": ("always", True, False), "solid": ("always", False, True)}
-"""``--pair-loop`` choices: (SCREEN_PARTNERS, PREFETCH_PARTNERS, SOLID_SPHERE_INERTIA) of
-:mod:`warpdem.solver`; "solid": the screen, and a partner's 1/I from its mass and radius."""
+PAIR_LOOPS = {"plain": "never", "screen": "always"}
+"""``--pair-loop`` choices: ``SCREEN_PARTNERS`` of :mod:`warpdem.solver` (the partner screen)."""
 
 
 def main(argv=None):
@@ -75,8 +73,8 @@ def main(argv=None):
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
     parser.add_argument("--pair-loop", nargs="+", choices=list(PAIR_LOOPS), default=None,
-                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS, PREFETCH_PARTNERS "
-                             "and SOLID_SPHERE_INERTIA; default: the library's); several: each configuration each way, "
+                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS; default: the "
+                             "library's, the screen with rolling friction on CUDA); several: each configuration each way, "
                              "timed in turn")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
@@ -105,10 +103,7 @@ def main(argv=None):
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
-            screen, prefetch, solid = PAIR_LOOPS[loop]
-            warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
-            warpdem.solver.PREFETCH_PARTNERS.update(cpu=prefetch, cuda=prefetch)
-            warpdem.solver.SOLID_SPHERE_INERTIA.update(cpu=solid, cuda=solid)
+            warpdem.solver.SCREEN_PARTNERS.update(cpu=PAIR_LOOPS[loop], cuda=PAIR_LOOPS[loop])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])

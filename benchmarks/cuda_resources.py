@@ -107,8 +107,7 @@ def cuda_choices(unroll_planes: bool = False):
     import warpdem.solver as solver_module
 
     choices = (solver_module.UNROLL_PLANES, solver_module.KICK_EMPTIES_CELLS, solver_module.ROW_CANDIDATES_FIRST,
-               solver_module.MESH_BESIDE_PAIRS, solver_module.SCREEN_PARTNERS, solver_module.PREFETCH_PARTNERS,
-               solver_module.SOLID_SPHERE_INERTIA)
+               solver_module.MESH_BESIDE_PAIRS, solver_module.SCREEN_PARTNERS)
     saved = solver_module.HALF_PAIRS_ON_CPU, [dict(choice) for choice in choices]
     solver_module.make_cuda_choices_on_the_cpu()
     solver_module.UNROLL_PLANES["cpu"] = unroll_planes
@@ -137,19 +136,11 @@ def main(argv=None):
     parser.add_argument("--trial", action="store_true", help="also the trial scene's mesh contact kernel")
     parser.add_argument("--screen-partners", choices=("always", "rolling", "never"), default=None,
                         help="the contact kernel's partner screen (default: CUDA's choice, SCREEN_PARTNERS)")
-    parser.add_argument("--prefetch-partners", choices=("yes", "no"), default=None,
-                        help="the contact kernel's next-partner prefetch (default: CUDA's, PREFETCH_PARTNERS)")
-    parser.add_argument("--solid-spheres", choices=("yes", "no"), default=None,
-                        help="a partner's 1/I from its mass and radius (default: CUDA's, SOLID_SPHERE_INERTIA)")
     args = parser.parse_args(argv)
     import warpdem.solver as solver_module
 
     if args.screen_partners is not None:
         solver_module.SCREEN_PARTNERS["cuda"] = args.screen_partners
-    for choice, value in ((solver_module.PREFETCH_PARTNERS, args.prefetch_partners),
-                          (solver_module.SOLID_SPHERE_INERTIA, args.solid_spheres)):
-        if value is not None:
-            choice["cuda"] = value == "yes"
     wp.config.quiet = True
     wp.init()
     print(f"NVRTC, sm_90, warp {wp.__version__}; plane loop {'unrolled' if args.unroll_planes else 'at run time'}")

@@ -357,8 +357,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
-                        shares_in_records: bool = False, screen_partners: bool = False,
-                        prefetch_partners: bool = False, solid_spheres: bool = False):
+                        shares_in_records: bool = False, screen_partners: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -411,12 +410,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         screen_partners: test each neighbour first with its float32 centre alone
             (:func:`screened_apart`): one certainly apart is skipped without loading its position
             residual, and one past the screen has its records loaded beside the residual (nearly
-            every one touches). The contacts found are the same, to the bit.
-        prefetch_partners: load the next neighbour's index, centre and radius before this one's
-            arithmetic (software pipelining of the pair loop). The same results, to the bit.
-        solid_spheres: (with ``shares_in_records``) every particle is a solid sphere of its own (no
-            clumps), so a partner's 1/I is 1 / (2/5 m r^2) from its record's mass and its radius
-            instead of a load (float32 arithmetic: within an ulp or two of the model's value).
+            every one touches). The contacts found are the same; the results are the same to the
+            bit on the CPU, and to float32 rounding on CUDA (whose FMA contractions follow the code's
+            shape). On an H100 it took 3 % off the 1M dense block's step with rolling friction and
+            added 2 % without (benchmarks/RESULTS.md, 2026-12-24).
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -445,15 +442,13 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  unroll_planes=bool(unroll_planes) and bool(planes),
                                  cuda_options=cuda_options, one_particle_material=bool(one_particle_material),
                                  shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs),
-                                 screen_partners=bool(screen_partners), prefetch_partners=bool(prefetch_partners),
-                                 solid_spheres=bool(solid_spheres) and bool(shares_in_records) and bool(rolling)
-                                 and not bool(half_pairs))
+                                 screen_partners=bool(screen_partners))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
-                          shares_in_records, screen_partners, prefetch_partners, solid_spheres):
+                          shares_in_records, screen_partners):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -479,13 +474,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     def load_partner(velocity_estimates: wp.array(dtype=wp.vec4), angular_velocity_estimates: wp.array(dtype=wp.vec4),
                      velocities: wp.array(dtype=wp.vec3), angular_velocities: wp.array(dtype=wp.vec3),
                      inv_inertia: wp.array(dtype=float), material: wp.array(dtype=wp.int32),
-                     share_count: wp.array(dtype=wp.int32), j: int, rj: float) -> PartnerRecord:
+                     share_count: wp.array(dtype=wp.int32), j: int) -> PartnerRecord:
         """Every load of a touching partner j, side by side: on a GPU the contact waits on these
         gathers' latency (this load order took 2 % off the 1M constant-rolling step on an H100,
         timed in another tree: benchmarks/RESULTS.md, 2026-12-24). m and 1/I, or the cap's share,
         are in the estimate records: two 16-byte loads for four; with one particle material, its
-        pair constants are a kernel argument: no load; with solid spheres only, 1/I is computed from
-        m and the radius ``rj`` [m]: no load either."""
+        pair constants are a kernel argument: no load."""
         out = PartnerRecord()
         if wp.static(not one_particle_material):
             out.material = material[j]
@@ -494,10 +488,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         out.velocity = velocities[j]
         out.angular_velocity = angular_velocities[j]
         if wp.static(shares_in_records):
-            if wp.static(solid_spheres):
-                out.inv_inertia = 1.0 / (0.4 * out.estimate[3] * rj * rj)  # I = 2/5 m r^2
-            else:
-                out.inv_inertia = inv_inertia[j]
+            out.inv_inertia = inv_inertia[j]
             out.share = out.spin_estimate[3]
         else:
             out.inv_inertia = out.spin_estimate[3]
@@ -643,38 +634,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
                         losses[j] = terms_j
 
-        j_next = int(-1)  # prefetch_partners: the next column's partner, its centre and radius
-        x_next = wp.vec3(0.0)
-        r_next = float(0.0)
-        if wp.static(prefetch_partners):
-            if neighbors.shape[1] > 0:
-                j_next = neighbors[i, 0]
-                if j_next >= 0:
-                    x_next = positions[j_next]
-                    r_next = radius[j_next]
         for s in range(neighbors.shape[1]):
-            j = int(-1)
-            xj = wp.vec3(0.0)
-            rj = float(0.0)
-            if wp.static(prefetch_partners):
-                # the next column's loads issued before this partner's arithmetic (software pipelining)
-                j = j_next
-                xj = x_next
-                rj = r_next
-                if j < 0:
-                    break  # the row's end (neighbors.EMPTY)
-                j_next = -1
-                if s + 1 < neighbors.shape[1]:
-                    j_next = neighbors[i, s + 1]
-                    if j_next >= 0:
-                        x_next = positions[j_next]
-                        r_next = radius[j_next]
-            else:
-                j = neighbors[i, s]
-                if j < 0:
-                    break  # the row's end (neighbors.EMPTY)
-                xj = positions[j]
-                rj = radius[j]
+            j = neighbors[i, s]
+            if j < 0:
+                break  # the row's end (neighbors.EMPTY)
+            xj = positions[j]
+            rj = radius[j]
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread
@@ -684,7 +649,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     continue  # not touching: neither its residual nor its records are loaded
                 # nearly every partner past the screen touches: its records are loaded beside its residual
                 partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
-                                                  angular_velocities, inv_inertia, material, share_count, j, rj)
+                                                  angular_velocities, inv_inertia, material, share_count, j)
             d = centre_offset(xj, position_residuals[j], xi, xi_low)
             dist = wp.length(d)
             overlap = ri + rj - dist
@@ -692,7 +657,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 n = d / dist
                 if wp.static(not screen_partners):
                     partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
-                                                      angular_velocities, inv_inertia, material, share_count, j, rj)
+                                                      angular_velocities, inv_inertia, material, share_count, j)
                 mat_j = partner.material
                 vj = partner.velocity
                 wj = partner.angular_velocity

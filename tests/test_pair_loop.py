@@ -1,8 +1,7 @@
-"""The contact kernel's pair-loop options change how the partners are read, never what is found:
-the partner screen (``screen_partners``: a neighbour certainly apart by its float32 centre is
-skipped before its position residual is loaded) and the next-partner prefetch
-(``prefetch_partners``) step as the plain loop does, to the bit on the CPU in both row layouts
-(to float32 rounding on CUDA, whose FMA contractions follow the code's shape).
+"""The contact kernel's partner screen (``screen_partners``: a neighbour certainly apart by its
+float32 centre is skipped before its position residual is loaded) changes how the partners are
+read, never what is found: it steps as the plain loop does, to the bit on the CPU in both row
+layouts (to float32 rounding on CUDA, whose FMA contractions follow the code's shape).
 
 The hard case for the screen is a scene far from the origin, where float32 centres are 61 µm
 apart and only the position residuals decide whether a pair touches by a few µm."""
@@ -46,18 +45,14 @@ def far_pairs(device, rolling_model="constant"):
                              rayleigh_fraction=0.2, device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
 
 
-def with_pair_loop(monkeypatch, device, screen, prefetch):
+def with_screen(monkeypatch, device, screen):
     kind = "cpu" if device == "cpu" else "cuda"
     monkeypatch.setitem(solver_module.SCREEN_PARTNERS, kind, "always" if screen else "never")
-    monkeypatch.setitem(solver_module.PREFETCH_PARTNERS, kind, prefetch)
-
-
-LOOPS = [(False, False), (True, False), (False, True), (True, True)]
 
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, monkeypatch, half_pairs):
-    """The contacts found are the float64 truth's (gaps below zero touch), with every pair loop."""
+    """The contacts found are the float64 truth's (gaps below zero touch), screened or not."""
     if device != "cpu" and half_pairs:
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
@@ -65,14 +60,15 @@ def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, m
     apart32 = second[:, 0].astype(np.float32).astype(np.float64) - first[:, 0].astype(np.float32)
     assert np.count_nonzero((apart32 < 2.0 * R) != (GAPS < 0.0)) >= 10, "the case must need the residuals"
     n = len(GAPS)
-    for screen, prefetch in LOOPS:
-        with_pair_loop(monkeypatch, device, screen, prefetch)
+    for screen in (False, True):
+        with_screen(monkeypatch, device, screen)
         sim = far_pairs(device)
+        assert sim.solver.pair_loop["screen_partners"] == screen
         sim.step(1)
         counts = sim.contacts_history.count.numpy()
         touching = counts[:n] + (0 if half_pairs else counts[n:])  # half rows: held by the lower index only
         expected = (GAPS < 0.0).astype(int) * (1 if half_pairs else 2)
-        np.testing.assert_array_equal(touching, expected, err_msg=f"screen {screen}, prefetch {prefetch}")
+        np.testing.assert_array_equal(touching, expected, err_msg=f"screen {screen}")
         pushed = sim.state.forces.numpy()[:n, 0]
         assert np.all(pushed[GAPS < 0.0] < 0.0) and np.all(pushed[GAPS >= 0.0] == 0.0)
 
@@ -95,90 +91,29 @@ def dense_block(device, rolling_model):
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 @pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
-def test_pair_loops_step_alike(device, monkeypatch, half_pairs, rolling_model):
+def test_the_screen_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rolling_model):
     """To the bit on the CPU. CUDA contracts multiplies and adds into FMAs by the code's shape, so
-    there the loops agree to float32 rounding: positions within 1e-6 R, forces within 1e-4 of the
-    largest, the same contacts."""
+    there the two agree to float32 rounding: positions within 1e-6 R, forces within 2e-3 of the
+    largest (an H100 gave 4.7e-4), the same contacts."""
     if device != "cpu" and half_pairs:
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
     runs = []
-    for screen, prefetch in LOOPS:
-        with_pair_loop(monkeypatch, device, screen, prefetch)
+    for screen in (False, True):
+        with_screen(monkeypatch, device, screen)
         sim = dense_block(device, rolling_model)
         sim.step(120)
         runs.append(sim)
-    plain = runs[0]
+    plain, screened = runs
     assert plain.contacts_history.count.numpy().sum() > 150, "too few contacts to compare"
-    for sim, loop in zip(runs[1:], LOOPS[1:]):
-        message = f"screen and prefetch {loop}"
-        if device == "cpu":
-            for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
-                np.testing.assert_array_equal(getattr(sim.state, name).numpy(), getattr(plain.state, name).numpy(),
-                                              err_msg=f"{name}, {message}")
-            np.testing.assert_array_equal(sim.contacts_history.spring.numpy(), plain.contacts_history.spring.numpy())
-        else:
-            np.testing.assert_array_equal(sim.contacts_history.count.numpy(), plain.contacts_history.count.numpy(),
-                                          err_msg=message)
-            np.testing.assert_allclose(sim.state.positions.numpy(), plain.state.positions.numpy(), rtol=0,
-                                       atol=1e-6 * R, err_msg=message)
-            forces = plain.state.forces.numpy()
-            np.testing.assert_allclose(sim.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max(),
-                                       err_msg=message)
-
-
-def mixed_block(device, rolling_model="constant"):
-    """125 spheres of radii 0.93 R to R and two densities, jittered and compressed on a floor."""
-    rng = np.random.default_rng(11)
-    side = 5
-    idx = np.arange(side**3)
-    radii = rng.uniform(0.93 * R, R, len(idx))
-    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.95 * R + R
-    scene = wd.Scene()
-    scene.add_box((0, 0, 0), (side * 1.95 * R + R,) * 2 + (side * 4 * R,), rock())
-    heavy = wd.Material(density=4000.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
-                        static_friction=0.5, rolling_friction=0.05)
-    for k, (c, r) in enumerate(zip(centers, radii)):
-        scene.add_sphere(c, r, rock() if k % 2 else heavy)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return wd.Simulation(scene, contact_model=wd.HertzMindlin(rolling_model=rolling_model), rayleigh_fraction=0.2,
-                             device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
-
-
-def test_solid_sphere_inertia_is_the_models_and_steps_alike(device, monkeypatch):
-    """A partner's 1/I computed as 1 / (2/5 m r^2) in float32 is the model's within 2 float32 ulps,
-    and the steps with it agree with the loaded one's (radii and densities mixed, full rows)."""
-    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", False)
-    kind = "cpu" if device == "cpu" else "cuda"
-    with_pair_loop(monkeypatch, device, True, False)
-    runs = []
-    for solid in (False, True):
-        monkeypatch.setitem(solver_module.SOLID_SPHERE_INERTIA, kind, solid)
-        sim = mixed_block(device)
-        assert sim.solver.pair_loop["solid_spheres"] == solid
-        sim.step(100)
-        runs.append(sim)
-    loaded, solid = runs
-    m = solid.model.particle_mass.numpy()
-    r = solid.model.particle_radius.numpy()
-    computed = np.float32(1.0) / (np.float32(0.4) * m * r * r)
-    model = solid.model.particle_inv_inertia.numpy()
-    np.testing.assert_allclose(computed, model, rtol=2.5e-7)
-    assert loaded.contacts_history.count.numpy().sum() > 40, "too few contacts to compare"
-    np.testing.assert_array_equal(loaded.contacts_history.count.numpy(), solid.contacts_history.count.numpy())
-    scale = np.abs(loaded.state.forces.numpy()).max()
-    np.testing.assert_allclose(solid.state.forces.numpy(), loaded.state.forces.numpy(), rtol=0, atol=2e-3 * scale)
-    np.testing.assert_allclose(solid.state.positions.numpy(), loaded.state.positions.numpy(), rtol=0, atol=1e-6 * R)
-
-
-def test_clumps_keep_the_loaded_inertia(monkeypatch):
-    """A clump sphere's 1/I is its clump's cap, not a solid sphere's: scenes with clumps load it."""
-    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", False)
-    monkeypatch.setitem(solver_module.SOLID_SPHERE_INERTIA, "cpu", True)
-    scene = wd.Scene()
-    scene.add_plane((0, 0, 0), (0, 0, 1), rock())
-    scene.add_sphere((0.0, 0.0, 0.02), R, rock())
-    assert wd.Simulation(scene, device="cpu").solver.pair_loop["solid_spheres"]
-    scene.add_clump(wd.shapes.rock3(R), (0.1, 0.0, 0.03), rock())
-    assert not wd.Simulation(scene, device="cpu").solver.pair_loop["solid_spheres"]
+    if device == "cpu":
+        for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+            np.testing.assert_array_equal(getattr(screened.state, name).numpy(), getattr(plain.state, name).numpy(),
+                                          err_msg=name)
+        np.testing.assert_array_equal(screened.contacts_history.spring.numpy(), plain.contacts_history.spring.numpy())
+    else:
+        np.testing.assert_array_equal(screened.contacts_history.count.numpy(), plain.contacts_history.count.numpy())
+        np.testing.assert_allclose(screened.state.positions.numpy(), plain.state.positions.numpy(), rtol=0,
+                                   atol=1e-6 * R)
+        forces = plain.state.forces.numpy()
+        np.testing.assert_allclose(screened.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max())

@@ -134,16 +134,8 @@ position residual and records (``screen_partners`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`), by device kind: ``"always"``,
 ``"rolling"`` (with rolling friction compiled in) or ``"never"``. On an H100, 1M dense block: the
 constant law 525.3 -> 509.0 us a step, EPSD 791.0 -> 762.6, EPSD with the ledger 884.2 -> 859.9,
-but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); benchmarks set it."""
-
-SOLID_SPHERE_INERTIA = {"cpu": False, "cuda": False}
-"""Whether, in scenes without clumps, the contact kernel computes a partner's 1/I from its mass and
-radius instead of loading it (``solid_spheres``; with rolling friction on full rows), by device
-kind; benchmarks set it."""
-
-PREFETCH_PARTNERS = {"cpu": False, "cuda": False}
-"""Whether the contact kernel's pair loop loads the next neighbour before this one's arithmetic
-(``prefetch_partners``), by device kind; benchmarks set it."""
+but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); the CPU's noise hid any difference.
+Benchmarks set it."""
 
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
@@ -159,8 +151,7 @@ def make_cuda_choices_on_the_cpu() -> None:
     subprocesses (the CLI, a sweep's workers) follow."""
     global HALF_PAIRS_ON_CPU
     HALF_PAIRS_ON_CPU = False
-    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, SCREEN_PARTNERS,
-                   PREFETCH_PARTNERS, SOLID_SPHERE_INERTIA):
+    for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, SCREEN_PARTNERS):
         choice["cpu"] = choice["cuda"]
 
 
@@ -678,12 +669,10 @@ class Solver:
         screen = SCREEN_PARTNERS[kind]
         if screen not in ("always", "rolling", "never"):
             raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
-        pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
-                         prefetch_partners=PREFETCH_PARTNERS[kind],
-                         solid_spheres=SOLID_SPHERE_INERTIA[kind] and m.bodies is None)
+        pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction))
         self.pair_loop = pair_loop
-        """The pair-loop options the contact kernels are built with (``screen_partners``,
-        ``prefetch_partners``, ``solid_spheres`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
+        """The pair-loop options the contact kernels are built with (``screen_partners`` of
+        :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
         self._contact_kernel = make_contact_kernel(
