@@ -357,7 +357,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         rolling_model: str = "constant", capacity: int = 12, book_losses: bool = False,
                         half_pairs: bool = False, plane_count: int | None = None,
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
-                        shares_in_records: bool = False, screen_partners: bool = False):
+                        shares_in_records: bool = False, screen_partners: bool = False,
+                        one_particle_radius: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -414,6 +415,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             bit on the CPU, and to float32 rounding on CUDA (whose FMA contractions follow the code's
             shape). On an H100 it took 3 % off the 1M dense block's step with rolling friction and
             added 2 % without (benchmarks/RESULTS.md, 2026-12-24).
+        one_particle_radius: every particle slot has one radius (no clumps; factories' slots and
+            sizes too), the ``particle_radius`` argument [m]: a partner's radius is not loaded.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -442,13 +445,13 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  unroll_planes=bool(unroll_planes) and bool(planes),
                                  cuda_options=cuda_options, one_particle_material=bool(one_particle_material),
                                  shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs),
-                                 screen_partners=bool(screen_partners))
+                                 screen_partners=bool(screen_partners), one_particle_radius=bool(one_particle_radius))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
-                          shares_in_records, screen_partners):
+                          shares_in_records, screen_partners, one_particle_radius):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -541,6 +544,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         report_elastic_energy: wp.array2d(dtype=float),
         summary: ContactSummary,
         particle_pair: PairProperties,
+        particle_radius: float,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -611,7 +615,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             # same booking after the loop took 66 more registers a thread). Planes: in their loop.
             for k in range(old_planes):
                 j = old_ids[k]
-                rj = radius[j]
+                rj = particle_radius
+                if wp.static(not one_particle_radius):
+                    rj = radius[j]
                 d = centre_offset(positions[j], position_residuals[j], xi, xi_low)
                 dist = wp.length(d)
                 if not (ri + rj - dist > 0.0 and dist > 0.0):
@@ -639,7 +645,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             if j < 0:
                 break  # the row's end (neighbors.EMPTY)
             xj = positions[j]
-            rj = radius[j]
+            rj = particle_radius  # with one particle radius: no load
+            if wp.static(not one_particle_radius):
+                rj = radius[j]
             if wp.static(half_pairs):
                 if j < i:
                     continue  # evaluated by j's thread

@@ -83,3 +83,62 @@ def test_a_second_particle_material_keeps_the_table():
         warnings.simplefilter("ignore")
         assert wd.Simulation(fed, device="cpu").solver._particle_pair is None
 
+
+
+@pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
+@pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
+def test_one_radius_steps_as_the_loaded_radii(device, monkeypatch, half_pairs, rolling_model):
+    """Every particle slot of one radius: the contact kernels take it as an argument (no partner's
+    radius loaded) and step as the kernels that load the radii, to the bit."""
+    if device != "cpu" and half_pairs:
+        pytest.skip("half rows are the CPU's")
+    monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
+    runs = []
+    for argument in (True, False):
+        monkeypatch.setattr(solver_module, "ONE_RADIUS_ARGUMENT", argument)
+        sim = pile(device, rolling_model)
+        assert sim.solver._particle_radius == (pytest.approx(R, rel=1e-7) if argument else None)
+        sim.step(150)
+        runs.append(sim)
+    one, loaded = runs
+    assert loaded.contacts_history.count.numpy().sum() > 25, "too few contacts to compare"
+    for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+        np.testing.assert_array_equal(getattr(one.state, name).numpy(), getattr(loaded.state, name).numpy(),
+                                      err_msg=name)
+    np.testing.assert_array_equal(one.contacts_history.spring.numpy(), loaded.contacts_history.spring.numpy())
+
+
+def test_several_radii_or_clumps_load_the_radii():
+    """A second radius (placed, or a factory's size range) or any clump: no radius argument. A
+    factory of the placed spheres' one size keeps it, and the particles it inserts have it."""
+    def simulation(scene):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return wd.Simulation(scene, device="cpu")
+
+    def base():
+        scene = wd.Scene()
+        scene.add_plane((0, 0, 0), (0, 0, 1), rock())
+        scene.add_sphere((0, 0, 0.02), R, rock())
+        return scene
+
+    assert simulation(base()).solver._particle_radius == pytest.approx(R, rel=1e-7)
+    two = base()
+    two.add_sphere((0.05, 0, 0.02), 1.5 * R, rock())
+    assert simulation(two).solver._particle_radius is None
+    ranged = base()
+    ranged.add_factory(wd.Region.box((-0.02, -0.02, 0.05), (0.02, 0.02, 0.08)), rock(), wd.Uniform(0.8 * R, R),
+                       particles_per_second=100.0, stop=0.05)
+    assert simulation(ranged).solver._particle_radius is None
+    clumped = base()
+    clumped.add_clump(wd.shapes.rock3(R), (0.1, 0.0, 0.03), rock())
+    assert simulation(clumped).solver._particle_radius is None
+    fed = base()
+    fed.add_factory(wd.Region.box((-0.02, -0.02, 0.05), (0.02, 0.02, 0.08)), rock(), wd.Fixed(R),
+                    particles_per_second=2000.0, stop=0.05)
+    sim = simulation(fed)
+    assert sim.solver._particle_radius == pytest.approx(R, rel=1e-7)
+    sim.run(0.02)
+    active = sim.model.particle_active.numpy() != 0
+    assert active.sum() > 5
+    np.testing.assert_array_equal(sim.model.particle_radius.numpy()[active], np.float32(sim.solver._particle_radius))

@@ -137,6 +137,11 @@ constant law 525.3 -> 509.0 us a step, EPSD 791.0 -> 762.6, EPSD with the ledger
 but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); the CPU's noise hid any difference.
 Benchmarks set it."""
 
+ONE_RADIUS_ARGUMENT = True
+"""Whether a scene whose particle slots all have one radius passes it to the contact kernels as an
+argument (:func:`one_particle_radius`) instead of their loading each partner's; benchmarks switch
+it off to time it."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -166,6 +171,15 @@ def host_cores() -> int:
 def slot_range(slots: tuple[int, int] | None, span: int) -> tuple[int, int]:
     """(first, end) of a per-particle launch: ``slots``, or every slot of the launch span."""
     return (0, span) if slots is None else slots
+
+
+def one_particle_radius(model: Model) -> float | None:
+    """The radius [m] (float32) of every particle slot, where they all have one (placed spheres and
+    factories' slots: a factory's slots span its size range) and there are no clumps; else None."""
+    if model.bodies is not None:
+        return None
+    radii = np.unique(np.asarray(model.host["radius"], dtype=np.float32))
+    return float(radii[0]) if len(radii) == 1 else None
 
 
 def one_particle_material(model: Model) -> PairProperties | None:
@@ -568,6 +582,9 @@ class Solver:
         """The pair constants of the one material every particle slot has (None: several
         materials): the contact kernels take them as an argument instead of reading the pair table."""
         self._particle_pair_argument = self._particle_pair if self._particle_pair is not None else PairProperties()
+        self._particle_radius = one_particle_radius(model) if ONE_RADIUS_ARGUMENT else None
+        """The one radius [m] of every particle slot (None: several, or clumps): the contact kernels
+        take it as an argument instead of loading each partner's."""
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
@@ -680,12 +697,12 @@ class Solver:
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
             cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records, **pair_loop)
+            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None, **pair_loop)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
             unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records, **pair_loop)
+            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None, **pair_loop)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
@@ -1059,7 +1076,8 @@ class Solver:
             self.search.plane_mask if plane_masks else self._empty_int,
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
-            self._no_summary if summary is None else summary, self._particle_pair_argument])
+            self._no_summary if summary is None else summary, self._particle_pair_argument,
+            self._particle_radius or 0.0])
 
     def count_shares(self, contacts: ContactHistory):
         """The rolling caps' shares from the contact rows as they stand (before a stepping launch
