@@ -662,13 +662,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             j = neighbors[i, s]
             if j < 0:
                 break  # the row's end (neighbors.EMPTY)
+            if wp.static(half_pairs):
+                if j < i:
+                    continue  # evaluated by j's thread
             xj = positions[j]
             rj = particle_radius  # with one particle radius: no load
             if wp.static(not one_particle_radius):
                 rj = radius[j]
-            if wp.static(half_pairs):
-                if j < i:
-                    continue  # evaluated by j's thread
             partner = PartnerRecord()
             if wp.static(screen_partners):
                 if screened_apart(xj - xi, ri + rj, scale_i):
