@@ -61,15 +61,15 @@ def estimate_record(velocity: wp.vec3, value: float) -> wp.vec4:
 
 
 @wp.func
-def with_record_value(record: wp.vec4, value: float) -> wp.vec4:
-    """An estimate record (:func:`estimate_record`) with its fourth component set to ``value``."""
-    return wp.vec4(record[0], record[1], record[2], value)
-
-
-@wp.func
 def record_vector(record: wp.vec4) -> wp.vec3:
     """The velocity of an estimate record (:func:`estimate_record`)."""
     return wp.vec3(record[0], record[1], record[2])
+
+
+@wp.func
+def with_record_value(record: wp.vec4, value: float) -> wp.vec4:
+    """An estimate record (:func:`estimate_record`) with its fourth component set to ``value``."""
+    return estimate_record(record_vector(record), value)
 
 
 @wp.kernel(enable_backward=False)

@@ -681,8 +681,8 @@ class Solver:
         m, f = self.model, self.model.features
         law = m.contact_model.normal_law
         rolling_model = getattr(m.contact_model, "rolling_model", "constant")
-        unroll_planes = UNROLL_PLANES[device_kind(m.device)]
         kind = device_kind(m.device)
+        unroll_planes = UNROLL_PLANES[kind]
         screen = SCREEN_PARTNERS[kind]
         if screen not in ("always", "rolling", "never"):
             raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
