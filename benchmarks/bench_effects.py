@@ -80,6 +80,9 @@ def main(argv=None):
     parser.add_argument("--radius-argument", choices=("yes", "no", "both"), default=None,
                         help="a scene of one particle radius passes it to the contact kernels (warpdem.solver."
                              "ONE_RADIUS_ARGUMENT; default: on); both: each configuration both ways, timed in turn")
+    parser.add_argument("--kind-arguments", choices=("yes", "no", "both"), default=None,
+                        help="a scene of one kind of particle passes its mass and 1/I to the contact kernels "
+                             "(warpdem.solver.ONE_KIND_ARGUMENTS; default: on); both: each configuration both ways")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.block_dim is not None:
@@ -94,24 +97,29 @@ def main(argv=None):
     fusings = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.fused_kicks]
     loops = args.pair_loop or [None]
     radii = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.radius_argument]
-    runs = {}  # label: (configuration, FUSE_KICKS, pair loop, ONE_RADIUS_ARGUMENT)
+    kinds = {None: [None], "yes": [True], "no": [False], "both": [False, True]}[args.kind_arguments]
+    runs = {}  # label: (configuration, FUSE_KICKS, pair loop, ONE_RADIUS_ARGUMENT, ONE_KIND_ARGUMENTS)
     for name in args.only or list(CONFIGURATIONS):
-        for fused, loop, radius in itertools.product(fusings, loops, radii):
+        for fused, loop, radius, kind in itertools.product(fusings, loops, radii, kinds):
             label = name if len(fusings) == 1 else f"{name}, {'fused' if fused else 'kick apart'}"
             if len(loops) > 1:
                 label = f"{label}, {loop}"
             if len(radii) > 1:
                 label = f"{label}, {'r arg.' if radius else 'r loaded'}"
-            runs[label] = (name, fused, loop, radius)
+            if len(kinds) > 1:
+                label = f"{label}, {'kind arg.' if kind else 'kind loaded'}"
+            runs[label] = (name, fused, loop, radius, kind)
     names = list(runs)
     sims = {}
-    for label, (name, fused, loop, radius) in runs.items():
+    for label, (name, fused, loop, radius, kind) in runs.items():
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
             warpdem.solver.SCREEN_PARTNERS.update(cpu=PAIR_LOOPS[loop], cuda=PAIR_LOOPS[loop])
         if radius is not None:
             warpdem.solver.ONE_RADIUS_ARGUMENT = radius
+        if kind is not None:
+            warpdem.solver.ONE_KIND_ARGUMENTS = kind
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim = build(args.count, device, args.skin, **CONFIGURATIONS[name])
@@ -131,7 +139,7 @@ def main(argv=None):
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
         rows.append({"configuration": name, **CONFIGURATIONS[runs[name][0]], "fused_kicks": runs[name][1],
-                     "pair_loop": runs[name][2], "radius_argument": runs[name][3],
+                     "pair_loop": runs[name][2], "radius_argument": runs[name][3], "kind_arguments": runs[name][4],
                      "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
                      "spread": (max(samples[name]) - min(samples[name])) / per_step})

@@ -358,7 +358,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         half_pairs: bool = False, plane_count: int | None = None,
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
                         shares_in_records: bool = False, screen_partners: bool = False,
-                        one_particle_radius: bool = False):
+                        one_particle_radius: bool = False, one_particle_kind: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -417,6 +417,10 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             added 2 % without (benchmarks/RESULTS.md, 2026-12-24).
         one_particle_radius: every particle slot has one radius (no clumps; factories' slots and
             sizes too), the ``particle_radius`` argument [m]: a partner's radius is not loaded.
+        one_particle_kind: (with ``one_particle_radius`` and ``one_particle_material``; no clumps, no
+            factories) every particle has the mass ``kind_mass`` [kg] and inverse inertia
+            ``kind_inv_inertia`` [1/(kg m^2)]: a partner's 1/I is not loaded, and the pair quantities
+            (R*, m*, the tangential reduced mass) are computed once a thread.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -445,13 +449,15 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  unroll_planes=bool(unroll_planes) and bool(planes),
                                  cuda_options=cuda_options, one_particle_material=bool(one_particle_material),
                                  shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs),
-                                 screen_partners=bool(screen_partners), one_particle_radius=bool(one_particle_radius))
+                                 screen_partners=bool(screen_partners), one_particle_radius=bool(one_particle_radius),
+                                 one_particle_kind=bool(one_particle_kind) and bool(one_particle_radius)
+                                 and bool(one_particle_material))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
-                          shares_in_records, screen_partners, one_particle_radius):
+                          shares_in_records, screen_partners, one_particle_radius, one_particle_kind):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -491,7 +497,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         out.velocity = velocities[j]
         out.angular_velocity = angular_velocities[j]
         if wp.static(shares_in_records):
-            out.inv_inertia = inv_inertia[j]
+            if wp.static(not one_particle_kind):
+                out.inv_inertia = inv_inertia[j]  # (one kind of particle: the kernel's argument)
             out.share = out.spin_estimate[3]
         else:
             out.inv_inertia = out.spin_estimate[3]
@@ -545,6 +552,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         summary: ContactSummary,
         particle_pair: PairProperties,
         particle_radius: float,
+        kind_mass: float,
+        kind_inv_inertia: float,
     ):
         i = wp.tid()
         if active[i] == 0:
@@ -571,6 +580,15 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         inv_rolling_inertia_i = float(0.0)
         if wp.static(epsd):
             inv_rolling_inertia_i = inverse_rolling_inertia(inv_ii, mi, ri)
+        # one kind of particle: the pair quantities of every particle contact, once per thread
+        kind_r_eff = float(0.0)
+        kind_m_eff = float(0.0)
+        kind_m_t = float(0.0)
+        if wp.static(one_particle_kind):
+            kind_r_eff = ri * particle_radius / (ri + particle_radius)
+            kind_m_eff = mi * kind_mass / (mi + kind_mass)
+            kind_m_t = 1.0 / (inv_mi + 1.0 / kind_mass + lever_inv_inertia_i
+                              + particle_radius * particle_radius * kind_inv_inertia)
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         terms = LossTerms()
@@ -672,6 +690,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 share_j = partner.share
                 inv_ij = partner.inv_inertia
                 mj = partner.estimate[3]
+                if wp.static(one_particle_kind):
+                    inv_ij = kind_inv_inertia
+                    mj = kind_mass
                 v_j_est = record_vector(partner.estimate)
                 w_j_est = record_vector(partner.spin_estimate)
                 props = particle_pair
@@ -682,9 +703,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 # mid-step velocities move the springs, end-of-step estimates drive the dashpots
                 v_mid = vi + wp.cross(wi, lever_i) - vj - wp.cross(wj, lever_j)
                 v_rel = vi_est + wp.cross(wi_est, lever_i) - v_j_est - wp.cross(w_j_est, lever_j)
-                r_eff = ri * rj / (ri + rj)
-                m_eff = mi * mj / (mi + mj)
-                m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
+                r_eff = kind_r_eff
+                m_eff = kind_m_eff
+                m_t = kind_m_t
+                if wp.static(not one_particle_kind):
+                    r_eff = ri * rj / (ri + rj)
+                    m_eff = mi * mj / (mi + mj)
+                    m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
                 old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)

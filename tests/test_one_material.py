@@ -87,17 +87,22 @@ def test_a_second_particle_material_keeps_the_table():
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 @pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
-def test_one_radius_steps_as_the_loaded_radii(device, monkeypatch, half_pairs, rolling_model):
+@pytest.mark.parametrize("switch", ["ONE_RADIUS_ARGUMENT", "ONE_KIND_ARGUMENTS"])
+def test_one_radius_and_kind_step_as_the_loaded_values(device, monkeypatch, half_pairs, rolling_model, switch):
     """Every particle slot of one radius: the contact kernels take it as an argument (no partner's
-    radius loaded) and step as the kernels that load the radii, to the bit."""
+    radius loaded), and with one material and no factories also its mass and 1/I (the pair
+    quantities once a thread); both step as the kernels that load them, to the bit (on CUDA too:
+    the contact arithmetic is the same code)."""
     if device != "cpu" and half_pairs:
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
     runs = []
     for argument in (True, False):
-        monkeypatch.setattr(solver_module, "ONE_RADIUS_ARGUMENT", argument)
+        monkeypatch.setattr(solver_module, switch, argument)
         sim = pile(device, rolling_model)
-        assert sim.solver._particle_radius == (pytest.approx(R, rel=1e-7) if argument else None)
+        assert sim.solver._particle_radius == (pytest.approx(R, rel=1e-7) if argument or switch != "ONE_RADIUS_ARGUMENT"
+                                               else None)
+        assert (sim.solver._particle_kind is not None) == argument  # (one kind needs the one radius)
         sim.step(150)
         runs.append(sim)
     one, loaded = runs
@@ -138,6 +143,9 @@ def test_several_radii_or_clumps_load_the_radii():
                     particles_per_second=2000.0, stop=0.05)
     sim = simulation(fed)
     assert sim.solver._particle_radius == pytest.approx(R, rel=1e-7)
+    assert sim.solver._particle_kind is None  # a factory computes m and 1/I on the device
+    assert simulation(base()).solver._particle_kind is not None
+    assert simulation(two).solver._particle_kind is None
     sim.run(0.02)
     active = sim.model.particle_active.numpy() != 0
     assert active.sum() > 5

@@ -142,6 +142,11 @@ ONE_RADIUS_ARGUMENT = True
 argument (:func:`one_particle_radius`) instead of their loading each partner's; benchmarks switch
 it off to time it."""
 
+ONE_KIND_ARGUMENTS = True
+"""Whether a scene of one kind of particle (one radius and material, no clumps or factories) passes
+its mass and inverse inertia to the contact kernels as arguments (:func:`one_particle_kind`);
+benchmarks switch it off to time it."""
+
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`: a register cap, shared-memory spills);
@@ -180,6 +185,17 @@ def one_particle_radius(model: Model) -> float | None:
         return None
     radii = np.unique(np.asarray(model.host["radius"], dtype=np.float32))
     return float(radii[0]) if len(radii) == 1 else None
+
+
+def one_particle_kind(model: Model) -> tuple[float, float] | None:
+    """(m [kg], 1/I [1/(kg m^2)]) (float32) of every particle slot, where they all have one (no
+    clumps); else None. The caller also needs a scene without factories, whose insertions compute
+    m and 1/I on the device."""
+    if model.bodies is not None:
+        return None
+    mass = np.unique(np.float32(model.particle_mass.numpy()))
+    inv_inertia = np.unique(np.float32(model.particle_inv_inertia.numpy()))
+    return (float(mass[0]), float(inv_inertia[0])) if len(mass) == 1 and len(inv_inertia) == 1 else None
 
 
 def one_particle_material(model: Model) -> PairProperties | None:
@@ -545,7 +561,7 @@ class Solver:
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
                  neighbor_capacity: int | None = None, mesh_candidate_capacity: int = 0,
-                 sphere_orientations: bool = True):
+                 sphere_orientations: bool = True, inserts_particles: bool = False):
         self.model = model
         self.sphere_orientations = bool(sphere_orientations)
         """The kick-drift integrates lone spheres' orientations (``Simulation(sphere_orientations=)``)."""
@@ -585,6 +601,12 @@ class Solver:
         self._particle_radius = one_particle_radius(model) if ONE_RADIUS_ARGUMENT else None
         """The one radius [m] of every particle slot (None: several, or clumps): the contact kernels
         take it as an argument instead of loading each partner's."""
+        self._particle_kind = None
+        """(m [kg], 1/I [1/(kg m^2)]) of every particle, where there is one kind (one radius, one
+        material, no clumps, no factories): the contact kernels take them as arguments."""
+        if ONE_KIND_ARGUMENTS and self._particle_radius is not None and self._particle_pair is not None \
+                and not inserts_particles:
+            self._particle_kind = one_particle_kind(model)
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
         n = model.particle_count
@@ -697,12 +719,14 @@ class Solver:
             rolling_model=rolling_model, capacity=capacity, book_losses=self.books_in_contact_kernel,
             half_pairs=self.half_pairs, plane_count=m.plane_count, unroll_planes=unroll_planes,
             cuda_options=tuple(CONTACT_CUDA_OPTIONS.items()), one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None, **pair_loop)
+            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None,
+            one_particle_kind=self._particle_kind is not None, **pair_loop)
         self._report_kernel = make_contact_kernel(
             law, rolling=f.rolling_friction, planes=f.planes, track_energy=False, report=True,
             rolling_model=rolling_model, capacity=capacity, half_pairs=self.half_pairs, plane_count=m.plane_count,
             unroll_planes=unroll_planes, one_particle_material=self._particle_pair is not None,
-            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None, **pair_loop)
+            shares_in_records=self.shares_in_records, one_particle_radius=self._particle_radius is not None,
+            one_particle_kind=self._particle_kind is not None, **pair_loop)
 
     def resize_rows(self, *, capacity: int, neighbor_capacity: int):
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
@@ -1077,7 +1101,7 @@ class Solver:
             self._gravity, dt, self.overlap_limit, state.forces, state.torques, self._losses, state.dissipated,
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary, self._particle_pair_argument,
-            self._particle_radius or 0.0])
+            self._particle_radius or 0.0, *(self._particle_kind or (0.0, 0.0))])
 
     def count_shares(self, contacts: ContactHistory):
         """The rolling caps' shares from the contact rows as they stand (before a stepping launch
