@@ -51,8 +51,11 @@ CONFIGURATIONS = {
 }
 
 
-PAIR_LOOPS = {"plain": "never", "screen": "always"}
-"""``--pair-loop`` choices: ``SCREEN_PARTNERS`` of :mod:`warpdem.solver` (the partner screen)."""
+PAIR_LOOPS = {"plain": ("never", False, False), "screen": ("always", False, False),
+              "screen2": ("always", True, False), "merge": ("never", False, True),
+              "screen merge": ("always", False, True), "screen2 merge": ("always", True, True)}
+"""``--pair-loop`` choices: (``SCREEN_PARTNERS``, ``SQUARED_SCREEN``, ``MERGE_OLD_ROW``) of
+:mod:`warpdem.solver` (the partner screen, its squared test, the old row's one-pass search)."""
 
 
 def main(argv=None):
@@ -115,7 +118,8 @@ def main(argv=None):
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
-            warpdem.solver.SCREEN_PARTNERS.update(cpu=PAIR_LOOPS[loop], cuda=PAIR_LOOPS[loop])
+            screen, warpdem.solver.SQUARED_SCREEN, warpdem.solver.MERGE_OLD_ROW = PAIR_LOOPS[loop]
+            warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
         if radius is not None:
             warpdem.solver.ONE_RADIUS_ARGUMENT = radius
         if kind is not None:

@@ -334,6 +334,21 @@ def screened_apart(d_float: wp.vec3, reach: float, scale: float) -> bool:
     return reach - dist < -wp.static(PARTNER_SCREEN_MARGIN) * (scale + dist)
 
 
+SCREEN_STRETCH = 1.0 / (1.0 - PARTNER_SCREEN_MARGIN)
+"""1 / (1 - margin): :func:`screened_apart`'s test solved for the distance (see
+:func:`screen_limit`)."""
+
+
+@wp.func
+def screen_limit(reach: float, scale: float) -> float:
+    """The squared distance [m^2] beyond which a partner is certainly apart: :func:`screened_apart`'s
+    test, reach - d < -margin (scale + d), solved for d: d > (reach + margin scale) / (1 - margin).
+    A float32 offset whose squared length exceeds it is screened out without a square root."""
+    limit = (reach + wp.static(PARTNER_SCREEN_MARGIN) * scale) * wp.static(SCREEN_STRETCH)
+    return limit * limit
+
+
+
 @wp.struct
 class PartnerRecord:
     """What the pair loop reads of a touching partner: its estimate records (v_est [m/s], m [kg])
@@ -358,7 +373,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         half_pairs: bool = False, plane_count: int | None = None,
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
                         shares_in_records: bool = False, screen_partners: bool = False,
-                        one_particle_radius: bool = False, one_particle_kind: bool = False):
+                        one_particle_radius: bool = False, one_particle_kind: bool = False,
+                        squared_screen: bool = False, merge_old_row: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -421,6 +437,12 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             factories) every particle has the mass ``kind_mass`` [kg] and inverse inertia
             ``kind_inv_inertia`` [1/(kg m^2)]: a partner's 1/I is not loaded, and the pair quantities
             (R*, m*, the tangential reduced mass) are computed once a thread.
+        squared_screen: (with ``screen_partners``) the screen compares a partner's squared float32
+            distance with :func:`screen_limit` (computed once a thread where there is one particle
+            radius) instead of taking its square root: the same test, solved for the distance.
+        merge_old_row: each touching partner's column in the old row is searched from where the
+            last search stopped (both ascend: :func:`merge_column`), one pass over the old row,
+            instead of from the row's start.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -451,13 +473,16 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  shares_in_records=bool(shares_in_records) and bool(rolling) and not bool(half_pairs),
                                  screen_partners=bool(screen_partners), one_particle_radius=bool(one_particle_radius),
                                  one_particle_kind=bool(one_particle_kind) and bool(one_particle_radius)
-                                 and bool(one_particle_material))
+                                 and bool(one_particle_material),
+                                 squared_screen=bool(squared_screen) and bool(screen_partners),
+                                 merge_old_row=bool(merge_old_row))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
-                          shares_in_records, screen_partners, one_particle_radius, one_particle_kind):
+                          shares_in_records, screen_partners, one_particle_radius, one_particle_kind,
+                          squared_screen, merge_old_row):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -478,6 +503,21 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     column = k
                 break
         return column
+
+    @wp.func
+    def merge_column(ids: row_ids, first: int, count: int, partner: int) -> wp.vec2i:
+        """(column of ``partner`` among entries ``first`` to ``count - 1`` of a row copy, or -1; the
+        first entry not below it): partners that ascend, as the old row does, start each search where
+        the last one stopped, one pass over the old row in all."""
+        column = int(-1)
+        k = first
+        while k < count:
+            if ids[k] >= partner:
+                if ids[k] == partner:
+                    column = k
+                break
+            k += 1
+        return wp.vec2i(column, k)
 
     @wp.func
     def load_partner(velocity_estimates: wp.array(dtype=wp.vec4), angular_velocity_estimates: wp.array(dtype=wp.vec4),
@@ -564,6 +604,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         scale_i = float(0.0)  # the partner screen's scale [m]: the centre's largest coordinate
         if wp.static(screen_partners):
             scale_i = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
+        screen_limit_i = float(0.0)  # the squared screen's limit [m^2], with one particle radius
         vi = velocities[i]
         wi = angular_velocities[i]
         estimate_i = velocity_estimates[i]
@@ -573,6 +614,8 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         ri = radius[i]
         mi = mass[i]
         inv_ii = inv_inertia[i]
+        if wp.static(squared_screen and one_particle_radius):
+            screen_limit_i = screen_limit(ri + particle_radius, scale_i)
         mat_i = material[i]
         # i's own terms of the pair quantities below, once per particle instead of per contact
         inv_mi = 1.0 / mi
@@ -624,6 +667,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
         overflow = int(0)  # contacts that did not fit the row
+        old_cursor = int(0)  # with merge_old_row: the old row's first entry not below the last partner
         if wp.static(books):
             # contacts with particles of the last step that end in this one: their springs' energy
             # leaves the books' elastic energy, so it is booked as lost (half per side of the pair).
@@ -670,9 +714,17 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             if wp.static(not one_particle_radius):
                 rj = radius[j]
             partner = PartnerRecord()
-            if wp.static(screen_partners):
+            if wp.static(squared_screen):
+                d_float = xj - xi
+                limit = screen_limit_i
+                if wp.static(not one_particle_radius):
+                    limit = screen_limit(ri + rj, scale_i)
+                if wp.dot(d_float, d_float) > limit:
+                    continue  # not touching: neither its residual nor its records are loaded
+            elif wp.static(screen_partners):
                 if screened_apart(xj - xi, ri + rj, scale_i):
                     continue  # not touching: neither its residual nor its records are loaded
+            if wp.static(screen_partners):
                 # nearly every partner past the screen touches: its records are loaded beside its residual
                 partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
                                                   angular_velocities, inv_inertia, material, share_count, j)
@@ -710,7 +762,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     r_eff = ri * rj / (ri + rj)
                     m_eff = mi * mj / (mi + mj)
                     m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
-                old = column_of(old_ids, 0, old_planes, j)  # this contact's column in the old row, -1 if new
+                old = int(-1)  # this contact's column in the old row, -1 if new
+                if wp.static(merge_old_row):
+                    found = merge_column(old_ids, old_cursor, old_planes, j)
+                    old = found[0]
+                    old_cursor = found[1]
+                else:
+                    old = column_of(old_ids, 0, old_planes, j)
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:

@@ -45,14 +45,24 @@ def far_pairs(device, rolling_model="constant"):
                              rayleigh_fraction=0.2, device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
 
 
-def with_screen(monkeypatch, device, screen):
+LOOPS = {"plain": (False, False, False), "screen": (True, False, False), "squared screen": (True, True, False),
+         "merged rows": (False, False, True)}
+"""Pair loops: (partner screen, its squared test, the old row searched in one pass)."""
+
+
+def with_loop(monkeypatch, device, loop):
+    screen, squared, merge = LOOPS[loop]
     kind = "cpu" if device == "cpu" else "cuda"
     monkeypatch.setitem(solver_module.SCREEN_PARTNERS, kind, "always" if screen else "never")
+    monkeypatch.setattr(solver_module, "SQUARED_SCREEN", squared)
+    monkeypatch.setattr(solver_module, "MERGE_OLD_ROW", merge)
+    return dict(screen_partners=screen, squared_screen=squared and screen, merge_old_row=merge)
 
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, monkeypatch, half_pairs):
-    """The contacts found are the float64 truth's (gaps below zero touch), screened or not."""
+    """The contacts found are the float64 truth's (gaps below zero touch), screened or not, by the
+    distance or its square."""
     if device != "cpu" and half_pairs:
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
@@ -60,15 +70,15 @@ def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, m
     apart32 = second[:, 0].astype(np.float32).astype(np.float64) - first[:, 0].astype(np.float32)
     assert np.count_nonzero((apart32 < 2.0 * R) != (GAPS < 0.0)) >= 10, "the case must need the residuals"
     n = len(GAPS)
-    for screen in (False, True):
-        with_screen(monkeypatch, device, screen)
+    for loop in ("plain", "screen", "squared screen"):
+        options = with_loop(monkeypatch, device, loop)
         sim = far_pairs(device)
-        assert sim.solver.pair_loop["screen_partners"] == screen
+        assert sim.solver.pair_loop == options
         sim.step(1)
         counts = sim.contacts_history.count.numpy()
         touching = counts[:n] + (0 if half_pairs else counts[n:])  # half rows: held by the lower index only
         expected = (GAPS < 0.0).astype(int) * (1 if half_pairs else 2)
-        np.testing.assert_array_equal(touching, expected, err_msg=f"screen {screen}")
+        np.testing.assert_array_equal(touching, expected, err_msg=loop)
         pushed = sim.state.forces.numpy()[:n, 0]
         assert np.all(pushed[GAPS < 0.0] < 0.0) and np.all(pushed[GAPS >= 0.0] == 0.0)
 
@@ -91,7 +101,8 @@ def dense_block(device, rolling_model):
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 @pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
-def test_the_screen_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rolling_model):
+@pytest.mark.parametrize("loop", ["screen", "squared screen", "merged rows"])
+def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rolling_model, loop):
     """To the bit on the CPU. CUDA contracts multiplies and adds into FMAs by the code's shape, so
     there the two agree to float32 rounding: positions within 1e-6 R, forces within 2e-3 of the
     largest (an H100 gave 4.7e-4), the same contacts."""
@@ -99,8 +110,8 @@ def test_the_screen_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rol
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
     runs = []
-    for screen in (False, True):
-        with_screen(monkeypatch, device, screen)
+    for variant in ("plain", loop):
+        assert with_loop(monkeypatch, device, variant)
         sim = dense_block(device, rolling_model)
         sim.step(120)
         runs.append(sim)

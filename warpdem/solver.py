@@ -137,6 +137,15 @@ constant law 525.3 -> 509.0 us a step, EPSD 791.0 -> 762.6, EPSD with the ledger
 but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); the CPU's noise hid any difference.
 Benchmarks set it."""
 
+SQUARED_SCREEN = False
+"""Whether the partner screen compares squared distances (``squared_screen`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`); benchmarks switch it to time it."""
+
+MERGE_OLD_ROW = False
+"""Whether the pair loop finds each contact's old column in one pass over the old row
+(``merge_old_row`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`); benchmarks switch it
+to time it."""
+
 ONE_RADIUS_ARGUMENT = True
 """Whether a scene whose particle slots all have one radius passes it to the contact kernels as an
 argument (:func:`one_particle_radius`) instead of their loading each partner's; benchmarks switch
@@ -708,7 +717,8 @@ class Solver:
         screen = SCREEN_PARTNERS[kind]
         if screen not in ("always", "rolling", "never"):
             raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
-        pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction))
+        pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
+                         squared_screen=SQUARED_SCREEN, merge_old_row=MERGE_OLD_ROW)
         self.pair_loop = pair_loop
         """The pair-loop options the contact kernels are built with (``screen_partners`` of
         :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
