@@ -51,11 +51,14 @@ CONFIGURATIONS = {
 }
 
 
-PAIR_LOOPS = {"plain": ("never", False, False), "screen": ("always", False, False),
-              "screen2": ("always", True, False), "merge": ("never", False, True),
-              "screen merge": ("always", False, True), "screen2 merge": ("always", True, True)}
-"""``--pair-loop`` choices: (``SCREEN_PARTNERS``, ``SQUARED_SCREEN``, ``MERGE_OLD_ROW``) of
-:mod:`warpdem.solver` (the partner screen, its squared test, the old row's one-pass search)."""
+PAIR_LOOPS = {"plain": ("never", False, False, False), "screen": ("always", False, False, False),
+              "screen2": ("always", True, False, False), "merge": ("never", False, True, False),
+              "screen merge": ("always", False, True, False), "screen2 merge": ("always", True, True, False),
+              "quad": ("never", False, False, True), "screen quad": ("always", False, False, True),
+              "screen2 merge quad": ("always", True, True, True)}
+"""``--pair-loop`` choices: (``SCREEN_PARTNERS``, ``SQUARED_SCREEN``, ``MERGE_OLD_ROW``, ``QUAD_ROWS``)
+of :mod:`warpdem.solver` (the partner screen, its squared test, the old row's one-pass search, the
+neighbour rows four entries a load)."""
 
 
 def main(argv=None):
@@ -118,7 +121,8 @@ def main(argv=None):
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
-            screen, warpdem.solver.SQUARED_SCREEN, warpdem.solver.MERGE_OLD_ROW = PAIR_LOOPS[loop]
+            screen, warpdem.solver.SQUARED_SCREEN, warpdem.solver.MERGE_OLD_ROW, warpdem.solver.QUAD_ROWS = \
+                PAIR_LOOPS[loop]
             warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
         if radius is not None:
             warpdem.solver.ONE_RADIUS_ARGUMENT = radius

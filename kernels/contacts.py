@@ -374,7 +374,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
                         shares_in_records: bool = False, screen_partners: bool = False,
                         one_particle_radius: bool = False, one_particle_kind: bool = False,
-                        squared_screen: bool = False, merge_old_row: bool = False):
+                        squared_screen: bool = False, merge_old_row: bool = False,
+                        quad_rows: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
     Args:
@@ -443,6 +444,9 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
         merge_old_row: each touching partner's column in the old row is searched from where the
             last search stopped (both ascend: :func:`merge_column`), one pass over the old row,
             instead of from the row's start.
+        quad_rows: the neighbour rows are read four entries at a time: ``neighbors`` is their
+            ``(particle_count, columns / 4)`` view of ``wp.vec4i`` (columns a multiple of 4), so the
+            next partner's index is in a register, not behind a load.
 
     Plane masks: with ``planes``, a non-empty ``plane_mask`` (one int32 a particle) makes the
     kernel test only the planes whose bit is set in ``plane_mask[i]``
@@ -475,14 +479,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  one_particle_kind=bool(one_particle_kind) and bool(one_particle_radius)
                                  and bool(one_particle_material),
                                  squared_screen=bool(squared_screen) and bool(screen_partners),
-                                 merge_old_row=bool(merge_old_row))
+                                 merge_old_row=bool(merge_old_row), quad_rows=bool(quad_rows))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
                           shares_in_records, screen_partners, one_particle_radius, one_particle_kind,
-                          squared_screen, merge_old_row):
+                          squared_screen, merge_old_row, quad_rows):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -491,6 +495,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     epsd = rolling and rolling_model == "epsd"
     stored_energy = make_stored_energy(normal_law, epsd)
     books = track_energy and not report
+    neighbor_entry = wp.vec4i if quad_rows else wp.int32  # quad_rows: four row entries a load
 
     @wp.func
     def column_of(ids: row_ids, first: int, count: int, partner: int) -> int:
@@ -561,7 +566,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         material: wp.array(dtype=wp.int32),
         active: wp.array(dtype=wp.int32),
         pair_properties: wp.array2d(dtype=PairProperties),
-        neighbors: wp.array2d(dtype=wp.int32),
+        neighbors: wp.array2d(dtype=neighbor_entry),
         share_count: wp.array(dtype=wp.int32),
         contact_other_in: wp.array2d(dtype=wp.int32),
         contact_spring_in: wp.array2d(dtype=wp.vec3),
@@ -702,8 +707,16 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                         terms_j.stored_rolling = terms_j.stored_rolling - 0.5 * lost[1]
                         losses[j] = terms_j
 
-        for s in range(neighbors.shape[1]):
-            j = neighbors[i, s]
+        quad = wp.vec4i(-1)  # with quad_rows: the row entries s .. s + 3 still to visit, in order
+        for s in range(neighbors.shape[1] * wp.static(4 if quad_rows else 1)):
+            j = int(-1)
+            if wp.static(quad_rows):
+                if (s & 3) == 0:
+                    quad = neighbors[i, s >> 2]
+                j = quad[0]
+                quad = wp.vec4i(quad[1], quad[2], quad[3], -1)
+            else:
+                j = neighbors[i, s]
             if j < 0:
                 break  # the row's end (neighbors.EMPTY)
             if wp.static(half_pairs):

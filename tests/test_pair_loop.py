@@ -45,18 +45,21 @@ def far_pairs(device, rolling_model="constant"):
                              rayleigh_fraction=0.2, device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
 
 
-LOOPS = {"plain": (False, False, False), "screen": (True, False, False), "squared screen": (True, True, False),
-         "merged rows": (False, False, True)}
-"""Pair loops: (partner screen, its squared test, the old row searched in one pass)."""
+LOOPS = {"plain": (False, False, False, False), "screen": (True, False, False, False),
+         "squared screen": (True, True, False, False), "merged rows": (False, False, True, False),
+         "quad rows": (False, False, False, True)}
+"""Pair loops: (partner screen, its squared test, the old row searched in one pass, the neighbour
+rows read four entries at a time)."""
 
 
 def with_loop(monkeypatch, device, loop):
-    screen, squared, merge = LOOPS[loop]
+    screen, squared, merge, quad = LOOPS[loop]
     kind = "cpu" if device == "cpu" else "cuda"
     monkeypatch.setitem(solver_module.SCREEN_PARTNERS, kind, "always" if screen else "never")
     monkeypatch.setattr(solver_module, "SQUARED_SCREEN", squared)
     monkeypatch.setattr(solver_module, "MERGE_OLD_ROW", merge)
-    return dict(screen_partners=screen, squared_screen=squared and screen, merge_old_row=merge)
+    monkeypatch.setattr(solver_module, "QUAD_ROWS", quad)
+    return dict(screen_partners=screen, squared_screen=squared, merge_old_row=merge, quad_rows=quad)
 
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
@@ -101,7 +104,7 @@ def dense_block(device, rolling_model):
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 @pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
-@pytest.mark.parametrize("loop", ["screen", "squared screen", "merged rows"])
+@pytest.mark.parametrize("loop", ["screen", "squared screen", "merged rows", "quad rows"])
 def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rolling_model, loop):
     """To the bit on the CPU. CUDA contracts multiplies and adds into FMAs by the code's shape, so
     there the two agree to float32 rounding: positions within 1e-6 R, forces within 2e-3 of the
@@ -111,8 +114,9 @@ def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, roll
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
     runs = []
     for variant in ("plain", loop):
-        assert with_loop(monkeypatch, device, variant)
+        options = with_loop(monkeypatch, device, variant)
         sim = dense_block(device, rolling_model)
+        assert sim.solver.pair_loop == options, "the loop must be compiled in (quad rows: columns a multiple of 4)"
         sim.step(120)
         runs.append(sim)
     plain, screened = runs

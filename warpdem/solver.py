@@ -146,6 +146,11 @@ MERGE_OLD_ROW = False
 (``merge_old_row`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`); benchmarks switch it
 to time it."""
 
+QUAD_ROWS = False
+"""Whether the contact kernels read the neighbour rows four entries at a time where their columns
+are a multiple of 4 (``quad_rows`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`);
+benchmarks switch it to time it."""
+
 ONE_RADIUS_ARGUMENT = True
 """Whether a scene whose particle slots all have one radius passes it to the contact kernels as an
 argument (:func:`one_particle_radius`) instead of their loading each partner's; benchmarks switch
@@ -718,7 +723,8 @@ class Solver:
         if screen not in ("always", "rolling", "never"):
             raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
         pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
-                         squared_screen=SQUARED_SCREEN, merge_old_row=MERGE_OLD_ROW)
+                         squared_screen=SQUARED_SCREEN, merge_old_row=MERGE_OLD_ROW,
+                         quad_rows=QUAD_ROWS and self.search.neighbors.shape[1] % 4 == 0)
         self.pair_loop = pair_loop
         """The pair-loop options the contact kernels are built with (``screen_partners`` of
         :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
@@ -742,9 +748,9 @@ class Solver:
         """Kernels for contact rows of ``capacity`` columns and neighbour rows of
         ``neighbor_capacity`` columns (reallocated empty; rebuilt at the next update). Graphs
         captured before hold the old kernels and arrays: capture them again."""
-        if capacity != self.capacity:
-            self._build_contact_kernels(capacity)
         self.search.resize(neighbor_capacity)
+        if capacity != self.capacity or self.pair_loop["quad_rows"] != (QUAD_ROWS and neighbor_capacity % 4 == 0):
+            self._build_contact_kernels(capacity)
 
     # -- stages ------------------------------------------------------------------------------
     def step(self, state: State, contacts: ContactHistory, dt: float):
@@ -1104,7 +1110,7 @@ class Solver:
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
-            m.particle_active, m.pair_properties, self.search.neighbors, self.share_count,
+            m.particle_active, m.pair_properties, self._neighbor_rows(), self.share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self.search.plane_mask if plane_masks else self._empty_int,
@@ -1112,6 +1118,17 @@ class Solver:
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary, self._particle_pair_argument,
             self._particle_radius or 0.0, *(self._particle_kind or (0.0, 0.0))])
+
+    def _neighbor_rows(self) -> wp.array:
+        """The neighbour rows as the contact kernels read them: int32 entries, or with
+        ``quad_rows`` their view of ``wp.vec4i`` (made once per row array)."""
+        rows = self.search.neighbors
+        if not self.pair_loop["quad_rows"]:
+            return rows
+        if getattr(self, "_quads_of", None) is not rows:
+            self._quads_of = rows
+            self._quads = rows.reshape((rows.shape[0], rows.shape[1] // 4, 4)).view(wp.vec4i)
+        return self._quads
 
     def count_shares(self, contacts: ContactHistory):
         """The rolling caps' shares from the contact rows as they stand (before a stepping launch
