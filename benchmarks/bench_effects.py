@@ -134,6 +134,7 @@ def main(argv=None):
         sim.step(args.settle_steps)
         sims[label] = sim
     samples = {name: [] for name in names}
+    rebuilds = {name: sims[name].solver.search.rebuild_count for name in names}  # neighbour rows rebuilt
     for _ in range(args.repeats):
         for name in names:
             sim = sims[name]
@@ -143,6 +144,7 @@ def main(argv=None):
             wp.synchronize_device(device)
             samples[name].append((time.perf_counter() - t0) / args.steps)
     rows = []
+    timed_steps = args.repeats * args.steps
     for name in names:
         per_step = statistics.median(samples[name])
         held = sum(b for _, b, _ in array_bytes(sims[name]))
@@ -150,16 +152,19 @@ def main(argv=None):
                      "pair_loop": runs[name][2], "radius_argument": runs[name][3], "kind_arguments": runs[name][4],
                      "seconds_per_step": per_step,
                      "particle_steps_per_s": args.count / per_step, "bytes_per_sphere": held / args.count,
-                     "spread": (max(samples[name]) - min(samples[name])) / per_step})
+                     "spread": (max(samples[name]) - min(samples[name])) / per_step,
+                     "rebuilds_per_100_steps": 100.0 * (sims[name].solver.search.rebuild_count - rebuilds[name])
+                     / timed_steps})
     bare = {runs[r["configuration"]][1:]: r["seconds_per_step"] for r in rows if runs[r["configuration"]][0] == "bare"}
     print(f"device {device_name(device)}, {args.count} spheres, skin {args.skin:g} R_min, "
           f"{args.repeats} x {args.steps} steps per configuration (interleaved)")
-    print(f"{'configuration':<30} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7}")
+    print(f"{'configuration':<30} {'p-steps/s':>10} {'us/step':>9} {'vs bare':>8} {'B/sphere':>9} {'spread':>7} "
+          f"{'rebuilds/100':>12}")
     for r in rows:
         base = bare.get(runs[r["configuration"]][1:])
         ratio = f"{r['seconds_per_step'] / base:>8.2f}" if base else f"{'-':>8}"
         print(f"{r['configuration']:<30} {r['particle_steps_per_s']:>10.3g} {r['seconds_per_step'] * 1e6:>9.1f} "
-              f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%}")
+              f"{ratio} {r['bytes_per_sphere']:>9.0f} {r['spread']:>7.1%} {r['rebuilds_per_100_steps']:>12.1f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": device_name(device), "count": args.count, "skin": args.skin, "rows": rows}, f,
