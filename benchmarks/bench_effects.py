@@ -51,14 +51,10 @@ CONFIGURATIONS = {
 }
 
 
-PAIR_LOOPS = {"plain": ("never", False, False, False), "screen": ("always", False, False, False),
-              "screen2": ("always", True, False, False), "merge": ("never", False, True, False),
-              "screen merge": ("always", False, True, False), "screen2 merge": ("always", True, True, False),
-              "quad": ("never", False, False, True), "screen quad": ("always", False, False, True),
-              "screen2 merge quad": ("always", True, True, True)}
-"""``--pair-loop`` choices: (``SCREEN_PARTNERS``, ``SQUARED_SCREEN``, ``MERGE_OLD_ROW``, ``QUAD_ROWS``)
-of :mod:`warpdem.solver` (the partner screen, its squared test, the old row's one-pass search, the
-neighbour rows four entries a load)."""
+PAIR_LOOPS = {"plain": ("never", False), "screen": ("always", False), "quad": ("never", True),
+              "screen quad": ("always", True)}
+"""``--pair-loop`` choices: (``SCREEN_PARTNERS``, ``QUAD_ROWS``) of :mod:`warpdem.solver` (the partner
+screen, the neighbour rows read four entries a load)."""
 
 
 def main(argv=None):
@@ -80,8 +76,8 @@ def main(argv=None):
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
     parser.add_argument("--pair-loop", nargs="+", choices=list(PAIR_LOOPS), default=None,
-                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS; default: the "
-                             "library's, the screen with rolling friction on CUDA); several: each configuration each way, "
+                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS and QUAD_ROWS; default: "
+                             "the library's, the screen with rolling friction on CUDA, quad rows); several: each configuration each way, "
                              "timed in turn")
     parser.add_argument("--radius-argument", choices=("yes", "no", "both"), default=None,
                         help="a scene of one particle radius passes it to the contact kernels (warpdem.solver."
@@ -121,8 +117,7 @@ def main(argv=None):
         if fused is not None:
             warpdem.solver.FUSE_KICKS = fused
         if loop is not None:
-            screen, warpdem.solver.SQUARED_SCREEN, warpdem.solver.MERGE_OLD_ROW, warpdem.solver.QUAD_ROWS = \
-                PAIR_LOOPS[loop]
+            screen, warpdem.solver.QUAD_ROWS = PAIR_LOOPS[loop]
             warpdem.solver.SCREEN_PARTNERS.update(cpu=screen, cuda=screen)
         if radius is not None:
             warpdem.solver.ONE_RADIUS_ARGUMENT = radius

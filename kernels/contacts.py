@@ -324,29 +324,20 @@ and the float32 distance [-]. A position residual is at most one float32 spacing
 residuals differs from the compensated one by far less than this margin."""
 
 
-@wp.func
-def screened_apart(d_float: wp.vec3, reach: float, scale: float) -> bool:
-    """True where a partner at float32 offset ``d_float`` [m] (the residuals left out) is certainly
-    not touching: farther than ``reach`` = r_i + r_j [m] by more than the round-off that the
-    residuals could make up (:data:`PARTNER_SCREEN_MARGIN` of ``scale`` [m], the first centre's
-    largest coordinate, plus the distance). The exact test of the pair loop then fails too."""
-    dist = wp.length(d_float)
-    return reach - dist < -wp.static(PARTNER_SCREEN_MARGIN) * (scale + dist)
-
-
 SCREEN_STRETCH = 1.0 / (1.0 - PARTNER_SCREEN_MARGIN)
-"""1 / (1 - margin): :func:`screened_apart`'s test solved for the distance (see
-:func:`screen_limit`)."""
+"""1 / (1 - margin) [-] (:func:`screen_limit`)."""
 
 
 @wp.func
 def screen_limit(reach: float, scale: float) -> float:
-    """The squared distance [m^2] beyond which a partner is certainly apart: :func:`screened_apart`'s
-    test, reach - d < -margin (scale + d), solved for d: d > (reach + margin scale) / (1 - margin).
-    A float32 offset whose squared length exceeds it is screened out without a square root."""
+    """The squared distance [m^2] beyond which a partner whose float32 offset (the residuals left
+    out) has that squared length is certainly not touching: it is farther than ``reach`` = r_i + r_j
+    [m] by more than the round-off the residuals could make up, :data:`PARTNER_SCREEN_MARGIN` of
+    ``scale`` [m] (the first centre's largest coordinate) plus the distance d. That is,
+    reach - d < -margin (scale + d), solved for d: d > (reach + margin scale) / (1 - margin); the
+    pair loop's exact test then fails too. Squared, the screen takes no square root."""
     limit = (reach + wp.static(PARTNER_SCREEN_MARGIN) * scale) * wp.static(SCREEN_STRETCH)
     return limit * limit
-
 
 
 @wp.struct
@@ -374,7 +365,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                         unroll_planes: bool = True, cuda_options: tuple = (), one_particle_material: bool = False,
                         shares_in_records: bool = False, screen_partners: bool = False,
                         one_particle_radius: bool = False, one_particle_kind: bool = False,
-                        squared_screen: bool = False, merge_old_row: bool = False,
                         quad_rows: bool = False):
     """Build the contact kernel for one normal law and one set of scene features.
 
@@ -426,7 +416,7 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             :func:`count_row_contacts`'s), a partner's 1/I a load of ``inv_inertia``; else the
             records carry 1/I and the shares are ``share_count``.
         screen_partners: test each neighbour first with its float32 centre alone
-            (:func:`screened_apart`): one certainly apart is skipped without loading its position
+            (:func:`screen_limit`): one certainly apart is skipped without loading its position
             residual, and one past the screen has its records loaded beside the residual (nearly
             every one touches). The contacts found are the same; the results are the same to the
             bit on the CPU, and to float32 rounding on CUDA (whose FMA contractions follow the code's
@@ -438,12 +428,6 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             factories) every particle has the mass ``kind_mass`` [kg] and inverse inertia
             ``kind_inv_inertia`` [1/(kg m^2)]: a partner's 1/I is not loaded, and the pair quantities
             (R*, m*, the tangential reduced mass) are computed once a thread.
-        squared_screen: (with ``screen_partners``) the screen compares a partner's squared float32
-            distance with :func:`screen_limit` (computed once a thread where there is one particle
-            radius) instead of taking its square root: the same test, solved for the distance.
-        merge_old_row: each touching partner's column in the old row is searched from where the
-            last search stopped (both ascend: :func:`merge_column`), one pass over the old row,
-            instead of from the row's start.
         quad_rows: the neighbour rows are read four entries at a time: ``neighbors`` is their
             ``(particle_count, columns / 4)`` view of ``wp.vec4i`` (columns a multiple of 4), so the
             next partner's index is in a register, not behind a load.
@@ -478,15 +462,14 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
                                  screen_partners=bool(screen_partners), one_particle_radius=bool(one_particle_radius),
                                  one_particle_kind=bool(one_particle_kind) and bool(one_particle_radius)
                                  and bool(one_particle_material),
-                                 squared_screen=bool(squared_screen) and bool(screen_partners),
-                                 merge_old_row=bool(merge_old_row), quad_rows=bool(quad_rows))
+                                 quad_rows=bool(quad_rows))
 
 
 @functools.cache
 def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, rolling_model, capacity, book_losses,
                           half_pairs, plane_count, unroll_planes, cuda_options, one_particle_material,
                           shares_in_records, screen_partners, one_particle_radius, one_particle_kind,
-                          squared_screen, merge_old_row, quad_rows):
+                          quad_rows):
     """The cached build (arguments normalised by the public factory)."""
     row_columns = capacity
     row_ids = wp.types.vector(length=row_columns, dtype=wp.int32)  # thread-local copy of a row
@@ -498,22 +481,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
     neighbor_entry = wp.vec4i if quad_rows else wp.int32  # quad_rows: four row entries a load
 
     @wp.func
-    def column_of(ids: row_ids, first: int, count: int, partner: int) -> int:
-        """The column of ``partner`` among entries ``first`` to ``count - 1`` of a row copy (the row
-        ascends: the scan stops at the first larger entry), -1 if absent."""
-        column = int(-1)
-        for k in range(first, count):
-            if ids[k] >= partner:
-                if ids[k] == partner:
-                    column = k
-                break
-        return column
-
-    @wp.func
     def merge_column(ids: row_ids, first: int, count: int, partner: int) -> wp.vec2i:
         """(column of ``partner`` among entries ``first`` to ``count - 1`` of a row copy, or -1; the
-        first entry not below it): partners that ascend, as the old row does, start each search where
-        the last one stopped, one pass over the old row in all."""
+        first entry not below it). The row ascends, so the scan stops at the first entry not below
+        ``partner``; partners that ascend too start each search where the last one stopped, one pass
+        over the old row in all (on an H200 this took 1.1-1.4 % off the 1M dense block's step,
+        benchmarks/RESULTS.md, 2026-12-24)."""
         column = int(-1)
         k = first
         while k < count:
@@ -523,6 +496,12 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 break
             k += 1
         return wp.vec2i(column, k)
+
+    @wp.func
+    def column_of(ids: row_ids, first: int, count: int, partner: int) -> int:
+        """The column of ``partner`` among entries ``first`` to ``count - 1`` of a row copy, -1 if
+        absent (:func:`merge_column`)."""
+        return merge_column(ids, first, count, partner)[0]
 
     @wp.func
     def load_partner(velocity_estimates: wp.array(dtype=wp.vec4), angular_velocity_estimates: wp.array(dtype=wp.vec4),
@@ -609,7 +588,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         scale_i = float(0.0)  # the partner screen's scale [m]: the centre's largest coordinate
         if wp.static(screen_partners):
             scale_i = wp.max(wp.max(wp.abs(xi[0]), wp.abs(xi[1])), wp.abs(xi[2]))
-        screen_limit_i = float(0.0)  # the squared screen's limit [m^2], with one particle radius
+        screen_limit_i = float(0.0)  # the screen's limit [m^2] (screen_limit), once a thread with one radius
         vi = velocities[i]
         wi = angular_velocities[i]
         estimate_i = velocity_estimates[i]
@@ -619,7 +598,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
         ri = radius[i]
         mi = mass[i]
         inv_ii = inv_inertia[i]
-        if wp.static(squared_screen and one_particle_radius):
+        if wp.static(screen_partners and one_particle_radius):
             screen_limit_i = screen_limit(ri + particle_radius, scale_i)
         mat_i = material[i]
         # i's own terms of the pair quantities below, once per particle instead of per contact
@@ -672,7 +651,7 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                 old_rolling[k] = contact_rolling_in[i, k]
         count = int(0)
         overflow = int(0)  # contacts that did not fit the row
-        old_cursor = int(0)  # with merge_old_row: the old row's first entry not below the last partner
+        old_cursor = int(0)  # the old row's first entry not below the last touching partner (both ascend)
         if wp.static(books):
             # contacts with particles of the last step that end in this one: their springs' energy
             # leaves the books' elastic energy, so it is booked as lost (half per side of the pair).
@@ -727,17 +706,13 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
             if wp.static(not one_particle_radius):
                 rj = radius[j]
             partner = PartnerRecord()
-            if wp.static(squared_screen):
+            if wp.static(screen_partners):
                 d_float = xj - xi
                 limit = screen_limit_i
                 if wp.static(not one_particle_radius):
                     limit = screen_limit(ri + rj, scale_i)
                 if wp.dot(d_float, d_float) > limit:
                     continue  # not touching: neither its residual nor its records are loaded
-            elif wp.static(screen_partners):
-                if screened_apart(xj - xi, ri + rj, scale_i):
-                    continue  # not touching: neither its residual nor its records are loaded
-            if wp.static(screen_partners):
                 # nearly every partner past the screen touches: its records are loaded beside its residual
                 partner = wp.static(load_partner)(velocity_estimates, angular_velocity_estimates, velocities,
                                                   angular_velocities, inv_inertia, material, share_count, j)
@@ -775,13 +750,9 @@ def _build_contact_kernel(normal_law, *, rolling, planes, track_energy, report, 
                     r_eff = ri * rj / (ri + rj)
                     m_eff = mi * mj / (mi + mj)
                     m_t = 1.0 / (inv_mi + 1.0 / mj + lever_inv_inertia_i + rj * rj * inv_ij)
-                old = int(-1)  # this contact's column in the old row, -1 if new
-                if wp.static(merge_old_row):
-                    found = merge_column(old_ids, old_cursor, old_planes, j)
-                    old = found[0]
-                    old_cursor = found[1]
-                else:
-                    old = column_of(old_ids, 0, old_planes, j)
+                found = merge_column(old_ids, old_cursor, old_planes, j)
+                old = found[0]  # this contact's column in the old row, -1 if new
+                old_cursor = found[1]
                 spring_old = wp.vec3(0.0)
                 rolling_old = wp.vec3(0.0)
                 if old >= 0:

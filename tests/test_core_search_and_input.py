@@ -246,14 +246,16 @@ def test_only_the_effects_a_scene_uses_are_compiled(monkeypatch):
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
         capacity=sim.contacts_history.capacity, book_losses=True, half_pairs=wd.solver.HALF_PAIRS_ON_CPU,
-        one_particle_material=True, one_particle_radius=True, one_particle_kind=True)
+        one_particle_material=True, one_particle_radius=True, one_particle_kind=True,
+        quad_rows=sim.solver.search.neighbors.shape[1] % 4 == 0)
+    assert sim.solver.search.neighbors.shape[1] == 16  # the default rows: read four entries a load
     assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == ((1,) if sim.solver.half_pairs else (0,))
     monkeypatch.setattr(warpdem.solver, "HALF_PAIRS_ON_CPU", False)
     sim = wd.Simulation(scene, device="cpu")
     assert sim.solver._contact_kernel is make_contact_kernel(
         hertz_mindlin_normal, rolling=False, planes=False, track_energy=True, report=False,
         capacity=sim.contacts_history.capacity, book_losses=True, one_particle_material=True, one_particle_radius=True,
-        one_particle_kind=True)
+        one_particle_kind=True, quad_rows=True)
     assert sim.solver.books_in_contact_kernel and sim.solver._losses.shape == (0,)
     rolling = wd.Scene()
     rolling.add_plane((0, 0, 0), (0, 0, 1), rock(rolling_friction=0.1))

@@ -1,7 +1,8 @@
 """The contact kernel's partner screen (``screen_partners``: a neighbour certainly apart by its
-float32 centre is skipped before its position residual is loaded) changes how the partners are
-read, never what is found: it steps as the plain loop does, to the bit on the CPU in both row
-layouts (to float32 rounding on CUDA, whose FMA contractions follow the code's shape).
+float32 centre is skipped before its position residual is loaded) and its neighbour rows read four
+entries at a time (``quad_rows``) change how the partners are read, never what is found: each steps
+as the plain loop does, to the bit on the CPU in both row layouts (to float32 rounding on CUDA,
+whose FMA contractions follow the code's shape).
 
 The hard case for the screen is a scene far from the origin, where float32 centres are 61 µm
 apart and only the position residuals decide whether a pair touches by a few µm."""
@@ -45,27 +46,21 @@ def far_pairs(device, rolling_model="constant"):
                              rayleigh_fraction=0.2, device=device, neighbor_skin=0.4, max_contacts_per_particle=8)
 
 
-LOOPS = {"plain": (False, False, False, False), "screen": (True, False, False, False),
-         "squared screen": (True, True, False, False), "merged rows": (False, False, True, False),
-         "quad rows": (False, False, False, True)}
-"""Pair loops: (partner screen, its squared test, the old row searched in one pass, the neighbour
-rows read four entries at a time)."""
+LOOPS = {"plain": (False, False), "screen": (True, False), "quad rows": (False, True)}
+"""Pair loops: (partner screen, the neighbour rows read four entries at a time)."""
 
 
 def with_loop(monkeypatch, device, loop):
-    screen, squared, merge, quad = LOOPS[loop]
+    screen, quad = LOOPS[loop]
     kind = "cpu" if device == "cpu" else "cuda"
     monkeypatch.setitem(solver_module.SCREEN_PARTNERS, kind, "always" if screen else "never")
-    monkeypatch.setattr(solver_module, "SQUARED_SCREEN", squared)
-    monkeypatch.setattr(solver_module, "MERGE_OLD_ROW", merge)
     monkeypatch.setattr(solver_module, "QUAD_ROWS", quad)
-    return dict(screen_partners=screen, squared_screen=squared, merge_old_row=merge, quad_rows=quad)
+    return dict(screen_partners=screen, quad_rows=quad)
 
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, monkeypatch, half_pairs):
-    """The contacts found are the float64 truth's (gaps below zero touch), screened or not, by the
-    distance or its square."""
+    """The contacts found are the float64 truth's (gaps below zero touch), screened or not."""
     if device != "cpu" and half_pairs:
         pytest.skip("half rows are the CPU's")
     monkeypatch.setattr(solver_module, "HALF_PAIRS_ON_CPU", half_pairs)
@@ -73,7 +68,7 @@ def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, m
     apart32 = second[:, 0].astype(np.float32).astype(np.float64) - first[:, 0].astype(np.float32)
     assert np.count_nonzero((apart32 < 2.0 * R) != (GAPS < 0.0)) >= 10, "the case must need the residuals"
     n = len(GAPS)
-    for loop in ("plain", "screen", "squared screen"):
+    for loop in ("plain", "screen"):
         options = with_loop(monkeypatch, device, loop)
         sim = far_pairs(device)
         assert sim.solver.pair_loop == options
@@ -104,7 +99,7 @@ def dense_block(device, rolling_model):
 
 @pytest.mark.parametrize("half_pairs", [True, False], ids=["half rows", "full rows"])
 @pytest.mark.parametrize("rolling_model", ["constant", "epsd"])
-@pytest.mark.parametrize("loop", ["screen", "squared screen", "merged rows", "quad rows"])
+@pytest.mark.parametrize("loop", ["screen", "quad rows"])
 def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, rolling_model, loop):
     """To the bit on the CPU. CUDA contracts multiplies and adds into FMAs by the code's shape, so
     there the two agree to float32 rounding: positions within 1e-6 R, forces within 2e-3 of the
@@ -119,16 +114,16 @@ def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, roll
         assert sim.solver.pair_loop == options, "the loop must be compiled in (quad rows: columns a multiple of 4)"
         sim.step(120)
         runs.append(sim)
-    plain, screened = runs
+    plain, other = runs
     assert plain.contacts_history.count.numpy().sum() > 150, "too few contacts to compare"
     if device == "cpu":
         for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
-            np.testing.assert_array_equal(getattr(screened.state, name).numpy(), getattr(plain.state, name).numpy(),
+            np.testing.assert_array_equal(getattr(other.state, name).numpy(), getattr(plain.state, name).numpy(),
                                           err_msg=name)
-        np.testing.assert_array_equal(screened.contacts_history.spring.numpy(), plain.contacts_history.spring.numpy())
+        np.testing.assert_array_equal(other.contacts_history.spring.numpy(), plain.contacts_history.spring.numpy())
     else:
-        np.testing.assert_array_equal(screened.contacts_history.count.numpy(), plain.contacts_history.count.numpy())
-        np.testing.assert_allclose(screened.state.positions.numpy(), plain.state.positions.numpy(), rtol=0,
+        np.testing.assert_array_equal(other.contacts_history.count.numpy(), plain.contacts_history.count.numpy())
+        np.testing.assert_allclose(other.state.positions.numpy(), plain.state.positions.numpy(), rtol=0,
                                    atol=1e-6 * R)
         forces = plain.state.forces.numpy()
-        np.testing.assert_allclose(screened.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max())
+        np.testing.assert_allclose(other.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max())

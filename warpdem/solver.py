@@ -137,19 +137,12 @@ constant law 525.3 -> 509.0 us a step, EPSD 791.0 -> 762.6, EPSD with the ledger
 but bare 493.8 -> 504.2 (benchmarks/RESULTS.md, 2026-12-24); the CPU's noise hid any difference.
 Benchmarks set it."""
 
-SQUARED_SCREEN = False
-"""Whether the partner screen compares squared distances (``squared_screen`` of
-:func:`~warpdem.kernels.contacts.make_contact_kernel`); benchmarks switch it to time it."""
-
-MERGE_OLD_ROW = False
-"""Whether the pair loop finds each contact's old column in one pass over the old row
-(``merge_old_row`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`); benchmarks switch it
-to time it."""
-
-QUAD_ROWS = False
+QUAD_ROWS = True
 """Whether the contact kernels read the neighbour rows four entries at a time where their columns
-are a multiple of 4 (``quad_rows`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`);
-benchmarks switch it to time it."""
+are a multiple of 4, as the defaults' 8 and 16 are (``quad_rows`` of
+:func:`~warpdem.kernels.contacts.make_contact_kernel`; :attr:`NeighborSearch.neighbor_quads`). On an
+H200, 1M dense block: 0.9 % off bare, 1.4 % off the constant law, 2.4 % off the defaults
+(benchmarks/RESULTS.md, 2026-12-24). Benchmarks switch it off to time it."""
 
 ONE_RADIUS_ARGUMENT = True
 """Whether a scene whose particle slots all have one radius passes it to the contact kernels as an
@@ -177,6 +170,15 @@ def make_cuda_choices_on_the_cpu() -> None:
     HALF_PAIRS_ON_CPU = False
     for choice in (UNROLL_PLANES, KICK_EMPTIES_CELLS, ROW_CANDIDATES_FIRST, MESH_BESIDE_PAIRS, SCREEN_PARTNERS):
         choice["cpu"] = choice["cuda"]
+
+
+def quads_of(rows: wp.array) -> wp.array | None:
+    """A view of int32 rows (n, columns) as ``wp.vec4i`` (n, columns / 4), None where the columns
+    are not a multiple of 4 (no copy: the view reads the rows as they are rebuilt)."""
+    n, columns = rows.shape
+    if columns % 4:
+        return None
+    return rows.reshape((n, columns // 4, 4)).view(wp.vec4i)
 
 
 def host_cores() -> int:
@@ -312,6 +314,9 @@ class NeighborSearch:
         self.neighbors = wp.full((n, capacity), -1, dtype=wp.int32, device=device)
         """Each slot's neighbours, ascending, int32 (particle_count, columns); a row shorter than the
         columns ends at its first -1 (:func:`~warpdem.kernels.neighbors.make_neighbor_kernel`)."""
+        self.neighbor_quads = quads_of(self.neighbors)
+        """The same rows viewed as four entries an element, ``wp.vec4i`` (particle_count, columns / 4),
+        where the columns are a multiple of 4; else None (the contact kernels' ``quad_rows``)."""
         bodies = getattr(model, "bodies", None)
         self.span = n
         """Slots the per-particle launches cover (0 .. span - 1): every slot that has held a particle
@@ -389,8 +394,9 @@ class NeighborSearch:
         """Rows of ``capacity`` columns (empty: rebuilt at the next update)."""
         if capacity != self.neighbors.shape[1]:
             n = self.model.particle_count
-            self.neighbors = None  # freed before the new rows are allocated
+            self.neighbors = self.neighbor_quads = None  # freed before the new rows are allocated
             self.neighbors = wp.full((n, capacity), -1, dtype=wp.int32, device=self.model.device)
+            self.neighbor_quads = quads_of(self.neighbors)
         self.invalidate()
 
     def update(self, state: State, alarms: wp.array):
@@ -723,8 +729,7 @@ class Solver:
         if screen not in ("always", "rolling", "never"):
             raise ValueError(f"SCREEN_PARTNERS[{kind!r}] must be 'always', 'rolling' or 'never', got {screen!r}")
         pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
-                         squared_screen=SQUARED_SCREEN, merge_old_row=MERGE_OLD_ROW,
-                         quad_rows=QUAD_ROWS and self.search.neighbors.shape[1] % 4 == 0)
+                         quad_rows=QUAD_ROWS and self.search.neighbor_quads is not None)
         self.pair_loop = pair_loop
         """The pair-loop options the contact kernels are built with (``screen_partners`` of
         :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
@@ -749,7 +754,8 @@ class Solver:
         ``neighbor_capacity`` columns (reallocated empty; rebuilt at the next update). Graphs
         captured before hold the old kernels and arrays: capture them again."""
         self.search.resize(neighbor_capacity)
-        if capacity != self.capacity or self.pair_loop["quad_rows"] != (QUAD_ROWS and neighbor_capacity % 4 == 0):
+        if capacity != self.capacity or self.pair_loop["quad_rows"] != (QUAD_ROWS and self.search.neighbor_quads is not None):
+            # (neighbour rows of a width that is a multiple of 4 or not: read four entries a load or one)
             self._build_contact_kernels(capacity)
 
     # -- stages ------------------------------------------------------------------------------
@@ -1110,7 +1116,8 @@ class Solver:
         wp.launch(kernel, dim=self.search.span, device=m.device, block_dim=PARTICLE_BLOCK_DIM, inputs=[
             state.positions, state.position_residuals, state.velocities, state.angular_velocities, *estimates,
             m.particle_radius, m.particle_mass, m.particle_inv_mass, m.particle_inv_inertia, m.particle_material,
-            m.particle_active, m.pair_properties, self._neighbor_rows(), self.share_count,
+            m.particle_active, m.pair_properties,
+            self.search.neighbor_quads if self.pair_loop["quad_rows"] else self.search.neighbors, self.share_count,
             contacts.other, contacts.spring, contacts.rolling, contacts.count, *out_rows,
             m.plane_point, m.plane_point_residuals, m.plane_normal, m.plane_material,
             self.search.plane_mask if plane_masks else self._empty_int,
@@ -1118,17 +1125,6 @@ class Solver:
             self.alarms, self._lower_contacts, overlap, fn, ft, energy,
             self._no_summary if summary is None else summary, self._particle_pair_argument,
             self._particle_radius or 0.0, *(self._particle_kind or (0.0, 0.0))])
-
-    def _neighbor_rows(self) -> wp.array:
-        """The neighbour rows as the contact kernels read them: int32 entries, or with
-        ``quad_rows`` their view of ``wp.vec4i`` (made once per row array)."""
-        rows = self.search.neighbors
-        if not self.pair_loop["quad_rows"]:
-            return rows
-        if getattr(self, "_quads_of", None) is not rows:
-            self._quads_of = rows
-            self._quads = rows.reshape((rows.shape[0], rows.shape[1] // 4, 4)).view(wp.vec4i)
-        return self._quads
 
     def count_shares(self, contacts: ContactHistory):
         """The rolling caps' shares from the contact rows as they stand (before a stepping launch
