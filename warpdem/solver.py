@@ -151,8 +151,9 @@ it off to time it."""
 
 ONE_KIND_ARGUMENTS = True
 """Whether a scene of one kind of particle (one radius and material, no clumps or factories) passes
-its mass and inverse inertia to the contact kernels as arguments (:func:`one_particle_kind`);
-benchmarks switch it off to time it."""
+its mass and inverse inertia to the contact kernels as arguments (:func:`one_particle_kind`). On an
+H200, 1M dense block: 0.8-1.5 % off bare and the constant law, 1.5-2.4 % off the defaults
+(benchmarks/RESULTS.md, 2026-12-24). Benchmarks switch it off to time it."""
 
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
