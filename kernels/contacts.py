@@ -424,8 +424,8 @@ def make_contact_kernel(normal_law, *, rolling: bool, planes: bool, track_energy
             added 2 % without (benchmarks/RESULTS.md, 2026-12-24).
         one_particle_radius: every particle slot has one radius (no clumps; factories' slots and
             sizes too), the ``particle_radius`` argument [m]: a partner's radius is not loaded.
-        one_particle_kind: (with ``one_particle_radius`` and ``one_particle_material``; no clumps, no
-            factories) every particle has the mass ``kind_mass`` [kg] and inverse inertia
+        one_particle_kind: (with ``one_particle_radius`` and ``one_particle_material``; no clumps)
+            every particle has the mass ``kind_mass`` [kg] and inverse inertia
             ``kind_inv_inertia`` [1/(kg m^2)]: a partner's 1/I is not loaded, and the pair quantities
             (R*, m*, the tangential reduced mass) are computed once a thread.
         quad_rows: the neighbour rows are read four entries at a time: ``neighbors`` is their

@@ -152,7 +152,6 @@ def remove_bodies(
 def insert_particles(
     new_slots: wp.array2d(dtype=wp.int32),
     new_values: wp.array2d(dtype=float),
-    density: wp.array(dtype=float),
     positions: wp.array(dtype=wp.vec3),
     position_residuals: wp.array(dtype=wp.vec3),
     velocities: wp.array(dtype=wp.vec3),
@@ -168,15 +167,15 @@ def insert_particles(
     active: wp.array(dtype=wp.int32),
     contact_count: wp.array(dtype=wp.int32),
 ):
-    """Fill slot ``new_slots[k, 0]`` with a new solid sphere of material ``new_slots[k, 1]``:
-    m = 4/3 pi r^3 rho, I = 2/5 m r^2. Row k of ``new_values`` (one upload for every new sphere)
-    holds its centre [m] (0-2), the centre's float32 round-off [m] (3-5), velocity [m/s] (6-8),
-    angular velocity [rad/s] (9-11) and radius [m] (12)."""
+    """Fill slot ``new_slots[k, 0]`` with a new solid sphere of material ``new_slots[k, 1]``. Row k
+    of ``new_values`` (one upload for every new sphere) holds its centre [m] (0-2), the centre's
+    float32 round-off [m] (3-5), velocity [m/s] (6-8), angular velocity [rad/s] (9-11), radius [m]
+    (12), and m = 4/3 pi r^3 rho [kg], 1/m [1/kg] and 1/I = 1/(2/5 m r^2) [1/(kg m^2)] (13-15),
+    computed in float64 on the host as the scene computes a placed sphere's, then rounded."""
     k = wp.tid()
     i = new_slots[k, 0]
     mat = new_slots[k, 1]
     r = new_values[k, 12]
-    m = (4.0 / 3.0) * wp.pi * r * r * r * density[mat]
     positions[i] = wp.vec3(new_values[k, 0], new_values[k, 1], new_values[k, 2])
     position_residuals[i] = wp.vec3(new_values[k, 3], new_values[k, 4], new_values[k, 5])
     velocities[i] = wp.vec3(new_values[k, 6], new_values[k, 7], new_values[k, 8])
@@ -185,9 +184,9 @@ def insert_particles(
     forces[i] = wp.vec3(0.0)
     torques[i] = wp.vec3(0.0)
     radius[i] = r
-    mass[i] = m
-    inv_mass[i] = 1.0 / m
-    inv_inertia[i] = 1.0 / (0.4 * m * r * r)
+    mass[i] = new_values[k, 13]
+    inv_mass[i] = new_values[k, 14]
+    inv_inertia[i] = new_values[k, 15]
     material[i] = mat
     active[i] = 1
     contact_count[i] = 0  # no contact history (the row of an inactive slot is empty already)

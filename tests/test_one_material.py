@@ -115,16 +115,19 @@ def test_one_radius_and_kind_step_as_the_loaded_values(device, monkeypatch, half
 
 def test_several_radii_or_clumps_load_the_radii():
     """A second radius (placed, or a factory's size range) or any clump: no radius argument. A
-    factory of the placed spheres' one size keeps it, and the particles it inserts have it."""
+    factory of the placed spheres' one size keeps it, and the one kind's mass and 1/I: the particles
+    it inserts have the placed sphere's radius, mass and inverses to the bit (host copies too)."""
     def simulation(scene):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return wd.Simulation(scene, device="cpu")
 
+    stone = rock()  # the particles' one material
+
     def base():
         scene = wd.Scene()
         scene.add_plane((0, 0, 0), (0, 0, 1), rock())
-        scene.add_sphere((0, 0, 0.02), R, rock())
+        scene.add_sphere((0, 0, 0.02), R, stone)
         return scene
 
     assert simulation(base()).solver._particle_radius == pytest.approx(R, rel=1e-7)
@@ -139,14 +142,21 @@ def test_several_radii_or_clumps_load_the_radii():
     clumped.add_clump(wd.shapes.rock3(R), (0.1, 0.0, 0.03), rock())
     assert simulation(clumped).solver._particle_radius is None
     fed = base()
-    fed.add_factory(wd.Region.box((-0.02, -0.02, 0.05), (0.02, 0.02, 0.08)), rock(), wd.Fixed(R),
+    fed.add_factory(wd.Region.box((-0.02, -0.02, 0.05), (0.02, 0.02, 0.08)), stone, wd.Fixed(R),
                     particles_per_second=2000.0, stop=0.05)
     sim = simulation(fed)
     assert sim.solver._particle_radius == pytest.approx(R, rel=1e-7)
-    assert sim.solver._particle_kind is None  # a factory computes m and 1/I on the device
+    assert sim.solver._particle_kind is not None  # the factory inserts the placed sphere's values
     assert simulation(base()).solver._particle_kind is not None
     assert simulation(two).solver._particle_kind is None
+    assert simulation(ranged).solver._particle_kind is None
     sim.run(0.02)
     active = sim.model.particle_active.numpy() != 0
     assert active.sum() > 5
     np.testing.assert_array_equal(sim.model.particle_radius.numpy()[active], np.float32(sim.solver._particle_radius))
+    # inserted spheres hold the placed sphere's (slot 0) m, 1/m and 1/I to the bit, and the host copies agree
+    for name in ("particle_mass", "particle_inv_mass", "particle_inv_inertia"):
+        values = getattr(sim.model, name).numpy()
+        np.testing.assert_array_equal(values[active], values[0], err_msg=name)
+    for name in ("radius", "mass", "inertia"):
+        np.testing.assert_array_equal(sim.model.host[name][active], sim.model.host[name][0], err_msg=name)

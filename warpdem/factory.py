@@ -515,8 +515,6 @@ class FactoryRunner:
         self.simulation = simulation
         self.factories = factories
         m = simulation.model
-        self.density = wp.array(np.array([mat.density for mat in m.materials], dtype=np.float32),
-                                dtype=float, device=m.device)
         self._no_slots = wp.zeros(0, dtype=wp.int32, device=m.device)
         self._reserved: dict[int, wp.array] = {}
         self._near_count = wp.zeros(1, dtype=wp.int32, device=m.device)
@@ -672,27 +670,33 @@ class FactoryRunner:
         r_arr = np.array(new_r)
         mats = np.array(new_mat, dtype=np.int32)
         x64 = np.asarray(new_x, dtype=np.float64).reshape(-1, 3)
-        values = np.empty((len(slots), 13), dtype=np.float32)  # one upload: see insert_particles
+        # m, I and their inverses in float64 from the sampled radius, then rounded, as the scene
+        # computes a placed sphere's (Scene.build): a slot filled here holds the values a placed
+        # sphere of that radius and material holds, to the bit
+        dens = np.array([mat.density for mat in m.materials])[mats]
+        mass = 4.0 / 3.0 * math.pi * r_arr**3 * dens
+        inertia = 0.4 * mass * r_arr**2
+        values = np.empty((len(slots), 16), dtype=np.float32)  # one upload: see insert_particles
         values[:, 0:3] = x64
         values[:, 3:6] = x64 - values[:, 0:3]
         values[:, 6:9] = np.asarray(new_v, dtype=np.float32).reshape(-1, 3)
         values[:, 9:12] = np.asarray(new_w, dtype=np.float32).reshape(-1, 3)
         values[:, 12] = r_arr
+        values[:, 13] = mass
+        values[:, 14] = 1.0 / mass
+        values[:, 15] = 1.0 / inertia
         wp.launch(insert_particles, dim=len(slots), device=device, inputs=[
             wp.array(np.stack([slots, mats], axis=1), dtype=wp.int32, device=device),
-            wp.array(values, dtype=float, device=device), self.density,
+            wp.array(values, dtype=float, device=device),
             sim.state.positions, sim.state.position_residuals, sim.state.velocities, sim.state.angular_velocities, sim.state.orientations,
             sim.state.forces, sim.state.torques, m.particle_radius, m.particle_mass, m.particle_inv_mass,
             m.particle_inv_inertia, m.particle_material, m.particle_active, sim.contacts_history.count])
         if sim.solver.search.cover_slot(int(slots.max())):
             sim._graphs.clear()  # captured over fewer slots
-        # host copies (energy reports read them)
-        dens = np.array([mat.density for mat in m.materials])[mats]
-        r32 = r_arr.astype(np.float32).astype(np.float64)
-        mass = 4.0 / 3.0 * math.pi * r32**3 * dens
-        m.host["radius"][slots] = r32
+        # host copies (energy reports read them), float64 as the scene's
+        m.host["radius"][slots] = r_arr
         m.host["mass"][slots] = mass
-        m.host["inertia"][slots] = 0.4 * mass * r32**2
+        m.host["inertia"][slots] = inertia
         m.host["material"][slots] = mats
         spin = values[:, 9:12].astype(np.float64)
         self._book(mass, 0.5 * m.host["inertia"][slots] * np.sum(spin * spin, axis=1), values[:, 6:9], x64)

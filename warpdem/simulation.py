@@ -193,7 +193,7 @@ class Simulation:
                              neighbor_capacity=self.row_sizes.neighbor_rows,
                              overlap_limit=overlap_limit, speed_limit=self.speed_limit, track_energy=track_energy,
                              mesh_candidate_capacity=self._mesh_candidate_capacity(skin, mesh_candidate_capacity),
-                             sphere_orientations=sphere_orientations, inserts_particles=bool(scene._factories))
+                             sphere_orientations=sphere_orientations)
         self._mesh_candidates_grow = mesh_candidate_capacity is None
         """Mesh candidate rows left at their default size widen where a particle needs more."""
         self.time = 0.0

@@ -206,8 +206,9 @@ def one_particle_radius(model: Model) -> float | None:
 
 def one_particle_kind(model: Model) -> tuple[float, float] | None:
     """(m [kg], 1/I [1/(kg m^2)]) (float32) of every particle slot, where they all have one (no
-    clumps); else None. The caller also needs a scene without factories, whose insertions compute
-    m and 1/I on the device."""
+    clumps); else None. A factory's slots hold the values of the size it inserts (its size range's
+    largest in the first), and an insertion writes the values the scene computed for a placed sphere
+    of that radius and material (:meth:`warpdem.factory.FactoryRunner._insert_spheres`), so they stay one."""
     if model.bodies is not None:
         return None
     mass = np.unique(np.float32(model.particle_mass.numpy()))
@@ -582,7 +583,7 @@ class Solver:
     def __init__(self, model: Model, *, cell_size: float, capacity: int, overlap_limit: float,
                  speed_limit: float, track_energy: bool = True, neighbor_skin: float = 0.0,
                  neighbor_capacity: int | None = None, mesh_candidate_capacity: int = 0,
-                 sphere_orientations: bool = True, inserts_particles: bool = False):
+                 sphere_orientations: bool = True):
         self.model = model
         self.sphere_orientations = bool(sphere_orientations)
         """The kick-drift integrates lone spheres' orientations (``Simulation(sphere_orientations=)``)."""
@@ -623,10 +624,10 @@ class Solver:
         """The one radius [m] of every particle slot (None: several, or clumps): the contact kernels
         take it as an argument instead of loading each partner's."""
         self._particle_kind = None
-        """(m [kg], 1/I [1/(kg m^2)]) of every particle, where there is one kind (one radius, one
-        material, no clumps, no factories): the contact kernels take them as arguments."""
-        if ONE_KIND_ARGUMENTS and self._particle_radius is not None and self._particle_pair is not None \
-                and not inserts_particles:
+        """(m [kg], 1/I [1/(kg m^2)]) of every particle, where there is one kind (one radius and one
+        material in every slot, factories' included; no clumps): the contact kernels take them as
+        arguments."""
+        if ONE_KIND_ARGUMENTS and self._particle_radius is not None and self._particle_pair is not None:
             self._particle_kind = one_particle_kind(model)
         self._build_contact_kernels(capacity)
         self._gravity = wp.vec3(*model.gravity)
