@@ -76,9 +76,9 @@ def main(argv=None):
                         help="each step's second half kick in the next step's kick-drift launch "
                              "(warpdem.solver.FUSE_KICKS; default: on); both: each configuration both ways, timed in turn")
     parser.add_argument("--pair-loop", nargs="+", choices=list(PAIR_LOOPS), default=None,
-                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS and QUAD_ROWS; default: "
-                             "the library's, the screen with rolling friction on CUDA, quad rows); several: each configuration each way, "
-                             "timed in turn")
+                        help="the contact kernel's pair loop (warpdem.solver.SCREEN_PARTNERS and QUAD_ROWS; "
+                             "default: the library's, the screen with rolling friction on CUDA, quad rows); "
+                             "several: each configuration each way, timed in turn")
     parser.add_argument("--radius-argument", choices=("yes", "no", "both"), default=None,
                         help="a scene of one particle radius passes it to the contact kernels (warpdem.solver."
                              "ONE_RADIUS_ARGUMENT; default: on); both: each configuration both ways, timed in turn")

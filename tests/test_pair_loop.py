@@ -127,3 +127,24 @@ def test_each_loop_steps_as_the_plain_loop(device, monkeypatch, half_pairs, roll
                                    atol=1e-6 * R)
         forces = plain.state.forces.numpy()
         np.testing.assert_allclose(other.state.forces.numpy(), forces, rtol=0, atol=2e-3 * np.abs(forces).max())
+
+
+def test_rows_of_other_widths_read_one_entry_at_a_time_and_step_alike():
+    """Neighbour rows of 4k columns are read four entries a load, others one at a time; the rows'
+    width flipping between the two rebuilds the kernels. Not full, rows of 16, 18 and 20 columns
+    hold the same neighbours: the runs agree to the bit (CPU, both kernels the same code otherwise)."""
+    runs = []
+    for columns in (16, 18, 20):
+        sim = dense_block("cpu", "constant")
+        if columns != 16:
+            sim.solver.resize_rows(capacity=sim.contacts_history.capacity, neighbor_capacity=columns)
+        assert sim.solver.search.neighbors.shape[1] == columns
+        assert sim.solver.pair_loop["quad_rows"] == (columns % 4 == 0)
+        assert (sim.solver.search.neighbor_quads is None) == (columns % 4 != 0)
+        sim.step(60)
+        assert sim.solver.search.row_counts().max() < 16, "rows must not be full"
+        runs.append(sim)
+    for other in runs[1:]:
+        for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+            np.testing.assert_array_equal(getattr(other.state, name).numpy(), getattr(runs[0].state, name).numpy(),
+                                          err_msg=name)

@@ -150,10 +150,11 @@ argument (:func:`one_particle_radius`) instead of their loading each partner's; 
 it off to time it."""
 
 ONE_KIND_ARGUMENTS = True
-"""Whether a scene of one kind of particle (one radius and material, no clumps or factories) passes
-its mass and inverse inertia to the contact kernels as arguments (:func:`one_particle_kind`). On an
-H200, 1M dense block: 0.8-1.5 % off bare and the constant law, 1.5-2.4 % off the defaults
-(benchmarks/RESULTS.md, 2026-12-24). Benchmarks switch it off to time it."""
+"""Whether a scene of one kind of particle (one radius and one material in every slot, factories'
+included; no clumps) passes its mass and inverse inertia to the contact kernels as arguments
+(:func:`one_particle_kind`). On an H200, 1M dense block: 0.8-1.5 % off bare and the constant law,
+1.5-2.4 % off the defaults (benchmarks/RESULTS.md, 2026-12-24). Benchmarks switch it off to time
+it."""
 
 CONTACT_CUDA_OPTIONS: dict = {}
 """CUDA code generation options of the stepping contact kernel (``cuda_options`` of
@@ -208,7 +209,8 @@ def one_particle_kind(model: Model) -> tuple[float, float] | None:
     """(m [kg], 1/I [1/(kg m^2)]) (float32) of every particle slot, where they all have one (no
     clumps); else None. A factory's slots hold the values of the size it inserts (its size range's
     largest in the first), and an insertion writes the values the scene computed for a placed sphere
-    of that radius and material (:meth:`warpdem.factory.FactoryRunner._insert_spheres`), so they stay one."""
+    of that radius and material (:meth:`warpdem.factory.FactoryRunner._insert_spheres`), so they stay
+    one."""
     if model.bodies is not None:
         return None
     mass = np.unique(np.float32(model.particle_mass.numpy()))
@@ -733,8 +735,8 @@ class Solver:
         pair_loop = dict(screen_partners=screen == "always" or (screen == "rolling" and f.rolling_friction),
                          quad_rows=QUAD_ROWS and self.search.neighbor_quads is not None)
         self.pair_loop = pair_loop
-        """The pair-loop options the contact kernels are built with (``screen_partners`` of
-        :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
+        """The pair-loop options the contact kernels are built with (``screen_partners`` and
+        ``quad_rows`` of :func:`~warpdem.kernels.contacts.make_contact_kernel`)."""
         self.capacity = int(capacity)
         """Columns of the contact rows the kernels are built for."""
         self._contact_kernel = make_contact_kernel(
@@ -756,8 +758,8 @@ class Solver:
         ``neighbor_capacity`` columns (reallocated empty; rebuilt at the next update). Graphs
         captured before hold the old kernels and arrays: capture them again."""
         self.search.resize(neighbor_capacity)
-        if capacity != self.capacity or self.pair_loop["quad_rows"] != (QUAD_ROWS and self.search.neighbor_quads is not None):
-            # (neighbour rows of a width that is a multiple of 4 or not: read four entries a load or one)
+        quads = QUAD_ROWS and self.search.neighbor_quads is not None  # rows of 4k columns: four entries a load
+        if capacity != self.capacity or self.pair_loop["quad_rows"] != quads:
             self._build_contact_kernels(capacity)
 
     # -- stages ------------------------------------------------------------------------------
