@@ -141,7 +141,7 @@ QUAD_ROWS = True
 """Whether the contact kernels read the neighbour rows four entries at a time where their columns
 are a multiple of 4, as the defaults' 8 and 16 are (``quad_rows`` of
 :func:`~warpdem.kernels.contacts.make_contact_kernel`; :attr:`NeighborSearch.neighbor_quads`). On an
-H200, 1M dense block: 0.9 % off bare, 1.4 % off the constant law, 2.4 % off the defaults
+H200, 1M dense block: 0.9 % off bare, 1.5 % off the constant law, 2.4 % off the defaults
 (benchmarks/RESULTS.md, 2026-12-24). Benchmarks switch it off to time it."""
 
 ONE_RADIUS_ARGUMENT = True
