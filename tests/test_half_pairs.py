@@ -15,6 +15,7 @@ import pytest
 import warp as wp
 
 import warpdem as wd
+from blocks import compressed_block
 import warpdem.solver as solver_module
 from warpdem.checkpoint import convert_contact_rows, load_checkpoint, save_checkpoint
 from warpdem.clumps import ClumpTemplate
@@ -40,12 +41,9 @@ def dense_block(side=6, layers=6, skin=0.4, device="cpu"):
     """Spheres of a slightly compressed, jittered simple-cubic block in a box, EPSD rolling, skin."""
     rock = wd.Material(density=2500.0, shear_modulus=1.0e8, poisson_ratio=0.25, restitution=0.5,
                        static_friction=0.5, rolling_friction=0.05)
-    rng = np.random.default_rng(3)
-    idx = np.arange(side * side * layers)
-    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.998 * R + R
-    centers = centers + rng.uniform(-5e-4, 5e-4, centers.shape) * R
+    centers, low, high = compressed_block(side, layers, R, 3, height=layers * 6 * R)
     scene = wd.Scene()
-    scene.add_box((0, 0, 0), (side * 1.998 * R + 0.5 * R, side * 1.998 * R + 0.5 * R, layers * 6 * R), rock)
+    scene.add_box(low, high, rock)
     scene.add_spheres(centers, R, rock)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

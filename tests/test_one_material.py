@@ -11,6 +11,7 @@ import pytest
 
 import warpdem as wd
 import warpdem.solver as solver_module
+from blocks import compressed_block
 
 R = 0.005  # [m]
 
@@ -27,13 +28,9 @@ def pile(device, rolling_model="constant"):
     rock on rock, every plane contact rock on steel."""
     stone, steel = rock(), rock(density=7800.0, shear_modulus=8.0e10, restitution=0.6, static_friction=0.3,
                                 rolling_friction=0.02)
-    rng = np.random.default_rng(4)
-    side = 5
-    idx = np.arange(side**3)
-    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.998 * R + R
-    centers = centers + rng.uniform(-5e-4, 5e-4, centers.shape) * R
+    centers, low, high = compressed_block(5, 5, R, 4, height=5 * 4 * R)
     scene = wd.Scene()
-    scene.add_box((0, 0, 0), (side * 1.998 * R + 0.5 * R,) * 2 + (side * 4 * R,), steel)
+    scene.add_box(low, high, steel)
     scene.add_spheres(centers, R, stone)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

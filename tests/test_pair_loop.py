@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from blocks import compressed_block
 import warpdem.solver as solver_module
 
 R = 0.01  # [m]
@@ -83,13 +84,9 @@ def test_the_screen_keeps_the_pairs_that_only_the_residuals_make_touch(device, m
 
 def dense_block(device, rolling_model):
     """125 jittered spheres in a compressed block on a floor 1 km from the origin, gravity on."""
-    rng = np.random.default_rng(7)
-    side = 5
-    idx = np.arange(side**3)
-    centers = np.stack([idx % side, (idx // side) % side, idx // side**2], axis=1) * 1.998 * R + R
-    centers = ORIGIN + centers + rng.uniform(-5e-4, 5e-4, centers.shape) * R
+    centers, low, high = compressed_block(5, 5, R, 7, height=5 * 4 * R, origin=ORIGIN)
     scene = wd.Scene()
-    scene.add_box(tuple(ORIGIN), tuple(ORIGIN + np.array([side * 1.998 * R + 0.5 * R] * 2 + [side * 4 * R])), rock())
+    scene.add_box(low, high, rock())
     scene.add_spheres(centers, R, rock())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
 from . import _validate as check
 from .kernels.insertion import compact_flagged_slots, flag_free_slots, gather_near_particles
+from .materials import solid_sphere_mass
 
 TONNE_PER_HOUR = 1000.0 / 3600.0
 """1 t/h in kg/s."""
@@ -671,11 +672,9 @@ class FactoryRunner:
         mats = np.array(new_mat, dtype=np.int32)
         x64 = np.asarray(new_x, dtype=np.float64).reshape(-1, 3)
         # m, I and their inverses in float64 from the sampled radius, then rounded, as the scene
-        # computes a placed sphere's (Scene.build): a slot filled here holds the values a placed
-        # sphere of that radius and material holds, to the bit
-        dens = np.array([mat.density for mat in m.materials])[mats]
-        mass = 4.0 / 3.0 * math.pi * r_arr**3 * dens
-        inertia = 0.4 * mass * r_arr**2
+        # computes a placed sphere's: a slot filled here holds the values a placed sphere of that
+        # radius and material holds, to the bit
+        mass, inertia = solid_sphere_mass(r_arr, np.array([mat.density for mat in m.materials])[mats])
         values = np.empty((len(slots), 16), dtype=np.float32)  # one upload: see insert_particles
         values[:, 0:3] = x64
         values[:, 3:6] = x64 - values[:, 0:3]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from . import _validate as check
@@ -85,3 +86,12 @@ def effective_youngs_modulus(a: Material, b: Material) -> float:
 def effective_shear_modulus(a: Material, b: Material) -> float:
     """G* [Pa]: 1/G* = (2 - nu_a)/G_a + (2 - nu_b)/G_b (Mindlin 1949; EDEM theory manual)."""
     return 1.0 / ((2.0 - a.poisson_ratio) / a.shear_modulus + (2.0 - b.poisson_ratio) / b.shear_modulus)
+
+
+def solid_sphere_mass(radius, density):
+    """(m = 4/3 pi r^3 rho [kg], I = 2/5 m r^2 [kg m^2]) of solid spheres of ``radius`` [m] and
+    ``density`` [kg/m^3] (float64 arrays or floats). The scene's placed spheres and a factory's
+    inserted ones both take theirs from here, so that one radius and material give the same values
+    to the bit."""
+    mass = 4.0 / 3.0 * math.pi * radius**3 * density
+    return mass, 0.4 * mass * radius**2

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import warp as wp
 
@@ -12,7 +10,7 @@ from .contact_models import ContactModel, resolve_contact_model
 from .kernels.insertion import PARK_OFFSET
 from .geometry import MeshWalls, MeshWallSpec, Surface, check_triangles, load_mesh, rigid_motion, rotation_matrix
 from .kernels.types import PairProperties, pair_properties_of
-from .materials import Interaction, Material, check_restitution, default_interaction
+from .materials import Interaction, Material, check_restitution, default_interaction, solid_sphere_mass
 from .model import Features, Model, State
 
 
@@ -460,8 +458,7 @@ class Scene:
         radius = np.concatenate(self._radii + slot_radius)
         material = np.concatenate(self._particle_materials + slot_material)
         density = np.array([m.density for m in self._materials])[material]
-        mass = 4.0 / 3.0 * math.pi * radius**3 * density
-        inertia = 0.4 * mass * radius**2
+        mass, inertia = solid_sphere_mass(radius, density)
         inv_mass, inv_inertia = 1.0 / mass, 1.0 / inertia
         clump_records = self._clumps + clump_slots
         self._clump_members(mass, inv_mass, inv_inertia, clump_records)
